@@ -1,0 +1,1 @@
+"""Dataset sources: analytic and synthetic worlds, 7-Scenes, TUM RGB-D."""

@@ -1,0 +1,50 @@
+"""Per-map engine configuration (defaults from the ScaRF paper and its authors' configuration)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class MapConfig(BaseModel):
+    """Everything the engine needs to know about how to map one map. Unknown keys are refused.
+
+    Distances in metres, angles in degrees, times in seconds.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    batch_size: int = Field(6, ge=2, le=64, description="keyframes per submap")
+    overlap: int = Field(1, ge=0, le=8, description="keyframes shared by consecutive submaps")
+    depth_source: Literal["auto", "da3", "mvs", "uploaded"] = "auto"
+    use_pose_input: bool = Field(True, description="condition the depth model on the SLAM poses")
+    matcher: Literal["sift", "lightglue"] = "sift"
+    keyframe_selection: Literal["adaptive", "fixed", "all"] = "adaptive"
+    tau_t: float = Field(0.2, gt=0, le=100, description="translation threshold for a new keyframe (m)")
+    tau_t_max: float = Field(1.0, gt=0, le=100, description="largest adaptive translation threshold (m)")
+    tau_r_deg: float = Field(10.0, gt=0, le=180, description="view-angle threshold (deg)")
+    tau_d: float = Field(20.0, gt=0, description="median depth that marks an open scene (m)")
+    min_dt: float = Field(0.32, ge=0, le=60, description="minimum time between keyframes (s)")
+    alpha: float = Field(20.0, gt=0, description="range filter d_max = alpha * tau_t")
+    d_max_cap: float = Field(50.0, gt=0, description="upper bound of the range filter (m)")
+    confidence_percentile: float = Field(25.0, ge=0, lt=100)
+    fusion_depth_threshold: float = Field(0.05, gt=0, description="fusion correspondence threshold (m)")
+    fusion_neighbours: int = Field(1, ge=1, le=8, description="previous frames each frame is fused into")
+    max_pairs_per_frame: int = Field(5, ge=1, le=16, description="previous frames matched per frame")
+    huber_k: float = Field(0.1, gt=0, description="robust kernel width of the scale residuals")
+    frame_scale_opt: bool = True
+    submap_scale_opt: bool = True
+    point_fusion: bool = True
+    processing_resolution: int = Field(504, ge=56, le=2016, description="long side in pixels (multiple of 14)")
+    submap_overlap_points: int = Field(1000, ge=10, le=100000, description="correspondences per overlap")
+
+    @model_validator(mode="after")
+    def _check(self) -> MapConfig:
+        if self.overlap >= self.batch_size:
+            raise ValueError(f"overlap ({self.overlap}) must be smaller than batch_size ({self.batch_size})")
+        if self.tau_t_max < self.tau_t:
+            raise ValueError(f"tau_t_max ({self.tau_t_max}) must be at least tau_t ({self.tau_t})")
+        if self.processing_resolution % 14:
+            raise ValueError(f"processing_resolution must be a multiple of 14, got {self.processing_resolution}")
+        return self

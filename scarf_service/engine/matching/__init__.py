@@ -1,0 +1,1 @@
+"""Sparse feature matching behind one protocol (``sift``, ``lightglue``) and pose-aware verification."""

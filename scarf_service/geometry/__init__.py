@@ -1,0 +1,1 @@
+"""Geometry: rigid and similarity transforms, cameras, projection, alignment (numpy, batched)."""
