@@ -36,13 +36,29 @@ class Camera:
     distortion: tuple[float, ...] = field(default_factory=tuple)
 
     def __post_init__(self) -> None:
+        for name in ("width", "height"):
+            v = getattr(self, name)
+            try:
+                ok = float(v).is_integer()
+            except (TypeError, ValueError):
+                ok = False
+            if not ok:
+                raise GeometryError(f"camera {name} must be a whole number of pixels, got {v!r}")
+            object.__setattr__(self, name, int(v))
+        for name in ("fx", "fy", "cx", "cy"):
+            try:
+                object.__setattr__(self, name, float(getattr(self, name)))
+            except (TypeError, ValueError) as exc:
+                raise GeometryError(f"camera {name} must be a number, got {getattr(self, name)!r}") from exc
         object.__setattr__(self, "distortion", tuple(float(d) for d in self.distortion))
         self.validate()
 
     def validate(self) -> None:
         """Raise ``CameraModelError``/``GeometryError`` naming the bad field."""
         if self.model not in CAMERA_MODELS:
-            raise CameraModelError(f"unknown camera model {self.model!r}; expected one of {list(CAMERA_MODELS)}")
+            raise CameraModelError(
+                f"unknown camera model {self.model!r}; expected one of {list(CAMERA_MODELS)}"
+            )
         if int(self.width) <= 0 or int(self.height) <= 0:
             raise GeometryError(f"camera width and height must be positive, got {self.width}x{self.height}")
         vals = {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy}
@@ -66,13 +82,19 @@ class Camera:
 
     @property
     def is_pinhole(self) -> bool:
-        """True when no rectification is needed (pinhole, or a distorted model with all-zero coefficients)."""
-        return self.model == "pinhole" or not any(self.distortion)
+        """True when no rectification is needed: ``pinhole``, or ``opencv`` with all-zero coefficients.
+
+        (A ``fisheye`` camera is never pinhole: with zero coefficients it is the equidistant model.)"""
+        return self.model == "pinhole" or (self.model == "opencv" and not any(self.distortion))
 
     @classmethod
     def pinhole(cls, K: np.ndarray, width: int, height: int) -> Camera:
         """A pinhole camera from a (3, 3) intrinsic matrix."""
-        return cls("pinhole", int(width), int(height), float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+        K = np.asarray(K, dtype=np.float64)
+        if K.shape != (3, 3):
+            raise GeometryError(f"intrinsic matrix K must be (3, 3), got {K.shape}")
+        return cls("pinhole", int(width), int(height), float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
+                   float(K[1, 2]))
 
     def to_dict(self) -> dict:
         return {"model": self.model, "width": self.width, "height": self.height, "fx": self.fx, "fy": self.fy,
@@ -80,8 +102,8 @@ class Camera:
 
     @classmethod
     def from_dict(cls, d: dict) -> Camera:
-        return cls(d["model"], int(d["width"]), int(d["height"]), float(d["fx"]), float(d["fy"]), float(d["cx"]),
-                   float(d["cy"]), tuple(d.get("distortion") or ()))
+        return cls(d["model"], int(d["width"]), int(d["height"]), float(d["fx"]), float(d["fy"]),
+                   float(d["cx"]), float(d["cy"]), tuple(d.get("distortion") or ()))
 
 
 def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:

@@ -55,9 +55,12 @@ def sample_nearest(image: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.nd
     """Nearest-pixel lookup of ``image`` ``(H, W, ...)`` at ``uv`` ``(N, 2)`` -> (values ``(N, ...)``,
     in-bounds mask ``(N,)``). Out-of-bounds entries return the value at (0, 0) and False."""
     H, W = image.shape[:2]
-    ui = np.rint(uv[:, 0]).astype(np.int64, copy=False) if len(uv) else np.zeros(0, np.int64)
-    vi = np.rint(uv[:, 1]).astype(np.int64, copy=False) if len(uv) else np.zeros(0, np.int64)
-    ok = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H) & np.isfinite(uv).all(axis=1)
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    finite = np.isfinite(uv).all(axis=1)
+    uv = np.where(finite[:, None], np.clip(uv, -1.0, max(H, W) + 1.0), -1.0)  # no NaN/huge -> int cast
+    ui = np.rint(uv[:, 0]).astype(np.int64)
+    vi = np.rint(uv[:, 1]).astype(np.int64)
+    ok = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H) & finite
     ui = np.where(ok, ui, 0)
     vi = np.where(ok, vi, 0)
     return image[vi, ui], ok

@@ -21,7 +21,7 @@ def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
         raise GeometryError(f"quaternion must have 4 components [qx, qy, qz, qw], got shape {q.shape}")
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    R = np.empty(q.shape[:-1] + (3, 3))
+    R = np.empty((*q.shape[:-1], 3, 3))
     R[..., 0, 0] = 1 - 2 * (y * y + z * z)
     R[..., 0, 1] = 2 * (x * y - z * w)
     R[..., 0, 2] = 2 * (x * z + y * w)
@@ -64,7 +64,9 @@ def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
     return np.where(q[..., 3:4] < 0, -q, q)
 
 
-def normalize_quaternion(q: np.ndarray, tol: float = QUAT_UNIT_TOL, name: str = "orientation_xyzw") -> np.ndarray:
+def normalize_quaternion(
+    q: np.ndarray, tol: float = QUAT_UNIT_TOL, name: str = "orientation_xyzw"
+) -> np.ndarray:
     """Check that ``q`` (4,) is finite and within ``tol`` of unit length, return it normalized."""
     q = np.asarray(q, dtype=np.float64)
     if q.shape != (4,) or not np.all(np.isfinite(q)):
@@ -79,7 +81,7 @@ def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Rotation ``(..., 3, 3)`` and translation ``(..., 3)`` -> homogeneous pose ``(..., 4, 4)``."""
     R = np.asarray(R, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64)
-    T = np.zeros(np.broadcast_shapes(R.shape[:-2], t.shape[:-1]) + (4, 4))
+    T = np.zeros((*np.broadcast_shapes(R.shape[:-2], t.shape[:-1]), 4, 4))
     T[..., :3, :3] = R
     T[..., :3, 3] = t
     T[..., 3, 3] = 1.0
@@ -107,8 +109,10 @@ def invert_pose(T: np.ndarray) -> np.ndarray:
 def transform_points(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Apply pose ``T`` (4, 4) to points ``p`` (N, 3) -> (N, 3) (dtype of ``p`` kept for float32)."""
     T = np.asarray(T)
-    out = p @ T[:3, :3].T.astype(p.dtype, copy=False) + T[:3, 3].astype(p.dtype, copy=False)
-    return out
+    p = np.asarray(p)
+    if not np.issubdtype(p.dtype, np.floating):  # integer points would truncate the rotation
+        p = p.astype(np.float64)
+    return p @ T[:3, :3].T.astype(p.dtype, copy=False) + T[:3, 3].astype(p.dtype, copy=False)
 
 
 def relative_pose(T_world_a: np.ndarray, T_world_b: np.ndarray) -> np.ndarray:
@@ -117,9 +121,16 @@ def relative_pose(T_world_a: np.ndarray, T_world_b: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle(R: np.ndarray) -> np.ndarray:
-    """Rotation angle in radians of rotation matrices ``(..., 3, 3)``."""
-    tr = np.trace(np.asarray(R), axis1=-2, axis2=-1)
-    return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
+    """Rotation angle in radians, in [0, π], of rotation matrices ``(..., 3, 3)``.
+
+    atan2(sin, cos) with sin from the skew part: accurate for tiny angles, where arccos of the trace
+    loses half the digits (1e-8 rad would read as 0)."""
+    R = np.asarray(R, dtype=np.float64)
+    cos = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
+    skew = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]],
+                    axis=-1)
+    sin = 0.5 * np.linalg.norm(skew, axis=-1)
+    return np.arctan2(sin, cos)
 
 
 def validate_pose(T: np.ndarray, name: str = "T_world_cam", tol: float = ORTHONORMAL_TOL) -> np.ndarray:

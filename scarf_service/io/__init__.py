@@ -1,1 +1,1 @@
-"""io."""
+"""File formats at the edges: images, depth, PLY point clouds, trajectories."""

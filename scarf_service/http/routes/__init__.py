@@ -1,1 +1,1 @@
-"""routes."""
+"""One router per resource."""

@@ -1,0 +1,106 @@
+"""Benchmarks of in-submap point fusion on the analytic room.
+
+Run on one core: ``OMP_NUM_THREADS=1 python -m scarf_service.bench.fusion_bench``.
+Target: <= 60 ms for a 6-frame submap at 504x378 (the paper: 101 ms on a laptop GPU).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from scarf_service.datasets.analytic import AnalyticScene, default_room, orbit_trajectory
+from scarf_service.engine.fusion import fuse_frames, stack_frames
+
+
+@dataclass
+class SyntheticSubmap:
+    """Rendered frames of the analytic room: depth/confidence (N, h, w) float32, valid (N, h, w) bool,
+    colors (N, h, w, 3) uint8, K (N, 3, 3), T_world_cam (N, 4, 4), and the scene for ground truth."""
+
+    depth: np.ndarray
+    valid: np.ndarray
+    confidence: np.ndarray
+    colors: np.ndarray
+    K: np.ndarray
+    T_world_cam: np.ndarray
+    scene: AnalyticScene
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        return self.depth, self.valid, self.confidence, self.colors, self.K, self.T_world_cam
+
+
+def make_submap(n_frames: int = 6, width: int = 504, height: int = 378, noise_m: float = 0.01,
+                arc_deg: float = 60.0, seed: int = 0) -> SyntheticSubmap:
+    """Render ``n_frames`` orbit views of ``default_room()`` (60 deg horizontal field of view) with
+    additive Gaussian z-depth noise of ``noise_m`` (m) and random confidences in [1, 3)."""
+    scene = default_room(seed)
+    f = 0.5 * width / np.tan(np.deg2rad(30.0))
+    K = np.array([[f, 0.0, (width - 1) / 2], [0.0, f, (height - 1) / 2], [0.0, 0.0, 1.0]])
+    poses = orbit_trajectory(n_frames, arc_deg=arc_deg)
+    rng = np.random.default_rng(seed)
+    imgs, depths = zip(*(scene.render(K, width, height, T) for T in poses), strict=True)
+    depth = np.stack(depths).astype(np.float32)
+    valid = depth > 0
+    depth = np.where(valid, depth + rng.normal(0.0, noise_m, depth.shape).astype(np.float32), 0.0)
+    valid &= depth > 0
+    conf = rng.uniform(1.0, 3.0, depth.shape).astype(np.float32)
+    return SyntheticSubmap(depth.astype(np.float32), valid, conf, np.stack(imgs),
+                           np.repeat(K[None], n_frames, axis=0), poses, scene)
+
+
+def bench_fusion(repeats: int = 10) -> dict:
+    """Time ``fuse_frames`` (default settings) on a 6-frame 504x378 submap: wall and process CPU
+    seconds (best and median; CPU time is what one core spends, robust to a shared machine)."""
+    sub = make_submap()
+    args = sub.arrays()
+    out = fuse_frames(*args)  # warm-up
+    times, cpu = [], []
+    for _ in range(max(1, int(repeats))):
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = fuse_frames(*args)
+        times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    t_stack = []
+    for _ in range(max(1, int(repeats))):
+        t0 = time.perf_counter()
+        stack_frames(*args)
+        t_stack.append(time.perf_counter() - t0)
+    return {
+        "frames": 6, "width": 504, "height": 378, "repeats": len(times),
+        "fuse_min_s": float(np.min(times)), "fuse_median_s": float(np.median(times)),
+        "fuse_cpu_min_s": float(np.min(cpu)), "fuse_cpu_median_s": float(np.median(cpu)),
+        "stack_median_s": float(np.median(t_stack)),
+        "n_input": out.n_input, "n_points": out.n_points, "fused_fraction": out.fused_fraction,
+    }
+
+
+def neighbours_study(neighbours: tuple[int, ...] = (1, 2, 3), noise_m: float = 0.01, repeats: int = 3
+                     ) -> dict:
+    """Point reduction, mean distance to the true surface and time of fusion with several neighbours."""
+    sub = make_submap(noise_m=noise_m)
+    args = sub.arrays()
+    base = stack_frames(*args)
+    err = float(sub.scene.distance_to_surface(base.points).mean())
+    res: dict = {"noise_m": noise_m, "unfused_mean_dist_m": err, "n_input": base.n_input}
+    for k in neighbours:
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            out = fuse_frames(*args, neighbours=k)
+            times.append(time.perf_counter() - t0)
+        res[f"k{k}"] = {"fused_fraction": out.fused_fraction, "n_points": out.n_points,
+                        "mean_dist_m": float(sub.scene.distance_to_surface(out.points).mean()),
+                        "median_s": float(np.median(times))}
+    return res
+
+
+def main() -> None:
+    print(json.dumps({"bench_fusion": bench_fusion(10), "neighbours_study": neighbours_study()}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

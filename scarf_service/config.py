@@ -1,0 +1,137 @@
+"""Service settings: one pydantic-settings object read from ``SCARF_*`` environment variables.
+
+Every setting is documented in the README's configuration table (a test keeps them in sync).
+"""
+
+from __future__ import annotations
+
+import ipaddress
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, ValidationError, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from scarf_service.errors import ConfigError
+
+
+class Settings(BaseSettings):
+    """Service configuration. Sizes in bytes, times in seconds."""
+
+    model_config = SettingsConfigDict(env_prefix="SCARF_", extra="ignore", frozen=True)
+
+    data_dir: Path = Field(Path("./data"), description="where maps, keyframes and submaps are stored")
+    host: str = Field("127.0.0.1", description="bind address of `scarf serve`")
+    port: int = Field(8000, ge=1, le=65535, description="port of `scarf serve`")
+    redis_url: str | None = Field(None, description="Redis URL; unset = embedded mode (in-process workers)")
+    api_keys: str | None = Field(None, description='"tenant:key,tenant:key"; unset = open on loopback only')
+    api_keys_file: Path | None = Field(None, description="file with one `tenant:key` a line")
+    embedded_workers: int = Field(1, ge=0, le=64, description="worker threads in embedded mode")
+    worker_kinds: str = Field("all", description="job kinds a worker takes: all, or a comma list")
+    device: Literal["auto", "cpu", "cuda"] = Field("auto", description="torch device for the models")
+    da3_variant: str = Field("da3-small", description="Depth Anything 3 variant")
+    da3_weights: Path | None = Field(None, description="directory with DA3 config.json + model.safetensors")
+    lightglue_weights: Path | None = Field(None, description="directory with DISK + LightGlue state dicts")
+    log_format: Literal["text", "json"] = Field("text", description="log line format")
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field("INFO", description="log level")
+    max_image_pixels: int = Field(4096 * 4096, ge=1, description="largest image or depth (pixels)")
+    max_part_bytes: int = Field(25 * 1024 * 1024, ge=1, description="largest upload part (bytes)")
+    max_queue_depth: int = Field(64, ge=1, description="pending depth jobs before uploads get 503")
+    job_timeout_s: float = Field(600.0, gt=0, description="a job running longer is considered lost")
+    visibility_timeout_s: float = Field(60.0, gt=0, description="redelivery delay for unacknowledged jobs")
+    job_retries: int = Field(3, ge=0, le=20, description="retries of a failing job before it is failed")
+
+    @field_validator("redis_url")
+    @classmethod
+    def _check_redis(cls, v: str | None) -> str | None:
+        if v in (None, ""):
+            return None
+        if not v.startswith(("redis://", "rediss://", "unix://")):
+            raise ValueError("must start with redis://, rediss:// or unix://")
+        return v
+
+    @field_validator("worker_kinds")
+    @classmethod
+    def _check_kinds(cls, v: str) -> str:
+        from scarf_service.jobs.kinds import JOB_KINDS  # late: keeps config importable on its own
+
+        kinds = [k.strip() for k in v.split(",") if k.strip()]
+        bad = [k for k in kinds if k != "all" and k not in JOB_KINDS]
+        if bad or not kinds:
+            raise ValueError(f"unknown job kinds {bad}; expected 'all' or a comma list of {list(JOB_KINDS)}")
+        return ",".join(kinds)
+
+    @field_validator("api_keys")
+    @classmethod
+    def _check_keys(cls, v: str | None) -> str | None:
+        if v in (None, ""):
+            return None
+        parse_api_keys(v)
+        return v
+
+    @property
+    def embedded(self) -> bool:
+        """True when no Redis is configured: the API process runs the workers itself."""
+        return self.redis_url is None
+
+    def kinds(self) -> set[str]:
+        from scarf_service.jobs.kinds import JOB_KINDS
+
+        ks = set(self.worker_kinds.split(","))
+        return set(JOB_KINDS) if "all" in ks else ks
+
+    def tenant_keys(self) -> dict[str, str]:
+        """API key -> tenant, from SCARF_API_KEYS and SCARF_API_KEYS_FILE."""
+        keys: dict[str, str] = {}
+        if self.api_keys:
+            keys.update(parse_api_keys(self.api_keys))
+        if self.api_keys_file:
+            try:
+                text = self.api_keys_file.read_text()
+            except OSError as e:
+                raise ConfigError(f"SCARF_API_KEYS_FILE: cannot read {self.api_keys_file}: {e}") from e
+            lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.startswith("#")]
+            keys.update(parse_api_keys(",".join(lines), source="SCARF_API_KEYS_FILE"))
+        return keys
+
+    def is_loopback(self) -> bool:
+        host = self.host.strip("[]")
+        if host == "localhost":
+            return True
+        try:
+            return ipaddress.ip_address(host).is_loopback
+        except ValueError:
+            return False
+
+
+def parse_api_keys(text: str, source: str = "SCARF_API_KEYS") -> dict[str, str]:
+    """``"tenant:key,tenant:key"`` -> {key: tenant}. Raises ValueError naming ``source``."""
+    out: dict[str, str] = {}
+    for item in text.split(","):
+        item = item.strip()
+        if not item:
+            continue
+        tenant, sep, key = item.partition(":")
+        if not sep or not tenant.strip() or not key.strip():
+            raise ValueError(f"{source}: entries must be tenant:key, got {item.split(':')[0]!r}:…")
+        out[key.strip()] = tenant.strip()
+    return out
+
+
+def load_settings(**overrides: object) -> Settings:
+    """Read settings from the environment; a bad value raises ConfigError naming the variable."""
+    try:
+        return Settings(**overrides)  # type: ignore[arg-type]
+    except ValidationError as e:
+        msgs = []
+        for err in e.errors():
+            field = str(err["loc"][0]) if err["loc"] else "?"
+            msgs.append(f"SCARF_{field.upper()}: {err['msg']}")
+        raise ConfigError("invalid configuration: " + "; ".join(msgs)) from None
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """The process-wide settings (read once)."""
+    return load_settings()

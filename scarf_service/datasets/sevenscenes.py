@@ -1,0 +1,106 @@
+"""Microsoft 7-Scenes sequences: ``frame-XXXXXX.{color.jpg, depth.png, pose.txt}``, ``camera-intrinsics.txt``.
+
+Frame number i has timestamp i / 30 s (30 Hz capture). Depth PNGs are uint16 millimetres with 0 and
+65535 invalid. Poses are camera-to-world (KinectFusion), metres, OpenCV axes. Images are read lazily.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from scarf_service.datasets.base import FrameRecord, SequenceDataset
+from scarf_service.errors import InvalidInputError
+from scarf_service.geometry.camera import Camera
+from scarf_service.io.trajectory import read_7scenes_pose
+
+SEVENSCENES_FPS = 30.0
+SEVENSCENES_DEPTH_SCALE = 1000.0  # uint16 units per metre
+SEVENSCENES_DEPTH_INVALID = 65535
+
+
+def is_7scenes_folder(path: str | Path) -> bool:
+    p = Path(path)
+    return p.is_dir() and (p / "camera-intrinsics.txt").is_file() and any(p.glob("frame-*.color.*"))
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    """Colour image -> (H, W, 3) uint8 RGB."""
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InvalidInputError(f"cannot read image {path}")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def read_depth_png(path: Path, scale: float, invalid: int | None = None) -> np.ndarray:
+    """uint16 depth PNG -> (H, W) float32 metres (0 invalid)."""
+    d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if d is None or d.ndim != 2:
+        raise InvalidInputError(f"cannot read a single-channel depth image {path}")
+    d = d.astype(np.float32)
+    if invalid is not None:
+        d[d == invalid] = 0.0
+    return d / np.float32(scale)
+
+
+class SevenScenesDataset(SequenceDataset):
+    """A 7-Scenes folder. ``start``/``stride``/``frames`` select from the sorted available frames
+    (``frames=None``: all). ``depth``: "sensor" (Kinect depth, also ``depth_gt``) or "none".
+    ``drift`` (m per metre) > 0 gives drifted mapper poses (``sim.drift``), GT in ``T_world_cam_gt``."""
+
+    def __init__(self, root: str | Path, *, start: int = 0, stride: int = 1, frames: int | None = None,
+                 depth: str = "sensor", drift: float = 0.0, seed: int = 0, session: str = "default") -> None:
+        self.root = Path(root)
+        if not is_7scenes_folder(self.root):
+            raise InvalidInputError(f"{self.root} is not a 7-Scenes folder (needs camera-intrinsics.txt and "
+                                    "frame-XXXXXX.color.jpg)")
+        if stride < 1 or start < 0 or (frames is not None and frames < 1):
+            raise InvalidInputError(f"7-Scenes options need start >= 0, stride >= 1, frames >= 1; got "
+                                    f"start={start}, stride={stride}, frames={frames}")
+        if depth not in ("sensor", "none", "gt"):
+            raise InvalidInputError(f"7-Scenes depth option must be 'sensor' or 'none', got {depth!r}")
+        self.name = f"7scenes:{self.root.name}"
+        self.session = session
+        self.depth_mode = "none" if depth == "none" else "sensor"
+        K = np.loadtxt(self.root / "camera-intrinsics.txt")
+        if K.shape != (3, 3):
+            raise InvalidInputError(f"{self.root}/camera-intrinsics.txt must hold a 3x3 matrix, got {K.shape}"
+                                    )
+        colors = sorted(self.root.glob("frame-*.color.*"))
+        nums = np.array([int(f.name.split(".")[0].split("-")[1]) for f in colors])
+        order = np.argsort(nums)
+        sel = order[start::stride]
+        if frames is not None:
+            sel = sel[:frames]
+        if len(sel) == 0:
+            raise InvalidInputError(f"{self.root}: no frames selected (start={start}, stride={stride})")
+        self._color = [colors[k] for k in sel]
+        self.numbers = nums[sel]
+        first = read_rgb(self._color[0])
+        H, W = first.shape[:2]
+        self.camera = Camera.pinhole(K, W, H)
+        self.timestamps = self.numbers / SEVENSCENES_FPS
+        self.poses_gt = np.stack([read_7scenes_pose(self._path(n, "pose.txt")) for n in self.numbers])
+        if drift > 0:
+            from scarf_service.sim.drift import simulate_drift
+
+            self.poses = simulate_drift(self.poses_gt, seed=seed, trans_sigma=drift)
+        else:
+            self.poses = self.poses_gt.copy()
+
+    def _path(self, num: int, suffix: str) -> Path:
+        return self.root / f"frame-{int(num):06d}.{suffix}"
+
+    def _load(self, i: int) -> FrameRecord:
+        num = int(self.numbers[i])
+        img = read_rgb(self._color[i])
+        depth = None
+        if self.depth_mode == "sensor":
+            depth = read_depth_png(self._path(num, "depth.png"), SEVENSCENES_DEPTH_SCALE,
+                                   SEVENSCENES_DEPTH_INVALID)
+        return FrameRecord(keyframe_id=f"frame-{num:06d}", timestamp=float(self.timestamps[i]),
+                           camera=self.camera, T_world_cam=self.poses[i].copy(), image=img, depth=depth,
+                           T_world_cam_gt=self.poses_gt[i].copy(), depth_gt=depth, session=self.session,
+                           index=i)

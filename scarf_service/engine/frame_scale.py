@@ -1,0 +1,497 @@
+"""Frame-level scale optimization inside a submap (method step 5), solved with GTSAM.
+
+One log-scale ``a_i`` per frame (``s_i = exp(a_i)`` multiplies frame i's depth). Poses ``T_world_cam``
+stay fixed. Each sparse match ``(u_i, u_j)`` between frames i and j gives a residual; the problem is
+solved per connected component of the match graph with one vectorized ``gtsam.CustomFactor`` per
+component (all of its residuals and priors in numpy), and per-match robustness (Huber) by iteratively
+reweighted least squares: Huber weights from the current residuals, re-solve, a few outer iterations.
+
+Formulations (``formulation=``), with ``X_i = pi^-1(u_i, D_i(u_i); K_i)``, ``A = R_i X_i``,
+``B = R_j X_j`` and ``dt = t_i - t_j``:
+
+- ``"world3d"`` (the paper): ``r = s_i A - s_j B + dt`` in metres. With equal scales and depth noise
+  ``n`` it is ``(1 - s) dt + s n``: noise comparable to the baseline pulls ``s`` toward 0.
+- ``"relative"`` (default): the same vector divided by the mean scaled depth of the match,
+  ``r = (s_i A - s_j B + dt) / (0.5 (s_i d_i + s_j d_j))`` (unitless, fraction of depth). With equal
+  scales it is ``(1/s - 1) dt / d + n / d``: the noise term no longer shrinks with ``s``, so collapse
+  is not rewarded; the baseline term ``dt / d`` carries the absolute scale exactly where the
+  translation is large against the depth noise, and the weak prior keeps ``s`` near 1 elsewhere.
+- ``"logdepth"``: log-depth consistency after transfer, both ways:
+  ``log z_j(s_i X_i transferred into j) - log(s_j d_j)`` and the same from j into i.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import gtsam
+import numpy as np
+
+from scarf_service.errors import InvalidInputError
+from scarf_service.geometry.se3 import validate_pose
+
+Formulation = Literal["relative", "world3d", "logdepth"]
+FORMULATIONS: tuple[str, ...] = ("relative", "world3d", "logdepth")
+
+DEFAULT_HUBER_K = 0.1
+DEFAULT_PRIOR_SIGMA = 1.0  # log-scale; weak: a factor e away from 1 costs one sigma
+DEFAULT_ANCHOR_SIGMA = 0.05  # log-scale; the authors' configuration
+DEFAULT_MIN_MATCHES = 20  # valid matches for a pair to count as an edge
+DEFAULT_MIN_FRAMES = 3  # frames of a component for it to be optimized
+DEFAULT_MAX_ITERATIONS = 20  # Levenberg-Marquardt iterations per solve (Huber weights renewed at each)
+# Expected inlier residual size per formulation (its units): whitens the data against the log-scale priors.
+DEFAULT_SIGMA: dict[str, float] = {"relative": 0.02, "world3d": 0.05, "logdepth": 0.02}
+_DIM: dict[str, int] = {"relative": 3, "world3d": 3, "logdepth": 2}
+BILINEAR_REL_TOL = 0.05  # neighbouring depths within 5 % of each other are interpolated, else nearest
+_DU = np.array([0, 1, 0, 1])
+_DV = np.array([0, 0, 1, 1])
+_MIN_TRANSFER_Z = 1e-3  # metres; transferred depths below this are clamped (logdepth)
+
+
+@dataclass
+class PairMatches:
+    """Matches between frames ``i`` and ``j`` of the submap: pixels ``(M, 2)`` float32 (x, y) in each,
+    optional prior weights ``(M,)`` (non-negative, 1 = normal)."""
+
+    i: int
+    j: int
+    uv_i: np.ndarray
+    uv_j: np.ndarray
+    weight: np.ndarray | None = None
+
+
+@dataclass
+class FrameScaleResult:
+    """Solved per-frame scales.
+
+    scales ``(N,)`` float64 multiply each frame's depth; optimized ``(N,)`` False where s stayed 1.
+    reason: "ok" or why frames were left alone. iterations: Levenberg-Marquardt iterations summed over
+    the IRLS steps. n_matches: matches with valid depth at both ends in optimized components;
+    n_inliers: those with residual norm <= huber_k after the solve. residual_before/after: median,
+    mean, p90 of the per-match residual norm (formulation units, see ``units``) and ``world_m_median``,
+    the median of the paper's world-frame 3-D distance in metres. components: frame indices per
+    connected component of the match graph (every frame appears once).
+    """
+
+    scales: np.ndarray
+    optimized: np.ndarray
+    reason: str
+    iterations: int
+    n_matches: int
+    n_inliers: int
+    residual_before: dict
+    residual_after: dict
+    components: list[list[int]]
+    formulation: str = "relative"
+    diagnostics: dict = field(default_factory=dict)
+
+
+@dataclass
+class _MatchSet:
+    """All usable matches of a submap, concatenated. fi, fj ``(M,)`` frame indices (I, J below);
+    A, B ``(M, 3)`` camera points rotated into the world frame; dt ``(M, 3)`` = t_I - t_J;
+    dI, dJ ``(M,)`` depths (m); zI, zJ ``(M, 3)`` optical axes (world) of frames I and J;
+    w ``(M,)`` prior weights; pair ``(M,)`` index into the input pairs."""
+
+    fi: np.ndarray
+    fj: np.ndarray
+    A: np.ndarray
+    B: np.ndarray
+    dt: np.ndarray
+    dI: np.ndarray
+    dJ: np.ndarray
+    zI: np.ndarray
+    zJ: np.ndarray
+    w: np.ndarray
+    pair: np.ndarray
+
+    def take(self, m: np.ndarray) -> _MatchSet:
+        return _MatchSet(*(getattr(self, f)[m] for f in self.__dataclass_fields__))
+
+    def __len__(self) -> int:
+        return len(self.fi)
+
+
+def _validate(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
+              pairs: Sequence[PairMatches]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    depth = np.asarray(depth)
+    if depth.ndim != 3:
+        raise InvalidInputError(f"depth must have shape (N, h, w), got {depth.shape}")
+    n = depth.shape[0]
+    valid = np.asarray(valid)
+    if valid.shape != depth.shape:
+        raise InvalidInputError(f"valid shape {valid.shape} does not match depth shape {depth.shape}")
+    K = np.asarray(K, np.float64)
+    if K.shape != (n, 3, 3):
+        raise InvalidInputError(f"K must have shape {(n, 3, 3)}, got {K.shape}")
+    if not np.all(np.isfinite(K)) or np.any(K[:, 0, 0] <= 0) or np.any(K[:, 1, 1] <= 0):
+        raise InvalidInputError("K must be finite with positive focal lengths")
+    T = np.asarray(T_world_cam, np.float64)
+    if T.shape != (n, 4, 4):
+        raise InvalidInputError(f"T_world_cam must have shape {(n, 4, 4)}, got {T.shape}")
+    T = validate_pose(T)
+    for k, p in enumerate(pairs):
+        if not (0 <= int(p.i) < n and 0 <= int(p.j) < n) or int(p.i) == int(p.j):
+            raise InvalidInputError(
+                f"pairs[{k}] has frames ({p.i}, {p.j}); need two different frames in [0, {n})")
+        ui, uj = np.asarray(p.uv_i), np.asarray(p.uv_j)
+        if ui.ndim != 2 or ui.shape[1] != 2 or uj.shape != ui.shape:
+            raise InvalidInputError(f"pairs[{k}] uv_i {ui.shape} and uv_j {uj.shape} must both be (M, 2)")
+        if p.weight is not None:
+            wt = np.asarray(p.weight)
+            if wt.shape != (len(ui),):
+                raise InvalidInputError(f"pairs[{k}] weight must have shape ({len(ui)},), got {wt.shape}")
+            if not np.all(np.isfinite(wt)) or np.any(wt < 0):
+                raise InvalidInputError(f"pairs[{k}] weight must be finite and non-negative")
+    return depth, valid.astype(bool, copy=False), K, T
+
+
+def _gather(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T: np.ndarray,
+            pairs: Sequence[PairMatches]) -> _MatchSet:
+    """Concatenate the pairs' matches, look up depth at both ends, keep those valid at both."""
+    h, w = depth.shape[1:]
+    sizes = np.array([len(p.uv_i) for p in pairs], np.int64)
+    if sizes.sum() == 0:
+        z3 = np.zeros((0, 3))
+        z1 = np.zeros(0)
+        zi = np.zeros(0, np.int64)
+        return _MatchSet(zi, zi, z3, z3, z3, z1, z1, z3, z3, z1, zi)
+    fi = np.repeat(np.array([int(p.i) for p in pairs], np.int64), sizes)
+    fj = np.repeat(np.array([int(p.j) for p in pairs], np.int64), sizes)
+    pair = np.repeat(np.arange(len(pairs)), sizes)
+    uvI = np.concatenate([np.asarray(p.uv_i, np.float64) for p in pairs])
+    uvJ = np.concatenate([np.asarray(p.uv_j, np.float64) for p in pairs])
+    wts = np.concatenate([np.ones(len(p.uv_i)) if p.weight is None else np.asarray(p.weight, np.float64)
+                          for p in pairs])
+
+    def lookup(F: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bilinear depth where the 4 neighbours are valid and agree within BILINEAR_REL_TOL, else
+        nearest pixel (depth edges); -> (depth (M,), ok (M,))."""
+        ok = np.isfinite(uv).all(axis=1)
+        uvs = np.where(ok[:, None], uv, -1.0)
+        ui = np.rint(uvs[:, 0]).astype(np.int64)
+        vi = np.rint(uvs[:, 1]).astype(np.int64)
+        ok &= (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
+        ui = np.where(ok, ui, 0)
+        vi = np.where(ok, vi, 0)
+        d = depth[F, vi, ui].astype(np.float64)
+        ok &= valid[F, vi, ui] & np.isfinite(d) & (d > 0)
+        u0 = np.clip(np.floor(uvs[:, 0]).astype(np.int64), 0, w - 2)
+        v0 = np.clip(np.floor(uvs[:, 1]).astype(np.int64), 0, h - 2)
+        fu = np.clip(uvs[:, 0] - u0, 0.0, 1.0)
+        fv = np.clip(uvs[:, 1] - v0, 0.0, 1.0)
+        q = depth[F[:, None], v0[:, None] + _DV, u0[:, None] + _DU].astype(np.float64)  # (M, 4)
+        qok = valid[F[:, None], v0[:, None] + _DV, u0[:, None] + _DU].all(axis=1) & np.isfinite(q).all(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            smooth = qok & (q.min(axis=1) > 0) & (q.max(axis=1) <= (1 + BILINEAR_REL_TOL) * q.min(axis=1))
+        bil = (q[:, 0] * (1 - fu) * (1 - fv) + q[:, 1] * fu * (1 - fv) + q[:, 2] * (1 - fu) * fv
+               + q[:, 3] * fu * fv)
+        d = np.where(smooth & ok, bil, d)
+        return np.where(ok, d, 0.0), ok
+
+    dI, okI = lookup(fi, uvI)
+    dJ, okJ = lookup(fj, uvJ)
+    keep = okI & okJ & (wts > 0)
+
+    def cam_points(F: np.ndarray, uv: np.ndarray, d: np.ndarray) -> np.ndarray:
+        Kf = K[F]
+        x = (uv[:, 0] - Kf[:, 0, 2]) / Kf[:, 0, 0]
+        y = (uv[:, 1] - Kf[:, 1, 2]) / Kf[:, 1, 1]
+        X = np.stack([x * d, y * d, d], axis=1)
+        return np.einsum("mij,mj->mi", T[F, :3, :3], X)
+
+    fi, fj, pair, uvI, uvJ, dI, dJ, wts = (a[keep] for a in (fi, fj, pair, uvI, uvJ, dI, dJ, wts))
+    A = cam_points(fi, uvI, dI)
+    B = cam_points(fj, uvJ, dJ)
+    dt = T[fi, :3, 3] - T[fj, :3, 3]
+    return _MatchSet(fi, fj, A, B, dt, dI, dJ, T[fi, :3, 2], T[fj, :3, 2], wts, pair)
+
+
+def _residuals(ms: _MatchSet, a: np.ndarray, formulation: str, jacobians: bool = True
+               ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Residuals ``(M, dim)`` at log-scales ``a`` (indexed like ms.fi/ms.fj) and their derivatives with
+    respect to a_I and a_J, each ``(M, dim)``."""
+    sI = np.exp(a[ms.fi])[:, None]
+    sJ = np.exp(a[ms.fj])[:, None]
+    if formulation == "world3d":
+        r = sI * ms.A - sJ * ms.B + ms.dt
+        if not jacobians:
+            return r, None, None
+        return r, sI * ms.A, -sJ * ms.B
+    if formulation == "relative":
+        sA = sI * ms.A
+        sB = sJ * ms.B
+        hI = 0.5 * sI * ms.dI[:, None]
+        hJ = 0.5 * sJ * ms.dJ[:, None]
+        invD = 1.0 / (hI + hJ)
+        r = sA - sB
+        r += ms.dt
+        r *= invD
+        if not jacobians:
+            return r, None, None
+        jI = sA - r * hI
+        jI *= invD
+        jJ = sB + r * hJ
+        jJ *= -invD
+        return r, jI, jJ
+    # logdepth: z-depth of frame i's point in frame j, and of frame j's point in frame i
+    aI = np.einsum("mk,mk->m", ms.zJ, ms.A)[:, None]  # optical axis of J . R_I X_I
+    bI = np.einsum("mk,mk->m", ms.zJ, ms.dt)[:, None]
+    aJ = np.einsum("mk,mk->m", ms.zI, ms.B)[:, None]
+    bJ = -np.einsum("mk,mk->m", ms.zI, ms.dt)[:, None]
+    zIJ = np.maximum(sI * aI + bI, _MIN_TRANSFER_Z)
+    zJI = np.maximum(sJ * aJ + bJ, _MIN_TRANSFER_Z)
+    r = np.concatenate([np.log(zIJ / (sJ * ms.dJ[:, None])), np.log(zJI / (sI * ms.dI[:, None]))], axis=1)
+    if not jacobians:
+        return r, None, None
+    gI = sI * aI / zIJ
+    gJ = sJ * aJ / zJI
+    return r, np.concatenate([gI, -np.ones_like(gI)], axis=1), np.concatenate([-np.ones_like(gJ), gJ], axis=1)
+
+
+def _stats(norms: np.ndarray, world_m: np.ndarray, units: str) -> dict:
+    if len(norms) == 0:
+        return {"median": float("nan"), "mean": float("nan"), "p90": float("nan"), "units": units,
+                "world_m_median": float("nan"), "n": 0}
+    return {"median": float(np.median(norms)), "mean": float(np.mean(norms)),
+            "p90": float(np.percentile(norms, 90)), "units": units,
+            "world_m_median": float(np.median(world_m)), "n": len(norms)}
+
+
+def _components(n: int, edges: list[tuple[int, int]]) -> list[list[int]]:
+    """Connected components (sorted frame lists, ordered by smallest frame) of an undirected graph."""
+    parent = list(range(n))
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for i, j in edges:  # one step per pair, not per match
+        ri, rj = find(i), find(j)
+        if ri != rj:
+            parent[max(ri, rj)] = min(ri, rj)
+    groups: dict[int, list[int]] = {}
+    for f in range(n):
+        groups.setdefault(find(f), []).append(f)
+    return sorted(groups.values(), key=lambda g: g[0])
+
+
+def _linearize(ms: _MatchSet, a: np.ndarray, formulation: str, base_w: np.ndarray, huber_k: float | None,
+               inv_sigma: float) -> tuple[float, np.ndarray, np.ndarray]:
+    """Robust data term at ``a``: (cost sum 2 rho(|r|) / sigma^2, IRLS gradient ``(nc,)``, IRLS Gauss-Newton
+    Hessian ``(nc, nc)``), with Huber weights psi(n)/n recomputed from the current residuals and
+    accumulated per frame pair with bincount (no loop over matches). ``huber_k=None``: plain least squares."""
+    nc = len(a)
+    r, jI, jJ = _residuals(ms, a, formulation)
+    assert jI is not None and jJ is not None
+    nrm = np.sqrt(np.einsum("md,md->m", r, r))
+    cost, w = _huber(nrm, huber_k)
+    w = w * base_w * inv_sigma**2
+    II = ms.fi * nc + ms.fi
+    JJ = ms.fj * nc + ms.fj
+    IJ = ms.fi * nc + ms.fj
+    H = (np.bincount(II, w * np.einsum("md,md->m", jI, jI), nc * nc)
+         + np.bincount(JJ, w * np.einsum("md,md->m", jJ, jJ), nc * nc)).reshape(nc, nc)
+    HIJ = np.bincount(IJ, w * np.einsum("md,md->m", jI, jJ), nc * nc).reshape(nc, nc)
+    H += HIJ + HIJ.T
+    g = (np.bincount(ms.fi, w * np.einsum("md,md->m", jI, r), nc)
+         + np.bincount(ms.fj, w * np.einsum("md,md->m", jJ, r), nc))
+    return float(base_w @ cost) * inv_sigma**2, g, H
+
+
+def _huber(nrm: np.ndarray, k: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-match (2 rho(n), IRLS weight psi(n)/n) of the Huber kernel on residual norms ``n``."""
+    if k is None:
+        return nrm * nrm, np.ones_like(nrm)
+    inl = nrm <= k
+    return np.where(inl, nrm * nrm, 2.0 * k * nrm - k * k), np.where(inl, 1.0, k / np.maximum(nrm, 1e-300))
+
+
+def _robust_cost(ms: _MatchSet, a: np.ndarray, formulation: str, base_w: np.ndarray, huber_k: float | None,
+                 inv_sigma: float) -> float:
+    r, _, _ = _residuals(ms, a, formulation, jacobians=False)
+    cost, _ = _huber(np.sqrt(np.einsum("md,md->m", r, r)), huber_k)
+    return float(base_w @ cost) * inv_sigma**2
+
+
+def _solve_component(ms: _MatchSet, frames: list[int], formulation: str, *, huber_k: float, sigma: float,
+                     prior_sigma: float, anchor: int | None, anchor_sigma: float, max_iterations: int,
+                     reject_outliers: bool) -> tuple[np.ndarray, int]:
+    """Robust solve of one component (ms indexes frames locally, 0..len(frames)-1) -> (log-scales,
+    Levenberg-Marquardt iterations).
+
+    One GTSAM problem with a single ``CustomFactor`` over the component's log-scales. Its callback
+    evaluates every residual in numpy and, as GTSAM's own robust noise models do, recomputes the Huber
+    IRLS weights at each linearization; it returns the linearization in compressed square-root form,
+    ``nc + 1`` rows ``[L^T; 0]`` and ``[L^-1 g; sqrt(cost - |L^-1 g|^2)]`` with ``L L^T = H``: the same
+    cost, gradient and Gauss-Newton Hessian as the full ``M dim``-row system. With ``reject_outliers``
+    a second solve follows, starting from the first, with the matches the Huber solve left beyond
+    ``huber_k`` removed (weight 0), so that gross outliers do not bias the result by their bounded pull.
+    """
+    nc = len(frames)
+    anchor_local = frames.index(anchor) if anchor is not None and anchor in frames else None
+    prior_info = np.full(nc, 1.0 / prior_sigma**2)
+    if anchor_local is not None:
+        prior_info[anchor_local] += 1.0 / anchor_sigma**2
+    inv_sigma = 1.0 / sigma
+
+    def make_error(base_w: np.ndarray, k: float | None):
+        def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
+            a = np.array([values.atDouble(c) for c in range(nc)])
+            out = np.zeros(nc + 1)
+            prior_cost = float(prior_info @ (a * a))
+            if H is None:
+                out[nc] = np.sqrt(_robust_cost(ms, a, formulation, base_w, k, inv_sigma) + prior_cost)
+                return out
+            cost, g, Hm = _linearize(ms, a, formulation, base_w, k, inv_sigma)
+            g = g + prior_info * a
+            Hm[np.diag_indices(nc)] += prior_info
+            L = np.linalg.cholesky(Hm)
+            top = np.linalg.solve(L, g)
+            out[:nc] = top
+            out[nc] = np.sqrt(max(cost + prior_cost - float(top @ top), 0.0))
+            Jc = np.zeros((nc + 1, nc))
+            Jc[:nc] = L.T
+            for c in range(nc):
+                H[c] = Jc[:, c: c + 1].copy()
+            return out
+
+        return error
+
+    noise = gtsam.noiseModel.Unit.Create(nc + 1)
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iterations)
+    params.setRelativeErrorTol(1e-9)
+    params.setAbsoluteErrorTol(1e-14)
+
+    def solve(a0: np.ndarray, base_w: np.ndarray) -> tuple[np.ndarray, int]:
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(gtsam.CustomFactor(noise, list(range(nc)), make_error(base_w, huber_k)))
+        init = gtsam.Values()
+        for c in range(nc):
+            init.insert(c, float(a0[c]))
+        opt = gtsam.LevenbergMarquardtOptimizer(graph, init, params)
+        sol = opt.optimize()
+        return np.array([sol.atDouble(c) for c in range(nc)]), int(opt.iterations())
+
+    a, iters = solve(np.zeros(nc), ms.w)
+    if reject_outliers:
+        r, _, _ = _residuals(ms, a, formulation, jacobians=False)
+        keep = np.sqrt(np.einsum("md,md->m", r, r)) <= huber_k
+        if 0 < keep.sum() < len(keep):
+            a, it2 = solve(a, ms.w * keep)
+            iters += it2
+    return a, iters
+
+
+def optimize_frame_scales(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
+                          pairs: Sequence[PairMatches], *, huber_k: float = DEFAULT_HUBER_K,
+                          prior_sigma: float = DEFAULT_PRIOR_SIGMA, anchor: int | None = None,
+                          anchor_sigma: float = DEFAULT_ANCHOR_SIGMA, min_matches: int = DEFAULT_MIN_MATCHES,
+                          min_frames: int = DEFAULT_MIN_FRAMES, max_iterations: int = DEFAULT_MAX_ITERATIONS,
+                          reject_outliers: bool = True, formulation: Formulation = "relative",
+                          sigma: float | None = None) -> FrameScaleResult:
+    """Per-frame depth scales of a submap from sparse matches, poses fixed.
+
+    depth ``(N, h, w)`` z-depth (m), valid ``(N, h, w)`` bool, K ``(N, 3, 3)`` intrinsics of the depth
+    maps, T_world_cam ``(N, 4, 4)`` camera-to-world. Depth is looked up bilinearly (nearest pixel at
+    depth edges); matches invalid at either end are dropped. Pairs with fewer than ``min_matches`` usable
+    matches are not edges; components of the remaining graph with fewer than ``min_frames`` frames keep
+    s = 1. ``huber_k``: Huber threshold on the per-match residual norm (formulation units);
+    ``prior_sigma``: weak prior on every log-scale toward 0 (s = 1); ``anchor``: frame whose log-scale
+    gets a prior of ``anchor_sigma`` (None: none; the relative formulation needs none);
+    ``max_iterations``: IRLS outer iterations; ``sigma``: expected inlier residual size that whitens
+    the data against the priors (default per formulation, ``DEFAULT_SIGMA``).
+    """
+    if formulation not in FORMULATIONS:
+        raise InvalidInputError(f"formulation must be one of {list(FORMULATIONS)}, got {formulation!r}")
+    for name, val in (("huber_k", huber_k), ("prior_sigma", prior_sigma), ("anchor_sigma", anchor_sigma)):
+        if not (np.isfinite(val) and val > 0):
+            raise InvalidInputError(f"{name} must be positive and finite, got {val}")
+    if max_iterations < 1 or min_matches < 1 or min_frames < 2:
+        raise InvalidInputError("max_iterations and min_matches must be >= 1 and min_frames >= 2")
+    depth, valid, K, T = _validate(depth, valid, K, T_world_cam, pairs)
+    n = depth.shape[0]
+    if anchor is not None and not 0 <= int(anchor) < n:
+        raise InvalidInputError(f"anchor must be a frame index in [0, {n}), got {anchor}")
+    sig = DEFAULT_SIGMA[formulation] if sigma is None else float(sigma)
+    if not (np.isfinite(sig) and sig > 0):
+        raise InvalidInputError(f"sigma must be positive and finite, got {sigma}")
+    units = "m" if formulation == "world3d" else ("log" if formulation == "logdepth" else "fraction of depth")
+
+    scales = np.ones(n)
+    optimized = np.zeros(n, bool)
+    ms_all = _gather(depth, valid, K, T, list(pairs))
+    counts = np.bincount(ms_all.pair, minlength=len(pairs)) if len(pairs) else np.zeros(0, np.int64)
+    edge_ok = counts >= min_matches
+    edges = [(int(p.i), int(p.j)) for p, ok in zip(pairs, edge_ok, strict=True) if ok]
+    components = _components(n, edges)
+    ms = ms_all.take(edge_ok[ms_all.pair]) if len(ms_all) and not edge_ok.all() else ms_all
+
+    def empty(reason: str) -> FrameScaleResult:
+        st = _stats(np.zeros(0), np.zeros(0), units)
+        return FrameScaleResult(scales, optimized, reason, 0, 0, 0, st, dict(st), components, formulation,
+                                {"pair_matches": counts.tolist()})
+
+    if n < min_frames:
+        return empty(f"{n} frames < min_frames={min_frames}: scales kept at 1")
+    if not edges:
+        return empty(f"no pair with >= {min_matches} valid matches ({len(pairs)} pairs given): "
+                     "scales kept at 1")
+
+    skipped: list[list[int]] = []
+    iterations = 0
+    comp_of = np.full(n, -1)
+    for c, frames in enumerate(components):
+        comp_of[frames] = c
+    solved_mask = np.zeros(len(ms), bool)
+    for c, frames in enumerate(components):
+        if len(frames) < min_frames:
+            if len(frames) > 1:
+                skipped.append(frames)
+            continue
+        if len(frames) == n:
+            sel = np.ones(len(ms), bool)
+            sub = ms
+        else:
+            sel = comp_of[ms.fi] == c
+            sub = ms.take(sel)
+            local = np.full(n, -1)
+            local[frames] = np.arange(len(frames))
+            sub.fi = local[sub.fi]
+            sub.fj = local[sub.fj]
+        a, it = _solve_component(sub, frames, formulation, huber_k=huber_k, sigma=sig,
+                                 prior_sigma=prior_sigma, anchor=None if anchor is None else int(anchor),
+                                 anchor_sigma=anchor_sigma,
+                                 max_iterations=max_iterations, reject_outliers=reject_outliers)
+        iterations += it
+        scales[frames] = np.exp(a)
+        optimized[frames] = True
+        solved_mask |= sel
+
+    if not optimized.any():
+        return empty(f"no connected component with >= {min_frames} frames (components {components}): "
+                     "scales kept at 1")
+    used = ms if solved_mask.all() else ms.take(solved_mask)
+    a_all = np.log(scales)
+    r0, _, _ = _residuals(used, np.zeros(n), formulation, jacobians=False)
+    r1, _, _ = _residuals(used, a_all, formulation, jacobians=False)
+    w0, _, _ = _residuals(used, np.zeros(n), "world3d", jacobians=False)
+    w1, _, _ = _residuals(used, a_all, "world3d", jacobians=False)
+    n1 = np.linalg.norm(r1, axis=1)
+    lonely = [f for f in range(n) if not optimized[f]]
+    reason = "ok" if not lonely else (
+        f"frames {lonely} kept at s = 1 (components with < {min_frames} frames or no usable pair: "
+        f"{[g for g in components if not optimized[g[0]]]})")
+    return FrameScaleResult(
+        scales=scales, optimized=optimized, reason=reason, iterations=iterations, n_matches=len(used),
+        n_inliers=int(np.sum(n1 <= huber_k)),
+        residual_before=_stats(np.linalg.norm(r0, axis=1), np.linalg.norm(w0, axis=1), units),
+        residual_after=_stats(n1, np.linalg.norm(w1, axis=1), units),
+        components=components, formulation=formulation,
+        diagnostics={"pair_matches": counts.tolist(), "skipped_components": skipped, "sigma": sig},
+    )

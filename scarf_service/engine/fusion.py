@@ -1,0 +1,273 @@
+"""Point fusion inside a submap (method step 6).
+
+Frames are processed in order. The valid pixels of frame ``i`` are projected into the previous
+frame(s) ``j``; a pixel corresponds to the point of frame ``j``'s nearest pixel when the projected
+z-depth is within ``threshold`` (m) of frame ``j``'s depth there. Each target pixel takes at most
+one source (the closest in depth; ties go to the lower source pixel index), so every fused point
+holds at most one pixel per frame. A fused point's position and colour are the confidence-weighted
+means of its pixels' world points and colours, and its confidence is the sum of theirs. Pixels
+without a correspondence start new points. Because a target pixel may itself be fused into an
+earlier frame's point, chains merge transitively (frame 2 -> 1 -> 0 gives one point).
+
+``neighbours`` > 1: pixels that found no partner in frame ``i-1`` try ``i-2``, then ``i-3``, ...
+(a point already fed by frame ``i`` is not offered again). Measured on the analytic room
+(``bench.fusion_bench.neighbours_study``: 6 orbit frames at 504x378, 12 deg apart, depth noise
+sigma 1 cm, threshold 5 cm): points reduced by 70.3 % / 72.4 % / 72.9 % for 1 / 2 / 3 neighbours,
+mean distance to the true surface 0.00541 / 0.00535 / 0.00532 m (unfused: 0.00802 m), fusion time
+x1.0 / x1.3 / x1.5. The extra neighbours catch the few pixels that fell on an invalid or
+occluded pixel of ``i-1``: about 2 points in 100 fewer and a 1 % lower error, for 30-50 % more
+time. The default (``MapConfig.fusion_neighbours``) stays 1, as in the paper.
+
+Depth is z-depth in metres (already scaled), poses camera-to-world ``T_world_cam``, OpenCV axes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from scarf_service.errors import GeometryError, InvalidInputError
+from scarf_service.geometry.projection import backproject_depth
+from scarf_service.geometry.se3 import invert_pose, validate_pose
+
+MIN_PROJECTED_Z = 1e-6
+"""Projected points closer than this (m) to the target camera plane are not matched."""
+_DIFF_QUANTUM = 1e-6
+"""Depth-difference resolution (m) of the "closest in depth" tie rule."""
+_NO_KEY = np.iinfo(np.int64).max
+_MAX_Q = float(np.iinfo(np.int32).max)
+
+
+@dataclass
+class FusedPoints:
+    """The points of one submap after fusion.
+
+    points: (P, 3) float32 world frame, metres. colors: (P, 3) uint8 RGB. confidence: (P,) float32,
+    summed over fused pixels. pixel_index: (N, h, w) int32, for each valid pixel the point it produced
+    or was fused into, -1 elsewhere. n_input: number of valid input pixels. fused_fraction:
+    ``1 - P / n_input`` (0 when nothing was fused or there is no input).
+    """
+
+    points: np.ndarray
+    colors: np.ndarray
+    confidence: np.ndarray
+    pixel_index: np.ndarray
+    n_input: int
+    fused_fraction: float
+
+    @property
+    def n_points(self) -> int:
+        return len(self.points)
+
+
+def _check_inputs(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, colors: np.ndarray,
+                  K: np.ndarray, T_world_cam: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Validate shapes and values; return float32 depth/confidence, bool valid, uint8 colours,
+    float64 K and poses. Raises ``InvalidInputError`` / ``GeometryError`` naming the bad argument."""
+    depth = np.asarray(depth, dtype=np.float32)
+    if depth.ndim != 3:
+        raise InvalidInputError(f"depth must be (N, h, w), got shape {depth.shape}")
+    N, h, w = depth.shape
+    valid = np.asarray(valid)
+    if valid.shape != depth.shape or valid.dtype != np.bool_:
+        raise InvalidInputError(
+            f"valid must be a bool array of shape {depth.shape}, got {valid.dtype} {valid.shape}"
+        )
+    confidence = np.asarray(confidence, dtype=np.float32)
+    if confidence.shape != depth.shape:
+        raise InvalidInputError(f"confidence must have shape {depth.shape}, got {confidence.shape}")
+    colors = np.asarray(colors)
+    if colors.shape != (N, h, w, 3):
+        raise InvalidInputError(f"colors must have shape {(N, h, w, 3)}, got {colors.shape}")
+    if colors.dtype != np.uint8:
+        raise InvalidInputError(f"colors must be uint8, got {colors.dtype}")
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (N, 3, 3):
+        raise GeometryError(f"K must have shape {(N, 3, 3)}, got {K.shape}")
+    if not np.all(np.isfinite(K)) or np.any(K[:, 0, 0] <= 0) or np.any(K[:, 1, 1] <= 0):
+        raise GeometryError("K must be finite with positive focal lengths")
+    T = validate_pose(T_world_cam)
+    if T.shape != (N, 4, 4):
+        raise GeometryError(f"T_world_cam must have shape {(N, 4, 4)}, got {T.shape}")
+    return depth, valid, confidence, colors, K, T
+
+
+def _check_values(z: np.ndarray, c: np.ndarray, frame: int) -> None:
+    """Depth ``z`` and confidence ``c`` (n,) of one frame's valid pixels must be finite and > 0."""
+    if z.size and not (z.min() > 0 and np.isfinite(z.max())):
+        raise InvalidInputError(f"depth of frame {frame} must be finite and > 0 wherever valid is True")
+    if c.size and not (c.min() > 0 and np.isfinite(c.max())):
+        raise InvalidInputError(f"confidence of frame {frame} must be finite and > 0 wherever valid is True")
+
+
+def backproject_frames(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray
+                       ) -> np.ndarray:
+    """World points (N, h, w, 3) float32 of z-depth maps (N, h, w) (m) with intrinsics (N, 3, 3) and
+    poses ``T_world_cam`` (N, 4, 4). Pixels where ``valid`` (N, h, w) is False are NaN."""
+    depth = np.asarray(depth, np.float32)
+    T = np.asarray(T_world_cam, np.float64)
+    pc = backproject_depth(depth, K)
+    R = T[:, :3, :3].astype(np.float32)
+    t = T[:, :3, 3].astype(np.float32)
+    pw = np.einsum("nij,nhwj->nhwi", R, pc) + t[:, None, None, :]
+    pw[~np.asarray(valid, bool)] = np.nan
+    return pw
+
+
+def _pixel_transform(M: np.ndarray, K: np.ndarray, z: np.ndarray, idx: np.ndarray, h: int, w: int
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows of ``M @ [p; 1]`` for the camera points ``p = z * K^-1 [u, v, 1]`` of the flat pixel
+    indices ``idx`` (n,) with z-depths ``z`` (n,) float32; M: (3, 4). Returns three (n,) float32.
+
+    Uses separability: ``M[r, :3] @ K^-1 [u, v, 1]`` is a column term plus a row term, so one
+    broadcast add over the image and one gather per row replace the per-point matrix product.
+    """
+    ru = (np.arange(w, dtype=np.float64) - K[0, 2]) / K[0, 0]
+    rv = (np.arange(h, dtype=np.float64) - K[1, 2]) / K[1, 1]
+    out = []
+    for r in range(3):
+        g = (M[r, 0] * ru).astype(np.float32)[None, :] + (M[r, 1] * rv + M[r, 2]).astype(np.float32)[:, None]
+        out.append(np.take(g.reshape(-1), idx) * z + np.float32(M[r, 3]))
+    return out[0], out[1], out[2]
+
+
+def _match(proj: tuple[np.ndarray, np.ndarray, np.ndarray], depth_j: np.ndarray, index_j: np.ndarray,
+           h: int, w: int, threshold: float, best: np.ndarray, taken: np.ndarray | None
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Correspondences in frame j of source points already multiplied by ``K_j [R | t]_{j<-i}``.
+
+    proj: (a, b, z_j), each (n,) float32, pixel = (a / z_j, b / z_j). depth_j / index_j: (h * w,)
+    frame j's depth and point index (-1 where invalid). taken: (P_total,) bool, points frame i
+    already feeds (or None). best: (h * w,) int64 scratch. Returns (source slots into ``proj``,
+    target point ids), one source per target pixel (the smallest depth difference, then the lowest slot).
+    """
+    a, b, qz = proj
+    with np.errstate(divide="ignore", invalid="ignore"):
+        iz = np.float32(1.0) / qz
+        u = a * iz
+        v = b * iz
+        inside = (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
+        sel = np.flatnonzero(inside & (qz > MIN_PROJECTED_Z))
+    tgt = (np.rint(v[sel]) * np.float32(w) + np.rint(u[sel])).astype(np.int64)  # exact below 2**24
+    tp = np.take(index_j, tgt)
+    diff = np.abs(np.take(qz, sel) - np.take(depth_j, tgt))
+    ok = (tp >= 0) & (diff <= threshold)
+    if taken is not None:
+        ok &= ~taken[np.maximum(tp, 0)]
+    ok = np.flatnonzero(ok)
+    src, tgt, tp, diff = np.take(sel, ok), np.take(tgt, ok), np.take(tp, ok), np.take(diff, ok)
+    if len(src) == 0:
+        return src, tp
+    key = (np.minimum(diff * np.float32(1.0 / _DIFF_QUANTUM), _MAX_Q).astype(np.int64) << 32) | src
+    best.fill(_NO_KEY)
+    np.minimum.at(best, tgt, key)
+    win = np.flatnonzero(np.take(best, tgt) == key)
+    return np.take(src, win), np.take(tp, win)
+
+
+def fuse_frames(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, colors: np.ndarray,
+                K: np.ndarray, T_world_cam: np.ndarray, *, threshold: float = 0.05, neighbours: int = 1,
+                enabled: bool = True) -> FusedPoints:
+    """Fuse the valid pixels of a submap's frames into points (see the module docstring).
+
+    depth: (N, h, w) float32 scaled z-depth (m). valid: (N, h, w) bool. confidence: (N, h, w) float32,
+    > 0 where valid. colors: (N, h, w, 3) uint8 RGB. K: (N, 3, 3) intrinsics of the depth maps.
+    T_world_cam: (N, 4, 4) camera-to-world poses. threshold: depth-agreement threshold (m).
+    neighbours: previous frames each frame is fused into (1 = the paper's i -> i-1).
+    enabled: False gives :func:`stack_frames` (one point per valid pixel, nothing merged).
+    """
+    if not enabled:
+        return stack_frames(depth, valid, confidence, colors, K, T_world_cam)
+    threshold = float(threshold)
+    if not np.isfinite(threshold) or threshold <= 0:
+        raise InvalidInputError(f"threshold must be a positive distance in metres, got {threshold}")
+    if isinstance(neighbours, bool) or int(neighbours) != neighbours or neighbours < 1:
+        raise InvalidInputError(f"neighbours must be an integer >= 1, got {neighbours!r}")
+    depth, valid, confidence, colors, K, T = _check_inputs(depth, valid, confidence, colors, K, T_world_cam)
+    N, h, w = depth.shape
+    hw = h * w
+    d_flat = depth.reshape(N, hw)
+    c_flat = confidence.reshape(N, hw)
+    col_flat = colors.reshape(N, hw, 3)
+    v_idx = [np.flatnonzero(valid[i].reshape(-1)) for i in range(N)]
+    n_input = int(sum(len(x) for x in v_idx))
+
+    pixel_index = np.full((N, hw), -1, dtype=np.int32)
+    # per-point sums as 1-D rows (1-D add.at is fast): conf * (x, y, z, r, g, b), and conf
+    sums = np.zeros((7, n_input), np.float32)
+    T_cam_world = invert_pose(T)
+    best = np.empty(hw, np.int64)  # per target pixel: (quantized depth difference << 32) | source slot
+    n_points = 0
+    for i in range(N):
+        idx = v_idx[i]
+        n = len(idx)
+        if n == 0:
+            continue
+        z = np.take(d_flat[i], idx)
+        ci = np.take(c_flat[i], idx)
+        _check_values(z, ci, i)
+        owner = np.full(n, -1, np.int64)
+        taken: np.ndarray | None = None  # points of earlier frames already fed by frame i
+        for j in range(i - 1, max(-1, i - 1 - int(neighbours)), -1):
+            rem = None if j == i - 1 else np.flatnonzero(owner < 0)
+            if rem is not None and len(rem) == 0:
+                break
+            proj = _pixel_transform(K[j] @ (T_cam_world[j] @ T[i])[:3], K[i], z if rem is None else z[rem],
+                                    idx if rem is None else idx[rem], h, w)
+            src, tp = _match(proj, d_flat[j], pixel_index[j], h, w, threshold, best, taken)
+            if rem is not None:
+                src = rem[src]
+            owner[src] = tp
+            if neighbours > 1:
+                if taken is None:
+                    taken = np.zeros(n_input, bool)
+                taken[tp] = True
+        new = np.flatnonzero(owner < 0)
+        matched = np.flatnonzero(owner >= 0)
+        n_new = len(new)
+        owner[new] = np.arange(n_points, n_points + n_new)
+        X, Y, Z = _pixel_transform(T[i][:3], K[i], z, idx, h, w)
+        rgb = np.take(col_flat[i], idx, axis=0)
+        fresh = slice(n_points, n_points + n_new)
+        all_new = n_new == n
+        m_owner = owner[matched]
+        for k, val in enumerate((X, Y, Z, rgb[:, 0], rgb[:, 1], rgb[:, 2], None)):
+            wv = ci if val is None else val * ci
+            # new points are a contiguous block: plain writes; matched ones (unique per frame): add.at
+            sums[k, fresh] = wv if all_new else np.take(wv, new)
+            if not all_new:
+                np.add.at(sums[k], m_owner, np.take(wv, matched))
+        n_points += n_new
+        pixel_index[i, idx] = owner
+    sums = sums[:, :n_points]
+    inv = np.float32(1.0) / sums[6]
+    points = np.stack([sums[0] * inv, sums[1] * inv, sums[2] * inv], axis=1)
+    mean_rgb = np.stack([sums[3] * inv, sums[4] * inv, sums[5] * inv], axis=1)
+    colors_out = np.clip(np.rint(mean_rgb), 0, 255).astype(np.uint8)
+    frac = 1.0 - n_points / n_input if n_input else 0.0
+    return FusedPoints(points, colors_out, sums[6].copy(), pixel_index.reshape(N, h, w), n_input, float(frac))
+
+
+def stack_frames(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, colors: np.ndarray,
+                 K: np.ndarray, T_world_cam: np.ndarray) -> FusedPoints:
+    """The unfused counterpart of :func:`fuse_frames`: one point per valid pixel, in frame then
+    row-major pixel order (same arguments and output type)."""
+    depth, valid, confidence, colors, K, T = _check_inputs(depth, valid, confidence, colors, K, T_world_cam)
+    N, h, w = depth.shape
+    d_flat = depth.reshape(N, h * w)
+    c_flat = confidence.reshape(N, h * w)
+    parts = []
+    for i in range(N):
+        idx = np.flatnonzero(valid[i].reshape(-1))
+        z = np.take(d_flat[i], idx)
+        _check_values(z, np.take(c_flat[i], idx), i)
+        X, Y, Z = _pixel_transform(T[i][:3], K[i], z, idx, h, w)
+        parts.append(np.stack([X, Y, Z], axis=1))
+    points = np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)
+    n_input = len(points)
+    pixel_index = np.full((N, h, w), -1, np.int32)
+    pixel_index[valid] = np.arange(n_input, dtype=np.int32)
+    return FusedPoints(points.astype(np.float32, copy=False), colors[valid],
+                       confidence[valid].astype(np.float32), pixel_index, int(n_input), 0.0)

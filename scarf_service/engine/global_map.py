@@ -1,0 +1,241 @@
+"""Global map (ScaRF method step 10): the union of all submaps in the world frame, confidence-filtered
+and voxel-downsampled, with a cache so that after a trajectory update only moved submaps are
+re-transformed.
+
+A submap's world points are ``t + s R p`` for its anchor-frame points ``p`` (P, 3), its current anchor
+pose ``T_world_anchor`` (4, 4) and scale ``s``. Anything with ``points`` (P, 3) float32, ``colors``
+(P, 3) uint8 and ``confidence`` (P,) float32 attributes works as a submap (``Submap``, ``SubmapPoints``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from scarf_service.errors import InvalidInputError
+
+#: Voxel index extent beyond which the packed int64 voxel key could overflow.
+_MAX_PACKED = 2**62
+
+
+class HasPoints(Protocol):
+    """What the assembler needs of a submap: anchor-frame points, colours, confidences."""
+
+    points: np.ndarray
+    colors: np.ndarray
+    confidence: np.ndarray
+
+
+@dataclass
+class SubmapPoints:
+    """Just a submap's cloud: points (P, 3) float32 anchor frame (unscaled), colors (P, 3) uint8,
+    confidence (P,) float32."""
+
+    points: np.ndarray
+    colors: np.ndarray
+    confidence: np.ndarray
+
+
+@dataclass
+class PointCloud:
+    """A world-frame cloud: points (P, 3) float32 metres, colors (P, 3) uint8 RGB, confidence (P,) float32."""
+
+    points: np.ndarray
+    colors: np.ndarray
+    confidence: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    @staticmethod
+    def empty() -> PointCloud:
+        return PointCloud(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), np.zeros(0, np.float32))
+
+
+def _check_cloud(name: str, obj: HasPoints) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    p, c, f = np.asarray(obj.points), np.asarray(obj.colors), np.asarray(obj.confidence)
+    n = len(p)
+    if p.ndim != 2 or p.shape[1] != 3 or c.shape != (n, 3) or f.shape != (n,):
+        raise InvalidInputError(f"{name}: points (P, 3), colors (P, 3), confidence (P,) expected, got "
+                                f"{p.shape}, {c.shape}, {f.shape}")
+    return p, c, f
+
+
+def transform_cloud(points: np.ndarray, T_world_anchor: np.ndarray, scale: float) -> np.ndarray:
+    """Anchor-frame points (P, 3) -> world points ``t + scale R p`` (P, 3) float32."""
+    T = np.asarray(T_world_anchor, np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise InvalidInputError(f"T_world_anchor must be a finite (4, 4) pose, got shape {T.shape}")
+    if not (np.isfinite(scale) and scale > 0):
+        raise InvalidInputError(f"scale must be finite and > 0, got {scale}")
+    M = (scale * T[:3, :3]).T.astype(np.float32)
+    out = np.asarray(points, np.float32) @ M
+    out += T[:3, 3].astype(np.float32)
+    return out
+
+
+def confidence_filter(cloud: PointCloud, percentile: float) -> PointCloud:
+    """Drop points whose confidence is at or below the ``percentile`` of the non-zero confidences
+    (and points of zero confidence). ``percentile = 0`` keeps everything. When all non-zero
+    confidences are equal (uploaded depth without confidence), they rank nothing: all are kept."""
+    if not 0 <= percentile < 100:
+        raise InvalidInputError(f"confidence_percentile must be in [0, 100), got {percentile}")
+    if percentile == 0 or len(cloud) == 0:
+        return cloud
+    conf = cloud.confidence
+    nz = conf[conf > 0]
+    if len(nz) == 0:
+        return PointCloud.empty()
+    thr = np.percentile(nz, percentile)
+    keep = conf > thr
+    if not keep.any():  # all non-zero confidences equal: they rank nothing, keep them all
+        keep = conf > 0
+    if keep.all():
+        return cloud
+    return PointCloud(cloud.points[keep], cloud.colors[keep], conf[keep])
+
+
+def _voxel_groups(ijk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Group integer voxel coordinates (P, 3) int64 (non-negative) -> (order (P,) that sorts points by
+    voxel, starts (V,) of each voxel's run in that order).
+
+    Fast path: the packed voxel key and the point index share one int64 that ``np.sort`` sorts
+    (numpy's SIMD sort: 0.1 s for 10 M keys here, against 0.6 s for ``argsort`` and 2.2 s for
+    ``np.unique(return_inverse=True)``); extents too large for that fall back to ``argsort``.
+    """
+    n = len(ijk)
+    ext = ijk.max(axis=0) + 1
+    idx_bits = max(int(n - 1).bit_length(), 1)
+    n_keys = float(ext[0]) * float(ext[1]) * float(ext[2])
+    if n_keys < _MAX_PACKED:
+        key = (ijk[:, 0] * ext[1] + ijk[:, 1]) * ext[2] + ijk[:, 2]
+        if n_keys * 2.0**idx_bits < _MAX_PACKED:
+            packed = np.sort((key << idx_bits) | np.arange(n, dtype=np.int64))
+            order = packed & ((1 << idx_bits) - 1)
+            skey = packed >> idx_bits
+        else:
+            order = np.argsort(key)
+            skey = key[order]
+        starts = np.flatnonzero(np.r_[True, skey[1:] != skey[:-1]])
+    else:  # absurd extents: lexicographic rows (slower, but correct)
+        order = np.lexsort(ijk.T[::-1])
+        s = ijk[order]
+        starts = np.flatnonzero(np.r_[True, np.any(s[1:] != s[:-1], axis=1)])
+    return order, starts
+
+
+def voxel_downsample(cloud: PointCloud, voxel_size: float) -> PointCloud:
+    """One point per occupied voxel (cubes of ``voxel_size`` metres on a world-aligned grid):
+    confidence-weighted mean position and colour; confidence = sum over the voxel. Output in voxel
+    key order.
+
+    Vectorized numpy (one sort of packed voxel keys, then ``np.add.reduceat`` over the runs); Open3D's
+    ``voxel_down_sample`` would not weight by confidence nor carry it.
+    """
+    if not (np.isfinite(voxel_size) and voxel_size > 0):
+        raise InvalidInputError(f"voxel_size must be finite and > 0, got {voxel_size}")
+    if len(cloud) == 0:
+        return cloud
+    # World-aligned grid (voxel faces at multiples of voxel_size), indexed from the cloud's corner.
+    lo = cloud.points.min(axis=0).astype(np.float64)
+    origin = (np.floor(lo / voxel_size) * voxel_size).astype(np.float32)
+    grid = (cloud.points - origin) * np.float32(1.0 / voxel_size)
+    np.maximum(grid, 0, out=grid)  # float32 rounding at the lowest face
+    cell = np.floor(grid)
+    ijk = cell.astype(np.int64)
+    # Offsets inside the voxel, in [0, voxel_size): float32 sums of them stay accurate to ~1e-7 m.
+    local = np.subtract(grid, cell, out=cell)
+    local *= np.float32(voxel_size)
+    del grid
+    order, starts = _voxel_groups(ijk)
+    # One (P, 8) float32 table [w x, w y, w z, w r, w g, w b, w, c], gathered once into voxel order.
+    conf = cloud.confidence.astype(np.float32, copy=False)
+    w = np.where(conf > 0, conf, np.float32(1e-12))
+    tab = np.empty((len(local), 8), np.float32)
+    np.multiply(local, w[:, None], out=tab[:, 0:3])
+    np.multiply(cloud.colors, w[:, None], out=tab[:, 3:6])
+    tab[:, 6] = w
+    tab[:, 7] = conf
+    sums = np.add.reduceat(np.take(tab, order, axis=0), starts, axis=0)
+    del tab
+    wsum = sums[:, 6:7]
+    corner = ijk[order[starts]] * voxel_size + origin.astype(np.float64)
+    out_p = (corner + sums[:, 0:3] / wsum).astype(np.float32)
+    out_c = np.clip(np.rint(sums[:, 3:6] / wsum), 0, 255).astype(np.uint8)
+    return PointCloud(out_p, out_c, sums[:, 7].copy())
+
+
+@dataclass
+class _CacheEntry:
+    key: tuple
+    points: np.ndarray  # (P, 3) float32 world
+
+
+@dataclass
+class AssemblyStats:
+    """What the last ``assemble`` call did: submaps re-transformed and reused from the cache."""
+
+    transformed: list[str] = field(default_factory=list)
+    reused: list[str] = field(default_factory=list)
+
+
+class GlobalMapAssembler:
+    """Assembles the global map, caching each submap's world points keyed by (submap id, pose, scale,
+    identity of its point array). Not thread-safe: one assembler per map, used under the map's lock.
+
+    If a submap's point array is modified in place, call ``invalidate(submap_id)``.
+    """
+
+    def __init__(self) -> None:
+        self._cache: dict[str, _CacheEntry] = {}
+        self.stats = AssemblyStats()
+
+    def invalidate(self, submap_id: str | None = None) -> None:
+        """Forget one submap's cached world points (None: all)."""
+        if submap_id is None:
+            self._cache.clear()
+        else:
+            self._cache.pop(submap_id, None)
+
+    def world_cloud(self, submaps: Mapping[str, HasPoints], poses: Mapping[str, np.ndarray],
+                    scales: Mapping[str, float]) -> PointCloud:
+        """The unfiltered union of the submaps in the world frame (submap order of ``submaps``)."""
+        stats = AssemblyStats()
+        pts, cols, confs = [], [], []
+        for sid, sm in submaps.items():
+            if sid not in poses or sid not in scales:
+                raise InvalidInputError(f"submap {sid!r} has no pose or scale")
+            p, c, f = _check_cloud(f"submap {sid!r}", sm)
+            T = np.asarray(poses[sid], np.float64)
+            key = (T.tobytes(), float(scales[sid]), id(sm.points), p.shape)
+            entry = self._cache.get(sid)
+            if entry is None or entry.key != key:
+                entry = _CacheEntry(key, transform_cloud(p, T, float(scales[sid])))
+                self._cache[sid] = entry
+                stats.transformed.append(sid)
+            else:
+                stats.reused.append(sid)
+            pts.append(entry.points)
+            cols.append(c)
+            confs.append(f)
+        for sid in set(self._cache) - set(submaps):
+            del self._cache[sid]
+        self.stats = stats
+        if not pts:
+            return PointCloud.empty()
+        return PointCloud(np.concatenate(pts), np.concatenate(cols).astype(np.uint8, copy=False),
+                          np.concatenate(confs).astype(np.float32, copy=False))
+
+    def assemble(self, submaps: Mapping[str, HasPoints], poses: Mapping[str, np.ndarray],
+                 scales: Mapping[str, float], *, confidence_percentile: float = 25.0,
+                 voxel_size: float | None = 0.02) -> PointCloud:
+        """Global map for the given current anchor poses (4, 4) and scales: union in the world frame,
+        then the confidence filter (percentile of the non-zero confidences of the whole map), then
+        voxel downsampling (``voxel_size`` metres; None: none)."""
+        cloud = confidence_filter(self.world_cloud(submaps, poses, scales), confidence_percentile)
+        if voxel_size is not None:
+            cloud = voxel_downsample(cloud, voxel_size)
+        return cloud

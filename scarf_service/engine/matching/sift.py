@@ -1,0 +1,188 @@
+"""Classical SIFT features (OpenCV) with mutual-nearest-neighbour + Lowe-ratio matching.
+
+Why OpenCV and not kornia: measured on this shared 2-core CPU, one thread, 2000 features, images at the
+processing resolution 504x378; "correct" = transfer error through the ground-truth depth under 3 px.
+Matching is the same mutual-NN + ratio 0.8 for both.
+
+=================  =================================  ===================================
+7-Scenes / scene   OpenCV SIFT                        kornia ``SIFTFeature(2000)``
+=================  =================================  ===================================
+frames 000 / 006   502 matches, 95% correct, med 0.4  969 matches, 87% correct, med 0.9 px
+frames 000 / 015   487 matches, 93% correct, med 1.0  893 matches, 84% correct, med 1.4 px
+analytic room      810 matches, 99% correct, med 0.4  1045 matches, 97% correct, med 0.6 px
+extract 2 images   0.08-0.16 s                        1.45-1.70 s
+=================  =================================  ===================================
+
+kornia finds more matches but is ~12x slower and less precise; the scale optimization needs precise
+matches more than many, so OpenCV it is. RootSIFT descriptors (the default here) raise the share of
+correct matches further (7-Scenes 0 / 6: 98%, 0 / 15: 96%, analytic 99.5%); one match per keypoint
+location (OpenCV repeats a location once per dominant orientation) leaves 459 / 431 / 749 matches.
+
+Thread safety: ``cv2.SIFT`` objects are not documented as thread-safe, so each thread gets its own
+detector (``threading.local``); matching is pure numpy.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import cv2
+import numpy as np
+
+from scarf_service.engine.matching.base import Features, Matches
+from scarf_service.errors import ConfigError, InvalidInputError
+
+SIFT_DIM = 128
+
+
+def check_rgb_image(image: np.ndarray) -> np.ndarray:
+    """Raise ``InvalidInputError`` unless ``image`` is (H, W, 3) uint8; returns it as a contiguous array."""
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise InvalidInputError(
+            f"image must be (H, W, 3) uint8 RGB, got shape {image.shape} dtype {image.dtype}"
+        )
+    if image.shape[0] < 1 or image.shape[1] < 1:
+        raise InvalidInputError(f"image must not be empty, got shape {image.shape}")
+    return np.ascontiguousarray(image)
+
+
+def mutual_nn_ratio(
+    desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = 0.8
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mutual nearest neighbours that pass Lowe's ratio test, from one matrix product.
+
+    desc_a (M, D), desc_b (N, D) float32, each row L2-normalised (so ``|a - b|^2 = 2 - 2 a.b``).
+    Returns (index into a (K,), index into b (K,), score (K,) = 1 - d1 / d2 in [0, 1], higher is better).
+    With a single descriptor in b there is no second neighbour: the ratio test passes (score 1); the
+    pose-aware verification afterwards is the real filter.
+    """
+    M, N = len(desc_a), len(desc_b)
+    if M == 0 or N == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32)
+    sim = desc_a @ desc_b.T  # (M, N)
+    rows = np.arange(M)
+    nn = np.argmax(sim, axis=1)
+    back = np.argmax(sim, axis=0)  # (N,) best a for each b
+    if N >= 2:
+        s1 = sim[rows, nn]
+        sim[rows, nn] = -np.inf  # sim is ours: mask the best column in place for the runner-up
+        s2 = sim.max(axis=1)
+        d1 = np.sqrt(np.maximum(2.0 - 2.0 * s1, 0.0))
+        d2 = np.sqrt(np.maximum(2.0 - 2.0 * s2, 0.0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.where(d2 > 0, d1 / np.where(d2 > 0, d2, 1.0), 1.0)
+    else:
+        r = np.zeros(M)
+    ok = (back[nn] == rows) & (r < ratio)
+    ia = rows[ok]
+    ib = nn[ok].astype(np.int64)
+    return ia, ib, (1.0 - r[ok]).astype(np.float32)
+
+
+def unique_locations(m: Matches) -> Matches:
+    """Drop matches that reuse a keypoint location in a or in b, keeping the highest score.
+
+    OpenCV SIFT returns one keypoint per dominant orientation, so one location can appear several times;
+    duplicates would count twice in the scale optimization.
+    """
+    if len(m) < 2:
+        return m
+    order = np.argsort(-m.score, kind="stable")
+    keep = order
+    for uv in (m.uv_a, m.uv_b):
+        _, first = np.unique(uv[keep], axis=0, return_index=True)
+        keep = keep[np.sort(first)]
+    return m.subset(np.sort(keep))
+
+
+def matches_from_indices(
+    fa: Features, fb: Features, ia: np.ndarray, ib: np.ndarray, score: np.ndarray
+) -> Matches:
+    """Gather pixel matches (float32) from keypoint indices."""
+    if len(ia) == 0:
+        return Matches.empty()
+    return Matches(
+        fa.keypoints[ia].astype(np.float32),
+        fb.keypoints[ib].astype(np.float32),
+        np.asarray(score, np.float32),
+    )
+
+
+class SiftMatcher:
+    """OpenCV SIFT keypoints with RootSIFT descriptors; mutual-NN + ratio-test matching.
+
+    max_features: strongest keypoints kept per image; ratio: Lowe's ratio on descriptor distances;
+    contrast_threshold / edge_threshold: OpenCV SIFT detector settings; rootsift: Hellinger-normalise
+    descriptors (L1, sqrt), which then are unit L2.
+    """
+
+    name = "sift"
+
+    def __init__(
+        self,
+        max_features: int = 2000,
+        ratio: float = 0.8,
+        contrast_threshold: float = 0.04,
+        edge_threshold: float = 10.0,
+        rootsift: bool = True,
+    ) -> None:
+        if max_features < 1:
+            raise ConfigError(f"max_features must be >= 1, got {max_features}")
+        if not 0.0 < ratio <= 1.0:
+            raise ConfigError(f"ratio must be in (0, 1], got {ratio}")
+        self.max_features = int(max_features)
+        self.ratio = float(ratio)
+        self.contrast_threshold = float(contrast_threshold)
+        self.edge_threshold = float(edge_threshold)
+        self.rootsift = bool(rootsift)
+        self._local = threading.local()
+
+    def _detector(self) -> cv2.SIFT:
+        det = getattr(self._local, "sift", None)
+        if det is None:
+            det = cv2.SIFT_create(
+                nfeatures=self.max_features,
+                contrastThreshold=self.contrast_threshold,
+                edgeThreshold=self.edge_threshold,
+            )
+            self._local.sift = det
+        return det
+
+    def extract(self, image: np.ndarray) -> Features:
+        """image (H, W, 3) uint8 RGB -> Features: keypoints (M, 2) float32 pixels (x, y), descriptors
+        (M, 128) float32 unit-L2 (RootSIFT by default). A texture-less image gives M = 0."""
+        image = check_rgb_image(image)
+        gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        kps, desc = self._detector().detectAndCompute(gray, None)
+        if desc is None or len(kps) == 0:
+            return Features(np.zeros((0, 2), np.float32), np.zeros((0, SIFT_DIM), np.float32))
+        xy = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)  # one tuple per keypoint: unavoidable
+        if len(xy) > self.max_features:  # OpenCV may return a few extra on ties
+            resp = np.array([k.response for k in kps], np.float32)
+            keep = np.argsort(-resp, kind="stable")[: self.max_features]
+            xy, desc = xy[keep], desc[keep]
+        desc = desc.astype(np.float32)
+        if self.rootsift:
+            desc = np.sqrt(desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-12))
+        desc /= np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
+        return Features(xy, desc)
+
+    def match(self, fa: Features, fb: Features) -> Matches:
+        """Mutual nearest neighbours passing the ratio test, one match per keypoint location;
+        score = 1 - d1/d2 (M,) float32."""
+        for nm, f in (("fa", fa), ("fb", fb)):
+            if f.descriptors.ndim != 2 or (len(f) and f.descriptors.shape[1] != SIFT_DIM):
+                raise InvalidInputError(
+                    f"{nm}.descriptors must be (M, {SIFT_DIM}), got {f.descriptors.shape}"
+                )
+            if len(f.keypoints) != len(f.descriptors):
+                raise InvalidInputError(
+                    f"{nm}: {len(f.keypoints)} keypoints but {len(f.descriptors)} descriptors"
+                )
+        ia, ib, score = mutual_nn_ratio(
+            fa.descriptors.astype(np.float32, copy=False),
+            fb.descriptors.astype(np.float32, copy=False),
+            self.ratio,
+        )
+        return unique_locations(matches_from_indices(fa, fb, ia, ib, score))

@@ -1,0 +1,185 @@
+"""One submap from a batch of posed frames: method steps 3-7 (depth, filter, matching, frame scales,
+fusion, anchoring). Every stage can be switched off through ``MapConfig`` for the ablation."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from scarf_service.engine.config import MapConfig
+from scarf_service.engine.depth.base import DepthModel, DepthPrediction
+from scarf_service.engine.filtering import filter_depth
+from scarf_service.engine.frame_scale import PairMatches, optimize_frame_scales
+from scarf_service.engine.fusion import fuse_frames
+from scarf_service.engine.matching.base import Matcher
+from scarf_service.engine.matching.pairs import select_pairs
+from scarf_service.engine.matching.verify import verify_matches
+from scarf_service.engine.resize import processing_size, resize_depth, resize_image, resize_intrinsics
+from scarf_service.engine.types import Frame, Submap
+from scarf_service.errors import InvalidInputError
+from scarf_service.geometry.se3 import invert_pose, transform_points, validate_pose
+
+
+@dataclass
+class PreparedBatch:
+    """Frames resized to the processing resolution.
+
+    images: (N, h, w, 3) uint8. K: (N, 3, 3). T_world_cam: (N, 4, 4). depth/confidence: (N, h, w)
+    float32 client measurements, or None when any frame lacks them.
+    """
+
+    keyframe_ids: list[str]
+    images: np.ndarray
+    K: np.ndarray
+    T_world_cam: np.ndarray
+    depth: np.ndarray | None
+    confidence: np.ndarray | None
+
+
+@dataclass
+class StageTimer:
+    """Wall-clock seconds per named stage."""
+
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @contextmanager
+    def stage(self, name: str):  # type: ignore[no-untyped-def]
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
+
+
+def prepare_batch(frames: Sequence[Frame], processing_resolution: int) -> PreparedBatch:
+    """Resize every frame to one processing grid (long side ``processing_resolution``, multiples of 14)."""
+    if len(frames) < 2:
+        raise InvalidInputError(f"a submap needs at least 2 frames, got {len(frames)}")
+    H0, W0 = frames[0].image.shape[:2]
+    w, h = processing_size(W0, H0, processing_resolution)
+    images, Ks, Ts, depths, confs = [], [], [], [], []
+    have_depth = all(f.depth is not None for f in frames)
+    for f in frames:
+        if f.image.ndim != 3 or f.image.shape[2] != 3 or f.image.dtype != np.uint8:
+            raise InvalidInputError(f"keyframe {f.keyframe_id}: image must be (H, W, 3) uint8")
+        Hf, Wf = f.image.shape[:2]
+        images.append(resize_image(f.image, (w, h)))
+        Ks.append(resize_intrinsics(f.K, (Wf, Hf), (w, h)))
+        Ts.append(validate_pose(f.T_world_cam, f"keyframe {f.keyframe_id} T_world_cam"))
+        if have_depth:
+            assert f.depth is not None
+            if f.depth.shape != (Hf, Wf):
+                raise InvalidInputError(
+                    f"keyframe {f.keyframe_id}: depth {f.depth.shape} does not match image {(Hf, Wf)}")
+            depths.append(resize_depth(f.depth, (w, h)))
+            c = f.confidence if f.confidence is not None else (f.depth > 0).astype(np.float32)
+            confs.append(resize_depth(c.astype(np.float32), (w, h)))
+    return PreparedBatch(
+        keyframe_ids=[f.keyframe_id for f in frames],
+        images=np.stack(images),
+        K=np.stack(Ks),
+        T_world_cam=np.stack(Ts),
+        depth=np.stack(depths).astype(np.float32) if have_depth else None,
+        confidence=np.stack(confs).astype(np.float32) if have_depth else None,
+    )
+
+
+def predict_depth(batch: PreparedBatch, model: DepthModel, use_pose_input: bool) -> DepthPrediction:
+    """Run the depth backend on a prepared batch (poses only when ``use_pose_input``)."""
+    pred = model.predict(batch.images, batch.K, batch.T_world_cam if use_pose_input else None,
+                         depth=batch.depth, confidence=batch.confidence)
+    n, h, w = batch.images.shape[:3]
+    if pred.depth.shape != (n, h, w):
+        raise InvalidInputError(f"depth backend {model.name} returned {pred.depth.shape}, expected {(n, h, w)}")
+    return pred
+
+
+def match_batch(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, matcher: Matcher,
+                config: MapConfig) -> tuple[list[PairMatches], dict]:
+    """Features per frame, pairs by frustum overlap, pose-aware verification -> matches per pair."""
+    n, h, w = depth.shape
+    masked = np.where(valid, depth, 0.0)
+    med = np.array([float(np.median(d[d > 0])) if np.any(d > 0) else 0.0 for d in masked])
+    pairs = select_pairs(batch.K, batch.T_world_cam, (h, w), med, max_previous=config.max_pairs_per_frame)
+    feats = [matcher.extract(img) for img in batch.images]
+    out: list[PairMatches] = []
+    stats = {"pairs": len(pairs), "raw": 0, "verified": 0}
+    for i, j in pairs:
+        m = matcher.match(feats[i], feats[j])
+        stats["raw"] += len(m)
+        if len(m) == 0:
+            continue
+        v, _ = verify_matches(m, batch.K[i], batch.K[j], batch.T_world_cam[i], batch.T_world_cam[j],
+                              masked[i], masked[j])
+        stats["verified"] += len(v)
+        if len(v):
+            out.append(PairMatches(i=i, j=j, uv_i=v.uv_a, uv_j=v.uv_b, weight=None))
+    return out, stats
+
+
+def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, depth_model: DepthModel,
+                 matcher: Matcher | None, *, d_max: float | None = None,
+                 prediction: DepthPrediction | None = None) -> Submap:
+    """Method steps 3-7 for one batch. ``prediction`` skips depth inference (it ran as its own job).
+
+    Returns a Submap whose points are in the anchor (middle) keyframe's camera frame.
+    """
+    timer = StageTimer()
+    with timer.stage("prepare"):
+        batch = prepare_batch(frames, config.processing_resolution)
+    if prediction is None:
+        with timer.stage("depth"):
+            prediction = predict_depth(batch, depth_model, config.use_pose_input)
+    depth = np.asarray(prediction.depth, np.float32)
+    K = np.asarray(prediction.K, np.float64)
+    with timer.stage("filter"):
+        valid = filter_depth(depth, prediction.confidence, percentile=config.confidence_percentile,
+                             d_max=d_max, sky=prediction.sky)
+    diagnostics: dict = {"depth": prediction.diagnostics, "d_max": d_max}
+    n = len(frames)
+    scales = np.ones(n)
+    if config.frame_scale_opt and matcher is not None:
+        with timer.stage("matching"):
+            pair_matches, mstats = match_batch(batch, depth, valid, matcher, config)
+        diagnostics["matching"] = mstats
+        with timer.stage("frame_opt"):
+            res = optimize_frame_scales(depth, valid, K, batch.T_world_cam, pair_matches, huber_k=config.huber_k)
+        scales = np.asarray(res.scales, np.float64)
+        diagnostics["frame_opt"] = {
+            "scales": scales.tolist(), "reason": res.reason, "iterations": res.iterations,
+            "n_matches": res.n_matches, "n_inliers": res.n_inliers,
+            "residual_before": res.residual_before, "residual_after": res.residual_after,
+        }
+        depth = depth * scales[:, None, None].astype(np.float32)
+    conf = np.where(valid, prediction.confidence, 0.0).astype(np.float32)
+    with timer.stage("fusion"):
+        fused = fuse_frames(depth, valid, conf, batch.images, K, batch.T_world_cam,
+                            threshold=config.fusion_depth_threshold, neighbours=config.fusion_neighbours,
+                            enabled=config.point_fusion)
+    diagnostics["fusion"] = {"n_input": fused.n_input, "n_points": len(fused.points),
+                             "fused_fraction": fused.fused_fraction}
+    anchor = n // 2
+    T_world_anchor = batch.T_world_cam[anchor]
+    points = transform_points(invert_pose(T_world_anchor), fused.points.astype(np.float64)).astype(np.float32)
+    return Submap(
+        submap_id=submap_id,
+        keyframe_ids=list(batch.keyframe_ids),
+        anchor_keyframe_id=batch.keyframe_ids[anchor],
+        T_world_anchor=T_world_anchor,
+        points=points,
+        colors=fused.colors,
+        confidence=fused.confidence.astype(np.float32),
+        pixel_index=fused.pixel_index,
+        depth=np.where(valid, depth, 0.0).astype(np.float32),
+        depth_confidence=conf,
+        K=K,
+        T_world_cam=batch.T_world_cam,
+        frame_scales=scales,
+        session=frames[0].session,
+        timings=timer.timings,
+        diagnostics=diagnostics,
+    )

@@ -1,0 +1,369 @@
+"""Submap-level scale optimization (ScaRF method step 8): one log-scale per submap, SLAM poses fixed.
+
+A submap ``k`` maps its anchor-frame points ``p`` to the world as ``t_k + s_k R_k p``. Correspondences
+between submaps (the same pixel of a shared overlap frame, or verified loop-closure matches) give
+residuals between the two world points; we solve for ``a_k = log s_k`` with GTSAM, one vectorized
+``CustomFactor`` per link (all of the link's residuals computed in numpy, per-correspondence Huber via
+IRLS weights recomputed at every linearization; no Python callback per residual).
+
+Two residual formulations (``formulation``):
+
+- ``"world"``: ``r = (t_a + s_a R_a p_a) - (t_b + s_b R_b p_b)`` in metres (the paper's). With equal
+  scales this is ``(1 - s) Δt + s n`` (Δt the anchor baseline, n the point noise): noise comparable to
+  the baseline biases the solution toward shrinking scales (method.md's pitfall).
+- ``"relative"`` (default): the same vector divided by the current range of the correspondence
+  ``ρ = (s_a |p_a| + s_b |p_b|) / 2`` and multiplied by the link's median initial range ``ρ̄`` (so that
+  ``huber_k`` stays in metres). Shrinking all scales now *raises* the cost (``Δt / (s ρ)`` grows), and
+  the estimate of ``1 / s`` is unbiased under zero-mean point noise. Measured on noisy synthetic
+  submaps (tests and ``bench.global_bench``) it keeps the absolute scale where ``"world"`` shrinks it.
+
+The metric SLAM translations make the absolute scale observable (``r`` changes with a common scale
+through ``Δt``); one anchor prior per connected component (``anchor_sigma`` on its log-scale around its
+current value) removes what is left of the gauge freedom; weak priors (``prior_sigma``) pull every scale
+toward 1. In a window, submaps outside the window are held fixed and anchor it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import gtsam
+import numpy as np
+
+from scarf_service.engine.types import Submap
+from scarf_service.errors import InvalidInputError
+
+Formulation = Literal["world", "relative"]
+WindowKind = Literal["latest3", "latest10", "all"]
+
+#: Pixel count below which an overlap gives no link.
+MIN_LINK_POINTS = 10
+#: Noise of one correspondence (m): whitens the data residuals against the priors.
+POINT_SIGMA = 0.05
+#: Every this many submaps the latest-10 window runs instead of the latest-3 one.
+LONG_WINDOW_EVERY = 5
+
+
+@dataclass
+class SubmapLink:
+    """Correspondences between submaps ``a`` and ``b``.
+
+    p_a, p_b: (M, 3) float32 points in each submap's anchor frame (unscaled, metres before scale).
+    kind: "overlap" (shared keyframe) or "loop" (verified loop-closure matches).
+    weight: multiplies the link's information (1 = as many points as it has).
+    """
+
+    a: str
+    b: str
+    p_a: np.ndarray
+    p_b: np.ndarray
+    kind: str = "overlap"
+    weight: float = 1.0
+    info: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.p_a = np.asarray(self.p_a, np.float32)
+        self.p_b = np.asarray(self.p_b, np.float32)
+        if self.p_a.ndim != 2 or self.p_a.shape[1] != 3 or self.p_a.shape != self.p_b.shape:
+            raise InvalidInputError(
+                f"SubmapLink {self.a}->{self.b}: p_a and p_b must both be (M, 3), got {self.p_a.shape} "
+                f"and {self.p_b.shape}")
+        if self.a == self.b:
+            raise InvalidInputError(f"SubmapLink links submap {self.a!r} to itself")
+        if not (np.isfinite(self.weight) and self.weight > 0):
+            raise InvalidInputError(f"SubmapLink weight must be finite and > 0, got {self.weight}")
+
+    def __len__(self) -> int:
+        return len(self.p_a)
+
+    @property
+    def key(self) -> str:
+        return f"{self.a}->{self.b}"
+
+
+@dataclass
+class SubmapScaleResult:
+    """Solved submap scales. ``scales`` holds every input id (unchanged where not optimized).
+
+    residual_before / residual_after: link key "a->b" -> median world-point distance (m) of its
+    correspondences at the initial / solved scales. reason: "ok" or why something was left alone.
+    """
+
+    scales: dict[str, float]
+    iterations: int
+    optimized: list[str]
+    fixed: list[str]
+    residual_before: dict[str, float]
+    residual_after: dict[str, float]
+    reason: str
+
+
+def overlap_link(sub_a: Submap, sub_b: Submap, *, max_points: int = 1000, seed: int = 0) -> SubmapLink | None:
+    """Correspondences between two submaps from their shared keyframe(s): the same pixel of a shared
+    frame maps, through each submap's ``pixel_index`` row, to one point in each submap.
+
+    At most ``max_points`` pixels are kept (uniform random subsample, deterministic in ``seed``).
+    Returns None when the submaps share no keyframe or fewer than ``MIN_LINK_POINTS`` pixels hold a
+    point in both.
+    """
+    if max_points < 1:
+        raise InvalidInputError(f"max_points must be >= 1, got {max_points}")
+    shared = [k for k in sub_a.keyframe_ids if k in set(sub_b.keyframe_ids)]
+    if not shared:
+        return None
+    idx_a_all: list[np.ndarray] = []
+    idx_b_all: list[np.ndarray] = []
+    for kf in shared:  # one or two shared frames: a loop over frames, vectorized over pixels
+        ia = sub_a.keyframe_ids.index(kf)
+        ib = sub_b.keyframe_ids.index(kf)
+        pa = np.asarray(sub_a.pixel_index[ia])
+        pb = np.asarray(sub_b.pixel_index[ib])
+        if pa.shape != pb.shape:
+            raise InvalidInputError(
+                f"pixel_index of shared keyframe {kf!r} differs in shape: {pa.shape} in {sub_a.submap_id}, "
+                f"{pb.shape} in {sub_b.submap_id}")
+        pa = pa.ravel()
+        pb = pb.ravel()
+        ok = (pa >= 0) & (pb >= 0)
+        idx_a_all.append(pa[ok])
+        idx_b_all.append(pb[ok])
+    idx_a = np.concatenate(idx_a_all)
+    idx_b = np.concatenate(idx_b_all)
+    if len(idx_a) < MIN_LINK_POINTS:
+        return None
+    if len(idx_a) > max_points:
+        sel = np.random.default_rng(seed).choice(len(idx_a), size=max_points, replace=False)
+        sel.sort()
+        idx_a = idx_a[sel]
+        idx_b = idx_b[sel]
+    return SubmapLink(sub_a.submap_id, sub_b.submap_id, sub_a.points[idx_a], sub_b.points[idx_b],
+                      kind="overlap", info={"shared_keyframes": shared})
+
+
+def window_ids(ordered_ids: Sequence[str], kind: WindowKind) -> list[str]:
+    """The submap ids free to move in a window: the latest 3, the latest 10, or all (creation order)."""
+    ids = list(ordered_ids)
+    if kind == "all":
+        return ids
+    if kind == "latest3":
+        return ids[-3:]
+    if kind == "latest10":
+        return ids[-10:]
+    raise InvalidInputError(f"unknown window kind {kind!r} (latest3, latest10, all)")
+
+
+def schedule_window(n_submaps: int) -> Literal["latest3", "latest10"]:
+    """Window to run after the ``n_submaps``-th submap was added: latest 10 every 5 submaps, else latest 3.
+
+    (After a trajectory update and at the end of a session the caller runs "all".)
+    """
+    if n_submaps < 1:
+        raise InvalidInputError(f"n_submaps must be >= 1, got {n_submaps}")
+    return "latest10" if n_submaps % LONG_WINDOW_EVERY == 0 else "latest3"
+
+
+@dataclass
+class _LinkData:
+    """A link's correspondences rotated into the world, (3, M) layout: r = c + s_a A - s_b B."""
+
+    link: SubmapLink
+    A: np.ndarray  # (3, M) float64 R_a p_a
+    B: np.ndarray  # (3, M) float64 R_b p_b
+    c: np.ndarray  # (3, 1) t_a - t_b
+    nA: np.ndarray  # (M,) |p_a|
+    nB: np.ndarray  # (M,) |p_b|
+    rho_bar: float  # median range at the initial scales (m)
+
+    def residual(self, s_a: float, s_b: float, formulation: Formulation, jac: bool = True
+                 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """-> residuals (3, M) and (if ``jac``) their derivatives (3, M) wrt log s_a and log s_b."""
+        sA = s_a * self.A
+        sB = s_b * self.B
+        u = sA - sB
+        u += self.c
+        if formulation == "world":
+            return (u, sA, -sB) if jac else (u, None, None)
+        ha = (0.5 * s_a) * self.nA
+        hb = (0.5 * s_b) * self.nB
+        inv_rho = 1.0 / np.maximum(ha + hb, 1e-9)
+        f = self.rho_bar * inv_rho
+        r = u * f
+        if not jac:
+            return r, None, None
+        dr_a = sA * f - r * (ha * inv_rho)
+        dr_b = -sB * f - r * (hb * inv_rho)
+        return r, dr_a, dr_b
+
+    def distance(self, s_a: float, s_b: float) -> float:
+        """Median world-point distance (m) of the correspondences at scales (s_a, s_b)."""
+        u = self.c + s_a * self.A - s_b * self.B
+        return float(np.median(np.sqrt(np.einsum("ij,ij->j", u, u))))
+
+
+def _huber_sqrt_weights(r: np.ndarray, k: float) -> np.ndarray:
+    """Per-correspondence sqrt IRLS weights (M,) of the Huber kernel on the residual norms of r (3, M)."""
+    n = np.sqrt(np.einsum("ij,ij->j", r, r))
+    return np.sqrt(k / np.maximum(n, k))
+
+
+def _components(nodes: list[str], edges: list[tuple[str, str]]) -> list[list[str]]:
+    """Connected components (lists in ``nodes`` order) of an undirected graph (union-find)."""
+    parent = {n: n for n in nodes}
+
+    def find(x: str) -> str:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for a, b in edges:
+        ra, rb = find(a), find(b)
+        if ra != rb:
+            parent[rb] = ra
+    groups: dict[str, list[str]] = {}
+    for n in nodes:
+        groups.setdefault(find(n), []).append(n)
+    return list(groups.values())
+
+
+def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str, float],
+                           links: Sequence[SubmapLink], *, window: Sequence[str] | None = None,
+                           huber_k: float = 0.1, prior_sigma: float = 1.0, anchor_sigma: float = 0.05,
+                           anchor: str | None = None, formulation: Formulation = "relative",
+                           point_sigma: float = POINT_SIGMA, max_iterations: int = 50) -> SubmapScaleResult:
+    """Solve one scale per submap from inter-submap correspondences; poses stay fixed.
+
+    poses: submap id -> current ``T_world_anchor`` (4, 4). scales: submap id -> current scale (> 0),
+    the initial values. links: correspondences (overlap and loop). window: ids free to move (None: all
+    ids that appear in a link); linked submaps outside it are held fixed at their current scale.
+    huber_k: robust kernel width (m) on each correspondence's residual norm. prior_sigma: weak prior
+    on every free log-scale toward 0 (s = 1). anchor_sigma: prior on one free submap's log-scale
+    around its current value, per connected component of free submaps not tied to a fixed one;
+    ``anchor`` picks it (else the component's first id in ``window``/link order). point_sigma: noise of
+    one correspondence (m). Returns a ``SubmapScaleResult``.
+    """
+    for name, v in (("huber_k", huber_k), ("prior_sigma", prior_sigma), ("anchor_sigma", anchor_sigma),
+                    ("point_sigma", point_sigma)):
+        if not (np.isfinite(v) and v > 0):
+            raise InvalidInputError(f"{name} must be finite and > 0, got {v}")
+    if formulation not in ("world", "relative"):
+        raise InvalidInputError(f"formulation must be 'world' or 'relative', got {formulation!r}")
+    out_scales = {k: float(v) for k, v in scales.items()}
+    for k, v in out_scales.items():
+        if not (np.isfinite(v) and v > 0):
+            raise InvalidInputError(f"scale of submap {k!r} must be finite and > 0, got {v}")
+
+    link_ids: list[str] = []
+    for ln in links:
+        for sid in (ln.a, ln.b):
+            if sid not in poses or sid not in out_scales:
+                raise InvalidInputError(f"link {ln.key} names submap {sid!r}, which has no pose or scale")
+            if sid not in link_ids:
+                link_ids.append(sid)
+    free_order = list(window) if window is not None else link_ids
+    free = [sid for sid in free_order if sid in set(link_ids)]
+    free_set = set(free)
+    used = [ln for ln in links if (ln.a in free_set or ln.b in free_set) and len(ln) > 0]
+    fixed = sorted({sid for ln in used for sid in (ln.a, ln.b) if sid not in free_set})
+    if not used:
+        return SubmapScaleResult(out_scales, 0, [], fixed, {}, {}, "no links touch the window: scales kept")
+
+    data: list[_LinkData] = []
+    for ln in used:
+        Ta = np.asarray(poses[ln.a], np.float64)
+        Tb = np.asarray(poses[ln.b], np.float64)
+        A = Ta[:3, :3] @ ln.p_a.T.astype(np.float64)
+        B = Tb[:3, :3] @ ln.p_b.T.astype(np.float64)
+        nA = np.linalg.norm(ln.p_a, axis=1).astype(np.float64)
+        nB = np.linalg.norm(ln.p_b, axis=1).astype(np.float64)
+        rho0 = 0.5 * (out_scales[ln.a] * nA + out_scales[ln.b] * nB)
+        c = (Ta[:3, 3] - Tb[:3, 3])[:, None]
+        data.append(_LinkData(ln, A, B, c, nA, nB, max(float(np.median(rho0)), 1e-6)))
+
+    residual_before = {d.link.key: d.distance(out_scales[d.link.a], out_scales[d.link.b]) for d in data}
+
+    key_of = {sid: i for i, sid in enumerate(free)}
+    values = gtsam.Values()
+    for sid in free:
+        values.insert(key_of[sid], np.array([np.log(out_scales[sid])]))
+    graph = gtsam.NonlinearFactorGraph()
+    for d in data:
+        graph.add(_link_factor(d, key_of, out_scales, huber_k, point_sigma, formulation))
+    prior_noise = gtsam.noiseModel.Isotropic.Sigma(1, prior_sigma)
+    for sid in free:
+        graph.add(gtsam.PriorFactorVector(key_of[sid], np.zeros(1), prior_noise))
+
+    # One anchor per component of free submaps that no fixed submap ties down.
+    edges = [(d.link.a, d.link.b) for d in data if d.link.a in free_set and d.link.b in free_set]
+    tied = ({d.link.a for d in data if d.link.b not in free_set}
+            | {d.link.b for d in data if d.link.a not in free_set})
+    anchors: list[str] = []
+    for comp in _components(free, edges):
+        if tied.intersection(comp):
+            continue
+        pick = anchor if anchor in comp else comp[0]
+        anchors.append(pick)
+        graph.add(gtsam.PriorFactorVector(key_of[pick], np.array([np.log(out_scales[pick])]),
+                                          gtsam.noiseModel.Isotropic.Sigma(1, anchor_sigma)))
+
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iterations)
+    params.setRelativeErrorTol(1e-10)
+    params.setAbsoluteErrorTol(1e-12)
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    result = optimizer.optimize()
+    for sid in free:
+        out_scales[sid] = float(np.exp(result.atVector(key_of[sid])[0]))
+    residual_after = {d.link.key: d.distance(out_scales[d.link.a], out_scales[d.link.b]) for d in data}
+    reason = "ok" if not anchors else f"ok (anchored: {', '.join(anchors)})"
+    return SubmapScaleResult(out_scales, int(optimizer.iterations()), free, fixed, residual_before,
+                             residual_after, reason)
+
+
+def _link_factor(d: _LinkData, key_of: Mapping[str, int], scales: Mapping[str, float], huber_k: float,
+                 point_sigma: float, formulation: Formulation) -> gtsam.CustomFactor:
+    """One GTSAM factor for all of a link's residuals, Huber-reweighted at each evaluation.
+
+    The link's whitened residual ``e`` (3M,) with Jacobian ``J`` (3M, k) (k = 1 or 2 free scales) is
+    handed to GTSAM compressed to k + 1 rows: ``[R; 0]`` with ``R^T R = J^T J`` (Cholesky) and residual
+    ``[R^-T J^T e, sqrt(|e|^2 - |R^-T J^T e|^2)]``. Same cost, gradient and Gauss-Newton Hessian as the
+    3M rows, so the optimization is unchanged while GTSAM eliminates k + 1 rows instead of 3M.
+    """
+    a, b = d.link.a, d.link.b
+    keys = [key_of[s] for s in (a, b) if s in key_of]
+    free_a = a in key_of
+    free_b = b in key_of
+    k = len(keys)
+    s_a_fixed = scales[a]
+    s_b_fixed = scales[b]
+    gain = np.sqrt(d.link.weight) / point_sigma
+    noise = gtsam.noiseModel.Unit.Create(k + 1)
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
+        s_a = float(np.exp(v.atVector(key_of[a])[0])) if free_a else s_a_fixed
+        s_b = float(np.exp(v.atVector(key_of[b])[0])) if free_b else s_b_fixed
+        r, dr_a, dr_b = d.residual(s_a, s_b, formulation, jac=H is not None)
+        w = gain * _huber_sqrt_weights(r, huber_k)
+        e = (r * w).reshape(-1)
+        ee = float(e @ e)
+        out = np.zeros(k + 1)
+        if H is None:
+            out[k] = np.sqrt(ee)
+            return out
+        cols = [c for c, f in ((dr_a, free_a), (dr_b, free_b)) if f]
+        J = np.stack([(c * w).reshape(-1) for c in cols], axis=1)  # (3M, k)
+        G = J.T @ J
+        G[np.diag_indices(k)] += 1e-12 * max(float(np.trace(G)), 1e-300)
+        L = np.linalg.cholesky(G)
+        top = np.linalg.solve(L, J.T @ e)
+        out[:k] = top
+        out[k] = np.sqrt(max(ee - float(top @ top), 0.0))
+        Rm = np.zeros((k + 1, k))
+        Rm[:k] = L.T
+        for j in range(k):
+            H[j] = Rm[:, j : j + 1].copy()
+        return out
+
+    return gtsam.CustomFactor(noise, keys, error)

@@ -1,0 +1,136 @@
+"""The FastAPI application: wires settings, storage, the job queue, the map service and the routers."""
+
+from __future__ import annotations
+
+import logging
+import time
+import uuid
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI, Request, Response
+from fastapi.responses import HTMLResponse, RedirectResponse
+
+from scarf_service import __version__
+from scarf_service.config import Settings, get_settings
+from scarf_service.errors import ConfigError
+from scarf_service.http import errors
+from scarf_service.http.routes import events, keyframes, maps, ops, submaps, trajectory
+from scarf_service.jobs.events import EventBus
+from scarf_service.jobs.queue import EmbeddedQueue, Job, JobQueue
+from scarf_service.jobs.service import MapService
+from scarf_service.jobs.tasks import JobRunner
+from scarf_service.logs import request_id_var
+from scarf_service.metrics import HTTP_LATENCY, HTTP_REQUESTS, JOB_FAILURES, JOB_SECONDS
+from scarf_service.storage.local import LocalStorage
+from scarf_service.storage.repository import MapRepository
+
+log = logging.getLogger("scarf.http")
+STATIC = Path(__file__).parent / "static"
+
+DESCRIPTION = """Dense, scale-consistent 3-D maps from posed keyframes (ScaRF).
+
+Upload posed keyframes from a SLAM system, send corrected trajectories after loop closures, download
+submaps and the fused map as binary PLY. Poses are camera-to-world, OpenCV axes, metres, quaternions
+`[qx, qy, qz, qw]`. Errors are `application/problem+json` (RFC 9457)."""
+
+
+def build_queue(settings: Settings) -> JobQueue:
+    if settings.embedded:
+        return EmbeddedQueue(workers=settings.embedded_workers, retries=settings.job_retries)
+    from scarf_service.jobs.redis_queue import RedisQueue  # distributed mode
+
+    return RedisQueue(settings.redis_url or "", visibility_timeout_s=settings.visibility_timeout_s,
+                      retries=settings.job_retries)
+
+
+def build_service(settings: Settings, queue: JobQueue | None = None, bus: EventBus | None = None) -> MapService:
+    """The map service over the data directory (shared by `serve`, `worker` and offline runs)."""
+    repo = MapRepository(LocalStorage(settings.data_dir))
+    queue = queue or build_queue(settings)
+    runner = JobRunner(repo, queue, settings)
+    if bus is not None:
+        runner.listeners.append(bus.publish)
+    return MapService(repo, queue, settings, runner)
+
+
+def instrumented(runner: JobRunner):  # type: ignore[no-untyped-def]
+    def handle(job: Job) -> None:
+        t0 = time.perf_counter()
+        try:
+            runner(job)
+        finally:
+            JOB_SECONDS.labels(kind=job.kind).observe(time.perf_counter() - t0)
+
+    return handle
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+    keys = settings.tenant_keys()
+    bus = EventBus()
+    service = build_service(settings, bus=bus)
+
+    def on_failure(job: Job, exc: BaseException) -> None:
+        JOB_FAILURES.labels(kind=job.kind).inc()
+        service.runner.on_failure(job, exc)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if settings.embedded and settings.embedded_workers > 0:
+            service.queue.start(instrumented(service.runner), on_failure)
+        log.info("scarf %s serving (mode=%s, data_dir=%s)", __version__,
+                 "embedded" if settings.embedded else "distributed", settings.data_dir)
+        yield
+        service.queue.stop()
+
+    app = FastAPI(title="scarf", version=__version__, description=DESCRIPTION, lifespan=lifespan,
+                  openapi_url="/openapi.json", docs_url="/docs", redoc_url=None)
+    app.state.settings = settings
+    app.state.service = service
+    app.state.events = bus
+    app.state.tenant_keys = keys
+    errors.install(app)
+
+    @app.middleware("http")
+    async def request_context(request: Request, call_next):  # type: ignore[no-untyped-def]
+        rid = request.headers.get("x-request-id") or uuid.uuid4().hex[:16]
+        token = request_id_var.set(rid[:64])
+        t0 = time.perf_counter()
+        status = 500
+        try:
+            response: Response = await call_next(request)
+            status = response.status_code
+            response.headers["X-Request-ID"] = rid[:64]
+            return response
+        finally:
+            dt = time.perf_counter() - t0
+            route = request.scope.get("route")
+            path = getattr(route, "path", "unmatched")
+            HTTP_REQUESTS.labels(request.method, path, str(status)).inc()
+            HTTP_LATENCY.labels(request.method, path).observe(dt)
+            if path not in ("/healthz", "/metrics"):
+                log.info("%s %s %d %.1f ms", request.method, request.url.path, status, dt * 1e3)
+            request_id_var.reset(token)
+
+    for r in (maps.router, keyframes.router, trajectory.router, submaps.router, events.router, ops.router):
+        app.include_router(r)
+
+    @app.get("/", include_in_schema=False)
+    async def root() -> RedirectResponse:
+        return RedirectResponse("/viewer")
+
+    @app.get("/viewer", include_in_schema=False)
+    async def viewer() -> HTMLResponse:
+        return HTMLResponse((STATIC / "viewer.html").read_text())
+
+    return app
+
+
+def check_bind(settings: Settings) -> None:
+    """Refuse to serve without API keys on a non-loopback address."""
+    if not settings.tenant_keys() and not settings.is_loopback():
+        raise ConfigError(
+            f"refusing to serve on {settings.host} without API keys: set SCARF_API_KEYS or SCARF_API_KEYS_FILE, "
+            "or bind to a loopback address (127.0.0.1)")

@@ -1,0 +1,54 @@
+"""FastAPI dependencies: settings, the map service, the authenticated tenant."""
+
+from __future__ import annotations
+
+import hmac
+
+from fastapi import Depends, Request
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from starlette.exceptions import HTTPException
+
+from scarf_service.config import Settings
+from scarf_service.jobs.events import EventBus
+from scarf_service.jobs.service import MapService
+from scarf_service.schemas import check_id
+
+OPEN_TENANT = "default"
+_bearer = HTTPBearer(auto_error=False, description="API key: `Authorization: Bearer <key>`")
+
+
+def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def get_service(request: Request) -> MapService:
+    return request.app.state.service
+
+
+def get_events(request: Request) -> EventBus:
+    return request.app.state.events
+
+
+def get_tenant(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> str:
+    """The tenant of the presented API key (constant-time comparison); open mode -> 'default'."""
+    keys: dict[str, str] = request.app.state.tenant_keys
+    if not keys:
+        return OPEN_TENANT
+    if creds is None or creds.scheme.lower() != "bearer" or not creds.credentials:
+        raise HTTPException(401, "missing API key (Authorization: Bearer <key>)",
+                            headers={"WWW-Authenticate": "Bearer"})
+    presented = creds.credentials.encode()
+    tenant = None
+    for key, t in keys.items():  # compare against every key so timing does not reveal which matched
+        if hmac.compare_digest(presented, key.encode()):
+            tenant = t
+    if tenant is None:
+        raise HTTPException(401, "invalid API key", headers={"WWW-Authenticate": "Bearer"})
+    return tenant
+
+
+def map_id_param(map_id: str) -> str:
+    try:
+        return check_id(map_id, "map_id")
+    except ValueError as e:
+        raise HTTPException(422, str(e)) from None

@@ -1,0 +1,82 @@
+"""One place that maps domain errors to RFC 9457 problem+json responses."""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from scarf_service.errors import (
+    BackendUnavailableError,
+    ConflictError,
+    InvalidInputError,
+    NotFoundError,
+    ScarfError,
+    StorageError,
+)
+from scarf_service.http.multipart import PartTooLarge, UnsupportedMedia
+from scarf_service.jobs.service import BackpressureError
+
+log = logging.getLogger("scarf.http")
+PROBLEM = "application/problem+json"
+
+_TITLES = {400: "Bad Request", 401: "Unauthorized", 404: "Not Found", 405: "Method Not Allowed",
+           409: "Conflict", 413: "Content Too Large", 415: "Unsupported Media Type",
+           422: "Unprocessable Content", 503: "Service Unavailable", 507: "Insufficient Storage",
+           500: "Internal Server Error"}
+
+
+def problem(status: int, detail: str | None, request: Request | None = None,
+            headers: dict[str, str] | None = None) -> JSONResponse:
+    body = {"type": "about:blank", "title": _TITLES.get(status, "Error"), "status": status, "detail": detail}
+    if request is not None:
+        body["instance"] = request.url.path
+    return JSONResponse(body, status_code=status, media_type=PROBLEM, headers=headers)
+
+
+def status_for(exc: Exception) -> int:
+    if isinstance(exc, PartTooLarge):
+        return 413
+    if isinstance(exc, UnsupportedMedia):
+        return 415
+    if isinstance(exc, NotFoundError):
+        return 404
+    if isinstance(exc, ConflictError):
+        return 409
+    if isinstance(exc, InvalidInputError):
+        return 422
+    if isinstance(exc, BackpressureError):
+        return 503
+    if isinstance(exc, StorageError):
+        return 507
+    if isinstance(exc, BackendUnavailableError):
+        return 503
+    return 500
+
+
+def install(app: FastAPI) -> None:
+    @app.exception_handler(ScarfError)
+    async def _scarf(request: Request, exc: ScarfError) -> JSONResponse:
+        status = status_for(exc)
+        headers = {"Retry-After": str(exc.retry_after)} if isinstance(exc, BackpressureError) else None
+        return problem(status, str(exc), request, headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        parts = []
+        for err in exc.errors():
+            loc = ".".join(str(x) for x in err.get("loc", ()) if x not in ("body",))
+            parts.append(f"{loc}: {err.get('msg')}" if loc else str(err.get("msg")))
+        return problem(422, "; ".join(parts), request)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return problem(exc.status_code, str(exc.detail), request, getattr(exc, "headers", None))
+
+    @app.exception_handler(Exception)
+    async def _any(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return problem(500, "internal error (see the server log with this request's id)", request)

@@ -1,0 +1,79 @@
+"""/v1/maps/{map_id}/keyframes/{keyframe_id}: multipart uploads and metadata."""
+
+from __future__ import annotations
+
+import json
+
+from fastapi import APIRouter, Depends, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse
+from pydantic import ValidationError
+
+from scarf_service.config import Settings
+from scarf_service.errors import InvalidInputError
+from scarf_service.http.deps import get_service, get_settings, get_tenant, map_id_param
+from scarf_service.http.multipart import parse_multipart
+from scarf_service.jobs.service import MapService
+from scarf_service.metrics import UPLOADS
+from scarf_service.schemas import KeyframeMeta, KeyframeOut, check_id
+from scarf_service.storage.records import KeyframeRecord
+
+router = APIRouter(prefix="/v1/maps/{map_id}/keyframes", tags=["keyframes"])
+
+_UPLOAD_DOC = {
+    "requestBody": {
+        "required": True,
+        "content": {"multipart/form-data": {"schema": {
+            "type": "object", "required": ["meta", "image"],
+            "properties": {
+                "meta": {"type": "string", "description": "JSON, see the KeyframeMeta schema"},
+                "image": {"type": "string", "format": "binary", "description": "PNG or JPEG"},
+                "depth": {"type": "string", "format": "binary",
+                          "description": "16-bit PNG (meta.depth_scale units per metre, 0 = invalid) or float32 .npy metres"},
+                "confidence": {"type": "string", "format": "binary", "description": "float32 .npy or 8/16-bit PNG"},
+            }}}},
+    },
+    "responses": {"200": {"description": "the same keyframe again (idempotent)"},
+                  "409": {"description": "the same id with different content"},
+                  "413": {"description": "a part is too large"}, "415": {"description": "not multipart"},
+                  "503": {"description": "work queue full; see Retry-After"}},
+}
+
+
+@router.put("/{keyframe_id}", status_code=201, response_model=KeyframeOut, openapi_extra=_UPLOAD_DOC,
+            summary="Upload one posed keyframe")
+async def put_keyframe(request: Request, keyframe_id: str, map_id: str = Depends(map_id_param),
+                       tenant: str = Depends(get_tenant), svc: MapService = Depends(get_service),
+                       settings: Settings = Depends(get_settings)) -> JSONResponse:
+    try:
+        check_id(keyframe_id, "keyframe_id")
+    except ValueError as e:
+        raise InvalidInputError(str(e)) from None
+    parts = await parse_multipart(request.headers.get("content-type", ""), request.stream(),
+                                  {"meta", "image", "depth", "confidence"}, settings.max_part_bytes,
+                                  4 * settings.max_part_bytes + 65536)
+    for required in ("meta", "image"):
+        if required not in parts:
+            raise InvalidInputError(f"missing part {required!r}")
+    try:
+        meta = KeyframeMeta.model_validate(json.loads(bytes(parts["meta"].data)))
+    except json.JSONDecodeError as e:
+        raise InvalidInputError(f"meta is not valid JSON: {e}") from None
+    except ValidationError as e:
+        msg = "; ".join(f"meta.{'.'.join(str(x) for x in err['loc'])}: {err['msg']}" for err in e.errors())
+        raise InvalidInputError(msg) from None
+    opt = {k: bytes(parts[k].data) if k in parts else None for k in ("depth", "confidence")}
+    res = await run_in_threadpool(svc.add_keyframe, tenant, map_id, keyframe_id, meta, bytes(parts["image"].data),
+                                  opt["depth"], opt["confidence"])
+    if res.created:
+        UPLOADS.labels(selected=str(res.out.selected).lower()).inc()
+        request.app.state.events.publish({"tenant": tenant, "map_id": map_id, "event": "keyframe",
+                                          "data": res.out.model_dump()})
+    return JSONResponse(res.out.model_dump(), status_code=201 if res.created else 200,
+                        headers={"Location": f"/v1/maps/{map_id}/keyframes/{keyframe_id}"})
+
+
+@router.get("/{keyframe_id}", response_model=KeyframeRecord, summary="A keyframe's metadata and selection")
+async def get_keyframe(keyframe_id: str, map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
+                       svc: MapService = Depends(get_service)) -> KeyframeRecord:
+    return await run_in_threadpool(svc.get_keyframe, tenant, map_id, keyframe_id)

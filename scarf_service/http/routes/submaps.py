@@ -1,0 +1,52 @@
+"""Submap listing and point-cloud downloads (binary little-endian PLY)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends, Query, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import FileResponse, Response
+
+from scarf_service.http.deps import get_service, get_tenant, map_id_param
+from scarf_service.jobs.service import MapService
+from scarf_service.schemas import SubmapOut
+
+router = APIRouter(prefix="/v1/maps/{map_id}", tags=["submaps"])
+PLY = "application/octet-stream"
+_PLY_DOC = {200: {"content": {PLY: {}}, "description": "binary little-endian PLY: x y z float32, red green "
+                                                       "blue uchar, confidence float32"},
+            304: {"description": "not modified (ETag)"}, 206: {"description": "partial content (Range)"}}
+
+
+@router.get("/submaps", response_model=list[SubmapOut], summary="The map's submaps")
+async def list_submaps(map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
+                       svc: MapService = Depends(get_service)) -> list[SubmapOut]:
+    return await run_in_threadpool(svc.submaps, tenant, map_id)
+
+
+@router.get("/submaps/{submap_id}/points.ply", responses=_PLY_DOC, response_class=Response,
+            summary="One submap in the world frame")
+async def submap_points(request: Request, submap_id: str, map_id: str = Depends(map_id_param),
+                        tenant: str = Depends(get_tenant), svc: MapService = Depends(get_service)) -> Response:
+    subs = await run_in_threadpool(svc.submaps, tenant, map_id)
+    st = await run_in_threadpool(svc.status, tenant, map_id)
+    rec = next((s for s in subs if s.submap_id == submap_id), None)
+    etag = f'"{submap_id}-v{rec.version if rec else 0}-t{st.trajectory_version}-s{rec.scale if rec else 1:.9g}"'
+    if request.headers.get("if-none-match") == etag:
+        return Response(status_code=304, headers={"ETag": etag})
+    data = await run_in_threadpool(svc.submap_ply, tenant, map_id, submap_id)
+    return Response(data, media_type=PLY, headers={"ETag": etag, "Content-Disposition":
+                                                   f'attachment; filename="{map_id}-{submap_id}.ply"'})
+
+
+@router.get("/map.ply", responses=_PLY_DOC, response_class=Response, summary="The fused global map")
+async def map_ply(request: Request, map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
+                  svc: MapService = Depends(get_service),
+                  voxel_size: float = Query(0.02, ge=0, le=10, description="voxel size in metres (0 = none)"),
+                  confidence_percentile: float = Query(25, ge=0, lt=100)) -> Response:
+    key, version = await run_in_threadpool(svc.fused_map, tenant, map_id, voxel_size or None, confidence_percentile)
+    etag = f'"v{version}-vox{voxel_size:g}-p{confidence_percentile:g}"'
+    if request.headers.get("if-none-match") == etag:
+        return Response(status_code=304, headers={"ETag": etag})
+    path = svc.repo.storage.local_path(key)
+    return FileResponse(path, media_type=PLY, headers={"ETag": etag},
+                        filename=f"{map_id}-v{version}.ply", stat_result=None)

@@ -1,0 +1,100 @@
+"""/v1/maps/{map_id}/trajectory: corrected poses and loop closures in, current poses out (TUM or JSON)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from fastapi import APIRouter, Depends, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
+from pydantic import ValidationError
+
+from scarf_service.errors import InvalidInputError
+from scarf_service.geometry.se3 import pose_to_quat_t
+from scarf_service.http.deps import get_service, get_tenant, map_id_param
+from scarf_service.http.multipart import UnsupportedMedia
+from scarf_service.io.trajectory import parse_tum
+from scarf_service.jobs.service import MapService
+from scarf_service.schemas import TrajectoryAccepted, TrajectoryPose, TrajectoryUpdate
+
+router = APIRouter(prefix="/v1/maps/{map_id}/trajectory", tags=["trajectory"])
+
+MAX_TRAJECTORY_BYTES = 64 * 1024 * 1024
+TIMESTAMP_TOL_S = 1e-3
+
+_PUT_DOC = {"requestBody": {"required": True, "content": {
+    "application/json": {"schema": {"$ref": "#/components/schemas/TrajectoryUpdate"}},
+    "text/plain": {"schema": {"type": "string", "description": "TUM lines: timestamp tx ty tz qx qy qz qw"}},
+}}}
+
+
+def tum_to_update(text: str, svc: MapService, tenant: str, map_id: str) -> TrajectoryUpdate:
+    """TUM lines matched to keyframes by timestamp (within 1 ms); unmatched lines are refused."""
+    stamps, T = parse_tum(text)
+    recs = svc.trajectory(tenant, map_id)
+    if not recs:
+        raise InvalidInputError("the map has no keyframes to match TUM timestamps against")
+    kts = np.array([r.timestamp for r, _ in recs])
+    order = np.argsort(kts)
+    kts_sorted = kts[order]
+    idx = np.clip(np.searchsorted(kts_sorted, stamps), 1, len(kts_sorted) - 1) if len(kts_sorted) > 1 \
+        else np.zeros(len(stamps), int)
+    left = np.clip(idx - 1, 0, len(kts_sorted) - 1)
+    best = np.where(np.abs(kts_sorted[left] - stamps) <= np.abs(kts_sorted[idx] - stamps), left, idx)
+    err = np.abs(kts_sorted[best] - stamps)
+    bad = np.nonzero(err > TIMESTAMP_TOL_S)[0]
+    if len(bad):
+        shown = ", ".join(f"{stamps[i]:.6f}" for i in bad[:10])
+        raise InvalidInputError(f"{len(bad)} TUM timestamps match no keyframe within 1 ms: {shown}")
+    q, t = pose_to_quat_t(T)
+    poses = [TrajectoryPose(keyframe_id=recs[order[b]][0].keyframe_id, position=t[i].tolist(),
+                            orientation_xyzw=q[i].tolist()) for i, b in enumerate(best)]
+    return TrajectoryUpdate(poses=poses)
+
+
+@router.put("", status_code=202, response_model=TrajectoryAccepted, openapi_extra=_PUT_DOC,
+            summary="Corrected poses and loop-closure pairs (all or nothing)")
+async def put_trajectory(request: Request, map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
+                         svc: MapService = Depends(get_service)) -> JSONResponse:
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    body = bytearray()
+    async for chunk in request.stream():
+        body += chunk
+        if len(body) > MAX_TRAJECTORY_BYTES:
+            from scarf_service.http.multipart import PartTooLarge
+
+            raise PartTooLarge(f"trajectory body exceeds {MAX_TRAJECTORY_BYTES} bytes")
+    if ctype == "application/json":
+        try:
+            update = TrajectoryUpdate.model_validate(json.loads(bytes(body)))
+        except json.JSONDecodeError as e:
+            raise InvalidInputError(f"body is not valid JSON: {e}") from None
+        except ValidationError as e:
+            raise InvalidInputError("; ".join(f"{'.'.join(str(x) for x in err['loc'])}: {err['msg']}"
+                                              for err in e.errors()[:20])) from None
+    elif ctype == "text/plain":
+        update = await run_in_threadpool(tum_to_update, bytes(body).decode("utf-8", "replace"), svc, tenant, map_id)
+    else:
+        raise UnsupportedMedia(f"expected application/json or text/plain, got {ctype or 'no content type'}")
+    version = await run_in_threadpool(svc.update_trajectory, tenant, map_id, update)
+    request.app.state.events.publish({"tenant": tenant, "map_id": map_id, "event": "trajectory",
+                                      "data": {"trajectory_version": version}})
+    return JSONResponse({"trajectory_version": version}, status_code=202)
+
+
+@router.get("", summary="Current poses of all keyframes (TUM text with Accept: text/plain, else JSON)",
+            responses={200: {"content": {"text/plain": {}, "application/json": {}}}})
+async def get_trajectory(request: Request, map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
+                         svc: MapService = Depends(get_service)) -> Response:
+    accept = request.headers.get("accept", "")
+    if "text/plain" in accept and "application/json" not in accept:
+        return PlainTextResponse(await run_in_threadpool(svc.trajectory_tum, tenant, map_id))
+    recs = await run_in_threadpool(svc.trajectory, tenant, map_id)
+    out = []
+    for rec, T in recs:
+        q, t = pose_to_quat_t(T)
+        out.append({"keyframe_id": rec.keyframe_id, "timestamp": rec.timestamp, "session": rec.session,
+                    "selected": rec.selected, "position": t.tolist(), "orientation_xyzw": q.tolist()})
+    st = await run_in_threadpool(svc.status, tenant, map_id)
+    return JSONResponse({"trajectory_version": st.trajectory_version, "poses": out})

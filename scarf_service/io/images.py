@@ -1,0 +1,151 @@
+"""Decoding uploaded images, depth and confidence (PNG, JPEG, .npy) with size checks before decoding."""
+
+from __future__ import annotations
+
+import io
+import struct
+
+import numpy as np
+from PIL import Image
+
+from scarf_service.errors import InvalidInputError
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+JPEG_MAGIC = b"\xff\xd8\xff"
+NPY_MAGIC = b"\x93NUMPY"
+
+Image.MAX_IMAGE_PIXELS = None  # we check sizes ourselves, from the header, before decoding
+
+
+def sniff_format(data: bytes) -> str:
+    """'png' | 'jpeg' | 'npy' from the magic bytes, else InvalidInputError."""
+    if data.startswith(PNG_MAGIC):
+        return "png"
+    if data.startswith(JPEG_MAGIC):
+        return "jpeg"
+    if data.startswith(NPY_MAGIC):
+        return "npy"
+    raise InvalidInputError("unrecognised file format (expected PNG, JPEG or .npy)")
+
+
+def image_size(data: bytes) -> tuple[int, int]:
+    """(width, height) from the file header without decoding pixels."""
+    fmt = sniff_format(data)
+    if fmt == "png":
+        if len(data) < 24:
+            raise InvalidInputError("truncated PNG")
+        w, h = struct.unpack(">II", data[16:24])
+        return int(w), int(h)
+    if fmt == "npy":
+        shape = _npy_header(data)[0]
+        if len(shape) < 2:
+            raise InvalidInputError(f".npy array must be 2-D, got shape {shape}")
+        return int(shape[1]), int(shape[0])
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            return im.size
+    except Exception as e:  # noqa: BLE001 - PIL raises many types for corrupt data
+        raise InvalidInputError(f"cannot read JPEG header: {e}") from None
+
+
+def _npy_header(data: bytes) -> tuple[tuple[int, ...], bool, np.dtype]:
+    try:
+        f = io.BytesIO(data)
+        version = np.lib.format.read_magic(f)
+        shape, fortran, dtype = np.lib.format._read_array_header(f, version)  # type: ignore[attr-defined]
+        return shape, fortran, dtype
+    except Exception as e:  # noqa: BLE001
+        raise InvalidInputError(f"bad .npy header: {e}") from None
+
+
+def check_pixels(data: bytes, max_pixels: int, what: str) -> tuple[int, int]:
+    """Read (w, h) from the header and refuse images over ``max_pixels`` or over 4096 on a side."""
+    w, h = image_size(data)
+    if w <= 0 or h <= 0:
+        raise InvalidInputError(f"{what}: empty image ({w}x{h})")
+    if w * h > max_pixels or max(w, h) > 4096:
+        raise InvalidInputError(f"{what}: {w}x{h} exceeds the limit of 4096x4096 / {max_pixels} pixels")
+    return w, h
+
+
+def decode_image(data: bytes) -> np.ndarray:
+    """PNG/JPEG bytes -> (H, W, 3) uint8 RGB."""
+    fmt = sniff_format(data)
+    if fmt not in ("png", "jpeg"):
+        raise InvalidInputError("image must be PNG or JPEG")
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            return np.asarray(im.convert("RGB"))
+    except Exception as e:  # noqa: BLE001
+        raise InvalidInputError(f"cannot decode image: {e}") from None
+
+
+def decode_depth(data: bytes, depth_scale: float = 1000.0) -> np.ndarray:
+    """16-bit PNG (units of ``depth_scale`` per metre, 0 invalid) or float32 .npy (metres) -> (H, W) float32 m.
+
+    Non-finite or negative values become 0 (invalid); 65535 in PNGs (Kinect "no reading") too.
+    """
+    fmt = sniff_format(data)
+    if fmt == "npy":
+        try:
+            arr = np.load(io.BytesIO(data), allow_pickle=False)
+        except Exception as e:  # noqa: BLE001
+            raise InvalidInputError(f"cannot read depth .npy: {e}") from None
+        if arr.ndim != 2 or arr.dtype.kind != "f":
+            raise InvalidInputError(f"depth .npy must be 2-D float, got {arr.dtype} {arr.shape}")
+        d = arr.astype(np.float32)
+    elif fmt == "png":
+        try:
+            with Image.open(io.BytesIO(data)) as im:
+                raw = np.asarray(im)
+        except Exception as e:  # noqa: BLE001
+            raise InvalidInputError(f"cannot decode depth PNG: {e}") from None
+        if raw.ndim != 2 or raw.dtype not in (np.uint16, np.int32, np.uint8):
+            raise InvalidInputError(f"depth PNG must be single-channel 16-bit, got {raw.dtype} {raw.shape}")
+        if depth_scale <= 0:
+            raise InvalidInputError("depth_scale must be positive")
+        d = raw.astype(np.float32) / np.float32(depth_scale)
+        d[raw == 65535] = 0.0
+    else:
+        raise InvalidInputError("depth must be a 16-bit PNG or a float32 .npy")
+    d[~np.isfinite(d) | (d < 0)] = 0.0
+    return d
+
+
+def decode_confidence(data: bytes) -> np.ndarray:
+    """float32 .npy or 8/16-bit PNG -> (H, W) float32 (PNG values scaled to [0, 1])."""
+    fmt = sniff_format(data)
+    if fmt == "npy":
+        arr = np.load(io.BytesIO(data), allow_pickle=False)
+        if arr.ndim != 2 or arr.dtype.kind not in "fiu":
+            raise InvalidInputError(f"confidence .npy must be 2-D numeric, got {arr.dtype} {arr.shape}")
+        c = arr.astype(np.float32)
+    elif fmt == "png":
+        with Image.open(io.BytesIO(data)) as im:
+            raw = np.asarray(im)
+        if raw.ndim != 2:
+            raise InvalidInputError("confidence PNG must be single-channel")
+        c = raw.astype(np.float32) / (65535.0 if raw.dtype == np.uint16 else 255.0)
+    else:
+        raise InvalidInputError("confidence must be a .npy or PNG")
+    c[~np.isfinite(c) | (c < 0)] = 0.0
+    return c
+
+
+def encode_png(image: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="PNG", compress_level=1)
+    return buf.getvalue()
+
+
+def encode_jpeg(image: np.ndarray, quality: int = 92) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()
+
+
+def encode_depth_png(depth_m: np.ndarray, depth_scale: float = 1000.0) -> bytes:
+    d = np.clip(np.rint(np.nan_to_num(depth_m) * depth_scale), 0, 65534).astype(np.uint16)
+    buf = io.BytesIO()
+    Image.fromarray(d).save(buf, format="PNG")
+    return buf.getvalue()

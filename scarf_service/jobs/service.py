@@ -1,0 +1,336 @@
+"""The map service: every operation the HTTP layer and the CLI offer, over storage and the job queue."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+import uuid
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import ValidationError
+
+from scarf_service.config import Settings
+from scarf_service.engine.batching import SubmapBatcher
+from scarf_service.engine.config import MapConfig
+from scarf_service.engine.global_map import GlobalMapAssembler
+from scarf_service.engine.keyframes import KeyframeSelector
+from scarf_service.errors import ConflictError, InvalidInputError, NotFoundError, ScarfError
+from scarf_service.geometry.se3 import pose_from_quat_t, pose_to_quat_t
+from scarf_service.io.images import check_pixels, decode_confidence, decode_depth, sniff_format
+from scarf_service.io.ply import ply_bytes
+from scarf_service.jobs.kinds import MAP, SUBMAP
+from scarf_service.jobs.queue import Job, JobQueue
+from scarf_service.jobs.tasks import JobRunner, current_pose
+from scarf_service.schemas import (
+    KeyframeCounts,
+    KeyframeMeta,
+    KeyframeOut,
+    MapStatus,
+    SubmapCounts,
+    SubmapOut,
+    TrajectoryUpdate,
+    check_id,
+)
+from scarf_service.storage.records import KeyframeRecord, MapRecord, MapState, SessionState, SubmapRecord
+from scarf_service.storage.repository import MapRepository
+
+log = logging.getLogger("scarf.service")
+
+
+class BackpressureError(ScarfError):
+    """The depth work queue is over its limit: retry later."""
+
+    def __init__(self, retry_after: int) -> None:
+        super().__init__(f"the work queue is full; retry in {retry_after} s")
+        self.retry_after = retry_after
+
+
+@dataclass
+class UploadResult:
+    created: bool
+    out: KeyframeOut
+
+
+def _config_error(e: ValidationError) -> InvalidInputError:
+    parts = []
+    for err in e.errors():
+        loc = ".".join(str(x) for x in err["loc"]) or "config"
+        parts.append(f"config.{loc}: {err['msg']}")
+    return InvalidInputError("; ".join(parts))
+
+
+class MapService:
+    """Maps for tenants. Thread-safe; several processes may share one storage (locks are flock)."""
+
+    def __init__(self, repo: MapRepository, queue: JobQueue, settings: Settings, runner: JobRunner) -> None:
+        self.repo = repo
+        self.queue = queue
+        self.settings = settings
+        self.runner = runner
+        self.assembler = GlobalMapAssembler()
+
+    # -- maps -------------------------------------------------------------------------------------
+    def create_map(self, tenant: str, name: str | None, config: dict) -> MapRecord:
+        try:
+            cfg = MapConfig(**config)
+        except ValidationError as e:
+            raise _config_error(e) from None
+        rec = MapRecord(map_id="m-" + uuid.uuid4().hex[:12], tenant=tenant, name=name,
+                        config=cfg.model_dump(exclude_unset=False), created_at=time.time())
+        self.repo.put_state(tenant, rec.map_id, MapState())
+        self.repo.put_map(rec)
+        return rec
+
+    def list_maps(self, tenant: str) -> list[MapStatus]:
+        return [self.status(tenant, m.map_id) for m in self.repo.list_maps(tenant)]
+
+    def status(self, tenant: str, map_id: str) -> MapStatus:
+        rec = self.repo.get_map(tenant, map_id)
+        st = self.repo.get_state(tenant, map_id)
+        counts = {k: 0 for k in ("pending", "processing", "done", "failed")}
+        for s in st.submaps.values():
+            counts[s.state] += 1
+        idle = (tenant, map_id) not in self.queue.busy_maps() and counts["pending"] == 0 \
+            and counts["processing"] == 0
+        return MapStatus(
+            map_id=map_id, name=rec.name, config=rec.config, created_at=rec.created_at,
+            keyframes=KeyframeCounts(received=st.keyframes_received, selected=st.keyframes_selected),
+            submaps=SubmapCounts(total=len(st.submaps), **counts), map_version=st.map_version,
+            trajectory_version=st.trajectory_version, idle=idle, last_error=st.last_error,
+        )
+
+    def delete_map(self, tenant: str, map_id: str) -> None:
+        self.repo.get_map(tenant, map_id)
+        with self.repo.map_lock(tenant, map_id):
+            self.repo.delete_map(tenant, map_id)
+
+    # -- keyframes --------------------------------------------------------------------------------
+    def add_keyframe(self, tenant: str, map_id: str, keyframe_id: str, meta: KeyframeMeta, image: bytes,
+                     depth: bytes | None = None, confidence: bytes | None = None) -> UploadResult:
+        """Validate, store durably, select, batch, enqueue. Idempotent for identical content."""
+        check_id(keyframe_id, "keyframe_id")
+        mrec = self.repo.get_map(tenant, map_id)
+        config = MapConfig(**mrec.config)
+        fmt = sniff_format(image)
+        if fmt not in ("png", "jpeg"):
+            raise InvalidInputError("image must be PNG or JPEG")
+        w, h = check_pixels(image, self.settings.max_image_pixels, "image")
+        cam = meta.camera
+        if (w, h) != (cam.width, cam.height):
+            raise InvalidInputError(f"image is {w}x{h} but camera says {cam.width}x{cam.height}")
+        blobs = {f"image.{'png' if fmt == 'png' else 'jpg'}": image}
+        if depth is not None:
+            dw, dh = check_pixels(depth, self.settings.max_image_pixels, "depth")
+            if (dw, dh) != (w, h):
+                raise InvalidInputError(f"depth is {dw}x{dh} but image is {w}x{h}")
+            decode_depth(depth, meta.depth_scale)  # refuse undecodable depth before storing anything
+            blobs["depth.bin"] = depth
+        if confidence is not None:
+            cw, ch = check_pixels(confidence, self.settings.max_image_pixels, "confidence")
+            if (cw, ch) != (w, h):
+                raise InvalidInputError(f"confidence is {cw}x{ch} but image is {w}x{h}")
+            decode_confidence(confidence)
+            blobs["confidence.bin"] = confidence
+        hasher = hashlib.sha256(json.dumps(meta.model_dump(), sort_keys=True).encode())
+        for k in sorted(blobs):
+            hasher.update(k.encode())
+            hasher.update(hashlib.sha256(blobs[k]).digest())
+        content_hash = hasher.hexdigest()
+        existing = self._existing(tenant, map_id, keyframe_id, content_hash)
+        if existing is not None:
+            return UploadResult(False, existing)
+        if self.queue.pending(SUBMAP) >= self.settings.max_queue_depth:
+            raise BackpressureError(retry_after=5)
+        self.repo.put_keyframe_blobs(tenant, map_id, keyframe_id, blobs)
+        rec = KeyframeRecord(
+            keyframe_id=keyframe_id, timestamp=meta.timestamp, session=meta.session,
+            camera=meta.camera.model_dump(), position=meta.pose.position,
+            orientation_xyzw=meta.pose.orientation_xyzw, depth_scale=meta.depth_scale,
+            image_ext="png" if fmt == "png" else "jpg", has_depth=depth is not None,
+            has_confidence=confidence is not None, content_hash=content_hash, received_at=time.time(),
+        )
+        jobs: list[Job] = []
+        with self.repo.map_lock(tenant, map_id):
+            existing = self._existing(tenant, map_id, keyframe_id, content_hash)
+            if existing is not None:
+                return UploadResult(False, existing)
+            state = self.repo.get_state(tenant, map_id)
+            sess = state.sessions.setdefault(meta.session, SessionState())
+            selector = KeyframeSelector.from_state(config, sess.selector) if sess.selector \
+                else KeyframeSelector(config)
+            T = pose_from_quat_t(np.asarray(rec.orientation_xyzw), np.asarray(rec.position))
+            decision = selector.decide(rec.timestamp, T)
+            rec.selected = decision.selected
+            rec.reason = decision.reason
+            submap_id = None
+            if decision.selected:
+                batcher = SubmapBatcher.from_state(sess.batcher) if sess.batcher \
+                    else SubmapBatcher(config.batch_size, config.overlap)
+                batch = batcher.add(keyframe_id)
+                sess.batcher = batcher.state_dict()
+                state.keyframes_selected += 1
+                if batch is not None:
+                    submap_id = self._new_submap(state, meta.session, batch, selector.d_max, jobs, tenant, map_id)
+                    rec.submap_ids.append(submap_id)
+            sess.selector = selector.state_dict()
+            sess.flushed = False
+            state.keyframes_received += 1
+            self.repo.put_keyframe(tenant, map_id, rec)
+            self.repo.put_state(tenant, map_id, state)
+        for j in jobs:
+            self.queue.enqueue(j)
+        return UploadResult(True, KeyframeOut(keyframe_id=keyframe_id, selected=rec.selected, reason=rec.reason,
+                                              submap_id=submap_id))
+
+    def _existing(self, tenant: str, map_id: str, keyframe_id: str, content_hash: str) -> KeyframeOut | None:
+        if not self.repo.keyframe_exists(tenant, map_id, keyframe_id):
+            return None
+        old = self.repo.get_keyframe(tenant, map_id, keyframe_id)
+        if old.content_hash != content_hash:
+            raise ConflictError(f"keyframe {keyframe_id!r} already exists with different content")
+        return KeyframeOut(keyframe_id=keyframe_id, selected=old.selected, reason=old.reason,
+                           submap_id=old.submap_ids[-1] if old.submap_ids else None)
+
+    def _new_submap(self, state: MapState, session: str, batch: list[str], d_max: float, jobs: list[Job],
+                    tenant: str, map_id: str) -> str:
+        sid = f"sm-{state.next_submap:06d}"
+        state.next_submap += 1
+        state.submaps[sid] = SubmapRecord(submap_id=sid, session=session, keyframe_ids=batch,
+                                          anchor_keyframe_id=batch[len(batch) // 2], d_max=d_max)
+        state.submap_order.append(sid)
+        state.sessions[session].submap_ids.append(sid)
+        jobs.append(Job(kind=SUBMAP, tenant=tenant, map_id=map_id, payload={"submap_id": sid}))
+        return sid
+
+    def get_keyframe(self, tenant: str, map_id: str, keyframe_id: str) -> KeyframeRecord:
+        self.repo.get_map(tenant, map_id)
+        return self.repo.get_keyframe(tenant, map_id, keyframe_id)
+
+    def flush(self, tenant: str, map_id: str) -> list[str]:
+        """End of a run: each session's pending partial batch becomes a submap. Returns new submap ids."""
+        mrec = self.repo.get_map(tenant, map_id)
+        config = MapConfig(**mrec.config)
+        jobs: list[Job] = []
+        new: list[str] = []
+        with self.repo.map_lock(tenant, map_id):
+            state = self.repo.get_state(tenant, map_id)
+            for name, sess in state.sessions.items():
+                if not sess.batcher:
+                    continue
+                batcher = SubmapBatcher.from_state(sess.batcher)
+                batch = batcher.flush()
+                sess.batcher = batcher.state_dict()
+                sess.flushed = True
+                if batch:
+                    selector = KeyframeSelector.from_state(config, sess.selector)
+                    new.append(self._new_submap(state, name, batch, selector.d_max, jobs, tenant, map_id))
+            self.repo.put_state(tenant, map_id, state)
+        for j in jobs:
+            self.queue.enqueue(j)
+        if config.submap_scale_opt:
+            self.queue.enqueue(Job(kind=MAP, tenant=tenant, map_id=map_id, payload={"window": "all"}))
+        return new
+
+    # -- trajectory -------------------------------------------------------------------------------
+    def update_trajectory(self, tenant: str, map_id: str, update: TrajectoryUpdate) -> int:
+        """Apply corrected poses (all or nothing). Returns the trajectory version; repeats are no-ops."""
+        self.repo.get_map(tenant, map_id)
+        ids = {p.keyframe_id for p in update.poses} | {x for lc in update.loop_closures for x in (lc.a, lc.b)}
+        unknown = sorted(k for k in ids if not self.repo.keyframe_exists(tenant, map_id, k))
+        if unknown:
+            shown = ", ".join(unknown[:20]) + (" …" if len(unknown) > 20 else "")
+            raise InvalidInputError(f"unknown keyframes ({len(unknown)}): {shown}")
+        digest = hashlib.sha256(update.model_dump_json().encode()).hexdigest()
+        with self.repo.map_lock(tenant, map_id):
+            state = self.repo.get_state(tenant, map_id)
+            if digest in state.trajectory_hashes:
+                return state.trajectory_version
+            overrides = self.repo.get_pose_overrides(tenant, map_id)
+            for p in update.poses:
+                T = pose_from_quat_t(np.asarray(p.orientation_xyzw), np.asarray(p.position))
+                overrides[p.keyframe_id] = T.reshape(-1).tolist()
+            self.repo.put_pose_overrides(tenant, map_id, overrides)
+            state.trajectory_version += 1
+            state.map_version += 1
+            state.trajectory_hashes = ([*state.trajectory_hashes, digest])[-64:]
+            self.repo.put_state(tenant, map_id, state)
+            version = state.trajectory_version
+        self.queue.enqueue(Job(kind=MAP, tenant=tenant, map_id=map_id,
+                               payload={"window": "all", "trajectory_version": version,
+                                        "loop_closures": [lc.model_dump() for lc in update.loop_closures]}))
+        return version
+
+    def trajectory(self, tenant: str, map_id: str) -> list[tuple[KeyframeRecord, np.ndarray]]:
+        """All keyframes with their current poses, by timestamp."""
+        self.repo.get_map(tenant, map_id)
+        overrides = self.repo.get_pose_overrides(tenant, map_id)
+        recs = [self.repo.get_keyframe(tenant, map_id, k) for k in self.repo.list_keyframes(tenant, map_id)
+                if self.repo.keyframe_exists(tenant, map_id, k)]
+        recs.sort(key=lambda r: r.timestamp)
+        return [(r, current_pose(r, overrides)) for r in recs]
+
+    def trajectory_tum(self, tenant: str, map_id: str, selected_only: bool = False) -> str:
+        lines = ["# timestamp tx ty tz qx qy qz qw"]
+        for rec, T in self.trajectory(tenant, map_id):
+            if selected_only and not rec.selected:
+                continue
+            q, t = pose_to_quat_t(T)
+            lines.append(f"{rec.timestamp:.6f} " + " ".join(f"{v:.9g}" for v in (*t, *q)))
+        return "\n".join(lines) + "\n"
+
+    # -- submaps and the fused map ----------------------------------------------------------------
+    def submaps(self, tenant: str, map_id: str) -> list[SubmapOut]:
+        self.repo.get_map(tenant, map_id)
+        st = self.repo.get_state(tenant, map_id)
+        return [SubmapOut(**st.submaps[s].model_dump(include=set(SubmapOut.model_fields))) for s in st.submap_order]
+
+    def _world_inputs(self, tenant: str, map_id: str, state: MapState) -> tuple[dict, dict, dict]:
+        overrides = self.repo.get_pose_overrides(tenant, map_id)
+        subs, poses, scales = {}, {}, {}
+        for sid in state.submap_order:
+            rec = state.submaps[sid]
+            if rec.state != "done":
+                continue
+            sm = self.runner.cache.get(self.repo, tenant, map_id, sid, rec.version)
+            subs[sid] = sm
+            poses[sid] = self.runner._anchor_pose(tenant, map_id, sm, overrides)
+            scales[sid] = rec.scale
+        return subs, poses, scales
+
+    def submap_ply(self, tenant: str, map_id: str, submap_id: str) -> bytes:
+        self.repo.get_map(tenant, map_id)
+        st = self.repo.get_state(tenant, map_id)
+        rec = st.submaps.get(submap_id)
+        if rec is None:
+            raise NotFoundError(f"submap {submap_id!r} not found")
+        if rec.state != "done":
+            raise NotFoundError(f"submap {submap_id!r} is {rec.state}, no points yet")
+        sm = self.runner.cache.get(self.repo, tenant, map_id, submap_id, rec.version)
+        overrides = self.repo.get_pose_overrides(tenant, map_id)
+        pts = sm.world_points(self.runner._anchor_pose(tenant, map_id, sm, overrides), rec.scale)
+        return ply_bytes(pts, sm.colors, sm.confidence)
+
+    def fused_map(self, tenant: str, map_id: str, voxel_size: float | None = 0.02,
+                  confidence_percentile: float = 25.0) -> tuple[str, int]:
+        """Assemble (or reuse) the fused map for the current version. Returns (storage key, map_version)."""
+        self.repo.get_map(tenant, map_id)
+        state = self.repo.get_state(tenant, map_id)
+        tag = f"v{state.map_version}-vox{voxel_size or 0:g}-p{confidence_percentile:g}"
+        key = self.repo.cache_key(tenant, map_id, f"map-{tag}.ply")
+        if self.repo.storage.exists(key):
+            return key, state.map_version
+        with self.repo.storage.lock(f"{tenant}/{map_id}/assemble"):
+            if self.repo.storage.exists(key):
+                return key, state.map_version
+            subs, poses, scales = self._world_inputs(tenant, map_id, state)
+            cloud = self.assembler.assemble(subs, poses, scales, confidence_percentile=confidence_percentile,
+                                            voxel_size=voxel_size)
+            data = ply_bytes(cloud.points, cloud.colors, cloud.confidence)
+            prefix = self.repo.cache_key(tenant, map_id, "")
+            for old in self.repo.storage.list(prefix.rstrip("/")):
+                self.repo.storage.delete_prefix(prefix + old)  # one cached version at a time
+            self.repo.storage.put_bytes(key, data)
+        return key, state.map_version

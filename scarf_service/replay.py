@@ -1,0 +1,151 @@
+"""`scarf replay` (a dataset through a running server's HTTP API) and `scarf demo` (the same against an
+embedded server started in-process)."""
+
+from __future__ import annotations
+
+import json
+import socket
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from scarf_service.client import ScarfClient
+from scarf_service.datasets.loader import load_dataset
+
+
+def _progress(done: int, total: int, label: str) -> None:
+    """A progress bar on a terminal; a line per quarter otherwise (logs, CI)."""
+    total = max(total, 1)
+    if sys.stderr.isatty():
+        width = 30
+        filled = int(width * done / total)
+        sys.stderr.write(f"\r{label} [{'#' * filled}{'.' * (width - filled)}] {done}/{total}")
+        if done >= total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+    elif done == total or (4 * done) // total != (4 * (done - 1)) // total:
+        sys.stderr.write(f"{label} {done}/{total}\n")
+
+
+def write_report(out: Path, status: dict, submaps: list[dict], extra: dict) -> dict:
+    """report.json and a short report.md: counts, per-stage timings, scales."""
+    stages: dict[str, list[float]] = {}
+    for s in submaps:
+        for k, v in (s.get("timings") or {}).items():
+            stages.setdefault(k, []).append(v)
+    report = {
+        "map_id": status["map_id"], "keyframes": status["keyframes"], "submaps": status["submaps"],
+        "map_version": status["map_version"], "last_error": status["last_error"],
+        "stage_seconds_mean": {k: sum(v) / len(v) for k, v in stages.items()},
+        "submap_scales": {s["submap_id"]: s["scale"] for s in submaps},
+        "points_per_submap": {s["submap_id"]: s["point_count"] for s in submaps},
+        **extra,
+    }
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    lines = [f"# scarf run: map {status['map_id']}", "",
+             f"- keyframes received {status['keyframes']['received']}, selected {status['keyframes']['selected']}",
+             f"- submaps done {status['submaps']['done']}, failed {status['submaps']['failed']}",
+             f"- fused map: {extra.get('map_points', '?')} points, {extra.get('map_bytes', 0) / 1e6:.1f} MB",
+             f"- wall time: {extra.get('seconds', 0):.1f} s", "", "| stage | mean s per submap |", "|---|---|"]
+    lines += [f"| {k} | {v:.3f} |" for k, v in report["stage_seconds_mean"].items()]
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    return report
+
+
+def replay(source: str, *, url: str, api_key: str | None, out: str | Path, name: str | None = None,
+           config: dict | None = None, with_depth: bool = True, limit: int | None = None,
+           quiet: bool = False) -> dict:
+    """Upload every frame of ``source``, flush, wait until idle, download map.ply + trajectory.txt."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ds = load_dataset(source)
+    n = min(len(ds), limit) if limit else len(ds)
+    t0 = time.perf_counter()
+    client = ScarfClient(url, api_key)
+    try:
+        m = client.create_map(name or f"replay {source}", config or {})
+        map_id = m["map_id"]
+        for i in range(n):
+            client.upload(map_id, ds.frame(i), with_depth=with_depth)
+            if not quiet:
+                _progress(i + 1, n, "upload ")
+        client.flush(map_id)
+
+        def prog(st: dict) -> None:
+            if not quiet:
+                s = st["submaps"]
+                _progress(s["done"] + s["failed"], max(s["total"], 1), "mapping")
+
+        status = client.wait_idle(map_id, timeout=1800, progress=prog)
+        if not quiet and status["submaps"]["total"] == 0:
+            sys.stderr.write("\n")
+        nbytes = client.download_map(map_id, out / "map.ply")
+        (out / "trajectory.txt").write_text(client.trajectory_tum(map_id))
+        submaps = client.submaps(map_id)
+        from scarf_service.io.ply import read_ply
+
+        npts = len(read_ply(out / "map.ply")[0])
+        report = write_report(out, status, submaps, {"source": source, "map_bytes": nbytes, "map_points": npts,
+                                                     "seconds": time.perf_counter() - t0, "url": url})
+    finally:
+        client.close()
+    return report
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def demo(source: str, *, out: Path, port: int = 0, config: dict | None = None, keep_serving: bool = False,
+         with_depth: bool = True, limit: int | None = None) -> int:
+    """Start an embedded server on loopback, replay ``source`` through HTTP, write outputs, print paths."""
+    import uvicorn
+
+    from scarf_service.config import load_settings
+    from scarf_service.http.app import create_app
+    from scarf_service.logs import setup_logging
+
+    out = out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    data_dir = out / "data"
+    port = port or _free_port()
+    settings = load_settings(data_dir=data_dir, host="127.0.0.1", port=port, api_keys=None, api_keys_file=None,
+                             redis_url=None, log_level="WARNING")
+    setup_logging(settings.log_format, settings.log_level)
+    server = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_config=None,
+                                           access_log=False))
+    th = threading.Thread(target=server.run, daemon=True)
+    th.start()
+    while not server.started:
+        time.sleep(0.05)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        report = replay(source, url=url, api_key=None, out=out, name=f"demo {source}", config=config,
+                        with_depth=with_depth, limit=limit)
+    finally:
+        if not keep_serving:
+            server.should_exit = True
+            th.join(15)
+    print(f"\nmap:        {out / 'map.ply'}  ({report['map_points']} points)")
+    print(f"trajectory: {out / 'trajectory.txt'}")
+    print(f"report:     {out / 'report.md'}")
+    print(f"data dir:   {data_dir}")
+    if keep_serving:
+        print(f"viewer:     {url}/viewer?map={report['map_id']}   (Ctrl-C to stop)")
+        try:
+            while th.is_alive():
+                th.join(1)
+        except KeyboardInterrupt:
+            server.should_exit = True
+    else:
+        print(f"viewer:     run `.venv/bin/scarf serve --data-dir {data_dir}` and open "
+              f"http://127.0.0.1:8000/viewer?map={report['map_id']}")
+    return 0 if report["submaps"]["failed"] == 0 and report["map_points"] > 0 else 1
+
+
+def tmp_data_dir() -> Path:
+    return Path(tempfile.mkdtemp(prefix="scarf-"))

@@ -1,0 +1,199 @@
+"""Request and response models shared by the HTTP layer and the map service (pydantic v2).
+
+These names are the public contract: see api/openapi.json.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from scarf_service.geometry.camera import CAMERA_MODELS, Camera
+from scarf_service.geometry.se3 import QUAT_UNIT_TOL
+
+ID_PATTERN = r"^[A-Za-z0-9._-]{1,128}$"
+ID_RE = re.compile(ID_PATTERN)
+
+
+def check_id(value: str, what: str) -> str:
+    """Ids are ``[A-Za-z0-9._-]{1,128}`` and not '.' or '..'."""
+    if not ID_RE.match(value) or value in (".", ".."):
+        raise ValueError(f"{what} must match [A-Za-z0-9._-]{{1,128}}, got {value[:140]!r}")
+    return value
+
+
+def _finite(v: float, name: str) -> float:
+    if not math.isfinite(v):
+        raise ValueError(f"{name} must be finite")
+    return v
+
+
+class CameraIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    model: Literal["pinhole", "opencv", "fisheye"] = Field(..., description=f"one of {list(CAMERA_MODELS)}")
+    width: int = Field(..., ge=1, le=4096)
+    height: int = Field(..., ge=1, le=4096)
+    fx: float = Field(..., gt=0)
+    fy: float = Field(..., gt=0)
+    cx: float
+    cy: float
+    distortion: list[float] = Field(default_factory=list, max_length=5)
+
+    @model_validator(mode="after")
+    def _check(self) -> CameraIn:
+        for k in ("fx", "fy", "cx", "cy"):
+            _finite(getattr(self, k), f"camera.{k}")
+        Camera(**self.model_dump())  # model-specific checks (distortion length)
+        return self
+
+    def to_camera(self) -> Camera:
+        return Camera(**self.model_dump())
+
+
+class PoseIn(BaseModel):
+    """Camera-to-world pose: position (metres) and orientation quaternion [qx, qy, qz, qw]."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    position: list[float] = Field(..., min_length=3, max_length=3)
+    orientation_xyzw: list[float] = Field(..., min_length=4, max_length=4)
+
+    @field_validator("position")
+    @classmethod
+    def _pos(cls, v: list[float]) -> list[float]:
+        for x in v:
+            _finite(x, "position")
+        return v
+
+    @field_validator("orientation_xyzw")
+    @classmethod
+    def _quat(cls, v: list[float]) -> list[float]:
+        for x in v:
+            _finite(x, "orientation_xyzw")
+        n = float(np.linalg.norm(v))
+        if abs(n - 1.0) > QUAT_UNIT_TOL:
+            raise ValueError(f"orientation_xyzw must be a unit quaternion (|q| within {QUAT_UNIT_TOL} of 1), "
+                             f"|q| = {n:.6f}")
+        return [float(x) / n for x in v]
+
+
+class KeyframeMeta(BaseModel):
+    """The ``meta`` part of a keyframe upload."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    timestamp: float = Field(..., description="seconds")
+    session: str = Field("default", description="SLAM session (sessions of one map build their own chains)")
+    camera: CameraIn
+    pose: PoseIn
+    depth_scale: float = Field(1000.0, gt=0, description="16-bit depth PNG units per metre")
+
+    @field_validator("timestamp")
+    @classmethod
+    def _ts(cls, v: float) -> float:
+        return _finite(v, "timestamp")
+
+    @field_validator("session")
+    @classmethod
+    def _sess(cls, v: str) -> str:
+        return check_id(v, "session")
+
+
+class KeyframeOut(BaseModel):
+    keyframe_id: str
+    selected: bool
+    reason: str
+    submap_id: str | None = None
+
+
+class MapCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: str | None = Field(None, max_length=256)
+    config: dict = Field(default_factory=dict, description="engine configuration (see MapConfig)")
+
+
+class KeyframeCounts(BaseModel):
+    received: int
+    selected: int
+
+
+class SubmapCounts(BaseModel):
+    total: int
+    pending: int
+    processing: int
+    done: int
+    failed: int
+
+
+class MapStatus(BaseModel):
+    map_id: str
+    name: str | None
+    config: dict
+    created_at: float
+    keyframes: KeyframeCounts
+    submaps: SubmapCounts
+    map_version: int
+    trajectory_version: int
+    idle: bool
+    last_error: str | None = None
+
+
+class SubmapOut(BaseModel):
+    submap_id: str
+    session: str
+    keyframe_ids: list[str]
+    anchor_keyframe_id: str
+    scale: float
+    state: Literal["pending", "processing", "done", "failed"]
+    point_count: int
+    version: int
+    timings: dict[str, float]
+    error: str | None = None
+
+
+class TrajectoryPose(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    keyframe_id: str
+    position: list[float] = Field(..., min_length=3, max_length=3)
+    orientation_xyzw: list[float] = Field(..., min_length=4, max_length=4)
+
+    @model_validator(mode="after")
+    def _check(self) -> TrajectoryPose:
+        p = PoseIn(position=self.position, orientation_xyzw=self.orientation_xyzw)
+        self.orientation_xyzw = p.orientation_xyzw
+        return self
+
+
+class LoopClosure(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    a: str
+    b: str
+
+
+class TrajectoryUpdate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    poses: list[TrajectoryPose] = Field(default_factory=list)
+    loop_closures: list[LoopClosure] = Field(default_factory=list)
+
+
+class TrajectoryAccepted(BaseModel):
+    trajectory_version: int
+
+
+class Problem(BaseModel):
+    """RFC 9457 problem details."""
+
+    type: str = "about:blank"
+    title: str
+    status: int
+    detail: str | None = None
+    instance: str | None = None

@@ -1,0 +1,1 @@
+"""Simulators: GFM depth errors (``gfm``) and SLAM pose drift (``drift``)."""

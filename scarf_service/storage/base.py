@@ -1,0 +1,61 @@
+"""The storage interface: keys are '/'-separated relative paths; every write is atomic.
+
+Layout (per tenant and map; documented in the README):
+
+    tenants/{tenant}/maps/{map_id}/map.json                 map record (name, config, created_at)
+    tenants/{tenant}/maps/{map_id}/state.json               mapping state (selection, batching, submaps, versions)
+    tenants/{tenant}/maps/{map_id}/keyframes/{kf}/meta.json keyframe metadata and selection decision
+    tenants/{tenant}/maps/{map_id}/keyframes/{kf}/image.*   the uploaded image bytes (png / jpg)
+    tenants/{tenant}/maps/{map_id}/keyframes/{kf}/depth.npy / confidence.npy   optional, float32
+    tenants/{tenant}/maps/{map_id}/submaps/{sid}.npz        a built submap (engine.types.Submap)
+    tenants/{tenant}/maps/{map_id}/cache/map-{key}.ply      fused-map cache per version and parameters
+"""
+
+from __future__ import annotations
+
+import json
+from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+
+class Storage(ABC):
+    """Blob storage with atomic puts. Implementations: ``LocalStorage`` (data directory)."""
+
+    @abstractmethod
+    def put_bytes(self, key: str, data: bytes) -> None:
+        """Store ``data`` under ``key`` atomically (readers see the old or the new value, never half)."""
+
+    @abstractmethod
+    def get_bytes(self, key: str) -> bytes:
+        """Raise FileNotFoundError when missing."""
+
+    @abstractmethod
+    def exists(self, key: str) -> bool: ...
+
+    @abstractmethod
+    def list(self, prefix: str) -> list[str]:
+        """Immediate children names under ``prefix`` (files and folders), sorted."""
+
+    @abstractmethod
+    def delete_prefix(self, prefix: str) -> None:
+        """Delete ``prefix`` and everything below it (no error when missing)."""
+
+    @abstractmethod
+    def local_path(self, key: str) -> Path | None:
+        """A filesystem path for ``key`` when the backend has one (for zero-copy file responses)."""
+
+    @abstractmethod
+    def lock(self, key: str) -> Any:
+        """A context manager holding an exclusive lock named ``key`` (across processes sharing storage)."""
+
+    def put_json(self, key: str, obj: Any) -> None:
+        self.put_bytes(key, json.dumps(obj, separators=(",", ":"), sort_keys=True).encode())
+
+    def get_json(self, key: str) -> Any:
+        return json.loads(self.get_bytes(key))
+
+    def iter_keys(self, prefix: str) -> Iterator[str]:
+        for name in self.list(prefix):
+            yield f"{prefix.rstrip('/')}/{name}"

@@ -1,0 +1,94 @@
+"""Local data-directory storage: temp file + fsync + rename for every write, flock for locks."""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import os
+import shutil
+import tempfile
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+from scarf_service.errors import InvalidInputError, StorageError
+from scarf_service.storage.base import Storage
+
+
+class LocalStorage(Storage):
+    """Keys map to files under ``root``. Safe for several processes on one filesystem."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root).resolve()
+        self.root.mkdir(parents=True, exist_ok=True)
+        self._thread_locks: dict[str, threading.Lock] = {}
+        self._guard = threading.Lock()
+
+    def _path(self, key: str) -> Path:
+        parts = [p for p in key.split("/") if p]
+        if not parts or any(p in (".", "..") or "\\" in p or "\0" in p for p in parts):
+            raise InvalidInputError(f"bad storage key {key!r}")
+        return self.root.joinpath(*parts)
+
+    def put_bytes(self, key: str, data: bytes) -> None:
+        path = self._path(key)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=path.parent)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+            dfd = os.open(path.parent, os.O_RDONLY)
+            try:
+                os.fsync(dfd)
+            finally:
+                os.close(dfd)
+        except OSError as e:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            if e.errno == errno.ENOSPC:
+                raise StorageError("storage is full (no space left on device)") from e
+            raise StorageError(f"cannot write {key}: {e.strerror}") from e
+
+    def get_bytes(self, key: str) -> bytes:
+        return self._path(key).read_bytes()
+
+    def exists(self, key: str) -> bool:
+        return self._path(key).exists()
+
+    def list(self, prefix: str) -> list[str]:
+        p = self._path(prefix)
+        if not p.is_dir():
+            return []
+        return sorted(n for n in os.listdir(p) if not n.startswith("."))
+
+    def delete_prefix(self, prefix: str) -> None:
+        p = self._path(prefix)
+        if p.is_dir():
+            # rename first so that readers never see a half-deleted tree
+            trash = p.with_name(f".deleted-{p.name}-{os.getpid()}-{threading.get_ident()}")
+            os.replace(p, trash)
+            shutil.rmtree(trash, ignore_errors=True)
+        elif p.exists():
+            p.unlink()
+
+    def local_path(self, key: str) -> Path | None:
+        return self._path(key)
+
+    @contextlib.contextmanager
+    def lock(self, key: str) -> Iterator[None]:
+        """Exclusive lock: a thread lock (threads of this process) plus flock (other processes)."""
+        with self._guard:
+            tl = self._thread_locks.setdefault(key, threading.Lock())
+        with tl:
+            path = self.root / ".locks" / (key.replace("/", "__") + ".lock")
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with open(path, "a+b") as f:
+                fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+                try:
+                    yield
+                finally:
+                    fcntl.flock(f.fileno(), fcntl.LOCK_UN)

@@ -1,0 +1,87 @@
+"""Persistent records of maps, keyframes and submaps (JSON via pydantic)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, Field
+
+SubmapStateName = Literal["pending", "processing", "done", "failed"]
+
+
+class MapRecord(BaseModel):
+    map_id: str
+    tenant: str
+    name: str | None = None
+    config: dict = Field(default_factory=dict)
+    created_at: float
+
+
+class CameraRecord(BaseModel):
+    model: str
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    distortion: list[float] = Field(default_factory=list)
+
+
+class KeyframeRecord(BaseModel):
+    """One uploaded keyframe. ``position`` metres and ``orientation_xyzw`` camera-to-world as uploaded."""
+
+    keyframe_id: str
+    timestamp: float
+    session: str = "default"
+    camera: CameraRecord
+    position: list[float]
+    orientation_xyzw: list[float]
+    depth_scale: float = 1000.0
+    image_ext: str
+    has_depth: bool = False
+    has_confidence: bool = False
+    content_hash: str
+    received_at: float
+    selected: bool = False
+    reason: str = ""
+    submap_ids: list[str] = Field(default_factory=list)
+
+
+class SubmapRecord(BaseModel):
+    submap_id: str
+    session: str
+    keyframe_ids: list[str]
+    anchor_keyframe_id: str
+    state: SubmapStateName = "pending"
+    scale: float = 1.0
+    point_count: int = 0
+    version: int = 0
+    d_max: float | None = None
+    timings: dict[str, float] = Field(default_factory=dict)
+    diagnostics: dict = Field(default_factory=dict)
+    error: str | None = None
+    attempts: int = 0
+
+
+class SessionState(BaseModel):
+    selector: dict = Field(default_factory=dict)
+    batcher: dict = Field(default_factory=dict)
+    submap_ids: list[str] = Field(default_factory=list)
+    flushed: bool = False
+
+
+class MapState(BaseModel):
+    """Mapping state of one map (small: no per-keyframe data)."""
+
+    map_version: int = 0
+    trajectory_version: int = 0
+    keyframes_received: int = 0
+    keyframes_selected: int = 0
+    next_submap: int = 0
+    sessions: dict[str, SessionState] = Field(default_factory=dict)
+    submaps: dict[str, SubmapRecord] = Field(default_factory=dict)
+    submap_order: list[str] = Field(default_factory=list)
+    scales_version: int = 0
+    last_error: str | None = None
+    trajectory_hashes: list[str] = Field(default_factory=list)

@@ -1,0 +1,146 @@
+"""Maps, keyframes and submaps on top of a ``Storage`` (layout in ``storage.base``)."""
+
+from __future__ import annotations
+
+import io
+import json
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import numpy as np
+
+from scarf_service.engine.types import Submap
+from scarf_service.errors import NotFoundError
+from scarf_service.storage.base import Storage
+from scarf_service.storage.records import KeyframeRecord, MapRecord, MapState
+
+
+def _map_prefix(tenant: str, map_id: str) -> str:
+    return f"tenants/{tenant}/maps/{map_id}"
+
+
+class MapRepository:
+    """Typed access to one storage; all ids are validated by the caller (HTTP layer) before they get here."""
+
+    def __init__(self, storage: Storage) -> None:
+        self.storage = storage
+
+    # -- maps -------------------------------------------------------------------------------------
+    def map_prefix(self, tenant: str, map_id: str) -> str:
+        return _map_prefix(tenant, map_id)
+
+    def put_map(self, rec: MapRecord) -> None:
+        self.storage.put_bytes(f"{_map_prefix(rec.tenant, rec.map_id)}/map.json", rec.model_dump_json().encode())
+
+    def get_map(self, tenant: str, map_id: str) -> MapRecord:
+        try:
+            return MapRecord.model_validate_json(self.storage.get_bytes(f"{_map_prefix(tenant, map_id)}/map.json"))
+        except FileNotFoundError:
+            raise NotFoundError(f"map {map_id!r} not found") from None
+
+    def map_exists(self, tenant: str, map_id: str) -> bool:
+        return self.storage.exists(f"{_map_prefix(tenant, map_id)}/map.json")
+
+    def list_maps(self, tenant: str) -> list[MapRecord]:
+        out = []
+        for mid in self.storage.list(f"tenants/{tenant}/maps"):
+            try:
+                out.append(self.get_map(tenant, mid))
+            except NotFoundError:
+                continue
+        return sorted(out, key=lambda r: r.created_at)
+
+    def list_tenants(self) -> list[str]:
+        return self.storage.list("tenants")
+
+    def delete_map(self, tenant: str, map_id: str) -> None:
+        self.storage.delete_prefix(_map_prefix(tenant, map_id))
+
+    @contextmanager
+    def map_lock(self, tenant: str, map_id: str) -> Iterator[None]:
+        with self.storage.lock(f"{tenant}/{map_id}"):
+            yield
+
+    def get_state(self, tenant: str, map_id: str) -> MapState:
+        try:
+            return MapState.model_validate_json(self.storage.get_bytes(f"{_map_prefix(tenant, map_id)}/state.json"))
+        except FileNotFoundError:
+            return MapState()
+
+    def put_state(self, tenant: str, map_id: str, state: MapState) -> None:
+        self.storage.put_bytes(f"{_map_prefix(tenant, map_id)}/state.json", state.model_dump_json().encode())
+
+    # -- keyframes --------------------------------------------------------------------------------
+    def _kf(self, tenant: str, map_id: str, kf: str) -> str:
+        return f"{_map_prefix(tenant, map_id)}/keyframes/{kf}"
+
+    def get_keyframe(self, tenant: str, map_id: str, kf: str) -> KeyframeRecord:
+        try:
+            return KeyframeRecord.model_validate_json(self.storage.get_bytes(f"{self._kf(tenant, map_id, kf)}/meta.json"))
+        except FileNotFoundError:
+            raise NotFoundError(f"keyframe {kf!r} not found in map {map_id!r}") from None
+
+    def keyframe_exists(self, tenant: str, map_id: str, kf: str) -> bool:
+        return self.storage.exists(f"{self._kf(tenant, map_id, kf)}/meta.json")
+
+    def put_keyframe_blobs(self, tenant: str, map_id: str, kf: str, blobs: dict[str, bytes]) -> None:
+        """Blobs first (image.png, depth.npy, ...); the meta.json written last marks the keyframe complete."""
+        for name, data in blobs.items():
+            self.storage.put_bytes(f"{self._kf(tenant, map_id, kf)}/{name}", data)
+
+    def put_keyframe(self, tenant: str, map_id: str, rec: KeyframeRecord) -> None:
+        self.storage.put_bytes(f"{self._kf(tenant, map_id, rec.keyframe_id)}/meta.json", rec.model_dump_json().encode())
+
+    def get_keyframe_blob(self, tenant: str, map_id: str, kf: str, name: str) -> bytes:
+        return self.storage.get_bytes(f"{self._kf(tenant, map_id, kf)}/{name}")
+
+    def list_keyframes(self, tenant: str, map_id: str) -> list[str]:
+        return self.storage.list(f"{_map_prefix(tenant, map_id)}/keyframes")
+
+    # -- trajectory -------------------------------------------------------------------------------
+    def get_pose_overrides(self, tenant: str, map_id: str) -> dict[str, list[float]]:
+        """keyframe id -> 16 floats (row-major T_world_cam) from applied trajectory updates."""
+        try:
+            return json.loads(self.storage.get_bytes(f"{_map_prefix(tenant, map_id)}/trajectory.json"))
+        except FileNotFoundError:
+            return {}
+
+    def put_pose_overrides(self, tenant: str, map_id: str, poses: dict[str, list[float]]) -> None:
+        self.storage.put_bytes(f"{_map_prefix(tenant, map_id)}/trajectory.json", json.dumps(poses).encode())
+
+    # -- submaps ----------------------------------------------------------------------------------
+    def put_submap(self, tenant: str, map_id: str, sm: Submap) -> None:
+        buf = io.BytesIO()
+        np.savez(
+            buf,
+            points=sm.points.astype(np.float32), colors=sm.colors.astype(np.uint8),
+            confidence=sm.confidence.astype(np.float16), pixel_index=sm.pixel_index.astype(np.int32),
+            depth=sm.depth.astype(np.float16), depth_confidence=sm.depth_confidence.astype(np.float16),
+            K=sm.K, T_world_cam=sm.T_world_cam, T_world_anchor=sm.T_world_anchor, frame_scales=sm.frame_scales,
+            meta=np.frombuffer(json.dumps({
+                "submap_id": sm.submap_id, "keyframe_ids": sm.keyframe_ids,
+                "anchor_keyframe_id": sm.anchor_keyframe_id, "scale": sm.scale, "session": sm.session,
+                "timings": sm.timings, "diagnostics": sm.diagnostics}, default=float).encode(), np.uint8),
+        )
+        self.storage.put_bytes(f"{_map_prefix(tenant, map_id)}/submaps/{sm.submap_id}.npz", buf.getvalue())
+
+    def get_submap(self, tenant: str, map_id: str, submap_id: str) -> Submap:
+        try:
+            raw = self.storage.get_bytes(f"{_map_prefix(tenant, map_id)}/submaps/{submap_id}.npz")
+        except FileNotFoundError:
+            raise NotFoundError(f"submap {submap_id!r} has no data yet") from None
+        z = np.load(io.BytesIO(raw))
+        meta = json.loads(z["meta"].tobytes())
+        return Submap(
+            submap_id=meta["submap_id"], keyframe_ids=meta["keyframe_ids"],
+            anchor_keyframe_id=meta["anchor_keyframe_id"], T_world_anchor=z["T_world_anchor"],
+            points=z["points"], colors=z["colors"], confidence=z["confidence"].astype(np.float32),
+            pixel_index=z["pixel_index"], depth=z["depth"].astype(np.float32),
+            depth_confidence=z["depth_confidence"].astype(np.float32), K=z["K"], T_world_cam=z["T_world_cam"],
+            frame_scales=z["frame_scales"], scale=float(meta["scale"]), session=meta["session"],
+            timings=meta["timings"], diagnostics=meta["diagnostics"],
+        )
+
+    # -- fused-map cache --------------------------------------------------------------------------
+    def cache_key(self, tenant: str, map_id: str, name: str) -> str:
+        return f"{_map_prefix(tenant, map_id)}/cache/{name}"

@@ -1,0 +1,90 @@
+"""Shared fixtures: a real uvicorn server on loopback, a Redis URL, the 7-Scenes folder."""
+
+from __future__ import annotations
+
+import os
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+SEVEN_SCENES = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "7scenes-redkitchen"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class LiveServer:
+    url: str
+    app: object
+    data_dir: Path
+    server: object
+
+
+@pytest.fixture
+def live_server_factory(tmp_path: Path) -> Iterator:
+    """Start real uvicorn servers (thread, loopback) with given settings overrides."""
+    import uvicorn
+
+    from scarf_service.config import load_settings
+    from scarf_service.http.app import create_app
+
+    started: list[tuple[object, threading.Thread]] = []
+
+    def start(**overrides: object) -> LiveServer:
+        port = free_port()
+        data_dir = overrides.pop("data_dir", tmp_path / f"data-{port}")
+        base = {"data_dir": data_dir, "host": "127.0.0.1", "port": port, "api_keys": None, "api_keys_file": None,
+                "redis_url": None}
+        settings = load_settings(**{**base, **overrides})
+        app = create_app(settings)
+        server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_config=None, access_log=False))
+        th = threading.Thread(target=server.run, daemon=True)
+        th.start()
+        t_end = time.monotonic() + 20
+        while not server.started:
+            if time.monotonic() > t_end or not th.is_alive():
+                raise RuntimeError("uvicorn did not start")
+            time.sleep(0.02)
+        started.append((server, th))
+        return LiveServer(url=f"http://127.0.0.1:{port}", app=app, data_dir=Path(data_dir), server=server)
+
+    yield start
+    for server, th in started:
+        server.should_exit = True  # type: ignore[attr-defined]
+        th.join(15)
+
+
+@pytest.fixture
+def live_server(live_server_factory) -> LiveServer:  # type: ignore[no-untyped-def]
+    return live_server_factory()
+
+
+@pytest.fixture
+def redis_url() -> str:
+    """The test Redis (started by the test command when none answers); skipped when unreachable."""
+    import redis
+
+    url = os.environ.get("SCARF_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
+    try:
+        redis.Redis.from_url(url, socket_connect_timeout=1).ping()
+    except Exception as e:  # noqa: BLE001
+        if os.environ.get("CI"):
+            raise RuntimeError(f"Redis at {url} is required in CI: {e}") from e
+        pytest.skip(f"no Redis at {url}: {e}")
+    return url
+
+
+@pytest.fixture
+def seven_scenes() -> Path:
+    if not (SEVEN_SCENES / "camera-intrinsics.txt").exists():
+        pytest.skip("7-Scenes data not present")
+    return SEVEN_SCENES

@@ -1,0 +1,201 @@
+"""Point fusion on exact geometry: the analytic room and fronto-parallel planes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from scarf_service.bench.fusion_bench import make_submap
+from scarf_service.engine.fusion import FusedPoints, backproject_frames, fuse_frames, stack_frames
+from scarf_service.errors import GeometryError, InvalidInputError
+from scarf_service.geometry.se3 import invert_pose, make_pose
+
+
+@pytest.fixture(scope="module")
+def room() -> tuple:
+    """Six 160x120 orbit views (12 deg apart) of the analytic room, 1 cm depth noise."""
+    sub = make_submap(n_frames=6, width=160, height=120, noise_m=0.01, seed=1)
+    return sub, sub.arrays()
+
+
+def _plane_frames(n: int, shifts: list[np.ndarray], z: list[float], h: int = 10, w: int = 12, f: float = 100.0
+                  ) -> tuple:
+    """Frames looking down +z at the plane z = 2 m, camera centres ``shifts[i]`` (m)."""
+    K = np.array([[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]])
+    T = np.stack([make_pose(np.eye(3), s) for s in shifts])
+    depth = np.stack([np.full((h, w), zi, np.float32) for zi in z])
+    valid = np.ones((n, h, w), bool)
+    conf = np.ones((n, h, w), np.float32)
+    colors = np.zeros((n, h, w, 3), np.uint8)
+    return depth, valid, conf, colors, np.repeat(K[None], n, 0), T
+
+
+def _check_index(out: FusedPoints, valid: np.ndarray) -> None:
+    pix = out.pixel_index
+    assert pix.dtype == np.int32 and pix.shape == valid.shape
+    assert np.all(pix[~valid] == -1)
+    assert np.all((pix[valid] >= 0) & (pix[valid] < out.n_points))
+    assert np.array_equal(np.unique(pix[valid]), np.arange(out.n_points))  # every point has a pixel
+    for i in range(len(pix)):  # at most one pixel per frame in every point
+        ids = pix[i][valid[i]]
+        assert len(np.unique(ids)) == len(ids)
+
+
+def test_fusion_reduces_points_and_not_accuracy(room: tuple) -> None:
+    sub, args = room
+    fused = fuse_frames(*args)
+    stacked = fuse_frames(*args, enabled=False)
+    assert stacked.n_points == stacked.n_input == int(sub.valid.sum())
+    assert fused.n_input == stacked.n_input
+    assert fused.fused_fraction >= 0.30
+    assert fused.fused_fraction == pytest.approx(1 - fused.n_points / fused.n_input)
+    err_fused = sub.scene.distance_to_surface(fused.points).mean()
+    err_stacked = sub.scene.distance_to_surface(stacked.points).mean()
+    assert err_fused <= err_stacked
+    assert fused.points.dtype == np.float32 and fused.colors.dtype == np.uint8
+    assert fused.confidence.dtype == np.float32
+    assert fused.confidence.sum() == pytest.approx(float(sub.confidence[sub.valid].sum()), rel=1e-4)
+
+
+def test_pixel_index_is_consistent_and_points_are_weighted_means(room: tuple) -> None:
+    sub, args = room
+    for k in (1, 2):
+        out = fuse_frames(*args, neighbours=k)
+        _check_index(out, sub.valid)
+        ids = out.pixel_index[sub.valid]
+        c = sub.confidence[sub.valid].astype(np.float64)
+        world = backproject_frames(sub.depth, sub.valid, sub.K, sub.T_world_cam)[sub.valid]
+        wsum = np.bincount(ids, c, out.n_points)
+        np.testing.assert_allclose(out.confidence, wsum, rtol=1e-5)
+        for a in range(3):
+            mean = np.bincount(ids, c * world[:, a], out.n_points) / wsum
+            np.testing.assert_allclose(out.points[:, a], mean, atol=2e-5)
+            cmean = np.bincount(ids, c * sub.colors[sub.valid][:, a], out.n_points) / wsum
+            assert np.abs(out.colors[:, a].astype(float) - cmean).max() <= 0.5 + 1e-3
+
+
+def test_neighbours_fuse_at_least_as_much(room: tuple) -> None:
+    _, args = room
+    fractions = [fuse_frames(*args, neighbours=k).fused_fraction for k in (1, 2, 3)]
+    assert fractions[0] <= fractions[1] <= fractions[2]
+
+
+def _reference_owner(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T: np.ndarray, thr: float) -> np.ndarray:
+    """Loop-based reference of the i -> i-1 rule (small images only)."""
+    N, h, w = depth.shape
+    pix = np.full((N, h, w), -1, np.int64)
+    n_points = 0
+    for i in range(N):
+        cand: dict[tuple[int, int], tuple[float, int]] = {}
+        src = [(v, u) for v in range(h) for u in range(w) if valid[i, v, u]]
+        if i > 0:
+            T_ji = invert_pose(T[i - 1]) @ T[i]
+            for s, (v, u) in enumerate(src):
+                z = float(depth[i, v, u])
+                p = np.array([(u - K[i, 0, 2]) / K[i, 0, 0] * z, (v - K[i, 1, 2]) / K[i, 1, 1] * z, z])
+                q = T_ji[:3, :3] @ p + T_ji[:3, 3]
+                if q[2] <= 1e-6:
+                    continue
+                uu = int(np.rint(K[i - 1, 0, 0] * q[0] / q[2] + K[i - 1, 0, 2]))
+                vv = int(np.rint(K[i - 1, 1, 1] * q[1] / q[2] + K[i - 1, 1, 2]))
+                if not (0 <= uu < w and 0 <= vv < h) or not valid[i - 1, vv, uu]:
+                    continue
+                diff = abs(q[2] - float(depth[i - 1, vv, uu]))
+                if diff <= thr and ((vv, uu) not in cand or diff < cand[(vv, uu)][0]):
+                    cand[(vv, uu)] = (diff, s)
+        winners = {s: pix[i - 1, vv, uu] for (vv, uu), (_, s) in cand.items()}
+        for s, (v, u) in enumerate(src):
+            if s in winners:
+                pix[i, v, u] = winners[s]
+            else:
+                pix[i, v, u] = n_points
+                n_points += 1
+    return pix
+
+
+def test_one_source_per_target_keeps_the_closest_in_depth() -> None:
+    # frame 1 is 1 m closer to the plane: ~2x2 of its pixels land on each pixel of frame 0
+    rng = np.random.default_rng(0)
+    depth, valid, conf, colors, K, T = _plane_frames(2, [np.zeros(3), np.array([0.0, 0.0, 1.0])], [2.0, 1.0])
+    depth = depth + rng.uniform(-0.02, 0.02, depth.shape).astype(np.float32)
+    valid[0, 0, 0] = False
+    out = fuse_frames(depth, valid, conf, colors, K, T, threshold=0.05)
+    _check_index(out, valid)
+    ref = _reference_owner(depth, valid, K, T, 0.05)
+    assert np.array_equal(out.pixel_index, ref)
+    n_fused = int(valid[1].sum()) - (out.n_points - int(valid[0].sum()))
+    assert 0 < n_fused <= int(valid[0].sum())  # several sources competed, at most one per target won
+
+
+def test_reference_agreement_on_the_room() -> None:
+    sub = make_submap(n_frames=3, width=24, height=18, noise_m=0.01, arc_deg=10.0, seed=4)
+    out = fuse_frames(*sub.arrays())
+    assert np.array_equal(out.pixel_index, _reference_owner(sub.depth, sub.valid, sub.K, sub.T_world_cam, 0.05))
+    assert out.fused_fraction > 0.3
+
+
+def test_chains_merge_transitively() -> None:
+    # 0.02 m sideways at 2 m depth with f = 100 px is exactly one pixel per frame
+    shifts = [np.array([0.02 * i, 0.0, 0.0]) for i in range(3)]
+    depth, valid, conf, colors, K, T = _plane_frames(3, shifts, [2.0, 2.0, 2.0])
+    conf[1] = 2.0
+    conf[2] = 3.0
+    out = fuse_frames(depth, valid, conf, colors, K, T)
+    h, w = depth.shape[1:]
+    assert out.n_points == h * w + 2 * h  # each later frame adds one new column
+    # the interior pixel (v, u) of frame 0 holds frame 1's (v, u-1) and frame 2's (v, u-2)
+    p = out.pixel_index[0, 4, 5]
+    assert out.pixel_index[1, 4, 4] == p and out.pixel_index[2, 4, 3] == p
+    assert out.confidence[p] == pytest.approx(6.0)
+    world = backproject_frames(depth, valid, K, T)
+    expected = (1 * world[0, 4, 5] + 2 * world[1, 4, 4] + 3 * world[2, 4, 3]) / 6
+    np.testing.assert_allclose(out.points[p], expected, atol=1e-6)
+
+
+def test_depth_disagreement_beyond_threshold_is_not_fused() -> None:
+    shifts = [np.array([0.02 * i, 0.0, 0.0]) for i in range(2)]
+    depth, valid, conf, colors, K, T = _plane_frames(2, shifts, [2.0, 2.1])
+    out = fuse_frames(depth, valid, conf, colors, K, T, threshold=0.05)
+    assert out.n_points == out.n_input and out.fused_fraction == 0.0
+    out = fuse_frames(depth, valid, conf, colors, K, T, threshold=0.2)
+    assert out.fused_fraction > 0.3
+
+
+def test_disabled_fusion_keeps_every_valid_pixel(room: tuple) -> None:
+    sub, args = room
+    a = fuse_frames(*args, enabled=False)
+    b = stack_frames(*args)
+    assert a.n_points == b.n_points == int(sub.valid.sum()) and a.fused_fraction == 0.0
+    _check_index(a, sub.valid)
+    world = backproject_frames(sub.depth, sub.valid, sub.K, sub.T_world_cam)
+    np.testing.assert_allclose(a.points, world[sub.valid], atol=1e-6)
+    assert np.array_equal(a.colors, sub.colors[sub.valid])
+    assert np.array_equal(a.confidence, sub.confidence[sub.valid])
+
+
+def test_invalid_input_is_refused(room: tuple) -> None:
+    _, (depth, valid, conf, colors, K, T) = room
+    with pytest.raises(InvalidInputError):
+        fuse_frames(depth[0], valid[0], conf[0], colors[0], K[0], T[0])
+    with pytest.raises(InvalidInputError):
+        fuse_frames(depth, valid.astype(np.uint8), conf, colors, K, T)
+    bad_T = T.copy()
+    bad_T[2, 0, 3] = np.inf
+    with pytest.raises(GeometryError):
+        fuse_frames(depth, valid, conf, colors, K, bad_T)
+    bad_conf = conf.copy()
+    bad_conf[valid] = 0.0
+    with pytest.raises(InvalidInputError):
+        fuse_frames(depth, valid, bad_conf, colors, K, T)
+    with pytest.raises(InvalidInputError):
+        fuse_frames(depth, valid, conf, colors, K, T, threshold=0.0)
+    with pytest.raises(InvalidInputError):
+        fuse_frames(depth, valid, conf, colors, K, T, neighbours=0)
+
+
+def test_empty_input() -> None:
+    depth, valid, conf, colors, K, T = _plane_frames(2, [np.zeros(3), np.zeros(3)], [2.0, 2.0])
+    valid[:] = False
+    out = fuse_frames(depth, valid, conf, colors, K, T)
+    assert out.n_points == 0 and out.n_input == 0 and out.fused_fraction == 0.0
+    assert out.points.shape == (0, 3) and np.all(out.pixel_index == -1)

@@ -1,0 +1,308 @@
+"""SIFT and LightGlue matchers, the registry and pair selection, on the exact analytic room."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from scarf_service.datasets.analytic import default_room, look_at, orbit_trajectory
+from scarf_service.engine.matching import lightglue as lg_mod
+from scarf_service.engine.matching.base import Features, Matcher, Matches
+from scarf_service.engine.matching.lightglue import (
+    DISK_FILE,
+    LIGHTGLUE_FILE,
+    LightGlueMatcher,
+    build_disk,
+    build_lightglue,
+)
+from scarf_service.engine.matching.pairs import overlap_fraction, select_pairs
+from scarf_service.engine.matching.registry import clear_matcher_cache, create_matcher
+from scarf_service.engine.matching.sift import SiftMatcher, mutual_nn_ratio
+from scarf_service.errors import BackendUnavailableError, ConfigError, InvalidInputError
+from scarf_service.geometry.projection import project_points, sample_nearest, unproject_pixels
+from scarf_service.geometry.se3 import relative_pose, transform_points
+
+W, H = 320, 240
+K = np.array([[260.0, 0.0, (W - 1) / 2], [0.0, 260.0, (H - 1) / 2], [0.0, 0.0, 1.0]])
+
+
+@pytest.fixture(scope="module")
+def views() -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
+    """Poses (6, 4, 4) on a 30 degree arc; renders (image, z-depth) of frames 0 and 2 (0.25 m apart)."""
+    scene = default_room(0)
+    T = orbit_trajectory(6, arc_deg=30.0)
+    imgs, depths = [], []
+    for i in (0, 2):
+        im, d = scene.render(K, W, H, T[i])
+        imgs.append(im)
+        depths.append(d)
+    return T, imgs, depths
+
+
+def true_error(m: Matches, depth_a: np.ndarray, T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
+    """Exact transfer error (px) of each match through the ground-truth depth of frame a."""
+    z, ok = sample_nearest(depth_a, m.uv_a)
+    assert ok.all() and (z > 0).all()
+    p_b = transform_points(relative_pose(T_b, T_a), unproject_pixels(m.uv_a, z, K))
+    uv, _ = project_points(p_b, K)
+    return np.linalg.norm(uv - m.uv_b, axis=1)
+
+
+# --- SIFT ------------------------------------------------------------------------------------------
+
+
+def test_sift_matches_agree_with_ground_truth(views: tuple) -> None:
+    T, imgs, depths = views
+    sm = SiftMatcher()
+    assert isinstance(sm, Matcher)
+    fa, fb = sm.extract(imgs[0]), sm.extract(imgs[1])
+    assert fa.keypoints.shape == (len(fa), 2) and fa.keypoints.dtype == np.float32
+    assert fa.descriptors.shape == (len(fa), 128) and fa.descriptors.dtype == np.float32
+    assert 300 < len(fa) <= 2000
+    np.testing.assert_allclose(np.linalg.norm(fa.descriptors, axis=1), 1.0, atol=1e-5)
+    m = sm.match(fa, fb)
+    assert m.uv_a.shape == (len(m), 2) and m.score.shape == (len(m),) and m.score.dtype == np.float32
+    assert len(m) >= 150
+    assert np.all((m.score > 0) & (m.score <= 1))
+    err = true_error(m, depths[0], T[0], T[2])
+    assert np.mean(err < 2.0) >= 0.95  # measured: 99% within 3 px at 504x378
+    # mutual: no keypoint used twice on either side
+    assert len(np.unique(m.uv_a, axis=0)) == len(m) and len(np.unique(m.uv_b, axis=0)) == len(m)
+
+
+def test_sift_max_features_caps_keypoints(views: tuple) -> None:
+    _, imgs, _ = views
+    assert 0 < len(SiftMatcher(max_features=100).extract(imgs[0])) <= 100
+
+
+def test_mutual_nn_and_ratio_test_exact() -> None:
+    rng = np.random.default_rng(0)
+    b = rng.normal(size=(6, 128)).astype(np.float32)
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    perm = np.array([3, 0, 5, 1])
+    a = b[perm] + 0.01 * rng.normal(size=(4, 128)).astype(np.float32)
+    a = np.concatenate([a, (b[2:3] + b[4:5]) / np.sqrt(2.0)])  # equidistant to b2 and b4: ambiguous
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    ia, ib, score = mutual_nn_ratio(a, b, 0.8)
+    np.testing.assert_array_equal(ia, [0, 1, 2, 3])
+    np.testing.assert_array_equal(ib, perm)
+    assert np.all(score > 0.5)
+    # a descriptor that is b's nearest neighbour of two a's keeps only the closer (mutual) one
+    a2 = np.stack([b[0], 0.9 * b[0] + 0.1 * b[1]])
+    a2 /= np.linalg.norm(a2, axis=1, keepdims=True)
+    ia, ib, _ = mutual_nn_ratio(a2, b[:1], 0.8)
+    np.testing.assert_array_equal(ia, [0])
+    np.testing.assert_array_equal(ib, [0])
+
+
+def test_sift_uniform_image_and_empty_matches(views: tuple) -> None:
+    _, imgs, _ = views
+    sm = SiftMatcher()
+    f0 = sm.extract(np.full((H, W, 3), 128, np.uint8))
+    assert f0.keypoints.shape == (0, 2) and f0.descriptors.shape == (0, 128)
+    fa = sm.extract(imgs[0])
+    for m in (sm.match(f0, fa), sm.match(fa, f0), sm.match(f0, f0)):
+        assert m.uv_a.shape == (0, 2) and m.uv_b.shape == (0, 2) and m.score.shape == (0,)
+    one = Features(fa.keypoints[:1], fa.descriptors[:1])
+    m = sm.match(fa, one)  # single candidate: mutual NN, ratio test cannot reject
+    assert len(m) == 1 and np.allclose(m.uv_a, one.keypoints)
+
+
+def test_sift_rejects_bad_input() -> None:
+    sm = SiftMatcher()
+    with pytest.raises(InvalidInputError):
+        sm.extract(np.zeros((10, 10), np.uint8))
+    with pytest.raises(InvalidInputError):
+        sm.extract(np.zeros((10, 10, 3), np.float32))
+    with pytest.raises(InvalidInputError):
+        sm.match(
+            Features(np.zeros((2, 2), np.float32), np.zeros((2, 64), np.float32)),
+            Features(np.zeros((2, 2), np.float32), np.zeros((2, 128), np.float32)),
+        )
+    with pytest.raises(ConfigError):
+        SiftMatcher(ratio=1.5)
+
+
+def test_sift_threads_give_the_same_features(views: tuple) -> None:
+    _, imgs, _ = views
+    sm = SiftMatcher(max_features=500)
+    ref = sm.extract(imgs[0])
+    out: list[Features] = []
+    threads = [threading.Thread(target=lambda: out.append(sm.extract(imgs[0]))) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(out) == 3
+    for f in out:
+        np.testing.assert_array_equal(f.keypoints, ref.keypoints)
+        np.testing.assert_array_equal(f.descriptors, ref.descriptors)
+
+
+# --- LightGlue plumbing (random weights) -----------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def random_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    torch.manual_seed(0)
+    d = tmp_path_factory.mktemp("lightglue_weights")
+    torch.save(build_disk().state_dict(), d / DISK_FILE)
+    torch.save(build_lightglue().state_dict(), d / LIGHTGLUE_FILE)
+    return d
+
+
+@pytest.fixture
+def no_download(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Any attempt of kornia to fetch weights fails the test."""
+
+    def refuse(*args: object, **kwargs: object) -> None:
+        raise AssertionError("a weight download was attempted")
+
+    import kornia.feature.disk.disk as kdisk
+    import kornia.feature.lightglue as klg
+
+    monkeypatch.setattr(kdisk, "load_state_dict_from_url", refuse)
+    monkeypatch.setattr(klg, "load_state_dict_from_url", refuse)
+    monkeypatch.setattr(torch.hub, "load_state_dict_from_url", refuse)
+
+
+def test_lightglue_random_weights_plumbing(random_weights: Path, views: tuple, no_download: None) -> None:
+    _, imgs, _ = views
+    lgm = LightGlueMatcher(random_weights, max_keypoints=256)
+    assert isinstance(lgm, Matcher)
+    small = [im[::2, ::2].copy() for im in imgs]  # 160x120: not a multiple of 16, padding path
+    fa, fb = lgm.extract(small[0]), lgm.extract(small[1])
+    assert 0 < len(fa) <= 256 and fa.keypoints.dtype == np.float32
+    assert fa.descriptors.shape == (len(fa), 128)
+    assert fa.image_size == (160, 120)
+    assert np.all((fa.keypoints >= 0) & (fa.keypoints < [160, 120]))
+    m = lgm.match(fa, fb)
+    assert m.uv_a.shape == (len(m), 2) and m.uv_b.shape == (len(m), 2) and m.score.shape == (len(m),)
+    assert m.uv_a.dtype == np.float32 and m.score.dtype == np.float32
+    if len(m):  # every match is a pair of extracted keypoints
+        assert (m.uv_a[:, None] == fa.keypoints[None]).all(-1).any(1).all()
+    # zero features on one side: Matches of shape (0, 2)
+    empty = Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32))
+    m0 = lgm.match(empty, fb)
+    assert m0.uv_a.shape == (0, 2) and m0.score.shape == (0,)
+    # plain Features (no image size) still match
+    m1 = lgm.match(Features(fa.keypoints, fa.descriptors), Features(fb.keypoints, fb.descriptors))
+    assert m1.uv_a.shape[1:] == (2,)
+
+
+def test_lightglue_loads_reference_checkpoint_layouts(tmp_path: Path, no_download: None) -> None:
+    torch.manual_seed(1)
+    disk, glue = build_disk(), build_lightglue()
+    torch.save({"extractor": disk.state_dict()}, tmp_path / DISK_FILE)  # cvlab-epfl layout
+    old = {}
+    for k, v in glue.state_dict().items():  # cvg/LightGlue key names, no derived buffer
+        if k == "confidence_thresholds":
+            continue
+        for i in range(9):
+            k = k.replace(f"transformers.{i}.self_attn.", f"self_attn.{i}.")
+            k = k.replace(f"transformers.{i}.cross_attn.", f"cross_attn.{i}.")
+        old[k] = v
+    torch.save(old, tmp_path / LIGHTGLUE_FILE)
+    lgm = LightGlueMatcher(tmp_path)
+    for (k, v), v2 in zip(glue.state_dict().items(), lgm.lightglue.state_dict().values(), strict=True):
+        assert torch.equal(v, v2), k
+    assert not lgm.lightglue.training and not lgm.disk.training
+
+
+def test_lightglue_missing_or_bad_weights(tmp_path: Path, random_weights: Path, no_download: None) -> None:
+    with pytest.raises(BackendUnavailableError, match="does not exist"):
+        LightGlueMatcher(tmp_path / "nope")
+    with pytest.raises(BackendUnavailableError, match=DISK_FILE):
+        LightGlueMatcher(tmp_path)  # empty directory
+    (tmp_path / DISK_FILE).write_bytes(b"not a checkpoint")
+    (tmp_path / LIGHTGLUE_FILE).write_bytes((random_weights / LIGHTGLUE_FILE).read_bytes())
+    with pytest.raises(BackendUnavailableError, match="cannot read"):
+        LightGlueMatcher(tmp_path)
+    torch.save(lg_mod.build_disk().state_dict(), tmp_path / LIGHTGLUE_FILE)  # wrong model in the file
+    (tmp_path / DISK_FILE).write_bytes((random_weights / DISK_FILE).read_bytes())
+    with pytest.raises(BackendUnavailableError, match="does not fit"):
+        LightGlueMatcher(tmp_path)
+
+
+# --- registry --------------------------------------------------------------------------------------
+
+
+def test_registry(random_weights: Path, no_download: None) -> None:
+    clear_matcher_cache()
+    s1 = create_matcher("sift")
+    assert isinstance(s1, SiftMatcher) and create_matcher("sift") is s1
+    with pytest.raises(ConfigError, match="unknown matcher"):
+        create_matcher("orb")
+    with pytest.raises(BackendUnavailableError, match="SCARF_LIGHTGLUE_WEIGHTS"):
+        create_matcher("lightglue")
+    with pytest.raises(BackendUnavailableError):
+        create_matcher("lightglue", lightglue_weights=random_weights / "missing")
+    g1 = create_matcher("lightglue", lightglue_weights=random_weights)
+    assert isinstance(g1, LightGlueMatcher)
+    assert create_matcher("lightglue", lightglue_weights=str(random_weights)) is g1
+    clear_matcher_cache()
+    assert create_matcher("sift") is not s1
+
+
+# --- pair selection --------------------------------------------------------------------------------
+
+
+def test_select_pairs_overlapping_orbit_keeps_all() -> None:
+    T = orbit_trajectory(6, arc_deg=30.0)
+    Ks = np.broadcast_to(K, (6, 3, 3))
+    pairs = select_pairs(Ks, T, (H, W), np.full((6, 2), [0.5, 4.0]), max_previous=5)
+    expected = [(i, j) for i in range(6) for j in range(i - 1, -1, -1)]
+    assert pairs == expected
+    assert select_pairs(K, T, (H, W), np.full(6, 2.0), max_previous=2) == [
+        (i, j) for i in range(6) for j in range(i - 1, max(i - 2, 0) - 1, -1)
+    ]
+
+
+def test_select_pairs_drops_opposite_views() -> None:
+    c = np.zeros(3)
+    T = np.stack(
+        [
+            look_at(c, [0.0, 0.0, 1.0]),
+            look_at(np.array([0.1, 0.0, 0.0]), [0.1, 0.0, 1.0]),
+            look_at(c, [0.0, 0.0, -1.0]),  # looks the other way
+            look_at(np.array([0.0, 0.0, -0.05]), [0.0, 0.0, -1.0]),
+        ]
+    )
+    pairs = select_pairs(K, T, (H, W), np.full((4, 2), [0.3, 3.0]))
+    assert pairs == [(1, 0), (3, 2)]
+    frac = overlap_fraction(
+        np.broadcast_to(K, (4, 3, 3)),
+        T,
+        (H, W),
+        np.full((4, 2), [0.3, 3.0]),
+        np.array([[1, 0], [2, 0], [3, 2]]),
+    )
+    assert frac[0] > 0.5 and frac[1] == 0.0 and frac[2] > 0.5
+    # a camera turned by 55 degrees shares a sliver of the field of view: kept by default, dropped when a
+    # larger overlap share is required; the near-identical pair is kept either way
+    yaw = np.deg2rad(55.0)
+    T2 = np.stack(
+        [
+            look_at(c, [0.0, 0.0, 1.0]),
+            look_at(c, [np.sin(yaw), 0.0, np.cos(yaw)]),
+            look_at(c, [0.02, 0.0, 1.0]),
+        ]
+    )
+    rng2 = np.full((3, 2), [0.3, 3.0])
+    assert select_pairs(K, T2, (H, W), rng2) == [(1, 0), (2, 1), (2, 0)]
+    assert select_pairs(K, T2, (H, W), rng2, min_overlap=0.3) == [(2, 0)]
+
+
+def test_select_pairs_input_errors() -> None:
+    T = orbit_trajectory(3)
+    with pytest.raises(InvalidInputError):
+        select_pairs(K, T, (H, W), np.ones((2, 2)))
+    with pytest.raises(InvalidInputError):
+        select_pairs(K, T, (H, W), np.array([[1.0, 0.5]] * 3))
+    with pytest.raises(InvalidInputError):
+        select_pairs(np.eye(2), T, (H, W), np.ones(3))
+    assert select_pairs(K, T[:1], (H, W), np.ones(1)) == []

@@ -1,0 +1,161 @@
+"""Submap-level scale optimization on exact synthetic submaps of the analytic room."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from scarf_service.bench.global_bench import analytic_submaps
+from scarf_service.engine.submap_scale import (
+    SubmapLink,
+    optimize_submap_scales,
+    overlap_link,
+    schedule_window,
+    window_ids,
+)
+from scarf_service.errors import InvalidInputError
+
+N_SUB = 6
+ERRS = np.random.default_rng(7).uniform(0.9, 1.1, N_SUB)
+
+
+@pytest.fixture(scope="module")
+def exact() -> tuple[list, object]:
+    return analytic_submaps(N_SUB, scale_errors=ERRS)
+
+
+@pytest.fixture(scope="module")
+def noisy() -> tuple[list, object]:
+    return analytic_submaps(N_SUB, scale_errors=ERRS, depth_noise=0.03, seed=3)
+
+
+def _problem(subs: list) -> tuple[dict, dict, list[SubmapLink]]:
+    links = [overlap_link(a, b) for a, b in itertools.pairwise(subs)]
+    assert all(ln is not None for ln in links)
+    return ({s.submap_id: s.T_world_anchor for s in subs}, {s.submap_id: 1.0 for s in subs}, links)
+
+
+def test_overlap_link_same_pixel_same_world_point(exact: tuple) -> None:
+    subs, _ = exact
+    a, b = subs[1], subs[2]
+    ln = overlap_link(a, b, max_points=500, seed=1)
+    assert ln is not None and len(ln) == 500 and ln.kind == "overlap"
+    assert ln.info["shared_keyframes"] == [a.keyframe_ids[-1]] == [b.keyframe_ids[0]]
+    # With the true scales (1 / error) both ends of every correspondence are the same world point.
+    wa = a.world_points(scale=1 / ERRS[1])
+    wb = b.world_points(scale=1 / ERRS[2])
+    wa_l = ln.p_a @ (a.T_world_anchor[:3, :3].T / ERRS[1]) + a.T_world_anchor[:3, 3]
+    wb_l = ln.p_b @ (b.T_world_anchor[:3, :3].T / ERRS[2]) + b.T_world_anchor[:3, 3]
+    assert np.abs(wa_l - wb_l).max() < 1e-4
+    assert len(wa) > 0 and len(wb) > 0
+    # Deterministic in the seed; not-overlapping submaps give no link.
+    ln2 = overlap_link(a, b, max_points=500, seed=1)
+    assert ln2 is not None and np.array_equal(ln.p_a, ln2.p_a)
+    assert overlap_link(subs[0], subs[3]) is None
+
+
+@pytest.mark.parametrize("formulation", ["relative", "world"])
+def test_exact_scales_recovered(exact: tuple, formulation: str) -> None:
+    subs, _ = exact
+    poses, scales, links = _problem(subs)
+    res = optimize_submap_scales(poses, scales, links, formulation=formulation)
+    est = np.array([res.scales[s.submap_id] for s in subs])
+    # Absolute: the metric anchor baselines fix the common scale; the anchor prior does not bias it.
+    np.testing.assert_allclose(est * ERRS, 1.0, atol=1e-3)
+    rel = est / est[0]
+    np.testing.assert_allclose(rel, ERRS[0] / ERRS, rtol=1e-3)
+    assert res.optimized == [s.submap_id for s in subs] and res.fixed == []
+    for k, before in res.residual_before.items():
+        assert res.residual_after[k] < 1e-3 < before
+
+
+def test_relative_formulation_does_not_shrink_under_noise(noisy: tuple) -> None:
+    subs, _ = noisy
+    poses, scales, links = _problem(subs)
+    rel = optimize_submap_scales(poses, scales, links, formulation="relative")
+    world = optimize_submap_scales(poses, scales, links, formulation="world")
+    e_rel = np.array([rel.scales[s.submap_id] for s in subs]) * ERRS
+    e_world = np.array([world.scales[s.submap_id] for s in subs]) * ERRS
+    # 3% depth noise: the relative residual stays within 1% of the truth, relative and absolute ...
+    np.testing.assert_allclose(e_rel, 1.0, atol=0.01)
+    # ... while the literal world-frame residual is biased toward shrinking (method.md's pitfall).
+    assert e_world.mean() < 0.97
+
+
+def test_anchor_holds_absolute_scale_when_strong(exact: tuple) -> None:
+    subs, _ = exact
+    poses, scales, links = _problem(subs)
+    scales = {k: 1.0 / ERRS[0] if k == subs[0].submap_id else 1.0 for k in scales}
+    res = optimize_submap_scales(poses, scales, links, anchor=subs[0].submap_id, anchor_sigma=1e-6)
+    est = np.array([res.scales[s.submap_id] for s in subs])
+    np.testing.assert_allclose(est * ERRS, 1.0, atol=1e-3)
+    assert subs[0].submap_id in res.reason
+
+
+def test_window_fixes_outside_submaps(exact: tuple) -> None:
+    subs, _ = exact
+    poses, _, links = _problem(subs)
+    ids = [s.submap_id for s in subs]
+    truth = {sid: 1.0 / e for sid, e in zip(ids, ERRS, strict=True)}
+    # Older submaps already solved (at the truth); the latest 3 start at 1.
+    scales = {sid: (truth[sid] if k < N_SUB - 3 else 1.0) for k, sid in enumerate(ids)}
+    win = window_ids(ids, "latest3")
+    res = optimize_submap_scales(poses, scales, links, window=win, formulation="relative")
+    assert res.optimized == ids[-3:] and res.fixed == [ids[-4]]
+    for sid in ids[:-3]:
+        assert res.scales[sid] == scales[sid]  # untouched
+    for sid in win:
+        assert res.scales[sid] == pytest.approx(truth[sid], rel=1e-3)
+    assert "anchored" not in res.reason  # the fixed neighbour anchors the window
+    assert set(res.residual_before) == {ln.key for ln in links[-3:]}
+
+
+def test_loop_link_joins_components_and_outliers_are_downweighted(exact: tuple) -> None:
+    subs, _ = exact
+    poses, scales, links = _problem(subs)
+    ids = [s.submap_id for s in subs]
+    # Drop the middle overlap: two components, each anchored ...
+    split = links[:2] + links[3:]
+    res = optimize_submap_scales(poses, scales, split)
+    assert ids[0] in res.reason and ids[3] in res.reason
+    # ... a loop-style link between submaps 0 and 5 (exact points from the overlap chain's geometry)
+    # joins them again; 20% gross outliers in it do not pull the solution (Huber).
+    a, b = subs[0], subs[5]
+    w = a.world_points(scale=1 / ERRS[0])[::50][:400]
+    p_a = (w - a.T_world_anchor[:3, 3]) @ a.T_world_anchor[:3, :3] * ERRS[0]
+    p_b = (w - b.T_world_anchor[:3, 3]) @ b.T_world_anchor[:3, :3] * ERRS[5]
+    p_b[::5] += np.random.default_rng(0).normal(0, 1.0, p_b[::5].shape)
+    loop = SubmapLink(a.submap_id, b.submap_id, p_a, p_b, kind="loop")
+    res = optimize_submap_scales(poses, scales, [*split, loop])
+    est = np.array([res.scales[s.submap_id] for s in subs])
+    np.testing.assert_allclose(est * ERRS, 1.0, atol=5e-3)
+    assert res.reason.count("s0") == 1
+
+
+def test_windows_and_schedule() -> None:
+    ids = [f"s{k}" for k in range(12)]
+    assert window_ids(ids, "latest3") == ids[-3:]
+    assert window_ids(ids, "latest10") == ids[-10:]
+    assert window_ids(ids, "all") == ids
+    assert window_ids(ids[:2], "latest3") == ids[:2]
+    assert [schedule_window(n) for n in range(1, 11)] == ["latest3"] * 4 + ["latest10"] + ["latest3"] * 4 + [
+        "latest10"]
+    with pytest.raises(InvalidInputError):
+        window_ids(ids, "latest5")  # type: ignore[arg-type]
+    with pytest.raises(InvalidInputError):
+        schedule_window(0)
+
+
+def test_degenerate_inputs() -> None:
+    T = np.eye(4)
+    res = optimize_submap_scales({"a": T}, {"a": 1.3}, [])
+    assert res.scales == {"a": 1.3} and res.optimized == [] and "no links" in res.reason
+    pa = np.zeros((5, 3), np.float32)
+    with pytest.raises(InvalidInputError, match="no pose"):
+        optimize_submap_scales({"a": T}, {"a": 1.0}, [SubmapLink("a", "b", pa, pa)])
+    with pytest.raises(InvalidInputError):
+        SubmapLink("a", "b", pa, pa[:3])
+    with pytest.raises(InvalidInputError):
+        optimize_submap_scales({"a": T}, {"a": -1.0}, [])
