@@ -87,19 +87,21 @@ def neighbours_study(neighbours: tuple[int, ...] = (1, 2, 3), noise_m: float = 0
     err = float(sub.scene.distance_to_surface(base.points).mean())
     res: dict = {"noise_m": noise_m, "unfused_mean_dist_m": err, "n_input": base.n_input}
     for k in neighbours:
-        times = []
+        cpu = []
         for _ in range(repeats):
-            t0 = time.perf_counter()
+            c0 = time.process_time()
             out = fuse_frames(*args, neighbours=k)
-            times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+        dist = sub.scene.distance_to_surface(out.points)
         res[f"k{k}"] = {"fused_fraction": out.fused_fraction, "n_points": out.n_points,
-                        "mean_dist_m": float(sub.scene.distance_to_surface(out.points).mean()),
-                        "median_s": float(np.median(times))}
+                        "mean_dist_m": float(dist.mean()), "p90_dist_m": float(np.quantile(dist, 0.9)),
+                        "cpu_min_s": float(np.min(cpu))}
     return res
 
 
 def main() -> None:
-    print(json.dumps({"bench_fusion": bench_fusion(10), "neighbours_study": neighbours_study()}, indent=2))
+    print(json.dumps({"bench_fusion": bench_fusion(10),
+                      "neighbours_study": [neighbours_study(noise_m=s) for s in (0.005, 0.01, 0.02)]}, indent=2))
 
 
 if __name__ == "__main__":

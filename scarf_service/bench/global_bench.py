@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import itertools
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -115,9 +115,17 @@ def _chain_problem(n: int, m: int, seed: int = 0) -> tuple[dict, dict, list]:
     return poses, scales, links
 
 
+def _timed(fn: Callable[[], object]) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of this process) of one call: on a shared machine the CPU time is the
+    better estimate of what one unloaded core needs."""
+    w0, c0 = time.perf_counter(), time.process_time()
+    fn()
+    return time.perf_counter() - w0, time.process_time() - c0
+
+
 def bench_submap_opt(repeats: int = 5) -> dict[str, float]:
-    """Median seconds of a window of 3, a window of 10 (with fixed neighbours) and a global solve over
-    500 submaps, ~1000 correspondences per overlap."""
+    """Min wall and CPU seconds of a window of 3, a window of 10 (with a fixed neighbour) and a global
+    solve over 500 submaps, 1000 correspondences per overlap."""
     from scarf_service.engine.submap_scale import optimize_submap_scales
 
     out: dict[str, float] = {}
@@ -126,12 +134,10 @@ def bench_submap_opt(repeats: int = 5) -> dict[str, float]:
     cases = (("window3", ids[-3:], 3), ("window10", ids[-10:], 10), ("global500", None, None))
     for name, win, n_links in cases:
         sub = links if n_links is None else links[-n_links:]
-        times = []
-        for _ in range(repeats if n_links else max(1, repeats // 2)):
-            t0 = time.perf_counter()
-            optimize_submap_scales(poses, scales, sub, window=win)
-            times.append(time.perf_counter() - t0)
-        out[f"{name}_s"] = float(np.median(times))
+        runs = [_timed(lambda sub=sub, win=win: optimize_submap_scales(poses, scales, sub, window=win))
+                for _ in range(repeats if n_links else max(1, repeats // 2))]
+        out[f"{name}_wall_s"] = min(r[0] for r in runs)
+        out[f"{name}_cpu_s"] = min(r[1] for r in runs)
     return out
 
 
@@ -146,12 +152,13 @@ def _image_like_cloud(rng: np.random.Generator, w: int, h: int) -> np.ndarray:
 
 
 def bench_assembly(n_points: int = 10_000_000, n_submaps: int = 200, voxel_size: float = 0.02,
-                   layout: str = "image") -> dict[str, float]:
+                   layout: str = "image", repeats: int = 3) -> dict[str, float]:
     """Seconds to assemble ``n_points`` (in ``n_submaps`` submaps) into a confidence-filtered (25th
     percentile), voxelized global map: cold, warm (nothing moved), after moving 10% of the submaps,
-    and without voxels. ``layout``: "image" (scan-ordered surfaces of consecutive, overlapping
-    submaps 5 cm apart, like real maps) or "random" (uniform points in 4 m cubes: worst case, almost
-    no voxel holds two points)."""
+    and without voxels (min wall and CPU seconds over ``repeats``: this machine is shared).
+    ``layout``: "image" (scan-ordered surfaces of consecutive, overlapping submaps 5 cm apart, like
+    real maps) or "random" (uniform points in 4 m cubes: worst case, almost no voxel holds two points).
+    """
     from scarf_service.engine.global_map import GlobalMapAssembler, SubmapPoints
 
     rng = np.random.default_rng(0)
@@ -173,22 +180,19 @@ def bench_assembly(n_points: int = 10_000_000, n_submaps: int = 200, voxel_size:
         scales[sid] = 1.0
     asm = GlobalMapAssembler()
     out: dict[str, float] = {"n_points": float(sum(len(s.points) for s in subs.values()))}
-    t0 = time.perf_counter()
-    cloud = asm.assemble(subs, poses, scales, voxel_size=voxel_size)
-    out["cold_s"] = time.perf_counter() - t0
-    out["output_points"] = float(len(cloud.points))
-    t0 = time.perf_counter()
-    asm.assemble(subs, poses, scales, voxel_size=voxel_size)
-    out["warm_s"] = time.perf_counter() - t0
-    for sid in list(subs)[:: 10]:
-        poses[sid] = poses[sid].copy()
-        poses[sid][:3, 3] += 0.01
-    t0 = time.perf_counter()
-    asm.assemble(subs, poses, scales, voxel_size=voxel_size)
-    out["moved10pct_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    asm.assemble(subs, poses, scales, voxel_size=None)
-    out["no_voxel_s"] = time.perf_counter() - t0
+    out["cold_wall_s"], out["cold_cpu_s"] = _timed(lambda: asm.assemble(subs, poses, scales, voxel_size=voxel_size))
+    out["output_points"] = float(len(asm.assemble(subs, poses, scales, voxel_size=voxel_size)))
+    runs: dict[str, list[tuple[float, float]]] = {"warm": [], "moved10pct": [], "no_voxel": []}
+    for r in range(repeats):
+        runs["warm"].append(_timed(lambda: asm.assemble(subs, poses, scales, voxel_size=voxel_size)))
+        for sid in list(subs)[r % 10:: 10]:
+            poses[sid] = poses[sid].copy()
+            poses[sid][:3, 3] += 0.01
+        runs["moved10pct"].append(_timed(lambda: asm.assemble(subs, poses, scales, voxel_size=voxel_size)))
+        runs["no_voxel"].append(_timed(lambda: asm.assemble(subs, poses, scales, voxel_size=None)))
+    for name, rs in runs.items():
+        out[f"{name}_wall_s"] = min(x[0] for x in rs)
+        out[f"{name}_cpu_s"] = min(x[1] for x in rs)
     return out
 
 

@@ -102,14 +102,18 @@ def synthetic_submap(n_frames: int = 6, width: int = BENCH_WIDTH, height: int = 
 
 
 def _time(fn: Callable[[], object], repeats: int) -> dict:
+    """Wall-clock median / p90 / min (ms) and the median process CPU time (ms; less sensitive to other
+    processes on a shared machine)."""
     fn()  # warm-up (imports, caches)
-    ts = []
+    ts, cs = [], []
     for _ in range(max(1, repeats)):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         ts.append((time.perf_counter() - t0) * 1e3)
+        cs.append((time.process_time() - c0) * 1e3)
     a = np.asarray(ts)
-    return {"median_ms": float(np.median(a)), "p90_ms": float(np.percentile(a, 90)), "repeats": len(a)}
+    return {"median_ms": float(np.median(a)), "p90_ms": float(np.percentile(a, 90)), "min_ms": float(a.min()),
+            "cpu_median_ms": float(np.median(cs)), "repeats": len(a)}
 
 
 def _one_thread() -> None:
@@ -184,17 +188,30 @@ def _smooth_field(rng: np.random.Generator, n: int, h: int, w: int,
     return (c00 * (1 - fy) * (1 - fx) + c01 * (1 - fy) * fx + c10 * fy * (1 - fx) + c11 * fy * fx)
 
 
+def _variants(formulations: tuple[str, ...], anchors: tuple[int | None, ...],
+              translation_sigmas: tuple[float | None, ...]) -> list[tuple[str, int | None, float | None]]:
+    """(formulation, anchor, translation_sigma) combinations; only "relative" has translation offsets."""
+    out = []
+    for f in formulations:
+        for a in anchors:
+            for t in (translation_sigmas if f == "relative" else (None,)):
+                out.append((f, a, t))
+    return out
+
+
 def compare_formulations(*, trajectory: str = "line", baselines: tuple[float, ...] = (0.02, 0.05, 0.1, 0.3),
                          scale_error: float = 0.1, white_noise: float = 0.02, smooth_noise: float = 0.02,
-                         pixel_noise: float = 0.5, outlier_fraction: float = 0.1,
+                         pixel_noise: float = 0.5, outlier_fraction: float = 0.1, pose_noise_m: float = 0.0,
                          seeds: tuple[int, ...] = (0, 1, 2),
                          width: int = 160, height: int = 120, matches_per_pair: int = 200,
                          formulations: tuple[str, ...] = ("world3d", "relative", "logdepth"),
-                         anchors: tuple[int | None, ...] = (None, 0)) -> list[dict]:
+                         anchors: tuple[int | None, ...] = (None, 0),
+                         translation_sigmas: tuple[float | None, ...] = (None, 0.02)) -> list[dict]:
     """Scale recovery of each formulation on noisy synthetic submaps (6 frames).
 
     Depth of frame i = exact * (1 + e_i) * (1 + white * N(0,1) per pixel + smooth * field), e_i uniform in
-    +-``scale_error``; matches exact plus ``pixel_noise`` px Gaussian noise, ``outlier_fraction`` random.
+    +-``scale_error``; matches exact plus ``pixel_noise`` px Gaussian noise, ``outlier_fraction`` random;
+    the optimizer gets translations with ``pose_noise_m`` Gaussian noise per axis.
     -> one row per (baseline, formulation, anchor): RMS and max over frames and seeds of
     |s_i (1 + e_i) - 1| (the remaining relative depth-scale error) and the median solved scale.
     """
@@ -214,19 +231,22 @@ def compare_formulations(*, trajectory: str = "line", baselines: tuple[float, ..
             for p in sm.pairs:
                 p.uv_i = (p.uv_i + pixel_noise * rng.normal(size=p.uv_i.shape)).astype(np.float32)
                 p.uv_j = (p.uv_j + pixel_noise * rng.normal(size=p.uv_j.shape)).astype(np.float32)
+            if pose_noise_m > 0:  # the optimizer sees noisy SLAM translations
+                sm.T_world_cam = sm.T_world_cam.copy()
+                sm.T_world_cam[:, :3, 3] += pose_noise_m * rng.normal(size=(6, 3))
             subs.append((sm, depth, e))
-        for form in formulations:
-            for anchor in anchors:
-                errs, meds = [], []
-                for sm, depth, e in subs:
-                    res = optimize_frame_scales(depth, depth > 0, sm.K, sm.T_world_cam, sm.pairs,
-                                                formulation=form, anchor=anchor)  # type: ignore[arg-type]
-                    errs.append(res.scales * (1 + e) - 1)
-                    meds.append(float(np.median(res.scales)))
-                err = np.abs(np.concatenate(errs))
-                rows.append({"baseline_m": b, "formulation": form, "anchor": anchor,
-                             "rms_err": float(np.sqrt(np.mean(err**2))), "max_err": float(err.max()),
-                             "median_scale": float(np.median(meds))})
+        for form, anchor, ts in _variants(formulations, anchors, translation_sigmas):
+            errs, meds = [], []
+            for sm, depth, e in subs:
+                res = optimize_frame_scales(depth, depth > 0, sm.K, sm.T_world_cam, sm.pairs,
+                                            formulation=form,  # type: ignore[arg-type]
+                                            anchor=anchor, translation_sigma=ts)
+                errs.append(res.scales * (1 + e) - 1)
+                meds.append(float(np.median(res.scales)))
+            err = np.abs(np.concatenate(errs))
+            rows.append({"baseline_m": b, "formulation": form, "anchor": anchor, "translation_sigma": ts,
+                         "rms_err": float(np.sqrt(np.mean(err**2))), "max_err": float(err.max()),
+                         "median_scale": float(np.median(meds))})
     return rows
 
 
@@ -269,13 +289,17 @@ def _sift_pairs(images: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray, pair
 def bench_7scenes_frame_scale(data_dir: str, starts: tuple[int, ...] = (0, 150, 300, 450, 600, 750),
                               step: int = 3, n_frames: int = 6, scale_error: float = 0.1, seed: int = 0,
                               formulations: tuple[str, ...] = ("world3d", "relative", "logdepth"),
-                              anchors: tuple[int | None, ...] = (None, 0)) -> list[dict]:
+                              anchors: tuple[int | None, ...] = (None, 0),
+                              translation_sigmas: tuple[float | None, ...] = (None, 0.02),
+                              matches: str = "sift") -> list[dict]:
     """Scale recovery on real 7-Scenes frames: Kinect depth (metric, consistent with the KinectFusion
-    poses, colour-depth misregistration of a few pixels) scaled per frame by (1 + e_i), SIFT matches
-    verified with the ground-truth poses. ``starts``/``step`` are dataset frame numbers (the stored
-    subset is every 3rd frame of a 30 Hz stream: step 3 = 0.1 s). -> per (formulation, anchor,
-    corrupted or not): RMS / max of |s_i (1 + e_i) - 1| over all frames of all submaps, and the
-    smallest solved scale."""
+    poses, colour-depth misregistration of a few pixels) scaled per frame by (1 + e_i). ``matches``:
+    "sift" (OpenCV SIFT on the colour images, verified with the ground-truth poses; sees the
+    misregistration) or "transfer" (pixels moved with the Kinect depth and poses: depth-consistent).
+    ``starts``/``step`` are dataset frame numbers (the stored subset is every 3rd frame of a 30 Hz
+    stream: step 3 = 0.1 s). -> per (formulation, anchor, translation_sigma, corrupted or not): RMS /
+    max of |s_i (1 + e_i) - 1| over all frames of all submaps, the same after removing each submap's
+    common factor (consistency), and the smallest solved scale."""
     from pathlib import Path
 
     import cv2
@@ -294,29 +318,32 @@ def bench_7scenes_frame_scale(data_dir: str, starts: tuple[int, ...] = (0, 150, 
         U, _, Vt = np.linalg.svd(T[:, :3, :3])  # KinectFusion rotations are orthonormal to ~1e-4 only
         T[:, :3, :3] = U @ Vt
         K = np.repeat(K1[None], n_frames, axis=0)
-        pairs = _sift_pairs(imgs, K, T)
+        if matches == "sift":
+            pairs = _sift_pairs(imgs, K, T)
+        else:
+            pairs = [exact_matches(depth, K, T, i, j, 300, rng) for i in range(n_frames)
+                     for j in range(max(0, i - 5), i)]
         e = rng.uniform(-scale_error, scale_error, n_frames)
         baseline = float(np.median(np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)))
         subs.append((depth, K, T, pairs, e, baseline))
     rows = []
-    for form in formulations:
-        for anchor in anchors:
-            for corrupt in (False, True):
-                errs, smin = [], []
-                for depth, K, T, pairs, e, _ in subs:
-                    ee = e if corrupt else np.zeros_like(e)
-                    d = (depth * (1 + ee)[:, None, None]).astype(np.float32)
-                    res = optimize_frame_scales(d, d > 0, K, T, pairs, formulation=form,  # type: ignore[arg-type]
-                                                anchor=anchor)
-                    errs.append(res.scales * (1 + ee) - 1)
-                    smin.append(float(res.scales.min()))
-                err = np.abs(np.concatenate(errs))
-                # consistency: the same after removing each submap's common factor (geometric mean)
-                cons = np.abs(np.concatenate([(1 + x) / np.exp(np.mean(np.log1p(x))) - 1 for x in errs]))
-                rows.append({"formulation": form, "anchor": anchor, "corrupted": corrupt,
-                             "rms_err": float(np.sqrt(np.mean(err**2))), "max_err": float(err.max()),
-                             "rms_consistency_err": float(np.sqrt(np.mean(cons**2))),
-                             "min_scale": float(min(smin)),
-                             "median_baseline_m": float(np.median([s[5] for s in subs])),
-                             "matches_per_pair": float(np.mean([len(p.uv_i) for s in subs for p in s[3]]))})
+    for form, anchor, ts in _variants(formulations, anchors, translation_sigmas):
+        for corrupt in (False, True):
+            errs, smin = [], []
+            for depth, K, T, pairs, e, _ in subs:
+                ee = e if corrupt else np.zeros_like(e)
+                d = (depth * (1 + ee)[:, None, None]).astype(np.float32)
+                res = optimize_frame_scales(d, d > 0, K, T, pairs, formulation=form,  # type: ignore[arg-type]
+                                            anchor=anchor, translation_sigma=ts)
+                errs.append(res.scales * (1 + ee) - 1)
+                smin.append(float(res.scales.min()))
+            err = np.abs(np.concatenate(errs))
+            # consistency: the same after removing each submap's common factor (geometric mean)
+            cons = np.abs(np.concatenate([(1 + x) / np.exp(np.mean(np.log1p(x))) - 1 for x in errs]))
+            rows.append({"formulation": form, "anchor": anchor, "translation_sigma": ts, "corrupted": corrupt,
+                         "rms_err": float(np.sqrt(np.mean(err**2))), "max_err": float(err.max()),
+                         "rms_consistency_err": float(np.sqrt(np.mean(cons**2))),
+                         "min_scale": float(min(smin)),
+                         "median_baseline_m": float(np.median([s[5] for s in subs])),
+                         "matches_per_pair": float(np.mean([len(p.uv_i) for s in subs for p in s[3]]))})
     return rows

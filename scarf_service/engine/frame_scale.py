@@ -42,6 +42,8 @@ DEFAULT_MIN_MATCHES = 20  # valid matches for a pair to count as an edge
 DEFAULT_MIN_FRAMES = 3  # frames of a component for it to be optimized
 DEFAULT_MAX_ITERATIONS = 20  # Levenberg-Marquardt iterations per solve (Huber weights renewed at each)
 # Expected inlier residual size per formulation (its units): whitens the data against the log-scale priors.
+MAX_ABS_LOG_SCALE = 5.0  # residuals are evaluated with |a| clipped to this (s in [0.0067, 148])
+DEFAULT_TRANSLATION_SIGMA = 0.02  # m: uncertainty of a pair's relative translation (SLAM, ~2 cm)
 DEFAULT_SIGMA: dict[str, float] = {"relative": 0.02, "world3d": 0.05, "logdepth": 0.02}
 _DIM: dict[str, int] = {"relative": 3, "world3d": 3, "logdepth": 2}
 BILINEAR_REL_TOL = 0.05  # neighbouring depths within 5 % of each other are interpolated, else nearest
@@ -209,14 +211,17 @@ def _gather(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T: np.ndarray,
     return _MatchSet(fi, fj, A, B, dt, dI, dJ, T[fi, :3, 2], T[fj, :3, 2], wts, pair)
 
 
-def _residuals(ms: _MatchSet, a: np.ndarray, formulation: str, jacobians: bool = True
-               ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+def _residuals(ms: _MatchSet, a: np.ndarray, formulation: str, jacobians: bool = True,
+               delta: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Residuals ``(M, dim)`` at log-scales ``a`` (indexed like ms.fi/ms.fj) and their derivatives with
-    respect to a_I and a_J, each ``(M, dim)``."""
+    respect to a_I and a_J, each ``(M, dim)``. ``delta`` ``(P, 3)``: per-pair offsets (m, world) added to
+    the translation difference (relative and world3d only)."""
+    a = np.clip(a, -MAX_ABS_LOG_SCALE, MAX_ABS_LOG_SCALE)  # trial steps of the optimizer stay finite
     sI = np.exp(a[ms.fi])[:, None]
     sJ = np.exp(a[ms.fj])[:, None]
+    dt = ms.dt if delta is None else ms.dt + delta[ms.pair]
     if formulation == "world3d":
-        r = sI * ms.A - sJ * ms.B + ms.dt
+        r = sI * ms.A - sJ * ms.B + dt
         if not jacobians:
             return r, None, None
         return r, sI * ms.A, -sJ * ms.B
@@ -227,7 +232,7 @@ def _residuals(ms: _MatchSet, a: np.ndarray, formulation: str, jacobians: bool =
         hJ = 0.5 * sJ * ms.dJ[:, None]
         invD = 1.0 / (hI + hJ)
         r = sA - sB
-        r += ms.dt
+        r += dt
         r *= invD
         if not jacobians:
             return r, None, None
@@ -280,29 +285,6 @@ def _components(n: int, edges: list[tuple[int, int]]) -> list[list[int]]:
     return sorted(groups.values(), key=lambda g: g[0])
 
 
-def _linearize(ms: _MatchSet, a: np.ndarray, formulation: str, base_w: np.ndarray, huber_k: float | None,
-               inv_sigma: float) -> tuple[float, np.ndarray, np.ndarray]:
-    """Robust data term at ``a``: (cost sum 2 rho(|r|) / sigma^2, IRLS gradient ``(nc,)``, IRLS Gauss-Newton
-    Hessian ``(nc, nc)``), with Huber weights psi(n)/n recomputed from the current residuals and
-    accumulated per frame pair with bincount (no loop over matches). ``huber_k=None``: plain least squares."""
-    nc = len(a)
-    r, jI, jJ = _residuals(ms, a, formulation)
-    assert jI is not None and jJ is not None
-    nrm = np.sqrt(np.einsum("md,md->m", r, r))
-    cost, w = _huber(nrm, huber_k)
-    w = w * base_w * inv_sigma**2
-    II = ms.fi * nc + ms.fi
-    JJ = ms.fj * nc + ms.fj
-    IJ = ms.fi * nc + ms.fj
-    H = (np.bincount(II, w * np.einsum("md,md->m", jI, jI), nc * nc)
-         + np.bincount(JJ, w * np.einsum("md,md->m", jJ, jJ), nc * nc)).reshape(nc, nc)
-    HIJ = np.bincount(IJ, w * np.einsum("md,md->m", jI, jJ), nc * nc).reshape(nc, nc)
-    H += HIJ + HIJ.T
-    g = (np.bincount(ms.fi, w * np.einsum("md,md->m", jI, r), nc)
-         + np.bincount(ms.fj, w * np.einsum("md,md->m", jJ, r), nc))
-    return float(base_w @ cost) * inv_sigma**2, g, H
-
-
 def _huber(nrm: np.ndarray, k: float | None) -> tuple[np.ndarray, np.ndarray]:
     """Per-match (2 rho(n), IRLS weight psi(n)/n) of the Huber kernel on residual norms ``n``."""
     if k is None:
@@ -311,18 +293,124 @@ def _huber(nrm: np.ndarray, k: float | None) -> tuple[np.ndarray, np.ndarray]:
     return np.where(inl, nrm * nrm, 2.0 * k * nrm - k * k), np.where(inl, 1.0, k / np.maximum(nrm, 1e-300))
 
 
-def _robust_cost(ms: _MatchSet, a: np.ndarray, formulation: str, base_w: np.ndarray, huber_k: float | None,
-                 inv_sigma: float) -> float:
-    r, _, _ = _residuals(ms, a, formulation, jacobians=False)
-    cost, _ = _huber(np.sqrt(np.einsum("md,md->m", r, r)), huber_k)
-    return float(base_w @ cost) * inv_sigma**2
+@dataclass
+class _Objective:
+    """The robust cost of one component as a function of its log-scales.
+
+    base_w ``(M,)``: prior weights (0 = rejected); huber_k: Huber threshold on |r| (None = least
+    squares); inv_sigma: 1 / expected inlier residual; inv_tsig2: 1 / translation_sigma^2 (m^-2), or
+    None for no per-pair translation offsets. With offsets, every pair gets a nuisance 3-vector
+    ``delta_p`` (m, world) added to its translation difference, with prior sigma ``translation_sigma``;
+    it is eliminated in closed form (variable projection; its normal matrix is a multiple of I3), so
+    the absolute scale is decided by a pair's baseline only to the extent the baseline exceeds the
+    translation uncertainty, while relative scales keep their full information.
+    """
+
+    ms: _MatchSet
+    formulation: str
+    base_w: np.ndarray
+    huber_k: float | None
+    inv_sigma: float
+    inv_tsig2: float | None
+
+    def __post_init__(self) -> None:
+        self.n_pairs = int(self.ms.pair.max()) + 1 if len(self.ms) else 0
+        # world3d: the offsets would absorb the baseline term, its only defence against collapse
+        self.use_offsets = self.inv_tsig2 is not None and self.formulation == "relative"
+        if self.use_offsets:
+            self.pair_i = np.zeros(self.n_pairs, np.int64)
+            self.pair_j = np.zeros(self.n_pairs, np.int64)
+            self.pair_i[self.ms.pair] = self.ms.fi
+            self.pair_j[self.ms.pair] = self.ms.fj
+
+    def _bincount3(self, weights: np.ndarray) -> np.ndarray:
+        """Per-pair sums ``(P, 3)`` of per-match 3-vectors ``(M, 3)``."""
+        idx = (self.ms.pair[:, None] * 3 + np.arange(3)).ravel()
+        return np.bincount(idx, weights.ravel(), 3 * self.n_pairs).reshape(self.n_pairs, 3)
+
+    def _relative_terms(self, a: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Relative residuals with the least-squares offsets: (r, sA, sB, hI, hJ, invD, offset cost)."""
+        ms = self.ms
+        a = np.clip(a, -MAX_ABS_LOG_SCALE, MAX_ABS_LOG_SCALE)
+        sI = np.exp(a[ms.fi])[:, None]
+        sJ = np.exp(a[ms.fj])[:, None]
+        sA = sI * ms.A
+        sB = sJ * ms.B
+        hI = 0.5 * sI * ms.dI[:, None]
+        hJ = 0.5 * sJ * ms.dJ[:, None]
+        invD = 1.0 / (hI + hJ)
+        r = sA - sB
+        r += ms.dt
+        r *= invD
+        wm = (self.base_w * self.inv_sigma**2)[:, None] * invD
+        h = np.bincount(ms.pair, (wm * invD)[:, 0], self.n_pairs) + self.inv_tsig2
+        delta = -self._bincount3(wm * r) / h[:, None]  # (P, 3) metres, world frame
+        r += delta[ms.pair] * invD
+        return r, sA, sB, hI, hJ, invD, float(self.inv_tsig2 * np.einsum("pk,pk->", delta, delta))
+
+    def cost(self, a: np.ndarray) -> float:
+        """sum 2 rho(|r|) / sigma^2 (+ offset prior)."""
+        if self.use_offsets:
+            r, *_, c_off = self._relative_terms(a)
+        else:
+            r, _, _ = _residuals(self.ms, a, self.formulation, jacobians=False)
+            c_off = 0.0
+        c, _ = _huber(np.sqrt(np.einsum("md,md->m", r, r)), self.huber_k)
+        return float(self.base_w @ c) * self.inv_sigma**2 + c_off
+
+    def linearize(self, a: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        """(cost, IRLS gradient ``(nc,)``, IRLS Gauss-Newton Hessian ``(nc, nc)`` with the offsets
+        eliminated by Schur complement), Huber weights psi(n)/n from the current residuals, all
+        accumulated per frame pair with bincount (no loop over matches)."""
+        ms = self.ms
+        nc = len(a)
+        if self.use_offsets:
+            r, sA, sB, hI, hJ, invD, c_off = self._relative_terms(a)
+            jI = sA - r * hI
+            jI *= invD
+            jJ = sB + r * hJ
+            jJ *= -invD
+        else:
+            r, jI, jJ = _residuals(ms, a, self.formulation)
+            assert jI is not None and jJ is not None
+            c_off = 0.0
+        nrm = np.sqrt(np.einsum("md,md->m", r, r))
+        c, w = _huber(nrm, self.huber_k)
+        w = w * self.base_w * self.inv_sigma**2
+        II = ms.fi * nc + ms.fi
+        JJ = ms.fj * nc + ms.fj
+        IJ = ms.fi * nc + ms.fj
+        H = (np.bincount(II, w * np.einsum("md,md->m", jI, jI), nc * nc)
+             + np.bincount(JJ, w * np.einsum("md,md->m", jJ, jJ), nc * nc)).reshape(nc, nc)
+        HIJ = np.bincount(IJ, w * np.einsum("md,md->m", jI, jJ), nc * nc).reshape(nc, nc)
+        H += HIJ + HIJ.T
+        g = (np.bincount(ms.fi, w * np.einsum("md,md->m", jI, r), nc)
+             + np.bincount(ms.fj, w * np.einsum("md,md->m", jJ, r), nc))
+        if self.use_offsets:
+            wd = w[:, None] * invD  # (M, 1)
+            h = np.bincount(ms.pair, (wd * invD)[:, 0], self.n_pairs) + self.inv_tsig2
+            GI = self._bincount3(wd * jI)
+            GJ = self._bincount3(wd * jJ)
+            pi, pj = self.pair_i, self.pair_j
+            S = np.bincount(pi * nc + pi, np.einsum("pk,pk->p", GI, GI) / h, nc * nc)
+            S += np.bincount(pj * nc + pj, np.einsum("pk,pk->p", GJ, GJ) / h, nc * nc)
+            SIJ = np.bincount(pi * nc + pj, np.einsum("pk,pk->p", GI, GJ) / h, nc * nc).reshape(nc, nc)
+            H -= S.reshape(nc, nc) + SIJ + SIJ.T
+        return float(self.base_w @ c) * self.inv_sigma**2 + c_off, g, H
+
+    def residuals(self, a: np.ndarray) -> np.ndarray:
+        """Per-match residuals ``(M, dim)`` at ``a`` (with the offsets, when used)."""
+        if self.use_offsets:
+            return self._relative_terms(a)[0]
+        return _residuals(self.ms, a, self.formulation, jacobians=False)[0]
 
 
 def _solve_component(ms: _MatchSet, frames: list[int], formulation: str, *, huber_k: float, sigma: float,
                      prior_sigma: float, anchor: int | None, anchor_sigma: float, max_iterations: int,
-                     reject_outliers: bool) -> tuple[np.ndarray, int]:
+                     reject_outliers: bool, translation_sigma: float | None
+                     ) -> tuple[np.ndarray, int, np.ndarray]:
     """Robust solve of one component (ms indexes frames locally, 0..len(frames)-1) -> (log-scales,
-    Levenberg-Marquardt iterations).
+    Levenberg-Marquardt iterations, final residuals ``(M, dim)``).
 
     One GTSAM problem with a single ``CustomFactor`` over the component's log-scales. Its callback
     evaluates every residual in numpy and, as GTSAM's own robust noise models do, recomputes the Huber
@@ -338,16 +426,17 @@ def _solve_component(ms: _MatchSet, frames: list[int], formulation: str, *, hube
     if anchor_local is not None:
         prior_info[anchor_local] += 1.0 / anchor_sigma**2
     inv_sigma = 1.0 / sigma
+    inv_tsig2 = None if translation_sigma is None else 1.0 / translation_sigma**2
 
-    def make_error(base_w: np.ndarray, k: float | None):
+    def make_error(obj: _Objective):
         def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
             a = np.array([values.atDouble(c) for c in range(nc)])
             out = np.zeros(nc + 1)
             prior_cost = float(prior_info @ (a * a))
             if H is None:
-                out[nc] = np.sqrt(_robust_cost(ms, a, formulation, base_w, k, inv_sigma) + prior_cost)
+                out[nc] = np.sqrt(obj.cost(a) + prior_cost)
                 return out
-            cost, g, Hm = _linearize(ms, a, formulation, base_w, k, inv_sigma)
+            cost, g, Hm = obj.linearize(a)
             g = g + prior_info * a
             Hm[np.diag_indices(nc)] += prior_info
             L = np.linalg.cholesky(Hm)
@@ -368,24 +457,24 @@ def _solve_component(ms: _MatchSet, frames: list[int], formulation: str, *, hube
     params.setRelativeErrorTol(1e-9)
     params.setAbsoluteErrorTol(1e-14)
 
-    def solve(a0: np.ndarray, base_w: np.ndarray) -> tuple[np.ndarray, int]:
+    def solve(a0: np.ndarray, base_w: np.ndarray) -> tuple[np.ndarray, int, _Objective]:
         graph = gtsam.NonlinearFactorGraph()
-        graph.add(gtsam.CustomFactor(noise, list(range(nc)), make_error(base_w, huber_k)))
+        obj = _Objective(ms, formulation, base_w, huber_k, inv_sigma, inv_tsig2)
+        graph.add(gtsam.CustomFactor(noise, list(range(nc)), make_error(obj)))
         init = gtsam.Values()
         for c in range(nc):
             init.insert(c, float(a0[c]))
         opt = gtsam.LevenbergMarquardtOptimizer(graph, init, params)
         sol = opt.optimize()
-        return np.array([sol.atDouble(c) for c in range(nc)]), int(opt.iterations())
+        return np.array([sol.atDouble(c) for c in range(nc)]), int(opt.iterations()), obj
 
-    a, iters = solve(np.zeros(nc), ms.w)
+    a, iters, obj = solve(np.zeros(nc), ms.w)
     if reject_outliers:
-        r, _, _ = _residuals(ms, a, formulation, jacobians=False)
-        keep = np.sqrt(np.einsum("md,md->m", r, r)) <= huber_k
+        keep = np.sqrt(np.einsum("md,md->m", *(obj.residuals(a),) * 2)) <= huber_k
         if 0 < keep.sum() < len(keep):
-            a, it2 = solve(a, ms.w * keep)
+            a, it2, obj = solve(a, ms.w * keep)
             iters += it2
-    return a, iters
+    return a, iters, obj.residuals(a)
 
 
 def optimize_frame_scales(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
@@ -394,7 +483,8 @@ def optimize_frame_scales(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T
                           anchor_sigma: float = DEFAULT_ANCHOR_SIGMA, min_matches: int = DEFAULT_MIN_MATCHES,
                           min_frames: int = DEFAULT_MIN_FRAMES, max_iterations: int = DEFAULT_MAX_ITERATIONS,
                           reject_outliers: bool = True, formulation: Formulation = "relative",
-                          sigma: float | None = None) -> FrameScaleResult:
+                          sigma: float | None = None,
+                          translation_sigma: float | None = DEFAULT_TRANSLATION_SIGMA) -> FrameScaleResult:
     """Per-frame depth scales of a submap from sparse matches, poses fixed.
 
     depth ``(N, h, w)`` z-depth (m), valid ``(N, h, w)`` bool, K ``(N, 3, 3)`` intrinsics of the depth
@@ -404,8 +494,13 @@ def optimize_frame_scales(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T
     s = 1. ``huber_k``: Huber threshold on the per-match residual norm (formulation units);
     ``prior_sigma``: weak prior on every log-scale toward 0 (s = 1); ``anchor``: frame whose log-scale
     gets a prior of ``anchor_sigma`` (None: none; the relative formulation needs none);
-    ``max_iterations``: IRLS outer iterations; ``sigma``: expected inlier residual size that whitens
-    the data against the priors (default per formulation, ``DEFAULT_SIGMA``).
+    ``max_iterations``: Levenberg-Marquardt iterations per solve (Huber weights renewed at each);
+    ``reject_outliers``: after the Huber solve, drop matches beyond ``huber_k`` and solve again;
+    ``sigma``: expected inlier residual size that whitens the data against the priors (default per
+    formulation, ``DEFAULT_SIGMA``); ``translation_sigma``: uncertainty (m) of each pair's relative
+    translation, modelled by a per-pair offset eliminated in closed form (relative formulation only;
+    None: translations exact). It decides how much the baselines, rather than the prior, fix the absolute
+    scale: a pair's baseline counts only as far as it exceeds ``translation_sigma``.
     """
     if formulation not in FORMULATIONS:
         raise InvalidInputError(f"formulation must be one of {list(FORMULATIONS)}, got {formulation!r}")
@@ -421,6 +516,9 @@ def optimize_frame_scales(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T
     sig = DEFAULT_SIGMA[formulation] if sigma is None else float(sigma)
     if not (np.isfinite(sig) and sig > 0):
         raise InvalidInputError(f"sigma must be positive and finite, got {sigma}")
+    if translation_sigma is not None and not (np.isfinite(translation_sigma) and translation_sigma > 0):
+        raise InvalidInputError(f"translation_sigma must be positive and finite (m) or None, "
+                                f"got {translation_sigma}")
     units = "m" if formulation == "world3d" else ("log" if formulation == "logdepth" else "fraction of depth")
 
     scales = np.ones(n)
@@ -449,6 +547,7 @@ def optimize_frame_scales(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T
     for c, frames in enumerate(components):
         comp_of[frames] = c
     solved_mask = np.zeros(len(ms), bool)
+    final_norm = np.zeros(len(ms))
     for c, frames in enumerate(components):
         if len(frames) < min_frames:
             if len(frames) > 1:
@@ -464,10 +563,12 @@ def optimize_frame_scales(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T
             local[frames] = np.arange(len(frames))
             sub.fi = local[sub.fi]
             sub.fj = local[sub.fj]
-        a, it = _solve_component(sub, frames, formulation, huber_k=huber_k, sigma=sig,
-                                 prior_sigma=prior_sigma, anchor=None if anchor is None else int(anchor),
-                                 anchor_sigma=anchor_sigma,
-                                 max_iterations=max_iterations, reject_outliers=reject_outliers)
+        a, it, r_fin = _solve_component(sub, frames, formulation, huber_k=huber_k, sigma=sig,
+                                        prior_sigma=prior_sigma,
+                                        anchor=None if anchor is None else int(anchor),
+                                        anchor_sigma=anchor_sigma, max_iterations=max_iterations,
+                                        reject_outliers=reject_outliers, translation_sigma=translation_sigma)
+        final_norm[sel] = np.linalg.norm(r_fin, axis=1)
         iterations += it
         scales[frames] = np.exp(a)
         optimized[frames] = True
@@ -489,9 +590,10 @@ def optimize_frame_scales(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T
         f"{[g for g in components if not optimized[g[0]]]})")
     return FrameScaleResult(
         scales=scales, optimized=optimized, reason=reason, iterations=iterations, n_matches=len(used),
-        n_inliers=int(np.sum(n1 <= huber_k)),
+        n_inliers=int(np.sum(final_norm[solved_mask] <= huber_k)),
         residual_before=_stats(np.linalg.norm(r0, axis=1), np.linalg.norm(w0, axis=1), units),
         residual_after=_stats(n1, np.linalg.norm(w1, axis=1), units),
         components=components, formulation=formulation,
-        diagnostics={"pair_matches": counts.tolist(), "skipped_components": skipped, "sigma": sig},
+        diagnostics={"pair_matches": counts.tolist(), "skipped_components": skipped, "sigma": sig,
+                     "translation_sigma": translation_sigma},
     )

@@ -10,13 +10,22 @@ without a correspondence start new points. Because a target pixel may itself be 
 earlier frame's point, chains merge transitively (frame 2 -> 1 -> 0 gives one point).
 
 ``neighbours`` > 1: pixels that found no partner in frame ``i-1`` try ``i-2``, then ``i-3``, ...
-(a point already fed by frame ``i`` is not offered again). Measured on the analytic room
-(``bench.fusion_bench.neighbours_study``: 6 orbit frames at 504x378, 12 deg apart, depth noise
-sigma 1 cm, threshold 5 cm): points reduced by 70.3 % / 72.4 % / 72.9 % for 1 / 2 / 3 neighbours,
-mean distance to the true surface 0.00541 / 0.00535 / 0.00532 m (unfused: 0.00802 m), fusion time
-x1.0 / x1.3 / x1.5. The extra neighbours catch the few pixels that fell on an invalid or
-occluded pixel of ``i-1``: about 2 points in 100 fewer and a 1 % lower error, for 30-50 % more
-time. The default (``MapConfig.fusion_neighbours``) stays 1, as in the paper.
+(a point already fed by frame ``i`` is not offered again). Measured with
+``bench.fusion_bench.neighbours_study`` (analytic room, 6 orbit frames at 504x378 12 deg apart,
+Gaussian z-noise sigma, threshold 5 cm; point reduction / mean distance to the true surface):
+
+=========  ==============  ===============  ===============  ===============
+sigma      unfused error   k = 1            k = 2            k = 3
+=========  ==============  ===============  ===============  ===============
+0.5 cm     3.30 mm         70.2 % / 2.21    70.6 % / 2.19    70.8 % / 2.18
+1 cm       6.59 mm         67.9 % / 4.70    68.9 % / 4.61    69.4 % / 4.56
+2 cm       13.16 mm        60.2 % / 12.05   63.7 % / 11.67   65.0 % / 11.50
+=========  ==============  ===============  ===============  ===============
+
+So more neighbours help, but little: they catch pixels whose partner in ``i-1`` was invalid,
+occluded or too noisy (more of those at higher noise), for about 5 % (k = 2) to 10-20 % (k = 3)
+more CPU time. The default (``MapConfig.fusion_neighbours``) stays 1, as in the paper; k = 2 is a
+cheap option for noisy depth.
 
 Depth is z-depth in metres (already scaled), poses camera-to-world ``T_world_cam``, OpenCV axes.
 """
@@ -33,10 +42,14 @@ from scarf_service.geometry.se3 import invert_pose, validate_pose
 
 MIN_PROJECTED_Z = 1e-6
 """Projected points closer than this (m) to the target camera plane are not matched."""
+CONFIDENCE_FLOOR = 1e-6
+"""Fusion weights below this (confidence 0 on a valid pixel) are raised to it, so every point has a mean."""
 _DIFF_QUANTUM = 1e-6
 """Depth-difference resolution (m) of the "closest in depth" tie rule."""
 _NO_KEY = np.iinfo(np.int64).max
 _MAX_Q = float(np.iinfo(np.int32).max)
+_MAX_PIXELS = 2**24
+"""Flat pixel indices are formed in float32, exact below 2**24."""
 
 
 @dataclass
@@ -95,11 +108,12 @@ def _check_inputs(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, 
 
 
 def _check_values(z: np.ndarray, c: np.ndarray, frame: int) -> None:
-    """Depth ``z`` and confidence ``c`` (n,) of one frame's valid pixels must be finite and > 0."""
+    """Depth ``z`` (n,) of one frame's valid pixels must be finite and > 0, confidence ``c`` (n,)
+    finite and >= 0."""
     if z.size and not (z.min() > 0 and np.isfinite(z.max())):
         raise InvalidInputError(f"depth of frame {frame} must be finite and > 0 wherever valid is True")
-    if c.size and not (c.min() > 0 and np.isfinite(c.max())):
-        raise InvalidInputError(f"confidence of frame {frame} must be finite and > 0 wherever valid is True")
+    if c.size and not (c.min() >= 0 and np.isfinite(c.max())):
+        raise InvalidInputError(f"confidence of frame {frame} must be finite and >= 0 wherever valid is True")
 
 
 def backproject_frames(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray
@@ -150,7 +164,7 @@ def _match(proj: tuple[np.ndarray, np.ndarray, np.ndarray], depth_j: np.ndarray,
         v = b * iz
         inside = (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
         sel = np.flatnonzero(inside & (qz > MIN_PROJECTED_Z))
-    tgt = (np.rint(v[sel]) * np.float32(w) + np.rint(u[sel])).astype(np.int64)  # exact below 2**24
+    tgt = (np.rint(v[sel]) * np.float32(w) + np.rint(u[sel])).astype(np.int64)  # exact: h * w < _MAX_PIXELS
     tp = np.take(index_j, tgt)
     diff = np.abs(np.take(qz, sel) - np.take(depth_j, tgt))
     ok = (tp >= 0) & (diff <= threshold)
@@ -172,8 +186,9 @@ def fuse_frames(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, co
                 enabled: bool = True) -> FusedPoints:
     """Fuse the valid pixels of a submap's frames into points (see the module docstring).
 
-    depth: (N, h, w) float32 scaled z-depth (m). valid: (N, h, w) bool. confidence: (N, h, w) float32,
-    > 0 where valid. colors: (N, h, w, 3) uint8 RGB. K: (N, 3, 3) intrinsics of the depth maps.
+    depth: (N, h, w) float32 scaled z-depth (m), finite and > 0 where valid. valid: (N, h, w) bool.
+    confidence: (N, h, w) float32, finite and >= 0 where valid (weights floored at ``CONFIDENCE_FLOOR``).
+    colors: (N, h, w, 3) uint8 RGB. K: (N, 3, 3) intrinsics of the depth maps.
     T_world_cam: (N, 4, 4) camera-to-world poses. threshold: depth-agreement threshold (m).
     neighbours: previous frames each frame is fused into (1 = the paper's i -> i-1).
     enabled: False gives :func:`stack_frames` (one point per valid pixel, nothing merged).
@@ -188,16 +203,25 @@ def fuse_frames(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, co
     depth, valid, confidence, colors, K, T = _check_inputs(depth, valid, confidence, colors, K, T_world_cam)
     N, h, w = depth.shape
     hw = h * w
+    if hw >= _MAX_PIXELS:
+        raise InvalidInputError(f"fusion supports images below {_MAX_PIXELS} pixels, got {h}x{w}")
     d_flat = depth.reshape(N, hw)
     c_flat = confidence.reshape(N, hw)
-    col_flat = colors.reshape(N, hw, 3)
+    col_planar = np.ascontiguousarray(colors.reshape(N, hw, 3).transpose(0, 2, 1))  # (N, 3, hw)
     v_idx = [np.flatnonzero(valid[i].reshape(-1)) for i in range(N)]
     n_input = int(sum(len(x) for x in v_idx))
 
     pixel_index = np.full((N, hw), -1, dtype=np.int32)
-    # per-point sums as 1-D rows (1-D add.at is fast): conf * (x, y, z, r, g, b), and conf
-    sums = np.zeros((7, n_input), np.float32)
+    # per valid pixel: its point and conf * (x, y, z, r, g, b), conf (summed per point by 1-D add.at)
+    owners = np.empty(n_input, np.int64)
+    weighted = np.empty((7, n_input), np.float32)
+    offset = 0
     T_cam_world = invert_pose(T)
+    # positions are summed relative to the mean camera centre: float32 keeps sub-mm precision far
+    # from the world origin
+    origin = T[:, :3, 3].mean(axis=0)
+    T_local = T.copy()
+    T_local[:, :3, 3] -= origin
     best = np.empty(hw, np.int64)  # per target pixel: (quantized depth difference << 32) | source slot
     n_points = 0
     for i in range(N):
@@ -208,6 +232,7 @@ def fuse_frames(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, co
         z = np.take(d_flat[i], idx)
         ci = np.take(c_flat[i], idx)
         _check_values(z, ci, i)
+        ci = np.maximum(ci, np.float32(CONFIDENCE_FLOOR))
         owner = np.full(n, -1, np.int64)
         taken: np.ndarray | None = None  # points of earlier frames already fed by frame i
         for j in range(i - 1, max(-1, i - 1 - int(neighbours)), -1):
@@ -225,27 +250,30 @@ def fuse_frames(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, co
                     taken = np.zeros(n_input, bool)
                 taken[tp] = True
         new = np.flatnonzero(owner < 0)
-        matched = np.flatnonzero(owner >= 0)
-        n_new = len(new)
-        owner[new] = np.arange(n_points, n_points + n_new)
-        X, Y, Z = _pixel_transform(T[i][:3], K[i], z, idx, h, w)
-        rgb = np.take(col_flat[i], idx, axis=0)
-        fresh = slice(n_points, n_points + n_new)
-        all_new = n_new == n
-        m_owner = owner[matched]
-        for k, val in enumerate((X, Y, Z, rgb[:, 0], rgb[:, 1], rgb[:, 2], None)):
-            wv = ci if val is None else val * ci
-            # new points are a contiguous block: plain writes; matched ones (unique per frame): add.at
-            sums[k, fresh] = wv if all_new else np.take(wv, new)
-            if not all_new:
-                np.add.at(sums[k], m_owner, np.take(wv, matched))
-        n_points += n_new
+        owner[new] = np.arange(n_points, n_points + len(new))
+        n_points += len(new)
         pixel_index[i, idx] = owner
-    sums = sums[:, :n_points]
+        # this frame's weighted contributions, accumulated once after the loop
+        rows = slice(offset, offset + n)
+        owners[rows] = owner
+        X, Y, Z = _pixel_transform(T_local[i][:3], K[i], z, idx, h, w)
+        for k, val in enumerate((X, Y, Z)):
+            np.multiply(val, ci, out=weighted[k, rows])
+        for k in range(3):
+            np.multiply(np.take(col_planar[i, k], idx), ci, out=weighted[3 + k, rows])
+        weighted[6, rows] = ci
+        offset += n
+    sums = np.zeros((7, n_points), np.float32)
+    for k in range(7):
+        np.add.at(sums[k], owners, weighted[k])
     inv = np.float32(1.0) / sums[6]
-    points = np.stack([sums[0] * inv, sums[1] * inv, sums[2] * inv], axis=1)
-    mean_rgb = np.stack([sums[3] * inv, sums[4] * inv, sums[5] * inv], axis=1)
-    colors_out = np.clip(np.rint(mean_rgb), 0, 255).astype(np.uint8)
+    points = np.empty((n_points, 3), np.float32)
+    colors_out = np.empty((n_points, 3), np.uint8)
+    for k in range(3):
+        np.multiply(sums[k], inv, out=points[:, k])
+        points[:, k] += np.float32(origin[k])
+        mean = np.multiply(sums[3 + k], inv, out=sums[3 + k])
+        colors_out[:, k] = np.rint(mean, out=mean)  # a weighted mean of values in [0, 255]
     frac = 1.0 - n_points / n_input if n_input else 0.0
     return FusedPoints(points, colors_out, sums[6].copy(), pixel_index.reshape(N, h, w), n_input, float(frac))
 

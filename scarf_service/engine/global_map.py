@@ -77,72 +77,94 @@ def transform_cloud(points: np.ndarray, T_world_anchor: np.ndarray, scale: float
     return out
 
 
-def confidence_filter(cloud: PointCloud, percentile: float) -> PointCloud:
-    """Drop points whose confidence is at or below the ``percentile`` of the non-zero confidences
-    (and points of zero confidence). ``percentile = 0`` keeps everything. When all non-zero
-    confidences are equal (uploaded depth without confidence), they rank nothing: all are kept."""
+def confidence_mask(confidence: np.ndarray, percentile: float) -> np.ndarray | None:
+    """Keep-mask (P,) bool of the points whose confidence is above the ``percentile`` of the non-zero
+    confidences (so points of zero confidence go too); None when everything is kept
+    (``percentile = 0``). When all non-zero confidences are equal (uploaded depth without
+    confidence), they rank nothing: all of them are kept."""
     if not 0 <= percentile < 100:
         raise InvalidInputError(f"confidence_percentile must be in [0, 100), got {percentile}")
-    if percentile == 0 or len(cloud) == 0:
-        return cloud
-    conf = cloud.confidence
-    nz = conf[conf > 0]
+    if percentile == 0 or len(confidence) == 0:
+        return None
+    positive = confidence > 0
+    nz = confidence[positive]
     if len(nz) == 0:
-        return PointCloud.empty()
+        return positive
     thr = np.percentile(nz, percentile)
-    keep = conf > thr
-    if not keep.any():  # all non-zero confidences equal: they rank nothing, keep them all
-        keep = conf > 0
-    if keep.all():
+    keep = confidence > thr
+    if not keep.any():
+        keep = positive
+    return keep
+
+
+def confidence_filter(cloud: PointCloud, percentile: float) -> PointCloud:
+    """The points of ``cloud`` that ``confidence_mask(cloud.confidence, percentile)`` keeps."""
+    keep = confidence_mask(cloud.confidence, percentile)
+    if keep is None or keep.all():
         return cloud
-    return PointCloud(cloud.points[keep], cloud.colors[keep], conf[keep])
+    return PointCloud(cloud.points[keep], cloud.colors[keep], cloud.confidence[keep])
 
 
-def _voxel_groups(ijk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Group integer voxel coordinates (P, 3) int64 (non-negative) -> (order (P,) that sorts points by
-    voxel, starts (V,) of each voxel's run in that order).
+def _voxel_groups(key_src: np.ndarray, ext: np.ndarray, index: np.ndarray | None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Group integer voxel coordinates ``key_src`` (K, 3) int64 in [0, ext) -> (order (K,): the point
+    indices (``index[...]`` when given, else 0..K-1) sorted by voxel, starts (V,) of each voxel's run).
 
-    Fast path: the packed voxel key and the point index share one int64 that ``np.sort`` sorts
+    Fast path: the packed voxel key and the point's position share one int64 that ``np.sort`` sorts
     (numpy's SIMD sort: 0.1 s for 10 M keys here, against 0.6 s for ``argsort`` and 2.2 s for
     ``np.unique(return_inverse=True)``); extents too large for that fall back to ``argsort``.
     """
-    n = len(ijk)
-    ext = ijk.max(axis=0) + 1
+    n = len(key_src)
     idx_bits = max(int(n - 1).bit_length(), 1)
     n_keys = float(ext[0]) * float(ext[1]) * float(ext[2])
     if n_keys < _MAX_PACKED:
-        key = (ijk[:, 0] * ext[1] + ijk[:, 1]) * ext[2] + ijk[:, 2]
+        key = (key_src[:, 0] * int(ext[1]) + key_src[:, 1]) * int(ext[2]) + key_src[:, 2]
         if n_keys * 2.0**idx_bits < _MAX_PACKED:
-            packed = np.sort((key << idx_bits) | np.arange(n, dtype=np.int64))
-            order = packed & ((1 << idx_bits) - 1)
-            skey = packed >> idx_bits
+            key <<= idx_bits
+            key |= np.arange(n, dtype=np.int64)
+            key.sort()
+            order = key & ((1 << idx_bits) - 1)
+            key >>= idx_bits
+            skey = key
         else:
             order = np.argsort(key)
             skey = key[order]
         starts = np.flatnonzero(np.r_[True, skey[1:] != skey[:-1]])
     else:  # absurd extents: lexicographic rows (slower, but correct)
-        order = np.lexsort(ijk.T[::-1])
-        s = ijk[order]
-        starts = np.flatnonzero(np.r_[True, np.any(s[1:] != s[:-1], axis=1)])
+        order = np.lexsort(key_src.T[::-1])
+        srt = key_src[order]
+        starts = np.flatnonzero(np.r_[True, np.any(srt[1:] != srt[:-1], axis=1)])
+    if index is not None:
+        order = index[order]
     return order, starts
 
 
-def voxel_downsample(cloud: PointCloud, voxel_size: float) -> PointCloud:
-    """One point per occupied voxel (cubes of ``voxel_size`` metres on a world-aligned grid):
-    confidence-weighted mean position and colour; confidence = sum over the voxel. Output in voxel
-    key order.
+def voxel_downsample(cloud: PointCloud, voxel_size: float, *, keep: np.ndarray | None = None,
+                     bounds: tuple[np.ndarray, np.ndarray] | None = None) -> PointCloud:
+    """One point per occupied voxel (cubes of ``voxel_size`` metres on a world-aligned grid, faces at
+    multiples of ``voxel_size``): confidence-weighted mean position and colour (points of zero
+    confidence get a tiny weight); confidence = sum over the voxel. Output in voxel-key order.
 
-    Vectorized numpy (one sort of packed voxel keys, then ``np.add.reduceat`` over the runs); Open3D's
-    ``voxel_down_sample`` would not weight by confidence nor carry it.
+    keep: optional (P,) bool mask of the points to use (saves compressing the cloud first).
+    bounds: optional (lo (3,), hi (3,)) enclosing the points (saves two passes over them).
+    Vectorized numpy: one sort of packed voxel keys, one gather of a (K, 7) float32 table, one
+    ``np.add.reduceat`` over the runs. Open3D's ``voxel_down_sample`` would not weight by confidence
+    nor carry it.
     """
     if not (np.isfinite(voxel_size) and voxel_size > 0):
         raise InvalidInputError(f"voxel_size must be finite and > 0, got {voxel_size}")
-    if len(cloud) == 0:
-        return cloud
-    # World-aligned grid (voxel faces at multiples of voxel_size), indexed from the cloud's corner.
-    lo = cloud.points.min(axis=0).astype(np.float64)
+    index = None if keep is None else np.flatnonzero(keep)
+    if len(cloud) == 0 or (index is not None and len(index) == 0):
+        return PointCloud.empty()
+    pts_all = cloud.points
+    if bounds is None:
+        sel = pts_all if index is None else pts_all[index]
+        lo, hi = sel.min(axis=0).astype(np.float64), sel.max(axis=0).astype(np.float64)
+    else:
+        lo, hi = np.asarray(bounds[0], np.float64), np.asarray(bounds[1], np.float64)
     origin = (np.floor(lo / voxel_size) * voxel_size).astype(np.float32)
-    grid = (cloud.points - origin) * np.float32(1.0 / voxel_size)
+    ext = np.floor((hi - origin) / voxel_size).astype(np.int64) + 2  # +1 for float rounding at the top
+    grid = (pts_all - origin) * np.float32(1.0 / voxel_size)
     np.maximum(grid, 0, out=grid)  # float32 rounding at the lowest face
     cell = np.floor(grid)
     ijk = cell.astype(np.int64)
@@ -150,28 +172,31 @@ def voxel_downsample(cloud: PointCloud, voxel_size: float) -> PointCloud:
     local = np.subtract(grid, cell, out=cell)
     local *= np.float32(voxel_size)
     del grid
-    order, starts = _voxel_groups(ijk)
-    # One (P, 8) float32 table [w x, w y, w z, w r, w g, w b, w, c], gathered once into voxel order.
+    order, starts = _voxel_groups(ijk if index is None else ijk[index], ext, index)
+    # One (P, 7) float32 table [w x, w y, w z, w r, w g, w b, w], gathered once into voxel order.
     conf = cloud.confidence.astype(np.float32, copy=False)
-    w = np.where(conf > 0, conf, np.float32(1e-12))
-    tab = np.empty((len(local), 8), np.float32)
+    w = np.maximum(conf, np.float32(1e-12))
+    tab = np.empty((len(local), 7), np.float32)
     np.multiply(local, w[:, None], out=tab[:, 0:3])
     np.multiply(cloud.colors, w[:, None], out=tab[:, 3:6])
     tab[:, 6] = w
-    tab[:, 7] = conf
     sums = np.add.reduceat(np.take(tab, order, axis=0), starts, axis=0)
     del tab
     wsum = sums[:, 6:7]
     corner = ijk[order[starts]] * voxel_size + origin.astype(np.float64)
     out_p = (corner + sums[:, 0:3] / wsum).astype(np.float32)
     out_c = np.clip(np.rint(sums[:, 3:6] / wsum), 0, 255).astype(np.uint8)
-    return PointCloud(out_p, out_c, sums[:, 7].copy())
+    out_f = np.where(wsum[:, 0] > 1e-6, wsum[:, 0], 0.0).astype(np.float32)
+    return PointCloud(out_p, out_c, out_f)
 
 
 @dataclass
 class _CacheEntry:
     key: tuple
+    source: np.ndarray  # the submap's own points array (held, so that ``is`` identifies it)
     points: np.ndarray  # (P, 3) float32 world
+    lo: np.ndarray  # (3,) float64 bounds of points
+    hi: np.ndarray
 
 
 @dataclass
@@ -186,12 +211,15 @@ class GlobalMapAssembler:
     """Assembles the global map, caching each submap's world points keyed by (submap id, pose, scale,
     identity of its point array). Not thread-safe: one assembler per map, used under the map's lock.
 
-    If a submap's point array is modified in place, call ``invalidate(submap_id)``.
+    The cache holds one world-frame copy of every submap's points (12 bytes per point). Pass the
+    same point arrays from call to call to benefit (a submap re-read from disk is a new array and is
+    re-transformed); if a point array is modified in place, call ``invalidate(submap_id)``.
     """
 
     def __init__(self) -> None:
         self._cache: dict[str, _CacheEntry] = {}
         self.stats = AssemblyStats()
+        self.bounds: tuple[np.ndarray, np.ndarray] | None = None  # of the last world_cloud (lo, hi)
 
     def invalidate(self, submap_id: str | None = None) -> None:
         """Forget one submap's cached world points (None: all)."""
@@ -204,26 +232,34 @@ class GlobalMapAssembler:
                     scales: Mapping[str, float]) -> PointCloud:
         """The unfiltered union of the submaps in the world frame (submap order of ``submaps``)."""
         stats = AssemblyStats()
-        pts, cols, confs = [], [], []
+        pts, cols, confs, los, his = [], [], [], [], []
         for sid, sm in submaps.items():
             if sid not in poses or sid not in scales:
                 raise InvalidInputError(f"submap {sid!r} has no pose or scale")
             p, c, f = _check_cloud(f"submap {sid!r}", sm)
             T = np.asarray(poses[sid], np.float64)
-            key = (T.tobytes(), float(scales[sid]), id(sm.points), p.shape)
+            key = (T.tobytes(), float(scales[sid]), p.shape)
             entry = self._cache.get(sid)
-            if entry is None or entry.key != key:
-                entry = _CacheEntry(key, transform_cloud(p, T, float(scales[sid])))
+            if entry is None or entry.key != key or entry.source is not sm.points:
+                wp = transform_cloud(p, T, float(scales[sid]))
+                if len(wp):
+                    lo, hi = wp.min(axis=0).astype(np.float64), wp.max(axis=0).astype(np.float64)
+                else:
+                    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+                entry = _CacheEntry(key, sm.points, wp, lo, hi)
                 self._cache[sid] = entry
                 stats.transformed.append(sid)
             else:
                 stats.reused.append(sid)
             pts.append(entry.points)
+            los.append(entry.lo)
+            his.append(entry.hi)
             cols.append(c)
             confs.append(f)
         for sid in set(self._cache) - set(submaps):
             del self._cache[sid]
         self.stats = stats
+        self.bounds = (np.min(los, axis=0), np.max(his, axis=0)) if los else None
         if not pts:
             return PointCloud.empty()
         return PointCloud(np.concatenate(pts), np.concatenate(cols).astype(np.uint8, copy=False),
@@ -235,7 +271,10 @@ class GlobalMapAssembler:
         """Global map for the given current anchor poses (4, 4) and scales: union in the world frame,
         then the confidence filter (percentile of the non-zero confidences of the whole map), then
         voxel downsampling (``voxel_size`` metres; None: none)."""
-        cloud = confidence_filter(self.world_cloud(submaps, poses, scales), confidence_percentile)
+        cloud = self.world_cloud(submaps, poses, scales)
+        keep = confidence_mask(cloud.confidence, confidence_percentile)
         if voxel_size is not None:
-            cloud = voxel_downsample(cloud, voxel_size)
-        return cloud
+            return voxel_downsample(cloud, voxel_size, keep=keep, bounds=self.bounds)
+        if keep is None or keep.all():
+            return cloud
+        return PointCloud(cloud.points[keep], cloud.colors[keep], cloud.confidence[keep])

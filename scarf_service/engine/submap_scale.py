@@ -42,6 +42,8 @@ WindowKind = Literal["latest3", "latest10", "all"]
 MIN_LINK_POINTS = 10
 #: Noise of one correspondence (m): whitens the data residuals against the priors.
 POINT_SIGMA = 0.05
+#: Largest factor by which one solve may change a scale before it is rejected as a failure.
+MAX_SCALE_CHANGE = 2.0
 #: Every this many submaps the latest-10 window runs instead of the latest-3 one.
 LONG_WINDOW_EVERY = 5
 
@@ -232,7 +234,8 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
                            links: Sequence[SubmapLink], *, window: Sequence[str] | None = None,
                            huber_k: float = 0.1, prior_sigma: float = 1.0, anchor_sigma: float = 0.05,
                            anchor: str | None = None, formulation: Formulation = "relative",
-                           point_sigma: float = POINT_SIGMA, max_iterations: int = 50) -> SubmapScaleResult:
+                           point_sigma: float = POINT_SIGMA, max_iterations: int = 50,
+                           max_scale_change: float = MAX_SCALE_CHANGE) -> SubmapScaleResult:
     """Solve one scale per submap from inter-submap correspondences; poses stay fixed.
 
     poses: submap id -> current ``T_world_anchor`` (4, 4). scales: submap id -> current scale (> 0),
@@ -242,8 +245,12 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
     on every free log-scale toward 0 (s = 1). anchor_sigma: prior on one free submap's log-scale
     around its current value, per connected component of free submaps not tied to a fixed one;
     ``anchor`` picks it (else the component's first id in ``window``/link order). point_sigma: noise of
-    one correspondence (m). Returns a ``SubmapScaleResult``.
+    one correspondence (m). max_scale_change: a solution that changes any scale by more than this
+    factor (or is not finite) is rejected and the scales are kept (``reason`` says so): a collapsed
+    map is worse than an unrefined one. Returns a ``SubmapScaleResult``.
     """
+    if not max_scale_change > 1:
+        raise InvalidInputError(f"max_scale_change must be > 1, got {max_scale_change}")
     for name, v in (("huber_k", huber_k), ("prior_sigma", prior_sigma), ("anchor_sigma", anchor_sigma),
                     ("point_sigma", point_sigma)):
         if not (np.isfinite(v) and v > 0):
@@ -264,6 +271,7 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
                 link_ids.append(sid)
     free_order = list(window) if window is not None else link_ids
     free = [sid for sid in free_order if sid in set(link_ids)]
+    unlinked = [sid for sid in free_order if sid not in set(link_ids)]
     free_set = set(free)
     used = [ln for ln in links if (ln.a in free_set or ln.b in free_set) and len(ln) > 0]
     fixed = sorted({sid for ln in used for sid in (ln.a, ln.b) if sid not in free_set})
@@ -282,7 +290,9 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
         c = (Ta[:3, 3] - Tb[:3, 3])[:, None]
         data.append(_LinkData(ln, A, B, c, nA, nB, max(float(np.median(rho0)), 1e-6)))
 
-    residual_before = {d.link.key: d.distance(out_scales[d.link.a], out_scales[d.link.b]) for d in data}
+    keys = _link_keys([d.link for d in data])
+    residual_before = {k: d.distance(out_scales[d.link.a], out_scales[d.link.b])
+                       for k, d in zip(keys, data, strict=True)}
 
     key_of = {sid: i for i, sid in enumerate(free)}
     values = gtsam.Values()
@@ -314,12 +324,35 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
     params.setAbsoluteErrorTol(1e-12)
     optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     result = optimizer.optimize()
-    for sid in free:
-        out_scales[sid] = float(np.exp(result.atVector(key_of[sid])[0]))
-    residual_after = {d.link.key: d.distance(out_scales[d.link.a], out_scales[d.link.b]) for d in data}
-    reason = "ok" if not anchors else f"ok (anchored: {', '.join(anchors)})"
+    solved = {sid: float(np.exp(result.atVector(key_of[sid])[0])) for sid in free}
+    ratio = np.array([solved[sid] / out_scales[sid] for sid in free])
+    notes = [f"anchored: {', '.join(anchors)}"] if anchors else []
+    if unlinked:
+        notes.append(f"no links, kept: {', '.join(unlinked)}")
+    bad = ~np.isfinite(ratio) | (ratio > max_scale_change) | (ratio < 1 / max_scale_change)
+    if bad.any():
+        worst = free[int(np.flatnonzero(bad)[0])]
+        reason = (f"rejected: the solution changes the scale of {worst} by a factor "
+                  f"{solved[worst] / out_scales[worst]:.3g} (limit {max_scale_change:g}); scales kept")
+        return SubmapScaleResult(out_scales, int(optimizer.iterations()), [], fixed, residual_before,
+                                 dict(residual_before), reason)
+    out_scales.update(solved)
+    residual_after = {k: d.distance(out_scales[d.link.a], out_scales[d.link.b])
+                      for k, d in zip(keys, data, strict=True)}
+    reason = "ok" + (f" ({'; '.join(notes)})" if notes else "")
     return SubmapScaleResult(out_scales, int(optimizer.iterations()), free, fixed, residual_before,
                              residual_after, reason)
+
+
+def _link_keys(links: Sequence[SubmapLink]) -> list[str]:
+    """Report keys of links: "a->b", "a->b (loop)" for loop links, "#2", "#3" ... on repeats."""
+    seen: dict[str, int] = {}
+    out = []
+    for ln in links:
+        k = ln.key if ln.kind == "overlap" else f"{ln.key} ({ln.kind})"
+        seen[k] = seen.get(k, 0) + 1
+        out.append(k if seen[k] == 1 else f"{k} #{seen[k]}")
+    return out
 
 
 def _link_factor(d: _LinkData, key_of: Mapping[str, int], scales: Mapping[str, float], huber_k: float,

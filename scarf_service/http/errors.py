@@ -17,7 +17,8 @@ from scarf_service.errors import (
     ScarfError,
     StorageError,
 )
-from scarf_service.http.multipart import PartTooLarge, UnsupportedMedia
+from scarf_service.http.multipart import PartTooLargeError, UnsupportedMediaError
+from scarf_service.io.images import ImageTooLargeError, UnsupportedFormatError
 from scarf_service.jobs.service import BackpressureError
 
 log = logging.getLogger("scarf.http")
@@ -38,9 +39,9 @@ def problem(status: int, detail: str | None, request: Request | None = None,
 
 
 def status_for(exc: Exception) -> int:
-    if isinstance(exc, PartTooLarge):
+    if isinstance(exc, PartTooLargeError | ImageTooLargeError):
         return 413
-    if isinstance(exc, UnsupportedMedia):
+    if isinstance(exc, UnsupportedMediaError | UnsupportedFormatError):
         return 415
     if isinstance(exc, NotFoundError):
         return 404

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 
 from python_multipart.multipart import MultipartParser, parse_options_header
@@ -10,12 +10,16 @@ from python_multipart.multipart import MultipartParser, parse_options_header
 from scarf_service.errors import InvalidInputError
 
 
-class PartTooLarge(InvalidInputError):
+class PartTooLargeError(InvalidInputError):
     """A part exceeds the per-part byte limit (HTTP 413)."""
 
 
-class UnsupportedMedia(InvalidInputError):
-    """The request body is not multipart/form-data (HTTP 415)."""
+class UnsupportedMediaError(InvalidInputError):
+    """The request body (or a part) has a content type we do not accept (HTTP 415)."""
+
+
+PartTooLarge = PartTooLargeError  # older names
+UnsupportedMedia = UnsupportedMediaError
 
 
 @dataclass
@@ -24,15 +28,24 @@ class Part:
     filename: str | None
     content_type: str | None
     data: bytearray = field(default_factory=bytearray)
+    checked: bool = False  # the inspect hook is done with this part
+    complete: bool = False  # all of the part's bytes have arrived
+
+
+PartHook = Callable[[Part], bool]
+"""Called with a part as its bytes arrive (first with no data, once its headers are read); raises to refuse
+the request, returns True when it has seen enough of the part; ``part.complete`` on the last call."""
 
 
 async def parse_multipart(content_type: str, body: AsyncIterator[bytes], allowed: set[str],
-                          max_part_bytes: int, max_total_bytes: int) -> dict[str, Part]:
+                          max_part_bytes: int, max_total_bytes: int,
+                          inspect: PartHook | None = None) -> dict[str, Part]:
     """Parse a multipart body into named parts, refusing unknown part names, duplicate names, parts over
-    ``max_part_bytes`` and bodies over ``max_total_bytes`` as soon as the limit is crossed."""
+    ``max_part_bytes`` and bodies over ``max_total_bytes`` as soon as the limit is crossed. ``inspect`` sees
+    each part while it streams in (content type, file header) so that bad parts are refused early."""
     ctype, params = parse_options_header(content_type or "")
     if ctype != b"multipart/form-data":
-        raise UnsupportedMedia(f"expected multipart/form-data, got {content_type or 'no content type'}")
+        raise UnsupportedMediaError(f"expected multipart/form-data, got {content_type or 'no content type'}")
     boundary = params.get(b"boundary")
     if not boundary:
         raise InvalidInputError("multipart/form-data without a boundary")
@@ -73,26 +86,44 @@ async def parse_multipart(content_type: str, body: AsyncIterator[bytes], allowed
                     content_type=ct.decode("latin-1") if ct else None)
         parts[name] = part
         cur["part"] = part
+        _inspect(part)
+
+    def _inspect(part: Part) -> None:
+        if inspect is None or part.checked:
+            return
+        try:
+            part.checked = inspect(part)
+        except Exception as e:  # reported after the parser returns
+            errors.append(e)
+            cur["part"] = None
 
     def on_part_data(data: bytes, start: int, end: int) -> None:
         part = cur["part"]
         if part is None:
             return
         if len(part.data) + (end - start) > max_part_bytes:
-            errors.append(PartTooLarge(f"part {part.name!r} exceeds {max_part_bytes} bytes"))
+            errors.append(PartTooLargeError(f"part {part.name!r} exceeds {max_part_bytes} bytes"))
             cur["part"] = None
             return
         part.data += data[start:end]
+        _inspect(part)
+
+    def on_part_end() -> None:
+        part = cur["part"]
+        if part is not None:
+            part.complete = True
+            _inspect(part)
 
     parser = MultipartParser(boundary, {
         "on_part_begin": on_part_begin, "on_header_field": on_header_field, "on_header_value": on_header_value,
         "on_header_end": on_header_end, "on_headers_finished": on_headers_finished, "on_part_data": on_part_data,
+        "on_part_end": on_part_end,
     })
     total = 0
     async for chunk in body:
         total += len(chunk)
         if total > max_total_bytes:
-            raise PartTooLarge(f"request body exceeds {max_total_bytes} bytes")
+            raise PartTooLargeError(f"request body exceeds {max_total_bytes} bytes")
         parser.write(chunk)
         if errors:
             raise errors[0]

@@ -15,17 +15,70 @@ JPEG_MAGIC = b"\xff\xd8\xff"
 NPY_MAGIC = b"\x93NUMPY"
 
 Image.MAX_IMAGE_PIXELS = None  # we check sizes ourselves, from the header, before decoding
+MAX_SIDE = 4096  # pixels, the largest image or depth side
+HEADER_PROBE_BYTES = 256 * 1024  # a JPEG's frame header (SOF) lies within this prefix or the file is refused
+_JPEG_SOF = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF})
+
+
+class UnsupportedFormatError(InvalidInputError):
+    """The bytes are not one of the accepted file formats (HTTP 415)."""
+
+
+class ImageTooLargeError(InvalidInputError):
+    """An image or depth map over the pixel limits, found from its header before decoding (HTTP 413)."""
 
 
 def sniff_format(data: bytes) -> str:
-    """'png' | 'jpeg' | 'npy' from the magic bytes, else InvalidInputError."""
+    """'png' | 'jpeg' | 'npy' from the magic bytes, else UnsupportedFormatError."""
     if data.startswith(PNG_MAGIC):
         return "png"
     if data.startswith(JPEG_MAGIC):
         return "jpeg"
     if data.startswith(NPY_MAGIC):
         return "npy"
-    raise InvalidInputError("unrecognised file format (expected PNG, JPEG or .npy)")
+    raise UnsupportedFormatError("unrecognised file format (expected PNG, JPEG or .npy)")
+
+
+def jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from the first JPEG frame header (SOF marker) in ``data``; None when ``data`` ends first."""
+    i = 2
+    n = len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            raise InvalidInputError("corrupt JPEG: bad marker")
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0x01, *range(0xD0, 0xD8)):  # markers without a length
+            i += 2
+            continue
+        seg = int.from_bytes(data[i + 2:i + 4], "big")
+        if marker in _JPEG_SOF:
+            if i + 9 > n:
+                return None
+            h = int.from_bytes(data[i + 5:i + 7], "big")
+            w = int.from_bytes(data[i + 7:i + 9], "big")
+            return w, h
+        if marker in (0xD9, 0xDA):  # end of image / start of scan before any frame header
+            raise InvalidInputError("corrupt JPEG: no frame header")
+        i += 2 + seg
+    return None
+
+
+def header_size(prefix: bytes) -> tuple[int, int] | None:
+    """(width, height) from the first bytes of a PNG, JPEG or .npy file; None when more bytes are needed."""
+    if len(prefix) < 8:
+        return None
+    fmt = sniff_format(prefix)
+    if fmt == "png":
+        return (int.from_bytes(prefix[16:20], "big"), int.from_bytes(prefix[20:24], "big")) \
+            if len(prefix) >= 24 else None
+    if fmt == "jpeg":
+        return jpeg_size(prefix)
+    if len(prefix) < 10 or len(prefix) < 10 + int.from_bytes(prefix[8:10], "little"):
+        return None
+    return image_size(prefix)
 
 
 def image_size(data: bytes) -> tuple[int, int]:
@@ -41,10 +94,13 @@ def image_size(data: bytes) -> tuple[int, int]:
         if len(shape) < 2:
             raise InvalidInputError(f".npy array must be 2-D, got shape {shape}")
         return int(shape[1]), int(shape[0])
+    size = jpeg_size(data)
+    if size is not None:
+        return size
     try:
         with Image.open(io.BytesIO(data)) as im:
             return im.size
-    except Exception as e:  # noqa: BLE001 - PIL raises many types for corrupt data
+    except Exception as e:  # PIL raises many types for corrupt data
         raise InvalidInputError(f"cannot read JPEG header: {e}") from None
 
 
@@ -52,9 +108,10 @@ def _npy_header(data: bytes) -> tuple[tuple[int, ...], bool, np.dtype]:
     try:
         f = io.BytesIO(data)
         version = np.lib.format.read_magic(f)
-        shape, fortran, dtype = np.lib.format._read_array_header(f, version)  # type: ignore[attr-defined]
+        read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, fortran, dtype = read(f)
         return shape, fortran, dtype
-    except Exception as e:  # noqa: BLE001
+    except Exception as e:
         raise InvalidInputError(f"bad .npy header: {e}") from None
 
 
@@ -63,20 +120,25 @@ def check_pixels(data: bytes, max_pixels: int, what: str) -> tuple[int, int]:
     w, h = image_size(data)
     if w <= 0 or h <= 0:
         raise InvalidInputError(f"{what}: empty image ({w}x{h})")
-    if w * h > max_pixels or max(w, h) > 4096:
-        raise InvalidInputError(f"{what}: {w}x{h} exceeds the limit of 4096x4096 / {max_pixels} pixels")
+    check_limits(w, h, max_pixels, what)
     return w, h
+
+
+def check_limits(w: int, h: int, max_pixels: int, what: str) -> None:
+    """Raise ImageTooLargeError when ``w x h`` is over ``max_pixels`` or over MAX_SIDE on a side."""
+    if w * h > max_pixels or max(w, h) > MAX_SIDE:
+        raise ImageTooLargeError(f"{what}: {w}x{h} exceeds the limit of {MAX_SIDE}x{MAX_SIDE} / {max_pixels} pixels")
 
 
 def decode_image(data: bytes) -> np.ndarray:
     """PNG/JPEG bytes -> (H, W, 3) uint8 RGB."""
     fmt = sniff_format(data)
     if fmt not in ("png", "jpeg"):
-        raise InvalidInputError("image must be PNG or JPEG")
+        raise UnsupportedFormatError("image must be PNG or JPEG")
     try:
         with Image.open(io.BytesIO(data)) as im:
             return np.asarray(im.convert("RGB"))
-    except Exception as e:  # noqa: BLE001
+    except Exception as e:
         raise InvalidInputError(f"cannot decode image: {e}") from None
 
 
@@ -89,7 +151,7 @@ def decode_depth(data: bytes, depth_scale: float = 1000.0) -> np.ndarray:
     if fmt == "npy":
         try:
             arr = np.load(io.BytesIO(data), allow_pickle=False)
-        except Exception as e:  # noqa: BLE001
+        except Exception as e:
             raise InvalidInputError(f"cannot read depth .npy: {e}") from None
         if arr.ndim != 2 or arr.dtype.kind != "f":
             raise InvalidInputError(f"depth .npy must be 2-D float, got {arr.dtype} {arr.shape}")
@@ -98,7 +160,7 @@ def decode_depth(data: bytes, depth_scale: float = 1000.0) -> np.ndarray:
         try:
             with Image.open(io.BytesIO(data)) as im:
                 raw = np.asarray(im)
-        except Exception as e:  # noqa: BLE001
+        except Exception as e:
             raise InvalidInputError(f"cannot decode depth PNG: {e}") from None
         if raw.ndim != 2 or raw.dtype not in (np.uint16, np.int32, np.uint8):
             raise InvalidInputError(f"depth PNG must be single-channel 16-bit, got {raw.dtype} {raw.shape}")
@@ -107,7 +169,7 @@ def decode_depth(data: bytes, depth_scale: float = 1000.0) -> np.ndarray:
         d = raw.astype(np.float32) / np.float32(depth_scale)
         d[raw == 65535] = 0.0
     else:
-        raise InvalidInputError("depth must be a 16-bit PNG or a float32 .npy")
+        raise UnsupportedFormatError("depth must be a 16-bit PNG or a float32 .npy")
     d[~np.isfinite(d) | (d < 0)] = 0.0
     return d
 
@@ -127,7 +189,7 @@ def decode_confidence(data: bytes) -> np.ndarray:
             raise InvalidInputError("confidence PNG must be single-channel")
         c = raw.astype(np.float32) / (65535.0 if raw.dtype == np.uint16 else 255.0)
     else:
-        raise InvalidInputError("confidence must be a .npy or PNG")
+        raise UnsupportedFormatError("confidence must be a .npy or PNG")
     c[~np.isfinite(c) | (c < 0)] = 0.0
     return c
 

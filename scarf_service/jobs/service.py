@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import hashlib
 import json
 import logging
 import time
 import uuid
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,9 +20,15 @@ from scarf_service.engine.batching import SubmapBatcher
 from scarf_service.engine.config import MapConfig
 from scarf_service.engine.global_map import GlobalMapAssembler
 from scarf_service.engine.keyframes import KeyframeSelector
-from scarf_service.errors import ConflictError, InvalidInputError, NotFoundError, ScarfError
+from scarf_service.errors import ConflictError, InvalidInputError, NotFoundError, ScarfError, StorageError
 from scarf_service.geometry.se3 import pose_from_quat_t, pose_to_quat_t
-from scarf_service.io.images import check_pixels, decode_confidence, decode_depth, sniff_format
+from scarf_service.io.images import (
+    UnsupportedFormatError,
+    check_pixels,
+    decode_confidence,
+    decode_depth,
+    sniff_format,
+)
 from scarf_service.io.ply import ply_bytes
 from scarf_service.jobs.kinds import MAP, SUBMAP
 from scarf_service.jobs.queue import Job, JobQueue
@@ -34,10 +43,19 @@ from scarf_service.schemas import (
     TrajectoryUpdate,
     check_id,
 )
-from scarf_service.storage.records import KeyframeRecord, MapRecord, MapState, SessionState, SubmapRecord
+from scarf_service.storage.records import (
+    KeyframeRecord,
+    LoopRecord,
+    MapRecord,
+    MapState,
+    SessionState,
+    SubmapRecord,
+)
 from scarf_service.storage.repository import MapRepository
 
 log = logging.getLogger("scarf.service")
+KEYFRAME_LOCK_STRIPES = 16  # per-map locks that serialize uploads of the same keyframe id
+BACKPRESSURE_RETRY_S = 5  # Retry-After of a 503 when the work queue is full
 
 
 class BackpressureError(ScarfError):
@@ -116,7 +134,7 @@ class MapService:
         config = MapConfig(**mrec.config)
         fmt = sniff_format(image)
         if fmt not in ("png", "jpeg"):
-            raise InvalidInputError("image must be PNG or JPEG")
+            raise UnsupportedFormatError("image must be PNG or JPEG")
         w, h = check_pixels(image, self.settings.max_image_pixels, "image")
         cam = meta.camera
         if (w, h) != (cam.width, cam.height):
@@ -139,24 +157,43 @@ class MapService:
             hasher.update(k.encode())
             hasher.update(hashlib.sha256(blobs[k]).digest())
         content_hash = hasher.hexdigest()
-        existing = self._existing(tenant, map_id, keyframe_id, content_hash)
-        if existing is not None:
-            return UploadResult(False, existing)
-        if self.queue.pending(SUBMAP) >= self.settings.max_queue_depth:
-            raise BackpressureError(retry_after=5)
+        # one upload of a given keyframe id at a time (across processes): no blob is overwritten by a
+        # concurrent upload that then loses with a 409
+        stripe = zlib.crc32(keyframe_id.encode()) % KEYFRAME_LOCK_STRIPES
+        with self.repo.storage.lock(f"{tenant}/{map_id}/kf-{stripe}"):
+            existing = self._existing(tenant, map_id, keyframe_id, content_hash)
+            if existing is not None:
+                return UploadResult(False, existing)
+            if self.queue.pending(SUBMAP) >= self.settings.max_queue_depth:
+                raise BackpressureError(retry_after=BACKPRESSURE_RETRY_S)
+            try:
+                return self._store_keyframe(tenant, map_id, keyframe_id, meta, config, blobs, fmt, content_hash,
+                                            depth is not None, confidence is not None)
+            except BaseException as e:
+                # nothing half-stored: the keyframe's folder goes (meta.json may have been written before a
+                # failing state write), the state was not replaced, no job was enqueued
+                with contextlib.suppress(OSError):
+                    self.repo.storage.delete_prefix(f"{self.repo.map_prefix(tenant, map_id)}/keyframes/{keyframe_id}")
+                if isinstance(e, OSError) and not isinstance(e, StorageError):
+                    msg = "storage is full (no space left on device)" if e.errno == errno.ENOSPC \
+                        else f"cannot store keyframe: {e.strerror}"
+                    raise StorageError(msg) from e
+                raise
+
+    def _store_keyframe(self, tenant: str, map_id: str, keyframe_id: str, meta: KeyframeMeta, config: MapConfig,
+                        blobs: dict[str, bytes], fmt: str, content_hash: str, has_depth: bool,
+                        has_confidence: bool) -> UploadResult:
+        """Blobs, then (under the map lock) selection, batching, meta.json and state.json; then the jobs."""
         self.repo.put_keyframe_blobs(tenant, map_id, keyframe_id, blobs)
         rec = KeyframeRecord(
             keyframe_id=keyframe_id, timestamp=meta.timestamp, session=meta.session,
             camera=meta.camera.model_dump(), position=meta.pose.position,
             orientation_xyzw=meta.pose.orientation_xyzw, depth_scale=meta.depth_scale,
-            image_ext="png" if fmt == "png" else "jpg", has_depth=depth is not None,
-            has_confidence=confidence is not None, content_hash=content_hash, received_at=time.time(),
+            image_ext="png" if fmt == "png" else "jpg", has_depth=has_depth,
+            has_confidence=has_confidence, content_hash=content_hash, received_at=time.time(),
         )
         jobs: list[Job] = []
         with self.repo.map_lock(tenant, map_id):
-            existing = self._existing(tenant, map_id, keyframe_id, content_hash)
-            if existing is not None:
-                return UploadResult(False, existing)
             state = self.repo.get_state(tenant, map_id)
             sess = state.sessions.setdefault(meta.session, SessionState())
             selector = KeyframeSelector.from_state(config, sess.selector) if sess.selector \
@@ -246,8 +283,9 @@ class MapService:
         digest = hashlib.sha256(update.model_dump_json().encode()).hexdigest()
         with self.repo.map_lock(tenant, map_id):
             state = self.repo.get_state(tenant, map_id)
-            if digest in state.trajectory_hashes:
-                return state.trajectory_version
+            for seen in state.trajectory_hashes:  # "digest:version": the same update again is a no-op
+                if seen.split(":")[0] == digest:
+                    return int(seen.split(":")[1])
             overrides = self.repo.get_pose_overrides(tenant, map_id)
             for p in update.poses:
                 T = pose_from_quat_t(np.asarray(p.orientation_xyzw), np.asarray(p.position))
@@ -255,7 +293,15 @@ class MapService:
             self.repo.put_pose_overrides(tenant, map_id, overrides)
             state.trajectory_version += 1
             state.map_version += 1
-            state.trajectory_hashes = ([*state.trajectory_hashes, digest])[-64:]
+            state.trajectory_hashes = [*state.trajectory_hashes, f"{digest}:{state.trajectory_version}"][-256:]
+            known = {(lc.a, lc.b) for lc in state.loop_closures}
+            for lc in update.loop_closures:
+                if (lc.a, lc.b) not in known and (lc.b, lc.a) not in known:
+                    state.loop_closures.append(LoopRecord(a=lc.a, b=lc.b, trajectory_version=state.trajectory_version))
+            if update.poses:  # poses moved: loop links are re-verified with the new poses
+                for lc in state.loop_closures:
+                    if lc.state == "rejected":
+                        lc.state = "pending"
             self.repo.put_state(tenant, map_id, state)
             version = state.trajectory_version
         self.queue.enqueue(Job(kind=MAP, tenant=tenant, map_id=map_id,

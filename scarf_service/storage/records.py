@@ -85,3 +85,15 @@ class MapState(BaseModel):
     scales_version: int = 0
     last_error: str | None = None
     trajectory_hashes: list[str] = Field(default_factory=list)
+    loop_closures: list[LoopRecord] = Field(default_factory=list)
+
+
+class LoopRecord(BaseModel):
+    """A loop-closure pair from a trajectory update and what became of it (a stored loop link or why not)."""
+
+    a: str
+    b: str
+    trajectory_version: int
+    state: Literal["pending", "linked", "rejected"] = "pending"
+    link_key: str | None = None
+    reason: str = ""

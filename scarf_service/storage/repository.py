@@ -141,6 +141,20 @@ class MapRepository:
             timings=meta["timings"], diagnostics=meta["diagnostics"],
         )
 
+    # -- loop links -------------------------------------------------------------------------------
+    def put_link(self, tenant: str, map_id: str, name: str, a: str, b: str, p_a: np.ndarray, p_b: np.ndarray,
+                 info: dict) -> None:
+        """A loop link: (M, 3) float32 anchor-frame points in submaps ``a`` and ``b``."""
+        buf = io.BytesIO()
+        np.savez(buf, p_a=p_a.astype(np.float32), p_b=p_b.astype(np.float32),
+                 meta=np.frombuffer(json.dumps({"a": a, "b": b, "info": info}, default=str).encode(), np.uint8))
+        self.storage.put_bytes(f"{_map_prefix(tenant, map_id)}/links/{name}.npz", buf.getvalue())
+
+    def get_link(self, tenant: str, map_id: str, name: str) -> tuple[str, str, np.ndarray, np.ndarray, dict]:
+        z = np.load(io.BytesIO(self.storage.get_bytes(f"{_map_prefix(tenant, map_id)}/links/{name}.npz")))
+        meta = json.loads(z["meta"].tobytes())
+        return meta["a"], meta["b"], z["p_a"], z["p_b"], meta["info"]
+
     # -- fused-map cache --------------------------------------------------------------------------
     def cache_key(self, tenant: str, map_id: str, name: str) -> str:
         return f"{_map_prefix(tenant, map_id)}/cache/{name}"

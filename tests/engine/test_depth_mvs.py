@@ -71,8 +71,15 @@ def test_mvs_needs_poses_and_parallax(scene_batch) -> None:
 
 def test_neighbour_selection_and_explicit_range(scene_batch) -> None:
     _, _, poses, _ = scene_batch
-    assert select_neighbours(poses, 2) == [[1, 2], [0, 2], [1, 3], [2, 4], [3, 5], [4, 3]]
+    line = np.stack([np.eye(4)] * 6)
+    line[:, 0, 3] = [0.0, 0.1, 0.2, 0.3, 0.0, 0.05]
+    line[5, :3, :3] = [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]  # looks sideways
+    # frame 4 duplicates frame 0 (no parallax); the sideways frame only fills up
+    assert select_neighbours(line, 2) == [[3, 2], [3, 0], [0, 4], [0, 4], [3, 2], [0, 1]]
+    assert select_neighbours(line, 5)[0] == [3, 2, 1, 5]
+    for i, nb in enumerate(select_neighbours(poses, 2)):
+        assert len(nb) == 2 and i not in nb
     m = MVSDepth(min_depth=0.5, max_depth=8.0)
     assert m.depth_range(K1, W, 0.2) == (0.5, 8.0)
     lo, hi = MVSDepth().depth_range(K1, W, 0.2)
-    assert lo == pytest.approx(180 * 0.2 / (0.3 * W)) and hi == pytest.approx(min(180 * 0.2 / 0.5, 20.0))
+    assert lo == pytest.approx(180 * 0.2 / (0.5 * W)) and hi == pytest.approx(min(180 * 0.2 / 0.5, 20.0))

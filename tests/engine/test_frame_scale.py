@@ -237,3 +237,26 @@ def test_rejects_bad_input(orbit: SyntheticSubmap) -> None:
     bad[0, :3, :3] *= 2.0
     with pytest.raises(GeometryError):
         optimize_frame_scales(d, v, K, bad, pairs)
+
+
+def test_without_baseline_support_the_prior_keeps_the_absolute_scale() -> None:
+    """2 mm between frames, far below translation_sigma: the baselines cannot fix the absolute scale, so
+    the weak prior keeps the geometric mean of the scales at 1 while the matches still fix every
+    frame's scale relative to the others."""
+    sm = synthetic_submap(6, W, H, trajectory="line", baseline=0.002, matches_per_pair=150, seed=2)
+    e = scale_errors(25)  # common factor: the true scales have a geometric mean of 1.074
+    depth = perturbed(sm, e)
+    res = optimize_frame_scales(depth, depth > 0, sm.K, sm.T_world_cam, sm.pairs, translation_sigma=0.02)
+    assert res.reason == "ok"
+    assert np.exp(np.mean(np.log(res.scales))) == pytest.approx(1.0, abs=0.02)  # None: 1.05
+    corrected = res.scales * (1 + e)
+    np.testing.assert_allclose(corrected / np.exp(np.mean(np.log(corrected))), 1.0, atol=0.005)
+
+
+def test_translation_offsets_leave_well_supported_scales_alone(orbit: SyntheticSubmap) -> None:
+    e = scale_errors(16)
+    depth = perturbed(orbit, e)
+    for ts in (None, 0.005, 0.02):
+        res = optimize_frame_scales(depth, depth > 0, orbit.K, orbit.T_world_cam, orbit.pairs,
+                                    translation_sigma=ts)
+        assert np.max(np.abs(res.scales * (1 + e) - 1)) < 0.005, ts

@@ -80,7 +80,8 @@ def test_neighbours_fuse_at_least_as_much(room: tuple) -> None:
     assert fractions[0] <= fractions[1] <= fractions[2]
 
 
-def _reference_owner(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T: np.ndarray, thr: float) -> np.ndarray:
+def _reference_owner(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T: np.ndarray, thr: float
+                     ) -> np.ndarray:
     """Loop-based reference of the i -> i-1 rule (small images only)."""
     N, h, w = depth.shape
     pix = np.full((N, h, w), -1, np.int64)
@@ -130,7 +131,8 @@ def test_one_source_per_target_keeps_the_closest_in_depth() -> None:
 def test_reference_agreement_on_the_room() -> None:
     sub = make_submap(n_frames=3, width=24, height=18, noise_m=0.01, arc_deg=10.0, seed=4)
     out = fuse_frames(*sub.arrays())
-    assert np.array_equal(out.pixel_index, _reference_owner(sub.depth, sub.valid, sub.K, sub.T_world_cam, 0.05))
+    ref = _reference_owner(sub.depth, sub.valid, sub.K, sub.T_world_cam, 0.05)
+    assert np.array_equal(out.pixel_index, ref)
     assert out.fused_fraction > 0.3
 
 
@@ -150,6 +152,22 @@ def test_chains_merge_transitively() -> None:
     world = backproject_frames(depth, valid, K, T)
     expected = (1 * world[0, 4, 5] + 2 * world[1, 4, 4] + 3 * world[2, 4, 3]) / 6
     np.testing.assert_allclose(out.points[p], expected, atol=1e-6)
+
+
+def test_second_neighbour_bridges_an_invalid_frame() -> None:
+    shifts = [np.array([0.02 * i, 0.0, 0.0]) for i in range(3)]
+    depth, valid, conf, colors, K, T = _plane_frames(3, shifts, [2.0, 2.0, 2.0])
+    valid[1, :, :6] = False  # the part of frame 1 that frame 2's left half lands on
+    h, w = depth.shape[1:]
+    one = fuse_frames(depth, valid, conf, colors, K, T, neighbours=1)
+    two = fuse_frames(depth, valid, conf, colors, K, T, neighbours=2)
+    _check_index(two, valid)
+    assert two.n_points < one.n_points
+    # frame 2's pixel (v, u) lands on frame 1's (v, u + 1) and frame 0's (v, u + 2)
+    assert one.pixel_index[2, 3, 2] != one.pixel_index[0, 3, 4]
+    assert two.pixel_index[2, 3, 2] == two.pixel_index[0, 3, 4]
+    assert two.pixel_index[2, 3, 8] == two.pixel_index[1, 3, 9] == two.pixel_index[0, 3, 10]
+    assert two.n_points == h * w + 2 * h  # the same as with frame 1 fully valid
 
 
 def test_depth_disagreement_beyond_threshold_is_not_fused() -> None:
@@ -184,13 +202,28 @@ def test_invalid_input_is_refused(room: tuple) -> None:
     with pytest.raises(GeometryError):
         fuse_frames(depth, valid, conf, colors, K, bad_T)
     bad_conf = conf.copy()
-    bad_conf[valid] = 0.0
+    bad_conf[valid] = -1.0
     with pytest.raises(InvalidInputError):
         fuse_frames(depth, valid, bad_conf, colors, K, T)
+    bad_conf[valid] = np.nan
+    with pytest.raises(InvalidInputError):
+        stack_frames(depth, valid, bad_conf, colors, K, T)
+    bad_depth = depth.copy()
+    bad_depth[valid] = 0.0
+    with pytest.raises(InvalidInputError):
+        fuse_frames(bad_depth, valid, conf, colors, K, T)
     with pytest.raises(InvalidInputError):
         fuse_frames(depth, valid, conf, colors, K, T, threshold=0.0)
     with pytest.raises(InvalidInputError):
         fuse_frames(depth, valid, conf, colors, K, T, neighbours=0)
+
+
+def test_zero_confidence_still_gives_finite_means() -> None:
+    shifts = [np.array([0.02 * i, 0.0, 0.0]) for i in range(2)]
+    depth, valid, conf, colors, K, T = _plane_frames(2, shifts, [2.0, 2.0])
+    conf[:] = 0.0
+    out = fuse_frames(depth, valid, conf, colors, K, T)
+    assert out.fused_fraction > 0.3 and np.all(np.isfinite(out.points))
 
 
 def test_empty_input() -> None:

@@ -152,3 +152,32 @@ def test_confidence_filter_uniform_confidence_keeps_points() -> None:
     conf = np.array([0.0, 1.0, 1.0, 1.0], np.float32)
     cloud = PointCloud(np.zeros((4, 3), np.float32), np.zeros((4, 3), np.uint8), conf)
     assert confidence_filter(cloud, 25.0).confidence.tolist() == [1.0, 1.0, 1.0]
+
+
+def test_voxel_mask_and_bounds_equal_filtering_first() -> None:
+    rng = np.random.default_rng(5)
+    n = 5000
+    cloud = PointCloud(rng.uniform(-1, 1, (n, 3)).astype(np.float32),
+                       rng.integers(0, 256, (n, 3), dtype=np.uint8), rng.uniform(0, 1, n).astype(np.float32))
+    keep = cloud.confidence > 0.3
+    a = voxel_downsample(confidence_filter(PointCloud(cloud.points, cloud.colors, cloud.confidence), 0), 0.2,
+                         keep=keep, bounds=(np.full(3, -1.5), np.full(3, 1.5)))
+    b = voxel_downsample(PointCloud(cloud.points[keep], cloud.colors[keep], cloud.confidence[keep]), 0.2)
+    assert np.allclose(a.points, b.points, atol=1e-6) and np.array_equal(a.colors, b.colors)
+    assert np.allclose(a.confidence, b.confidence, rtol=1e-6)
+
+
+def test_new_point_array_is_retransformed(world: tuple) -> None:
+    submaps, poses, truth, _ = world
+    ids = list(submaps)
+    light = {k: SubmapPoints(s.points, s.colors, s.confidence) for k, s in submaps.items()}
+    asm = GlobalMapAssembler()
+    asm.assemble(light, poses, truth)
+    shifted = light[ids[0]].points + np.float32(0.5)
+    light[ids[0]] = SubmapPoints(shifted, light[ids[0]].colors, light[ids[0]].confidence)
+    cloud = asm.world_cloud(light, poses, truth)
+    assert asm.stats.transformed == [ids[0]]
+    np.testing.assert_allclose(cloud.points[: len(shifted)], transform_cloud(shifted, poses[ids[0]], truth[ids[0]]))
+    asm.invalidate(ids[1])
+    asm.world_cloud(light, poses, truth)
+    assert asm.stats.transformed == [ids[1]]

@@ -159,3 +159,42 @@ def test_degenerate_inputs() -> None:
         SubmapLink("a", "b", pa, pa[:3])
     with pytest.raises(InvalidInputError):
         optimize_submap_scales({"a": T}, {"a": -1.0}, [])
+
+
+@pytest.mark.parametrize("formulation", ["relative", "world"])
+def test_link_jacobians_match_finite_differences(exact: tuple, formulation: str) -> None:
+    from scarf_service.engine.submap_scale import _LinkData
+
+    subs, _ = exact
+    ln = overlap_link(subs[2], subs[3], max_points=50)
+    assert ln is not None
+    Ta, Tb = subs[2].T_world_anchor, subs[3].T_world_anchor
+    d = _LinkData(ln, Ta[:3, :3] @ ln.p_a.T.astype(np.float64), Tb[:3, :3] @ ln.p_b.T.astype(np.float64),
+                  (Ta[:3, 3] - Tb[:3, 3])[:, None], np.linalg.norm(ln.p_a, axis=1).astype(np.float64),
+                  np.linalg.norm(ln.p_b, axis=1).astype(np.float64), 2.0)
+    la, lb, h = np.log(1.07), np.log(0.94), 1e-6
+    _, ja, jb = d.residual(np.exp(la), np.exp(lb), formulation)  # type: ignore[arg-type]
+    fa = (d.residual(np.exp(la + h), np.exp(lb), formulation)[0]  # type: ignore[arg-type]
+          - d.residual(np.exp(la - h), np.exp(lb), formulation)[0]) / (2 * h)  # type: ignore[arg-type]
+    fb = (d.residual(np.exp(la), np.exp(lb + h), formulation)[0]  # type: ignore[arg-type]
+          - d.residual(np.exp(la), np.exp(lb - h), formulation)[0]) / (2 * h)  # type: ignore[arg-type]
+    np.testing.assert_allclose(ja, fa, atol=1e-6)
+    np.testing.assert_allclose(jb, fb, atol=1e-6)
+
+
+def test_implausible_solution_is_rejected_and_notes(exact: tuple) -> None:
+    subs, _ = exact
+    poses, scales, links = _problem(subs)
+    ids = [s.submap_id for s in subs]
+    # Start the last submap 3x off: the (right) solution changes it by 3x, beyond a limit of 2.
+    start = {sid: 1.0 / e for sid, e in zip(ids, ERRS, strict=True)}
+    start[ids[-1]] = 3.0
+    res = optimize_submap_scales(poses, start, links, window=ids[-2:])
+    assert res.reason.startswith("rejected") and res.scales == start and res.optimized == []
+    res = optimize_submap_scales(poses, start, links, window=ids[-2:], max_scale_change=5.0)
+    assert res.reason.startswith("ok") and res.scales[ids[-1]] == pytest.approx(1 / ERRS[-1], rel=1e-3)
+    # Window ids without links are kept and named; repeated links get distinct report keys.
+    res = optimize_submap_scales({**poses, "lonely": np.eye(4)}, {**scales, "lonely": 1.2},
+                                 [*links, links[-1]], window=[*ids[-2:], "lonely"])
+    assert res.scales["lonely"] == 1.2 and "lonely" in res.reason
+    assert f"{links[-1].key} #2" in res.residual_before

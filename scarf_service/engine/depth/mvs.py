@@ -2,8 +2,9 @@
 
 For each reference frame of the batch, ``neighbours`` source frames (largest baseline among the
 frames that look the same way, see ``select_neighbours``) are warped onto ``num_depths``
-fronto-parallel planes of the reference camera, sampled uniformly in inverse depth. The photometric cost is ZNCC over a ``window`` x ``window`` patch
-(box filters), averaged over the neighbours that see the point. Winner-take-all over the planes with
+fronto-parallel planes of the reference camera, sampled uniformly in inverse depth. The photometric
+cost is ZNCC over a ``window`` x ``window`` patch (box filters by running sums), averaged over the
+neighbours that see the point. Winner-take-all over the planes with
 a parabola fit on the three scores around the peak gives sub-plane inverse depth.
 
 Confidence in [0, 1]: ``max(peak ZNCC, 0) * sharpness``, where sharpness is the softmax mass
@@ -45,10 +46,11 @@ CHUNK_ELEMENTS = 4_000_000
 
 
 def _to_gray(images: np.ndarray, device: torch.device) -> torch.Tensor:
-    """(N, h, w, 3) uint8 RGB -> (N, 1, h, w) float32 in [0, 1]."""
+    """(N, h, w, 3) uint8 RGB -> (N, 1, h, w) float32 luma in [-0.5, 0.5] (centred: the running sums of
+    the ZNCC moments keep more precision)."""
     x = torch.from_numpy(np.ascontiguousarray(images)).to(device).float().div_(255.0)
     g = 0.299 * x[..., 0] + 0.587 * x[..., 1] + 0.114 * x[..., 2]
-    return g[:, None]
+    return g[:, None] - 0.5
 
 
 def select_neighbours(T_world_cam: np.ndarray, count: int, max_angle_deg: float = 25.0) -> list[list[int]]:
@@ -71,8 +73,28 @@ def select_neighbours(T_world_cam: np.ndarray, count: int, max_angle_deg: float 
 
 
 def _running_sum(x: torch.Tensor, r: int, dim: int) -> torch.Tensor:
-    """Sum of ``x`` over ``[i - r, i + r]`` along ``dim`` (-1 or -2; zeros beyond the ends), same shape
-    as ``x``. Shifted slice additions: fastest on CPU for small windows."""
+    """Sum of ``x`` over ``[i - r, i + r]`` along ``dim`` (zeros beyond the ends), same shape as ``x``:
+    one cumulative sum and one subtraction, whatever the window."""
+    n = x.shape[dim]
+    if r == 0:
+        return x.clone()
+    if 2 * r + 1 >= n:
+        return _running_sum_small(x, r, dim)
+    c = torch.cumsum(x, dim=dim)
+    out = torch.empty_like(c)
+    # first r + 1 outputs: prefix sums up to i + r
+    out.narrow(dim, 0, r + 1).copy_(c.narrow(dim, r, r + 1))
+    # interior: c[i + r] - c[i - r - 1]
+    m = n - 2 * r - 1
+    torch.sub(c.narrow(dim, 2 * r + 1, m), c.narrow(dim, 0, m), out=out.narrow(dim, r + 1, m))
+    # last r outputs: total - c[i - r - 1]
+    total = c.narrow(dim, n - 1, 1)
+    torch.sub(total, c.narrow(dim, n - 2 * r - 1, r), out=out.narrow(dim, n - r, r))
+    return out
+
+
+def _running_sum_small(x: torch.Tensor, r: int, dim: int) -> torch.Tensor:
+    """``_running_sum`` for windows at least as long as the axis (shifted additions)."""
     n = x.shape[dim]
     pad = (r, r, 0, 0) if dim == -1 else (0, 0, r, r)
     xp = F.pad(x, pad)

@@ -12,7 +12,14 @@ from pydantic import ValidationError
 from scarf_service.config import Settings
 from scarf_service.errors import InvalidInputError
 from scarf_service.http.deps import get_service, get_settings, get_tenant, map_id_param
-from scarf_service.http.multipart import parse_multipart
+from scarf_service.http.multipart import Part, UnsupportedMediaError, parse_multipart
+from scarf_service.io.images import (
+    HEADER_PROBE_BYTES,
+    UnsupportedFormatError,
+    check_limits,
+    header_size,
+    sniff_format,
+)
 from scarf_service.jobs.service import MapService
 from scarf_service.metrics import UPLOADS
 from scarf_service.schemas import KeyframeMeta, KeyframeOut, check_id
@@ -29,15 +36,58 @@ _UPLOAD_DOC = {
                 "meta": {"type": "string", "description": "JSON, see the KeyframeMeta schema"},
                 "image": {"type": "string", "format": "binary", "description": "PNG or JPEG"},
                 "depth": {"type": "string", "format": "binary",
-                          "description": "16-bit PNG (meta.depth_scale units per metre, 0 = invalid) or float32 .npy metres"},
+                          "description": "16-bit PNG (meta.depth_scale units per metre, 0 = invalid) "
+                                         "or float32 .npy metres"},
                 "confidence": {"type": "string", "format": "binary", "description": "float32 .npy or 8/16-bit PNG"},
             }}}},
     },
     "responses": {"200": {"description": "the same keyframe again (idempotent)"},
                   "409": {"description": "the same id with different content"},
-                  "413": {"description": "a part is too large"}, "415": {"description": "not multipart"},
+                  "413": {"description": "a part over the byte limit, or an image over the pixel limit"},
+                  "415": {"description": "not multipart, or a part of a type or format not accepted"},
+                  "422": {"description": "bad metadata, ids, sizes or numbers"},
+                  "507": {"description": "storage is full; nothing was stored"},
                   "503": {"description": "work queue full; see Retry-After"}},
 }
+
+OCTET = "application/octet-stream"
+PART_TYPES: dict[str, set[str | None]] = {
+    "meta": {None, "application/json", "text/plain"},
+    "image": {None, "image/png", "image/jpeg", "image/jpg", "image/pjpeg", OCTET},
+    "depth": {None, "image/png", OCTET, "application/x-npy", "application/npy"},
+    "confidence": {None, "image/png", OCTET, "application/x-npy", "application/npy"},
+}
+PART_FORMATS = {"image": ("png", "jpeg"), "depth": ("png", "npy"), "confidence": ("png", "npy")}
+
+
+def part_checker(max_pixels: int):  # type: ignore[no-untyped-def]
+    """A multipart hook that refuses a part of the wrong content type (415) or file format (415), and an
+    image, depth or confidence map over the pixel limits (413) from its header, while the part streams in."""
+
+    def check(part: Part) -> bool:
+        if not part.data and not part.complete:
+            ctype = part.content_type.split(";")[0].strip().lower() if part.content_type else None
+            if ctype not in PART_TYPES[part.name]:
+                raise UnsupportedMediaError(f"part {part.name!r} has content type {ctype!r}; accepted: "
+                                            f"{sorted(t for t in PART_TYPES[part.name] if t)}")
+            return part.name == "meta"
+        head = bytes(part.data[:HEADER_PROBE_BYTES])
+        if len(head) >= 8:
+            fmt = sniff_format(head)
+            if fmt not in PART_FORMATS[part.name]:
+                raise UnsupportedFormatError(f"part {part.name!r} is {fmt}; accepted: {PART_FORMATS[part.name]}")
+        size = header_size(head)
+        if size is None:
+            if part.complete or len(part.data) >= HEADER_PROBE_BYTES:
+                if len(head) < 8:
+                    raise UnsupportedFormatError(f"part {part.name!r} is not a {' or '.join(PART_FORMATS[part.name])}"
+                                                 " file")
+                raise InvalidInputError(f"part {part.name!r}: no readable image header")
+            return False
+        check_limits(*size, max_pixels, part.name)
+        return True
+
+    return check
 
 
 @router.put("/{keyframe_id}", status_code=201, response_model=KeyframeOut, openapi_extra=_UPLOAD_DOC,
@@ -51,7 +101,8 @@ async def put_keyframe(request: Request, keyframe_id: str, map_id: str = Depends
         raise InvalidInputError(str(e)) from None
     parts = await parse_multipart(request.headers.get("content-type", ""), request.stream(),
                                   {"meta", "image", "depth", "confidence"}, settings.max_part_bytes,
-                                  4 * settings.max_part_bytes + 65536)
+                                  4 * settings.max_part_bytes + 65536,
+                                  inspect=part_checker(settings.max_image_pixels))
     for required in ("meta", "image"):
         if required not in parts:
             raise InvalidInputError(f"missing part {required!r}")

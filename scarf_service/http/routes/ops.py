@@ -25,7 +25,7 @@ async def readyz(request: Request) -> JSONResponse:
     try:
         svc.repo.storage.put_bytes(".ready", b"ok")
         checks["storage"] = "ok"
-    except Exception as e:  # noqa: BLE001
+    except Exception as e:
         checks["storage"] = f"error: {e}"
     checks["queue"] = "ok" if svc.queue.healthy() else "error: unreachable"
     ok = all(v == "ok" for v in checks.values())

@@ -13,7 +13,7 @@ from pydantic import ValidationError
 from scarf_service.errors import InvalidInputError
 from scarf_service.geometry.se3 import pose_to_quat_t
 from scarf_service.http.deps import get_service, get_tenant, map_id_param
-from scarf_service.http.multipart import UnsupportedMedia
+from scarf_service.http.multipart import PartTooLargeError, UnsupportedMediaError
 from scarf_service.io.trajectory import parse_tum
 from scarf_service.jobs.service import MapService
 from scarf_service.schemas import TrajectoryAccepted, TrajectoryPose, TrajectoryUpdate
@@ -62,9 +62,7 @@ async def put_trajectory(request: Request, map_id: str = Depends(map_id_param), 
     async for chunk in request.stream():
         body += chunk
         if len(body) > MAX_TRAJECTORY_BYTES:
-            from scarf_service.http.multipart import PartTooLarge
-
-            raise PartTooLarge(f"trajectory body exceeds {MAX_TRAJECTORY_BYTES} bytes")
+            raise PartTooLargeError(f"trajectory body exceeds {MAX_TRAJECTORY_BYTES} bytes")
     if ctype == "application/json":
         try:
             update = TrajectoryUpdate.model_validate(json.loads(bytes(body)))
@@ -76,7 +74,7 @@ async def put_trajectory(request: Request, map_id: str = Depends(map_id_param), 
     elif ctype == "text/plain":
         update = await run_in_threadpool(tum_to_update, bytes(body).decode("utf-8", "replace"), svc, tenant, map_id)
     else:
-        raise UnsupportedMedia(f"expected application/json or text/plain, got {ctype or 'no content type'}")
+        raise UnsupportedMediaError(f"expected application/json or text/plain, got {ctype or 'no content type'}")
     version = await run_in_threadpool(svc.update_trajectory, tenant, map_id, update)
     request.app.state.events.publish({"tenant": tenant, "map_id": map_id, "event": "trajectory",
                                       "data": {"trajectory_version": version}})

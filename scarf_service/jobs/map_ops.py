@@ -1,0 +1,131 @@
+"""Map-level jobs (method steps 8-9): submap-scale windows, trajectory updates, loop-closure edges.
+
+Runs under a per-map lock (`{tenant}/{map_id}/optimize`) so map jobs of one map never overlap; every
+run works from the current stored state (poses, scales, loop records), so it is idempotent and its
+result does not depend on the order in which queued map jobs run.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import TYPE_CHECKING
+
+from scarf_service.engine.config import MapConfig
+from scarf_service.engine.loops import loop_link
+from scarf_service.engine.submap_scale import SubmapLink, optimize_submap_scales, overlap_link, window_ids
+from scarf_service.engine.types import Submap
+from scarf_service.jobs import backends
+from scarf_service.storage.records import MapState
+
+if TYPE_CHECKING:
+    from scarf_service.jobs.tasks import JobRunner
+
+log = logging.getLogger("scarf.map")
+
+
+def _submap_of(state: MapState, keyframe_id: str) -> tuple[str, int] | None:
+    """The done submap holding ``keyframe_id`` and its index there (the first where it is the anchor,
+    else the latest one that contains it)."""
+    best = None
+    for sid in state.submap_order:
+        rec = state.submaps[sid]
+        if rec.state != "done" or keyframe_id not in rec.keyframe_ids:
+            continue
+        idx = rec.keyframe_ids.index(keyframe_id)
+        if rec.anchor_keyframe_id == keyframe_id:
+            return sid, idx
+        best = (sid, idx)
+    return best
+
+
+def _resolve_loops(runner: JobRunner, tenant: str, map_id: str, state: MapState, subs: dict[str, Submap],
+                   overrides: dict, config: MapConfig) -> list[tuple[int, str, str | None, str]]:
+    """Turn pending loop-closure pairs into stored loop links. Returns (index, state, link key, reason)."""
+    out = []
+    pending = [(i, lc) for i, lc in enumerate(state.loop_closures) if lc.state == "pending"]
+    if not pending:
+        return out
+    matcher = backends.matcher_for(runner.settings, config.matcher)
+    for i, lc in pending:
+        fa = _submap_of(state, lc.a)
+        fb = _submap_of(state, lc.b)
+        if fa is None or fb is None:
+            continue  # a frame's submap is not built yet: retried at the next map job
+        (sa, ia), (sb, ib) = fa, fb
+        if sa == sb:
+            out.append((i, "rejected", None, f"both frames are in submap {sa}"))
+            continue
+        rec_a = runner.repo.get_keyframe(tenant, map_id, lc.a)
+        rec_b = runner.repo.get_keyframe(tenant, map_id, lc.b)
+        fr_a = runner.load_frame(tenant, map_id, rec_a, overrides)
+        fr_b = runner.load_frame(tenant, map_id, rec_b, overrides)
+        link, why = loop_link(subs[sa], ia, subs[sb], ib, fr_a.image, fr_b.image, fr_a.T_world_cam,
+                              fr_b.T_world_cam, matcher, scale_a=state.submaps[sa].scale,
+                              scale_b=state.submaps[sb].scale)
+        if link is None:
+            out.append((i, "rejected", None, why))
+            continue
+        key = f"loop-{lc.a}-{lc.b}"
+        runner.repo.put_link(tenant, map_id, key, link.a, link.b, link.p_a, link.p_b, link.info)
+        out.append((i, "linked", key, why))
+    return out
+
+
+def optimize_map(runner: JobRunner, tenant: str, map_id: str, window: str) -> dict:
+    """One map job: resolve pending loop closures, then optimize the submap scales of ``window``
+    ("latest3" | "latest10" | "all") with overlap links along each session's chain plus all loop links."""
+    repo = runner.repo
+    config = MapConfig(**repo.get_map(tenant, map_id).config)
+    with repo.storage.lock(f"{tenant}/{map_id}/optimize"):
+        state = repo.get_state(tenant, map_id)
+        overrides = repo.get_pose_overrides(tenant, map_id)
+        done = [s for s in state.submap_order if state.submaps[s].state == "done"]
+        subs = {s: runner.cache.get(repo, tenant, map_id, s, state.submaps[s].version) for s in done}
+        loops = _resolve_loops(runner, tenant, map_id, state, subs, overrides, config)
+        if loops:
+            window = "all"
+        links: list[SubmapLink] = []
+        chains: dict[str, list[str]] = {}
+        for s in done:
+            chains.setdefault(state.submaps[s].session, []).append(s)
+        ids = window_ids(done, window) if len(done) >= 2 else list(done)  # type: ignore[arg-type]
+        want = set(ids)
+        for chain in chains.values():
+            for a, b in zip(chain[:-1], chain[1:], strict=True):
+                if (a in want or b in want) and set(subs[a].keyframe_ids) & set(subs[b].keyframe_ids):
+                    link = overlap_link(subs[a], subs[b], max_points=config.submap_overlap_points)
+                    if link is not None:
+                        links.append(link)
+        linked_keys = [lc.link_key for lc in state.loop_closures if lc.state == "linked" and lc.link_key]
+        linked_keys += [k for _, st, k, _ in loops if st == "linked" and k]
+        for key in dict.fromkeys(linked_keys):
+            a, b, p_a, p_b, info = repo.get_link(tenant, map_id, key)
+            if a in subs and b in subs:
+                links.append(SubmapLink(a, b, p_a, p_b, kind="loop", info=info))
+        poses = {s: runner._anchor_pose(tenant, map_id, subs[s], overrides) for s in done}
+        scales = {s: state.submaps[s].scale for s in done}
+        res = None
+        if config.submap_scale_opt and links:
+            res = optimize_submap_scales(poses, scales, links, window=ids, huber_k=config.huber_k)
+        with repo.map_lock(tenant, map_id):
+            st = repo.get_state(tenant, map_id)
+            for i, s_, key, why in loops:
+                if i < len(st.loop_closures):
+                    st.loop_closures[i].state = s_  # type: ignore[assignment]
+                    st.loop_closures[i].link_key = key
+                    st.loop_closures[i].reason = why
+            if res is not None:
+                for s, v in res.scales.items():
+                    if s in st.submaps and abs(st.submaps[s].scale - v) > 1e-12:
+                        st.submaps[s].scale = float(v)
+                st.scales_version += 1
+                st.map_version += 1
+            repo.put_state(tenant, map_id, st)
+            version = st.map_version
+    summary = {"map_version": version, "window": window, "links": len(links),
+               "loops": [{"a": state.loop_closures[i].a, "b": state.loop_closures[i].b, "state": s_, "reason": w}
+                         for i, s_, _, w in loops],
+               "optimized": res.optimized if res else [], "reason": res.reason if res else "no links"}
+    log.info("map optimized", extra={"map_id": map_id, "window": window, "links": len(links)})
+    return summary
+
