@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from typing import Any
+
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily, Metric
+from prometheus_client.registry import Collector
 
 REGISTRY = CollectorRegistry(auto_describe=True)
 
@@ -11,11 +16,57 @@ HTTP_REQUESTS = Counter("scarf_http_requests_total", "HTTP requests", ["method",
 HTTP_LATENCY = Histogram("scarf_http_request_seconds", "HTTP request latency", ["method", "route"],
                          buckets=(0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10), registry=REGISTRY)
 UPLOADS = Counter("scarf_keyframes_uploaded_total", "keyframes stored", ["selected"], registry=REGISTRY)
-QUEUE_DEPTH = Gauge("scarf_queue_depth", "jobs queued and not started", ["kind"], registry=REGISTRY)
+QUEUE_DEPTH = Gauge("scarf_queue_depth", "jobs queued and not started (all workers)", ["kind"], registry=REGISTRY)
 JOBS_RUNNING = Gauge("scarf_jobs_running", "jobs running in this process", registry=REGISTRY)
-JOB_SECONDS = Histogram("scarf_job_seconds", "job duration", ["kind"],
+JOB_SECONDS = Histogram("scarf_job_seconds", "job duration (jobs run in this process)", ["kind"],
                         buckets=(0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120, 300), registry=REGISTRY)
 JOB_FAILURES = Counter("scarf_job_failures_total", "jobs failed for good", ["kind"], registry=REGISTRY)
 JOB_RETRIES = Counter("scarf_job_retries_total", "job retries", ["kind"], registry=REGISTRY)
 STAGE_SECONDS = Histogram("scarf_stage_seconds", "engine stage duration per submap", ["stage"],
                           buckets=(0.001, 0.005, 0.01, 0.03, 0.06, 0.1, 0.3, 1, 3, 10, 30), registry=REGISTRY)
+
+#: Upper bounds (s) of the job-duration histograms, shared by the per-process and the fleet-wide one.
+JOB_BUCKETS: tuple[float, ...] = (0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120, 300)
+
+
+class FleetCollector(Collector):
+    """Fleet-wide job metrics read from the distributed queue at scrape time (what every worker recorded):
+    ``scarf_fleet_jobs_total{kind,outcome}``, ``scarf_fleet_job_seconds{kind}``, ``scarf_fleet_jobs_running{kind}``.
+    """
+
+    def __init__(self) -> None:
+        self.queue: Any = None
+
+    def collect(self) -> Iterator[Metric]:
+        q = self.queue
+        if q is None:
+            return
+        try:
+            stats = q.stats()
+            running = q.running_jobs()
+        except Exception:  # Redis unreachable: no fleet metrics in this scrape
+            return
+        from scarf_service.jobs.kinds import JOB_KINDS
+
+        total = CounterMetricFamily("scarf_fleet_jobs", "jobs run by all workers", labels=["kind", "outcome"])
+        hist = HistogramMetricFamily("scarf_fleet_job_seconds", "job duration, all workers", labels=["kind"])
+        run = GaugeMetricFamily("scarf_fleet_jobs_running", "jobs running on live workers", labels=["kind"])
+        for kind in JOB_KINDS:
+            for outcome in ("done", "failed", "retries"):
+                total.add_metric([kind, outcome], stats.get(f"{kind}:{outcome}", 0.0))
+            n = stats.get(f"{kind}:done", 0.0) + stats.get(f"{kind}:failed", 0.0)
+            buckets = [(f"{b:g}", stats.get(f"{kind}:le:{b:g}", 0.0)) for b in JOB_BUCKETS] + [("+Inf", n)]
+            hist.add_metric([kind], buckets, stats.get(f"{kind}:seconds", 0.0))
+            run.add_metric([kind], sum(1 for r in running if r["kind"] == kind))
+        yield total
+        yield hist
+        yield run
+
+
+_FLEET = FleetCollector()
+REGISTRY.register(_FLEET)
+
+
+def watch_fleet(queue: Any) -> None:
+    """Export the fleet-wide metrics of ``queue`` (a ``RedisQueue``) from this process's registry."""
+    _FLEET.queue = queue

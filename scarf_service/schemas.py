@@ -9,7 +9,6 @@ import math
 import re
 from typing import Literal
 
-import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from scarf_service.geometry.camera import CAMERA_MODELS, Camera
@@ -66,20 +65,30 @@ class PoseIn(BaseModel):
     @field_validator("position")
     @classmethod
     def _pos(cls, v: list[float]) -> list[float]:
-        for x in v:
-            _finite(x, "position")
-        return v
+        return check_position(v)
 
     @field_validator("orientation_xyzw")
     @classmethod
     def _quat(cls, v: list[float]) -> list[float]:
-        for x in v:
-            _finite(x, "orientation_xyzw")
-        n = float(np.linalg.norm(v))
-        if abs(n - 1.0) > QUAT_UNIT_TOL:
-            raise ValueError(f"orientation_xyzw must be a unit quaternion (|q| within {QUAT_UNIT_TOL} of 1), "
-                             f"|q| = {n:.6f}")
-        return [float(x) / n for x in v]
+        return unit_quaternion(v)
+
+
+def check_position(v: list[float]) -> list[float]:
+    """A position of finite numbers (metres)."""
+    if not all(math.isfinite(x) for x in v):
+        raise ValueError("position must be finite")
+    return v
+
+
+def unit_quaternion(v: list[float]) -> list[float]:
+    """[qx, qy, qz, qw] of finite numbers within QUAT_UNIT_TOL of unit length, normalized."""
+    if not all(math.isfinite(x) for x in v):
+        raise ValueError("orientation_xyzw must be finite")
+    n = math.sqrt(sum(x * x for x in v))
+    if abs(n - 1.0) > QUAT_UNIT_TOL:
+        raise ValueError(f"orientation_xyzw must be a unit quaternion (|q| within {QUAT_UNIT_TOL} of 1), "
+                         f"|q| = {n:.6f}")
+    return [x / n for x in v]
 
 
 class KeyframeMeta(BaseModel):
@@ -164,11 +173,15 @@ class TrajectoryPose(BaseModel):
     position: list[float] = Field(..., min_length=3, max_length=3)
     orientation_xyzw: list[float] = Field(..., min_length=4, max_length=4)
 
-    @model_validator(mode="after")
-    def _check(self) -> TrajectoryPose:
-        p = PoseIn(position=self.position, orientation_xyzw=self.orientation_xyzw)
-        self.orientation_xyzw = p.orientation_xyzw
-        return self
+    @field_validator("position")
+    @classmethod
+    def _pos(cls, v: list[float]) -> list[float]:
+        return check_position(v)
+
+    @field_validator("orientation_xyzw")
+    @classmethod
+    def _quat(cls, v: list[float]) -> list[float]:
+        return unit_quaternion(v)
 
 
 class LoopClosure(BaseModel):

@@ -76,7 +76,7 @@ def redis_url() -> str:
     url = os.environ.get("SCARF_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
     try:
         redis.Redis.from_url(url, socket_connect_timeout=1).ping()
-    except Exception as e:  # noqa: BLE001
+    except Exception as e:
         if os.environ.get("CI"):
             raise RuntimeError(f"Redis at {url} is required in CI: {e}") from e
         pytest.skip(f"no Redis at {url}: {e}")

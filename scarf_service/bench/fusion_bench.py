@@ -2,6 +2,8 @@
 
 Run on one core: ``OMP_NUM_THREADS=1 python -m scarf_service.bench.fusion_bench``.
 Target: <= 60 ms for a 6-frame submap at 504x378 (the paper: 101 ms on a laptop GPU).
+Measured (2-vCPU shared VM, load average 3-9 from other jobs): ``fuse_frames`` 84-100 ms process CPU
+time (best of 15-40 runs), 1 143 072 valid pixels -> 366 668 points (67.9 % fused, 1 cm noise).
 """
 
 from __future__ import annotations

@@ -206,7 +206,8 @@ def compare_formulations(*, trajectory: str = "line", baselines: tuple[float, ..
                          width: int = 160, height: int = 120, matches_per_pair: int = 200,
                          formulations: tuple[str, ...] = ("world3d", "relative", "logdepth"),
                          anchors: tuple[int | None, ...] = (None, 0),
-                         translation_sigmas: tuple[float | None, ...] = (None, 0.02)) -> list[dict]:
+                         translation_sigmas: tuple[float | None, ...] = (None, 0.02),
+                         prior_sigma: float = 1.0) -> list[dict]:
     """Scale recovery of each formulation on noisy synthetic submaps (6 frames).
 
     Depth of frame i = exact * (1 + e_i) * (1 + white * N(0,1) per pixel + smooth * field), e_i uniform in
@@ -240,7 +241,7 @@ def compare_formulations(*, trajectory: str = "line", baselines: tuple[float, ..
             for sm, depth, e in subs:
                 res = optimize_frame_scales(depth, depth > 0, sm.K, sm.T_world_cam, sm.pairs,
                                             formulation=form,  # type: ignore[arg-type]
-                                            anchor=anchor, translation_sigma=ts)
+                                            anchor=anchor, translation_sigma=ts, prior_sigma=prior_sigma)
                 errs.append(res.scales * (1 + e) - 1)
                 meds.append(float(np.median(res.scales)))
             err = np.abs(np.concatenate(errs))
@@ -291,7 +292,7 @@ def bench_7scenes_frame_scale(data_dir: str, starts: tuple[int, ...] = (0, 150, 
                               formulations: tuple[str, ...] = ("world3d", "relative", "logdepth"),
                               anchors: tuple[int | None, ...] = (None, 0),
                               translation_sigmas: tuple[float | None, ...] = (None, 0.02),
-                              matches: str = "sift") -> list[dict]:
+                              matches: str = "sift", prior_sigma: float = 1.0) -> list[dict]:
     """Scale recovery on real 7-Scenes frames: Kinect depth (metric, consistent with the KinectFusion
     poses, colour-depth misregistration of a few pixels) scaled per frame by (1 + e_i). ``matches``:
     "sift" (OpenCV SIFT on the colour images, verified with the ground-truth poses; sees the
@@ -334,7 +335,7 @@ def bench_7scenes_frame_scale(data_dir: str, starts: tuple[int, ...] = (0, 150, 
                 ee = e if corrupt else np.zeros_like(e)
                 d = (depth * (1 + ee)[:, None, None]).astype(np.float32)
                 res = optimize_frame_scales(d, d > 0, K, T, pairs, formulation=form,  # type: ignore[arg-type]
-                                            anchor=anchor, translation_sigma=ts)
+                                            anchor=anchor, translation_sigma=ts, prior_sigma=prior_sigma)
                 errs.append(res.scales * (1 + ee) - 1)
                 smin.append(float(res.scales.min()))
             err = np.abs(np.concatenate(errs))

@@ -2,6 +2,8 @@
 
 Frame number i has timestamp i / 30 s (30 Hz capture). Depth PNGs are uint16 millimetres with 0 and
 65535 invalid. Poses are camera-to-world (KinectFusion), metres, OpenCV axes. Images are read lazily.
+There is no GT mesh: ``gt_surface()`` is None and ``depth_gt`` is the sensor depth (the dataset's own
+reference); build GT points with ``eval.recon.backproject_frames(depth, K, poses_gt)``.
 """
 
 from __future__ import annotations

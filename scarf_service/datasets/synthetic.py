@@ -4,8 +4,8 @@ Three layouts (all seeded, OpenCV-style world with y pointing down, metres):
 
 - ``room``: the analytic 6 x 5 x 3 m room (``datasets.analytic.default_room``) plus seeded clutter
   boxes; the camera circles an ellipse once (≈ 9 m) looking across the room, 15° down.
-- ``corridor``: a 30 m long, 3 m wide, 3 m high corridor with seeded cabinets and pillars along the
-  walls; the camera walks down one side, turns, and walks back (≈ 60 m loop).
+- ``corridor``: a 32 m long, 3 m wide, 3 m high corridor with seeded cabinets along the walls; the
+  camera walks 27 m down one side, turns, and walks back (≈ 58 m loop).
 - ``open``: a 300 m ground plane with tall buildings 30–90 m away and one block of houses close to
   the path; the camera walks a 40 m x 16 m stadium loop, 1.5 m above ground, 5° up. Looking down the
   straights the median depth exceeds 20 m; near the houses it is a few metres. Rays that miss

@@ -34,6 +34,7 @@ class MapConfig(BaseModel):
     max_pairs_per_frame: int = Field(5, ge=1, le=16, description="previous frames matched per frame")
     huber_k: float = Field(0.1, gt=0, description="robust kernel width of the scale residuals")
     frame_scale_opt: bool = True
+    frame_scale_anchor: bool = Field(True, description="pin the middle frame's scale (metric depth sources)")
     submap_scale_opt: bool = True
     point_fusion: bool = True
     processing_resolution: int = Field(504, ge=56, le=2016, description="long side in pixels (multiple of 14)")

@@ -6,6 +6,8 @@ axes); confidence is unitless, higher is better, 0 = no prediction.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from scarf_service.errors import InvalidInputError
@@ -41,8 +43,9 @@ def confidence_threshold(confidence: np.ndarray, percentile: float) -> float:
     pos = float(percentile) / 100.0 * (vals.size - 1)
     lo = int(np.floor(pos))
     hi = min(lo + 1, vals.size - 1)
-    part = np.partition(vals, [lo, hi]) if hi != lo else np.partition(vals, lo)
-    vlo, vhi = float(part[lo]), float(part[hi])
+    part = np.partition(vals, lo)  # one selection (a list of kth is several times slower)
+    vlo = float(part[lo])
+    vhi = float(part[lo + 1:].min()) if hi != lo else vlo
     thr = vlo + (pos - lo) * (vhi - vlo)
     if thr >= float(vals.max()):
         # uninformative confidence (e.g. uploaded depth without confidence: all 1): nothing to rank by,
@@ -102,20 +105,31 @@ def backproject_valid(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_wor
         raise InvalidInputError(f"T_world_cam must have shape {(n, 4, 4)}, got {T.shape}")
     flat = np.flatnonzero(valid)
     z = depth.reshape(-1)[flat].astype(np.float32, copy=False)
-    u_grid, v_grid = (g.reshape(-1) for g in pixel_grid(h, w))
-    cam = np.empty((len(flat), 4), np.float32)  # (u z, v z, z, 1): homogeneous pixel times depth
-    cam[:, 3] = 1.0
-    P = np.zeros((n, 3, 4), np.float32)  # (N, 3, 4): [R K^-1 | t], homogeneous pixel*depth -> world
-    P[:, :, :3] = T[:, :3, :3] @ np.linalg.inv(K)
-    P[:, :, 3] = T[:, :3, 3]
-    pts = np.empty((len(flat), 3), np.float32)
+    u_grid, v_grid = _flat_pixel_grid(h, w)
+    M = np.zeros((n, 3, 4))  # [R K^-1 | t]: homogeneous pixel times depth -> world
+    M[:, :, :3] = T[:, :3, :3] @ np.linalg.inv(K)
+    M[:, :, 3] = T[:, :3, 3]
+    M = M.astype(np.float32)
+    out = np.empty((len(flat), 3), np.float32)
     bounds = np.searchsorted(flat, np.arange(n + 1) * (h * w))
     for f in range(n):  # a handful of frames; vectorized over pixels
         lo, hi = bounds[f], bounds[f + 1]
         local = flat[lo:hi] - f * h * w
-        zf = z[lo:hi]
-        np.multiply(u_grid[local], zf, out=cam[lo:hi, 0])
-        np.multiply(v_grid[local], zf, out=cam[lo:hi, 1])
-        cam[lo:hi, 2] = zf
-        np.matmul(cam[lo:hi], P[f].T, out=pts[lo:hi])
-    return pts, flat
+        u, v, zf = u_grid[local], v_grid[local], z[lo:hi]
+        for k in range(3):  # each world coordinate in a contiguous buffer, then one strided write
+            c = u * M[f, k, 0]
+            c += v * M[f, k, 1]
+            c += M[f, k, 2]
+            c *= zf
+            c += M[f, k, 3]
+            out[lo:hi, k] = c
+    return out, flat
+
+
+@lru_cache(maxsize=8)
+def _flat_pixel_grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """Flattened pixel-centre coordinates (u, v), each ``(h * w,)`` float32, read-only (cached)."""
+    u, v = (g.reshape(-1) for g in pixel_grid(h, w))
+    u.flags.writeable = False
+    v.flags.writeable = False
+    return u, v

@@ -1,10 +1,13 @@
 """Frame-level scale optimization inside a submap (method step 5), solved with GTSAM.
 
 One log-scale ``a_i`` per frame (``s_i = exp(a_i)`` multiplies frame i's depth). Poses ``T_world_cam``
-stay fixed. Each sparse match ``(u_i, u_j)`` between frames i and j gives a residual; the problem is
-solved per connected component of the match graph with one vectorized ``gtsam.CustomFactor`` per
-component (all of its residuals and priors in numpy), and per-match robustness (Huber) by iteratively
-reweighted least squares: Huber weights from the current residuals, re-solve, a few outer iterations.
+stay fixed. Each sparse match ``(u_i, u_j)`` between frames i and j gives a residual. The problem is
+solved per connected component of the match graph with ONE ``gtsam.CustomFactor`` per component: its
+callback evaluates every residual, Jacobian and prior in numpy and hands GTSAM an equivalent
+compressed square-root linearization (``nc + 1`` rows), so there is no Python callback per match.
+Robustness is per match: Huber weights psi(|r|)/|r| are recomputed from the current residuals at every
+linearization (IRLS, as GTSAM's robust noise models do), then matches left beyond ``huber_k`` are
+rejected and the problem is solved again on the inliers.
 
 Formulations (``formulation=``), with ``X_i = pi^-1(u_i, D_i(u_i); K_i)``, ``A = R_i X_i``,
 ``B = R_j X_j`` and ``dt = t_i - t_j``:
@@ -12,12 +15,16 @@ Formulations (``formulation=``), with ``X_i = pi^-1(u_i, D_i(u_i); K_i)``, ``A =
 - ``"world3d"`` (the paper): ``r = s_i A - s_j B + dt`` in metres. With equal scales and depth noise
   ``n`` it is ``(1 - s) dt + s n``: noise comparable to the baseline pulls ``s`` toward 0.
 - ``"relative"`` (default): the same vector divided by the mean scaled depth of the match,
-  ``r = (s_i A - s_j B + dt) / (0.5 (s_i d_i + s_j d_j))`` (unitless, fraction of depth). With equal
-  scales it is ``(1/s - 1) dt / d + n / d``: the noise term no longer shrinks with ``s``, so collapse
-  is not rewarded; the baseline term ``dt / d`` carries the absolute scale exactly where the
-  translation is large against the depth noise, and the weak prior keeps ``s`` near 1 elsewhere.
+  ``r = (s_i A - s_j B + dt + delta_ij) / (0.5 (s_i d_i + s_j d_j))`` (unitless, fraction of depth).
+  With equal scales it is ``((1/s - 1) dt + delta / s) / d + n / d``: the noise term no longer shrinks
+  with ``s``, so collapse is not rewarded. ``delta_ij`` is a per-pair translation offset with prior
+  ``translation_sigma`` (metres), eliminated in closed form: the relative scales keep all their
+  information, while the absolute scale is set by a pair's baseline only as far as the baseline
+  exceeds the translation uncertainty (elsewhere the weak prior toward s = 1 decides).
 - ``"logdepth"``: log-depth consistency after transfer, both ways:
   ``log z_j(s_i X_i transferred into j) - log(s_j d_j)`` and the same from j into i.
+
+``scarf_service.bench.stages.compare_formulations`` and ``bench_7scenes_frame_scale`` measure them.
 """
 
 from __future__ import annotations
@@ -41,14 +48,13 @@ DEFAULT_ANCHOR_SIGMA = 0.05  # log-scale; the authors' configuration
 DEFAULT_MIN_MATCHES = 20  # valid matches for a pair to count as an edge
 DEFAULT_MIN_FRAMES = 3  # frames of a component for it to be optimized
 DEFAULT_MAX_ITERATIONS = 20  # Levenberg-Marquardt iterations per solve (Huber weights renewed at each)
-# Expected inlier residual size per formulation (its units): whitens the data against the log-scale priors.
+OUTLIER_PASS_REL_TOL = 1e-4  # the first (Huber) solve only has to tell inliers from outliers
 MAX_ABS_LOG_SCALE = 5.0  # residuals are evaluated with |a| clipped to this (s in [0.0067, 148])
 DEFAULT_TRANSLATION_SIGMA = 0.02  # m: uncertainty of a pair's relative translation (SLAM, ~2 cm)
+# Expected inlier residual size per formulation (its units): whitens the data against the log-scale priors.
 DEFAULT_SIGMA: dict[str, float] = {"relative": 0.02, "world3d": 0.05, "logdepth": 0.02}
 _DIM: dict[str, int] = {"relative": 3, "world3d": 3, "logdepth": 2}
 BILINEAR_REL_TOL = 0.05  # neighbouring depths within 5 % of each other are interpolated, else nearest
-_DU = np.array([0, 1, 0, 1])
-_DV = np.array([0, 0, 1, 1])
 _MIN_TRANSFER_Z = 1e-3  # metres; transferred depths below this are clamped (logdepth)
 
 
@@ -70,11 +76,13 @@ class FrameScaleResult:
 
     scales ``(N,)`` float64 multiply each frame's depth; optimized ``(N,)`` False where s stayed 1.
     reason: "ok" or why frames were left alone. iterations: Levenberg-Marquardt iterations summed over
-    the IRLS steps. n_matches: matches with valid depth at both ends in optimized components;
-    n_inliers: those with residual norm <= huber_k after the solve. residual_before/after: median,
-    mean, p90 of the per-match residual norm (formulation units, see ``units``) and ``world_m_median``,
-    the median of the paper's world-frame 3-D distance in metres. components: frame indices per
-    connected component of the match graph (every frame appears once).
+    the solves. n_matches: matches with valid depth at both ends in optimized components;
+    n_inliers: those with residual norm <= huber_k after the solve (translation offsets included).
+    residual_before/after: at s = 1 and at the solution, median, mean, p90 of the per-match residual
+    norm (formulation units, see ``units``; without translation offsets) and ``world_m_median``, the
+    median of the paper's world-frame 3-D distance in metres. components: frame indices per connected
+    component of the match graph (every frame appears once). diagnostics: valid matches per input
+    pair, components too small to solve, the sigma and translation_sigma used.
     """
 
     scales: np.ndarray
@@ -93,9 +101,10 @@ class FrameScaleResult:
 @dataclass
 class _MatchSet:
     """All usable matches of a submap, concatenated. fi, fj ``(M,)`` frame indices (I, J below);
-    A, B ``(M, 3)`` camera points rotated into the world frame; dt ``(M, 3)`` = t_I - t_J;
-    dI, dJ ``(M,)`` depths (m); zI, zJ ``(M, 3)`` optical axes (world) of frames I and J;
-    w ``(M,)`` prior weights; pair ``(M,)`` index into the input pairs."""
+    A, B ``(3, M)`` camera points rotated into the world frame; dt ``(3, M)`` = t_I - t_J;
+    dI, dJ ``(M,)`` depths (m); zI, zJ ``(3, M)`` optical axes (world) of frames I and J;
+    w ``(M,)`` prior weights; pair ``(M,)`` index into the input pairs. Vectors are stored
+    component-major ``(3, M)``: numpy broadcasts per-match scalars over rows ~3x faster."""
 
     fi: np.ndarray
     fj: np.ndarray
@@ -110,7 +119,8 @@ class _MatchSet:
     pair: np.ndarray
 
     def take(self, m: np.ndarray) -> _MatchSet:
-        return _MatchSet(*(getattr(self, f)[m] for f in self.__dataclass_fields__))
+        """The matches selected by ``m`` (bool or index array over M)."""
+        return _MatchSet(*(getattr(self, f)[..., m] for f in self.__dataclass_fields__))
 
     def __len__(self) -> int:
         return len(self.fi)
@@ -156,7 +166,7 @@ def _gather(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T: np.ndarray,
     h, w = depth.shape[1:]
     sizes = np.array([len(p.uv_i) for p in pairs], np.int64)
     if sizes.sum() == 0:
-        z3 = np.zeros((0, 3))
+        z3 = np.zeros((3, 0))
         z1 = np.zeros(0)
         zi = np.zeros(0, np.int64)
         return _MatchSet(zi, zi, z3, z3, z3, z1, z1, z3, z3, z1, zi)
@@ -168,71 +178,84 @@ def _gather(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T: np.ndarray,
     wts = np.concatenate([np.ones(len(p.uv_i)) if p.weight is None else np.asarray(p.weight, np.float64)
                           for p in pairs])
 
+    flat_depth = depth.reshape(-1)
+    flat_valid = valid.reshape(-1)
+
     def lookup(F: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Bilinear depth where the 4 neighbours are valid and agree within BILINEAR_REL_TOL, else
-        nearest pixel (depth edges); -> (depth (M,), ok (M,))."""
-        ok = np.isfinite(uv).all(axis=1)
-        uvs = np.where(ok[:, None], uv, -1.0)
-        ui = np.rint(uvs[:, 0]).astype(np.int64)
-        vi = np.rint(uvs[:, 1]).astype(np.int64)
-        ok &= (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
-        ui = np.where(ok, ui, 0)
-        vi = np.where(ok, vi, 0)
-        d = depth[F, vi, ui].astype(np.float64)
-        ok &= valid[F, vi, ui] & np.isfinite(d) & (d > 0)
-        u0 = np.clip(np.floor(uvs[:, 0]).astype(np.int64), 0, w - 2)
-        v0 = np.clip(np.floor(uvs[:, 1]).astype(np.int64), 0, h - 2)
-        fu = np.clip(uvs[:, 0] - u0, 0.0, 1.0)
-        fv = np.clip(uvs[:, 1] - v0, 0.0, 1.0)
-        q = depth[F[:, None], v0[:, None] + _DV, u0[:, None] + _DU].astype(np.float64)  # (M, 4)
-        qok = valid[F[:, None], v0[:, None] + _DV, u0[:, None] + _DU].all(axis=1) & np.isfinite(q).all(axis=1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            smooth = qok & (q.min(axis=1) > 0) & (q.max(axis=1) <= (1 + BILINEAR_REL_TOL) * q.min(axis=1))
-        bil = (q[:, 0] * (1 - fu) * (1 - fv) + q[:, 1] * fu * (1 - fv) + q[:, 2] * (1 - fu) * fv
-               + q[:, 3] * fu * fv)
-        d = np.where(smooth & ok, bil, d)
+        nearest pixel (depth edges); -> (depth (M,), ok (M,)). Column-wise (no small-axis reductions)."""
+        u, v = uv[:, 0], uv[:, 1]
+        ok = np.isfinite(u) & np.isfinite(v) & (u > -0.5) & (u < w - 0.5) & (v > -0.5) & (v < h - 0.5)
+        u = np.where(ok, u, 0.0)
+        v = np.where(ok, v, 0.0)
+        base = F * (h * w)
+        near = base + np.rint(v).astype(np.int64) * w + np.rint(u).astype(np.int64)
+        d = flat_depth[near].astype(np.float64)
+        with np.errstate(invalid="ignore"):
+            ok &= flat_valid[near] & (d > 0) & (d < np.inf)
+        u0 = np.clip(np.floor(u).astype(np.int64), 0, w - 2)
+        v0 = np.clip(np.floor(v).astype(np.int64), 0, h - 2)
+        fu = np.clip(u - u0, 0.0, 1.0)
+        fv = np.clip(v - v0, 0.0, 1.0)
+        i00 = base + v0 * w + u0
+        corners = (i00, i00 + 1, i00 + w, i00 + w + 1)
+        q00, q01, q10, q11 = (flat_depth[c].astype(np.float64) for c in corners)
+        qok = flat_valid[corners[0]] & flat_valid[corners[1]] & flat_valid[corners[2]] & flat_valid[corners[3]]
+        qmin = np.minimum(np.minimum(q00, q01), np.minimum(q10, q11))
+        qmax = np.maximum(np.maximum(q00, q01), np.maximum(q10, q11))
+        with np.errstate(invalid="ignore"):
+            smooth = ok & qok & (qmin > 0) & (qmax <= (1 + BILINEAR_REL_TOL) * qmin)
+        bil = (q00 * (1 - fu) + q01 * fu) * (1 - fv) + (q10 * (1 - fu) + q11 * fu) * fv
+        d = np.where(smooth, bil, d)
         return np.where(ok, d, 0.0), ok
 
     dI, okI = lookup(fi, uvI)
     dJ, okJ = lookup(fj, uvJ)
     keep = okI & okJ & (wts > 0)
 
-    def cam_points(F: np.ndarray, uv: np.ndarray, d: np.ndarray) -> np.ndarray:
-        Kf = K[F]
+    def cam_points(frame: np.ndarray, uv: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Camera points of pixels ``uv`` with depths ``d``, rotated into the world frame ``(M, 3)``."""
+        Kf = K[frame]
         x = (uv[:, 0] - Kf[:, 0, 2]) / Kf[:, 0, 0]
         y = (uv[:, 1] - Kf[:, 1, 2]) / Kf[:, 1, 1]
         X = np.stack([x * d, y * d, d], axis=1)
-        return np.einsum("mij,mj->mi", T[F, :3, :3], X)
+        out = np.empty_like(X)
+        for f in np.unique(frame):  # a loop over the few frames, vectorized over matches
+            sel = frame == f
+            out[sel] = X[sel] @ T[f, :3, :3].T
+        return out
 
     fi, fj, pair, uvI, uvJ, dI, dJ, wts = (a[keep] for a in (fi, fj, pair, uvI, uvJ, dI, dJ, wts))
     A = cam_points(fi, uvI, dI)
     B = cam_points(fj, uvJ, dJ)
     dt = T[fi, :3, 3] - T[fj, :3, 3]
-    return _MatchSet(fi, fj, A, B, dt, dI, dJ, T[fi, :3, 2], T[fj, :3, 2], wts, pair)
+    return _MatchSet(fi, fj, A.T.copy(), B.T.copy(), dt.T.copy(), dI, dJ, T[fi, :3, 2].T.copy(),
+                     T[fj, :3, 2].T.copy(), wts, pair)
 
 
-def _residuals(ms: _MatchSet, a: np.ndarray, formulation: str, jacobians: bool = True,
-               delta: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """Residuals ``(M, dim)`` at log-scales ``a`` (indexed like ms.fi/ms.fj) and their derivatives with
-    respect to a_I and a_J, each ``(M, dim)``. ``delta`` ``(P, 3)``: per-pair offsets (m, world) added to
-    the translation difference (relative and world3d only)."""
+def _residuals(ms: _MatchSet, a: np.ndarray, formulation: str, jacobians: bool = True
+               ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Residuals ``(dim, M)`` at log-scales ``a`` (indexed like ms.fi/ms.fj) and their derivatives with
+    respect to a_I and a_J, each ``(dim, M)`` (component-major: contiguous rows, fast broadcasting)."""
     a = np.clip(a, -MAX_ABS_LOG_SCALE, MAX_ABS_LOG_SCALE)  # trial steps of the optimizer stay finite
-    sI = np.exp(a[ms.fi])[:, None]
-    sJ = np.exp(a[ms.fj])[:, None]
-    dt = ms.dt if delta is None else ms.dt + delta[ms.pair]
+    sI = np.exp(a)[ms.fi]
+    sJ = np.exp(a)[ms.fj]
     if formulation == "world3d":
-        r = sI * ms.A - sJ * ms.B + dt
+        sA = sI * ms.A
+        sB = sJ * ms.B
+        r = sA - sB
+        r += ms.dt
         if not jacobians:
             return r, None, None
-        return r, sI * ms.A, -sJ * ms.B
+        return r, sA, -sB
     if formulation == "relative":
         sA = sI * ms.A
         sB = sJ * ms.B
-        hI = 0.5 * sI * ms.dI[:, None]
-        hJ = 0.5 * sJ * ms.dJ[:, None]
+        hI = 0.5 * sI * ms.dI
+        hJ = 0.5 * sJ * ms.dJ
         invD = 1.0 / (hI + hJ)
         r = sA - sB
-        r += dt
+        r += ms.dt
         r *= invD
         if not jacobians:
             return r, None, None
@@ -242,18 +265,24 @@ def _residuals(ms: _MatchSet, a: np.ndarray, formulation: str, jacobians: bool =
         jJ *= -invD
         return r, jI, jJ
     # logdepth: z-depth of frame i's point in frame j, and of frame j's point in frame i
-    aI = np.einsum("mk,mk->m", ms.zJ, ms.A)[:, None]  # optical axis of J . R_I X_I
-    bI = np.einsum("mk,mk->m", ms.zJ, ms.dt)[:, None]
-    aJ = np.einsum("mk,mk->m", ms.zI, ms.B)[:, None]
-    bJ = -np.einsum("mk,mk->m", ms.zI, ms.dt)[:, None]
+    aI = np.einsum("km,km->m", ms.zJ, ms.A)  # optical axis of J . R_I X_I
+    bI = np.einsum("km,km->m", ms.zJ, ms.dt)
+    aJ = np.einsum("km,km->m", ms.zI, ms.B)
+    bJ = -np.einsum("km,km->m", ms.zI, ms.dt)
     zIJ = np.maximum(sI * aI + bI, _MIN_TRANSFER_Z)
     zJI = np.maximum(sJ * aJ + bJ, _MIN_TRANSFER_Z)
-    r = np.concatenate([np.log(zIJ / (sJ * ms.dJ[:, None])), np.log(zJI / (sI * ms.dI[:, None]))], axis=1)
+    r = np.stack([np.log(zIJ / (sJ * ms.dJ)), np.log(zJI / (sI * ms.dI))])
     if not jacobians:
         return r, None, None
     gI = sI * aI / zIJ
     gJ = sJ * aJ / zJI
-    return r, np.concatenate([gI, -np.ones_like(gI)], axis=1), np.concatenate([-np.ones_like(gJ), gJ], axis=1)
+    minus = -np.ones_like(gI)
+    return r, np.stack([gI, minus]), np.stack([minus, gJ])
+
+
+def _norms(r: np.ndarray) -> np.ndarray:
+    """Per-match norms ``(M,)`` of residuals ``(dim, M)``."""
+    return np.sqrt(np.einsum("km,km->m", r, r))
 
 
 def _stats(norms: np.ndarray, world_m: np.ndarray, units: str) -> dict:
@@ -322,31 +351,31 @@ class _Objective:
             self.pair_j = np.zeros(self.n_pairs, np.int64)
             self.pair_i[self.ms.pair] = self.ms.fi
             self.pair_j[self.ms.pair] = self.ms.fj
+            self._idx3 = (self.ms.pair[None, :] + self.n_pairs * np.arange(3)[:, None]).ravel()
 
     def _bincount3(self, weights: np.ndarray) -> np.ndarray:
-        """Per-pair sums ``(P, 3)`` of per-match 3-vectors ``(M, 3)``."""
-        idx = (self.ms.pair[:, None] * 3 + np.arange(3)).ravel()
-        return np.bincount(idx, weights.ravel(), 3 * self.n_pairs).reshape(self.n_pairs, 3)
+        """Per-pair sums ``(3, P)`` of per-match 3-vectors ``(3, M)``."""
+        return np.bincount(self._idx3, weights.ravel(), 3 * self.n_pairs).reshape(3, self.n_pairs)
 
     def _relative_terms(self, a: np.ndarray) -> tuple[np.ndarray, ...]:
         """Relative residuals with the least-squares offsets: (r, sA, sB, hI, hJ, invD, offset cost)."""
         ms = self.ms
         a = np.clip(a, -MAX_ABS_LOG_SCALE, MAX_ABS_LOG_SCALE)
-        sI = np.exp(a[ms.fi])[:, None]
-        sJ = np.exp(a[ms.fj])[:, None]
+        sI = np.exp(a)[ms.fi]
+        sJ = np.exp(a)[ms.fj]
         sA = sI * ms.A
         sB = sJ * ms.B
-        hI = 0.5 * sI * ms.dI[:, None]
-        hJ = 0.5 * sJ * ms.dJ[:, None]
+        hI = 0.5 * sI * ms.dI
+        hJ = 0.5 * sJ * ms.dJ
         invD = 1.0 / (hI + hJ)
         r = sA - sB
         r += ms.dt
         r *= invD
-        wm = (self.base_w * self.inv_sigma**2)[:, None] * invD
-        h = np.bincount(ms.pair, (wm * invD)[:, 0], self.n_pairs) + self.inv_tsig2
-        delta = -self._bincount3(wm * r) / h[:, None]  # (P, 3) metres, world frame
-        r += delta[ms.pair] * invD
-        return r, sA, sB, hI, hJ, invD, float(self.inv_tsig2 * np.einsum("pk,pk->", delta, delta))
+        wm = self.base_w * self.inv_sigma**2 * invD
+        h = np.bincount(ms.pair, wm * invD, self.n_pairs) + self.inv_tsig2
+        delta = -self._bincount3(wm * r) / h  # (3, P) metres, world frame
+        r += delta[:, ms.pair] * invD
+        return r, sA, sB, hI, hJ, invD, float(self.inv_tsig2 * np.einsum("kp,kp->", delta, delta))
 
     def cost(self, a: np.ndarray) -> float:
         """sum 2 rho(|r|) / sigma^2 (+ offset prior)."""
@@ -355,7 +384,7 @@ class _Objective:
         else:
             r, _, _ = _residuals(self.ms, a, self.formulation, jacobians=False)
             c_off = 0.0
-        c, _ = _huber(np.sqrt(np.einsum("md,md->m", r, r)), self.huber_k)
+        c, _ = _huber(_norms(r), self.huber_k)
         return float(self.base_w @ c) * self.inv_sigma**2 + c_off
 
     def linearize(self, a: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
@@ -374,32 +403,32 @@ class _Objective:
             r, jI, jJ = _residuals(ms, a, self.formulation)
             assert jI is not None and jJ is not None
             c_off = 0.0
-        nrm = np.sqrt(np.einsum("md,md->m", r, r))
+        nrm = _norms(r)
         c, w = _huber(nrm, self.huber_k)
         w = w * self.base_w * self.inv_sigma**2
         II = ms.fi * nc + ms.fi
         JJ = ms.fj * nc + ms.fj
         IJ = ms.fi * nc + ms.fj
-        H = (np.bincount(II, w * np.einsum("md,md->m", jI, jI), nc * nc)
-             + np.bincount(JJ, w * np.einsum("md,md->m", jJ, jJ), nc * nc)).reshape(nc, nc)
-        HIJ = np.bincount(IJ, w * np.einsum("md,md->m", jI, jJ), nc * nc).reshape(nc, nc)
+        H = (np.bincount(II, w * np.einsum("km,km->m", jI, jI), nc * nc)
+             + np.bincount(JJ, w * np.einsum("km,km->m", jJ, jJ), nc * nc)).reshape(nc, nc)
+        HIJ = np.bincount(IJ, w * np.einsum("km,km->m", jI, jJ), nc * nc).reshape(nc, nc)
         H += HIJ + HIJ.T
-        g = (np.bincount(ms.fi, w * np.einsum("md,md->m", jI, r), nc)
-             + np.bincount(ms.fj, w * np.einsum("md,md->m", jJ, r), nc))
+        g = (np.bincount(ms.fi, w * np.einsum("km,km->m", jI, r), nc)
+             + np.bincount(ms.fj, w * np.einsum("km,km->m", jJ, r), nc))
         if self.use_offsets:
-            wd = w[:, None] * invD  # (M, 1)
-            h = np.bincount(ms.pair, (wd * invD)[:, 0], self.n_pairs) + self.inv_tsig2
+            wd = w * invD  # (M,)
+            h = np.bincount(ms.pair, wd * invD, self.n_pairs) + self.inv_tsig2
             GI = self._bincount3(wd * jI)
             GJ = self._bincount3(wd * jJ)
             pi, pj = self.pair_i, self.pair_j
-            S = np.bincount(pi * nc + pi, np.einsum("pk,pk->p", GI, GI) / h, nc * nc)
-            S += np.bincount(pj * nc + pj, np.einsum("pk,pk->p", GJ, GJ) / h, nc * nc)
-            SIJ = np.bincount(pi * nc + pj, np.einsum("pk,pk->p", GI, GJ) / h, nc * nc).reshape(nc, nc)
+            S = np.bincount(pi * nc + pi, np.einsum("kp,kp->p", GI, GI) / h, nc * nc)
+            S += np.bincount(pj * nc + pj, np.einsum("kp,kp->p", GJ, GJ) / h, nc * nc)
+            SIJ = np.bincount(pi * nc + pj, np.einsum("kp,kp->p", GI, GJ) / h, nc * nc).reshape(nc, nc)
             H -= S.reshape(nc, nc) + SIJ + SIJ.T
         return float(self.base_w @ c) * self.inv_sigma**2 + c_off, g, H
 
     def residuals(self, a: np.ndarray) -> np.ndarray:
-        """Per-match residuals ``(M, dim)`` at ``a`` (with the offsets, when used)."""
+        """Per-match residuals ``(dim, M)`` at ``a`` (with the offsets, when used)."""
         if self.use_offsets:
             return self._relative_terms(a)[0]
         return _residuals(self.ms, a, self.formulation, jacobians=False)[0]
@@ -410,15 +439,16 @@ def _solve_component(ms: _MatchSet, frames: list[int], formulation: str, *, hube
                      reject_outliers: bool, translation_sigma: float | None
                      ) -> tuple[np.ndarray, int, np.ndarray]:
     """Robust solve of one component (ms indexes frames locally, 0..len(frames)-1) -> (log-scales,
-    Levenberg-Marquardt iterations, final residuals ``(M, dim)``).
+    Levenberg-Marquardt iterations, final residuals ``(dim, M)``).
 
     One GTSAM problem with a single ``CustomFactor`` over the component's log-scales. Its callback
     evaluates every residual in numpy and, as GTSAM's own robust noise models do, recomputes the Huber
     IRLS weights at each linearization; it returns the linearization in compressed square-root form,
     ``nc + 1`` rows ``[L^T; 0]`` and ``[L^-1 g; sqrt(cost - |L^-1 g|^2)]`` with ``L L^T = H``: the same
     cost, gradient and Gauss-Newton Hessian as the full ``M dim``-row system. With ``reject_outliers``
-    a second solve follows, starting from the first, with the matches the Huber solve left beyond
-    ``huber_k`` removed (weight 0), so that gross outliers do not bias the result by their bounded pull.
+    the first (Huber) solve runs without translation offsets and only finds the outliers; a second
+    solve on the matches it left within ``huber_k`` (the others get weight 0, so gross outliers do not
+    bias the result by their bounded pull) uses the full model.
     """
     nc = len(frames)
     anchor_local = frames.index(anchor) if anchor is not None and anchor in frames else None
@@ -452,14 +482,15 @@ def _solve_component(ms: _MatchSet, frames: list[int], formulation: str, *, hube
         return error
 
     noise = gtsam.noiseModel.Unit.Create(nc + 1)
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(max_iterations)
-    params.setRelativeErrorTol(1e-9)
-    params.setAbsoluteErrorTol(1e-14)
 
-    def solve(a0: np.ndarray, base_w: np.ndarray) -> tuple[np.ndarray, int, _Objective]:
+    def solve(a0: np.ndarray, base_w: np.ndarray, tsig2: float | None, rel_tol: float = 1e-9
+              ) -> tuple[np.ndarray, int, _Objective]:
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(max_iterations)
+        params.setRelativeErrorTol(rel_tol)
+        params.setAbsoluteErrorTol(1e-14)
         graph = gtsam.NonlinearFactorGraph()
-        obj = _Objective(ms, formulation, base_w, huber_k, inv_sigma, inv_tsig2)
+        obj = _Objective(ms, formulation, base_w, huber_k, inv_sigma, tsig2)
         graph.add(gtsam.CustomFactor(noise, list(range(nc)), make_error(obj)))
         init = gtsam.Values()
         for c in range(nc):
@@ -468,12 +499,17 @@ def _solve_component(ms: _MatchSet, frames: list[int], formulation: str, *, hube
         sol = opt.optimize()
         return np.array([sol.atDouble(c) for c in range(nc)]), int(opt.iterations()), obj
 
-    a, iters, obj = solve(np.zeros(nc), ms.w)
-    if reject_outliers:
-        keep = np.sqrt(np.einsum("md,md->m", *(obj.residuals(a),) * 2)) <= huber_k
-        if 0 < keep.sum() < len(keep):
-            a, it2, obj = solve(a, ms.w * keep)
-            iters += it2
+    if not reject_outliers:
+        a, iters, obj = solve(np.zeros(nc), ms.w, inv_tsig2)
+        return a, iters, obj.residuals(a)
+    # 1. Huber solve without translation offsets: finds the outliers (and is cheaper)
+    a, iters, obj = solve(np.zeros(nc), ms.w, None, OUTLIER_PASS_REL_TOL)
+    keep = _norms(obj.residuals(a)) <= huber_k
+    # 2. the full model on the inliers, from the prior mean (where offsets are used, their closed-form
+    #    elimination is exact here: every kept residual starts inside the quadratic zone of the kernel)
+    if keep.any() and (inv_tsig2 is not None or not keep.all()):
+        a, it2, obj = solve(np.zeros(nc) if inv_tsig2 is not None else a, ms.w * keep, inv_tsig2)
+        iters += it2
     return a, iters, obj.residuals(a)
 
 
@@ -568,7 +604,7 @@ def optimize_frame_scales(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T
                                         anchor=None if anchor is None else int(anchor),
                                         anchor_sigma=anchor_sigma, max_iterations=max_iterations,
                                         reject_outliers=reject_outliers, translation_sigma=translation_sigma)
-        final_norm[sel] = np.linalg.norm(r_fin, axis=1)
+        final_norm[sel] = _norms(r_fin)
         iterations += it
         scales[frames] = np.exp(a)
         optimized[frames] = True
@@ -583,7 +619,7 @@ def optimize_frame_scales(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T
     r1, _, _ = _residuals(used, a_all, formulation, jacobians=False)
     w0, _, _ = _residuals(used, np.zeros(n), "world3d", jacobians=False)
     w1, _, _ = _residuals(used, a_all, "world3d", jacobians=False)
-    n1 = np.linalg.norm(r1, axis=1)
+    n1 = _norms(r1)
     lonely = [f for f in range(n) if not optimized[f]]
     reason = "ok" if not lonely else (
         f"frames {lonely} kept at s = 1 (components with < {min_frames} frames or no usable pair: "
@@ -591,8 +627,8 @@ def optimize_frame_scales(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T
     return FrameScaleResult(
         scales=scales, optimized=optimized, reason=reason, iterations=iterations, n_matches=len(used),
         n_inliers=int(np.sum(final_norm[solved_mask] <= huber_k)),
-        residual_before=_stats(np.linalg.norm(r0, axis=1), np.linalg.norm(w0, axis=1), units),
-        residual_after=_stats(n1, np.linalg.norm(w1, axis=1), units),
+        residual_before=_stats(_norms(r0), _norms(w0), units),
+        residual_after=_stats(n1, _norms(w1), units),
         components=components, formulation=formulation,
         diagnostics={"pair_matches": counts.tolist(), "skipped_components": skipped, "sigma": sig,
                      "translation_sigma": translation_sigma},

@@ -130,20 +130,25 @@ def backproject_frames(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_wo
     return pw
 
 
-def _pixel_transform(M: np.ndarray, K: np.ndarray, z: np.ndarray, idx: np.ndarray, h: int, w: int
+def _pixel_transform(M: np.ndarray, K: np.ndarray, z: np.ndarray, idx: np.ndarray | None, h: int, w: int
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rows of ``M @ [p; 1]`` for the camera points ``p = z * K^-1 [u, v, 1]`` of the flat pixel
-    indices ``idx`` (n,) with z-depths ``z`` (n,) float32; M: (3, 4). Returns three (n,) float32.
+    indices ``idx`` (n,) (None: all h * w pixels in order) with z-depths ``z`` (n,) float32; M: (3, 4).
+    Returns three (n,) float32.
 
     Uses separability: ``M[r, :3] @ K^-1 [u, v, 1]`` is a column term plus a row term, so one
-    broadcast add over the image and one gather per row replace the per-point matrix product.
+    broadcast add over the image and one gather per row replace the per-point matrix product
+    (no gather at all when every pixel is valid).
     """
     ru = (np.arange(w, dtype=np.float64) - K[0, 2]) / K[0, 0]
     rv = (np.arange(h, dtype=np.float64) - K[1, 2]) / K[1, 1]
     out = []
     for r in range(3):
-        g = (M[r, 0] * ru).astype(np.float32)[None, :] + (M[r, 1] * rv + M[r, 2]).astype(np.float32)[:, None]
-        out.append(np.take(g.reshape(-1), idx) * z + np.float32(M[r, 3]))
+        g = np.add((M[r, 0] * ru).astype(np.float32)[None, :], (M[r, 1] * rv + M[r, 2]).astype(np.float32)[:, None])
+        val = g.reshape(-1) if idx is None else np.take(g.reshape(-1), idx)
+        val *= z
+        val += np.float32(M[r, 3])
+        out.append(val)
     return out[0], out[1], out[2]
 
 
@@ -152,33 +157,49 @@ def _match(proj: tuple[np.ndarray, np.ndarray, np.ndarray], depth_j: np.ndarray,
            ) -> tuple[np.ndarray, np.ndarray]:
     """Correspondences in frame j of source points already multiplied by ``K_j [R | t]_{j<-i}``.
 
-    proj: (a, b, z_j), each (n,) float32, pixel = (a / z_j, b / z_j). depth_j / index_j: (h * w,)
-    frame j's depth and point index (-1 where invalid). taken: (P_total,) bool, points frame i
-    already feeds (or None). best: (h * w,) int64 scratch. Returns (source slots into ``proj``,
-    target point ids), one source per target pixel (the smallest depth difference, then the lowest slot).
+    proj: (a, b, z_j), each (n,) float32, pixel = (a / z_j, b / z_j); a and b are overwritten.
+    depth_j / index_j: (h * w,) frame j's depth and point index (-1 where invalid). taken: (P_total,)
+    bool, points frame i already feeds (or None). best: (h * w,) int64 scratch. Returns (source slots
+    into ``proj``, target point ids), one source per target pixel (the smallest depth difference, then
+    the lowest slot).
     """
     a, b, qz = proj
-    with np.errstate(divide="ignore", invalid="ignore"):
-        iz = np.float32(1.0) / qz
-        u = a * iz
-        v = b * iz
-        inside = (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
-        sel = np.flatnonzero(inside & (qz > MIN_PROJECTED_Z))
-    tgt = (np.rint(v[sel]) * np.float32(w) + np.rint(u[sel])).astype(np.int64)  # exact: h * w < _MAX_PIXELS
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        iz = np.divide(np.float32(1.0), qz)
+        u = np.multiply(a, iz, out=a)
+        v = np.multiply(b, iz, out=b)
+        inside = np.greater_equal(u, -0.5)
+        tmp = np.less(u, w - 0.5)
+        inside &= tmp
+        inside &= np.greater_equal(v, -0.5, out=tmp)
+        inside &= np.less(v, h - 0.5, out=tmp)
+        inside &= np.greater(qz, MIN_PROJECTED_Z, out=tmp)
+        sel = np.flatnonzero(inside)
+        # flat target pixel rint(v) * w + rint(u) in float32 (exact: h * w < _MAX_PIXELS), gathered once
+        np.rint(u, out=u)
+        np.rint(v, out=v)
+        v *= np.float32(w)
+        v += u
+    tgt = np.take(v, sel).astype(np.int64)
     tp = np.take(index_j, tgt)
-    diff = np.abs(np.take(qz, sel) - np.take(depth_j, tgt))
-    ok = (tp >= 0) & (diff <= threshold)
+    diff = np.take(qz, sel)
+    diff -= np.take(depth_j, tgt)
+    np.abs(diff, out=diff)
+    ok = np.less_equal(diff, threshold)
+    ok &= tp >= 0
     if taken is not None:
         ok &= ~taken[np.maximum(tp, 0)]
-    ok = np.flatnonzero(ok)
-    src, tgt, tp, diff = np.take(sel, ok), np.take(tgt, ok), np.take(tp, ok), np.take(diff, ok)
-    if len(src) == 0:
-        return src, tp
-    key = (np.minimum(diff * np.float32(1.0 / _DIFF_QUANTUM), _MAX_Q).astype(np.int64) << 32) | src
+    # key = (quantized depth difference << 32) | source slot; rejected candidates never win
+    q = np.minimum(diff * np.float32(1.0 / _DIFF_QUANTUM), _MAX_Q).astype(np.int64)
+    q <<= 32
+    q |= sel
+    np.putmask(q, ~ok, _NO_KEY)
     best.fill(_NO_KEY)
-    np.minimum.at(best, tgt, key)
-    win = np.flatnonzero(np.take(best, tgt) == key)
-    return np.take(src, win), np.take(tp, win)
+    np.minimum.at(best, tgt, q)
+    win = np.take(best, tgt) == q
+    win &= ok
+    win = np.flatnonzero(win)
+    return np.take(sel, win), np.take(tp, win)
 
 
 def fuse_frames(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, colors: np.ndarray,
@@ -207,15 +228,15 @@ def fuse_frames(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, co
         raise InvalidInputError(f"fusion supports images below {_MAX_PIXELS} pixels, got {h}x{w}")
     d_flat = depth.reshape(N, hw)
     c_flat = confidence.reshape(N, hw)
-    col_planar = np.ascontiguousarray(colors.reshape(N, hw, 3).transpose(0, 2, 1))  # (N, 3, hw)
+    col_flat = colors.reshape(N, hw, 3)
     v_idx = [np.flatnonzero(valid[i].reshape(-1)) for i in range(N)]
     n_input = int(sum(len(x) for x in v_idx))
 
     pixel_index = np.full((N, hw), -1, dtype=np.int32)
-    # per valid pixel: its point and conf * (x, y, z, r, g, b), conf (summed per point by 1-D add.at)
-    owners = np.empty(n_input, np.int64)
-    weighted = np.empty((7, n_input), np.float32)
-    offset = 0
+    # per point: sums of conf * (x, y, z, r, g, b) and conf. A point gets at most one pixel per
+    # frame, so each frame adds into distinct points: plain fancy-index adds (in frame order, as
+    # float32) replace a scatter-add over all pixels.
+    sums = np.empty((7, n_input), np.float32)
     T_cam_world = invert_pose(T)
     # positions are summed relative to the mean camera centre: float32 keeps sub-mm precision far
     # from the world origin
@@ -229,43 +250,56 @@ def fuse_frames(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, co
         n = len(idx)
         if n == 0:
             continue
-        z = np.take(d_flat[i], idx)
-        ci = np.take(c_flat[i], idx)
+        dense = n == hw  # every pixel valid: idx is 0..hw-1
+        z = d_flat[i] if dense else np.take(d_flat[i], idx)
+        ci = c_flat[i] if dense else np.take(c_flat[i], idx)
         _check_values(z, ci, i)
-        ci = np.maximum(ci, np.float32(CONFIDENCE_FLOOR))
-        owner = np.full(n, -1, np.int64)
+        ci = np.maximum(ci, np.float32(CONFIDENCE_FLOOR), out=None if dense else ci)
+        free = np.ones(n, bool)  # pixels without a partner yet
         taken: np.ndarray | None = None  # points of earlier frames already fed by frame i
+        srcs, tps = [], []
         for j in range(i - 1, max(-1, i - 1 - int(neighbours)), -1):
-            rem = None if j == i - 1 else np.flatnonzero(owner < 0)
+            rem = None if j == i - 1 else np.flatnonzero(free)
             if rem is not None and len(rem) == 0:
                 break
             proj = _pixel_transform(K[j] @ (T_cam_world[j] @ T[i])[:3], K[i], z if rem is None else z[rem],
-                                    idx if rem is None else idx[rem], h, w)
+                                    (None if dense else idx) if rem is None else idx[rem], h, w)
             src, tp = _match(proj, d_flat[j], pixel_index[j], h, w, threshold, best, taken)
             if rem is not None:
                 src = rem[src]
-            owner[src] = tp
+            free[src] = False
+            srcs.append(src)
+            tps.append(tp)
             if neighbours > 1:
                 if taken is None:
                     taken = np.zeros(n_input, bool)
                 taken[tp] = True
-        new = np.flatnonzero(owner < 0)
-        owner[new] = np.arange(n_points, n_points + len(new))
-        n_points += len(new)
-        pixel_index[i, idx] = owner
-        # this frame's weighted contributions, accumulated once after the loop
-        rows = slice(offset, offset + n)
-        owners[rows] = owner
-        X, Y, Z = _pixel_transform(T_local[i][:3], K[i], z, idx, h, w)
-        for k, val in enumerate((X, Y, Z)):
-            np.multiply(val, ci, out=weighted[k, rows])
-        for k in range(3):
-            np.multiply(np.take(col_planar[i, k], idx), ci, out=weighted[3 + k, rows])
-        weighted[6, rows] = ci
-        offset += n
-    sums = np.zeros((7, n_points), np.float32)
-    for k in range(7):
-        np.add.at(sums[k], owners, weighted[k])
+        # this frame's pixels reordered: new points first (ids n_points, ...), then the fused ones
+        ids_new = np.arange(n_points, n_points + n, dtype=np.int64)
+        if srcs:
+            src = np.concatenate(srcs) if len(srcs) > 1 else srcs[0]
+            tp = np.concatenate(tps) if len(tps) > 1 else tps[0]
+            new = np.flatnonzero(free)
+            n_new = len(new)
+            perm = np.concatenate((new, src))
+            ids = np.concatenate((ids_new[:n_new], tp))
+            pix, zp, cp = np.take(idx, perm), np.take(z, perm), np.take(ci, perm)
+        else:
+            n_new, ids, pix, zp, cp = n, ids_new, idx, z, ci
+        pixel_index[i][pix] = ids
+        X, Y, Z = _pixel_transform(T_local[i][:3], K[i], zp, None if n_new == hw else pix, h, w)
+        col = np.take(col_flat[i], pix, axis=0)
+        tp = ids[n_new:]
+        c_new, c_fused = cp[:n_new], cp[n_new:]
+        for k, val in enumerate((X, Y, Z, col[:, 0], col[:, 1], col[:, 2])):
+            np.multiply(val[:n_new], c_new, out=sums[k, n_points:n_points + n_new])
+            if len(tp):  # distinct tp: the same as sums[k, tp] += ..., in frame order
+                np.add.at(sums[k], tp, np.multiply(val[n_new:], c_fused))
+        sums[6, n_points:n_points + n_new] = c_new
+        if len(tp):
+            np.add.at(sums[6], tp, c_fused)
+        n_points += n_new
+    sums = sums[:, :n_points]
     inv = np.float32(1.0) / sums[6]
     points = np.empty((n_points, 3), np.float32)
     colors_out = np.empty((n_points, 3), np.uint8)

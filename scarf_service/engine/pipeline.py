@@ -101,13 +101,20 @@ def predict_depth(batch: PreparedBatch, model: DepthModel, use_pose_input: bool)
 def match_batch(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, matcher: Matcher,
                 config: MapConfig) -> tuple[list[PairMatches], dict]:
     """Features per frame, pairs by frustum overlap, pose-aware verification -> matches per pair."""
-    n, h, w = depth.shape
+    _, h, w = depth.shape
     masked = np.where(valid, depth, 0.0)
     med = np.array([float(np.median(d[d > 0])) if np.any(d > 0) else 0.0 for d in masked])
-    pairs = select_pairs(batch.K, batch.T_world_cam, (h, w), med, max_previous=config.max_pairs_per_frame)
+    stats = {"pairs": 0, "raw": 0, "verified": 0}
+    has_depth = med > 0
+    if has_depth.sum() < 2:
+        return [], stats
+    med = np.where(has_depth, med, np.median(med[has_depth]))
+    pairs = [(i, j) for i, j in select_pairs(batch.K, batch.T_world_cam, (h, w), med,
+                                              max_previous=config.max_pairs_per_frame)
+             if has_depth[i] and has_depth[j]]
     feats = [matcher.extract(img) for img in batch.images]
     out: list[PairMatches] = []
-    stats = {"pairs": len(pairs), "raw": 0, "verified": 0}
+    stats["pairs"] = len(pairs)
     for i, j in pairs:
         m = matcher.match(feats[i], feats[j])
         stats["raw"] += len(m)
@@ -147,7 +154,11 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
             pair_matches, mstats = match_batch(batch, depth, valid, matcher, config)
         diagnostics["matching"] = mstats
         with timer.stage("frame_opt"):
-            res = optimize_frame_scales(depth, valid, K, batch.T_world_cam, pair_matches, huber_k=config.huber_k)
+            # The depth backends all deliver metric depth (uploaded sensor depth, MVS on the SLAM poses, DA3
+            # aligned to the poses), so one frame per submap anchors the absolute scale, as in the authors'
+            # configuration; measured on 7-Scenes with SIFT matches, baselines of a few cm cannot.
+            res = optimize_frame_scales(depth, valid, K, batch.T_world_cam, pair_matches, huber_k=config.huber_k,
+                                        anchor=n // 2 if config.frame_scale_anchor else None)
         scales = np.asarray(res.scales, np.float64)
         diagnostics["frame_opt"] = {
             "scales": scales.tolist(), "reason": res.reason, "iterations": res.iterations,

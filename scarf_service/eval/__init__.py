@@ -1,1 +1,1 @@
-"""eval."""
+"""Evaluation: ATE (``ate``), reconstruction metrics (``recon``), chunk-wise evaluation (``chunks``)."""

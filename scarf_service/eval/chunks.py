@@ -9,7 +9,9 @@ Per chunk: Sim(3) (Umeyama) alignment of the chunk's estimated camera centres to
 centres: rotation from the chordal mean of ``R_gt R_est^T``, then scale and translation by least
 squares), the chunk's points moved along, refinement by Open3D point-to-point ICP (max correspondence
 distance ``icp_max_distance``, default 5 cm), then ``recon_metrics``. The mean of each metric over
-chunks is reported.
+chunks is reported. Before ICP the aligned points are voxel-downsampled (``voxel``, 2 cm) and so is
+the GT (``gt_voxel="same"``: the same voxel; None: GT as given); ICP uses at most ``ICP_MAX_POINTS``
+of them. The confidence filter (``percentile`` of ``confidence``) runs once, over all points.
 
 Which points belong to a chunk: the caller passes ``frame_index`` (P,), the index (into the pose
 arrays) of the frame that produced each reconstructed point (for a fused submap point, e.g. the
@@ -33,10 +35,15 @@ from scarf_service.eval.recon import (
     ReconResult,
     confidence_mask,
     recon_metrics,
+    voxel_downsample,
 )
 from scarf_service.geometry.align import Sim3Result, umeyama
 
 METRIC_KEYS = ("precision", "recall", "f1", "error", "completion", "chamfer")
+#: ``gt_voxel`` value meaning "downsample the GT with the reconstruction's ``voxel``".
+SAME_AS_VOXEL = "same"
+#: ICP runs on at most this many (voxelized) reconstruction points (a random, seeded subset).
+ICP_MAX_POINTS = 50_000
 
 
 @dataclass(frozen=True)
@@ -148,20 +155,26 @@ def icp_refine(source: np.ndarray, target: np.ndarray, max_distance: float, iter
 
 
 def _evaluate_set(points: np.ndarray, gt: np.ndarray, S: Sim3Result, *, icp: bool, icp_max_distance: float,
-                  threshold: float, voxel: float | None, gt_voxel: float | None, crop_margin: float | None
+                  threshold: float, voxel: float | None, gt_voxel: float | str | None, crop_margin: float | None
                   ) -> tuple[ReconResult, np.ndarray, float]:
+    """Align, crop, voxelize (both sides), ICP on a subsample, metrics."""
     p = S.apply(points)
     if crop_margin is not None and len(p):
         lo, hi = p.min(0) - crop_margin, p.max(0) + crop_margin
         gt = gt[np.all((gt >= lo) & (gt <= hi), axis=1)]
+    if voxel and len(p):
+        p = voxel_downsample(p, voxel)
+    gv = voxel if gt_voxel == SAME_AS_VOXEL else gt_voxel
+    if gv and len(gt):
+        gt = voxel_downsample(gt, float(gv))
     M, fit = np.eye(4), 0.0
     if icp and len(p) >= 3 and len(gt) >= 3:
-        from scarf_service.eval.recon import voxel_downsample
-
-        src = voxel_downsample(p, voxel) if voxel else p
+        src = p
+        if len(src) > ICP_MAX_POINTS:
+            src = src[np.random.default_rng(0).choice(len(src), ICP_MAX_POINTS, replace=False)]
         M, fit = icp_refine(src, gt, icp_max_distance)
         p = p @ M[:3, :3].T + M[:3, 3]
-    res = recon_metrics(p, gt, threshold=threshold, percentile=None, voxel=voxel, gt_voxel=gt_voxel)
+    res = recon_metrics(p, gt, threshold=threshold, percentile=None, voxel=None, gt_voxel=None)
     return res, M, fit
 
 
@@ -170,7 +183,7 @@ def evaluate_chunks(points: np.ndarray, frame_index: np.ndarray, T_est: np.ndarr
                     confidence: np.ndarray | None = None, chunk_length: float = 10.0,
                     min_fraction: float = 0.5,
                     threshold: float = DEFAULT_THRESHOLD, percentile: float | None = DEFAULT_PERCENTILE,
-                    voxel: float | None = VOXEL_INDOOR, gt_voxel: float | None = None, icp: bool = True,
+                    voxel: float | None = VOXEL_INDOOR, gt_voxel: float | str | None = SAME_AS_VOXEL, icp: bool = True,
                     icp_max_distance: float = 0.05, with_scale: bool = True, crop_margin: float = 0.1,
                     include_global: bool = True) -> ChunkEvaluation:
     """Chunk-wise evaluation (module docstring). ``points`` (P, 3) in the estimate's world frame,
@@ -219,7 +232,7 @@ def evaluate_chunks(points: np.ndarray, frame_index: np.ndarray, T_est: np.ndarr
 def evaluate_global(points: np.ndarray, T_est: np.ndarray, T_gt: np.ndarray, gt_points: np.ndarray, *,
                     confidence: np.ndarray | None = None, threshold: float = DEFAULT_THRESHOLD,
                     percentile: float | None = DEFAULT_PERCENTILE, voxel: float | None = VOXEL_INDOOR,
-                    gt_voxel: float | None = None, icp: bool = True, icp_max_distance: float = 0.05,
+                    gt_voxel: float | str | None = SAME_AS_VOXEL, icp: bool = True, icp_max_distance: float = 0.05,
                     with_scale: bool = True) -> tuple[ReconResult, Sim3Result]:
     """The whole map at once: one Sim(3) (or SE(3)) of all estimated centres to GT, optional ICP,
     metrics against all GT points. Returns (metrics, alignment)."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import threading
 import time
 import uuid
 from collections.abc import AsyncIterator
@@ -12,17 +13,19 @@ from pathlib import Path
 from fastapi import FastAPI, Request, Response
 from fastapi.responses import HTMLResponse, RedirectResponse
 
-from scarf_service import __version__
+from scarf_service import __version__, metrics
 from scarf_service.config import Settings, get_settings
 from scarf_service.errors import ConfigError
 from scarf_service.http import errors
 from scarf_service.http.routes import events, keyframes, maps, ops, submaps, trajectory
+from scarf_service.jobs import queue as jobs_queue
 from scarf_service.jobs.events import EventBus
-from scarf_service.jobs.queue import EmbeddedQueue, Job, JobQueue
+from scarf_service.jobs.queue import EmbeddedQueue, JobHandler, JobQueue
+from scarf_service.jobs.reconcile import reconcile
 from scarf_service.jobs.service import MapService
 from scarf_service.jobs.tasks import JobRunner
 from scarf_service.logs import request_id_var
-from scarf_service.metrics import HTTP_LATENCY, HTTP_REQUESTS, JOB_FAILURES, JOB_SECONDS
+from scarf_service.metrics import HTTP_LATENCY, HTTP_REQUESTS
 from scarf_service.storage.local import LocalStorage
 from scarf_service.storage.repository import MapRepository
 
@@ -39,10 +42,9 @@ submaps and the fused map as binary PLY. Poses are camera-to-world, OpenCV axes,
 def build_queue(settings: Settings) -> JobQueue:
     if settings.embedded:
         return EmbeddedQueue(workers=settings.embedded_workers, retries=settings.job_retries)
-    from scarf_service.jobs.redis_queue import RedisQueue  # distributed mode
+    from scarf_service.jobs.redis_queue import RedisQueue  # distributed mode: the API only enqueues
 
-    return RedisQueue(settings.redis_url or "", visibility_timeout_s=settings.visibility_timeout_s,
-                      retries=settings.job_retries)
+    return RedisQueue.from_settings(settings)
 
 
 def build_service(settings: Settings, queue: JobQueue | None = None, bus: EventBus | None = None) -> MapService:
@@ -55,15 +57,16 @@ def build_service(settings: Settings, queue: JobQueue | None = None, bus: EventB
     return MapService(repo, queue, settings, runner)
 
 
-def instrumented(runner: JobRunner):  # type: ignore[no-untyped-def]
-    def handle(job: Job) -> None:
-        t0 = time.perf_counter()
-        try:
-            runner(job)
-        finally:
-            JOB_SECONDS.labels(kind=job.kind).observe(time.perf_counter() - t0)
+def instrumented(runner: JobRunner) -> JobHandler:
+    """The runner as a job handler that records job durations (embedded workers, `scarf worker`)."""
+    return jobs_queue.instrumented(runner)
 
-    return handle
+
+def _reconcile(service: MapService) -> None:
+    try:
+        reconcile(service.repo, service.queue)
+    except Exception:
+        log.exception("start-up reconciliation failed")
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -72,14 +75,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     bus = EventBus()
     service = build_service(settings, bus=bus)
 
-    def on_failure(job: Job, exc: BaseException) -> None:
-        JOB_FAILURES.labels(kind=job.kind).inc()
-        service.runner.on_failure(job, exc)
+    on_failure = jobs_queue.counted_failures(service.runner.on_failure)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         if settings.embedded and settings.embedded_workers > 0:
             service.queue.start(instrumented(service.runner), on_failure)
+        # work implied by stored state but not queued (a crash, a lost queue) is enqueued again; in a thread,
+        # so that the API answers at once
+        threading.Thread(target=_reconcile, args=(service,), name="scarf-reconcile", daemon=True).start()
+        if not settings.embedded:
+            metrics.watch_fleet(service.queue)
         log.info("scarf %s serving (mode=%s, data_dir=%s)", __version__,
                  "embedded" if settings.embedded else "distributed", settings.data_dir)
         yield

@@ -7,6 +7,7 @@ result does not depend on the order in which queued map jobs run.
 
 from __future__ import annotations
 
+import itertools
 import logging
 from typing import TYPE_CHECKING
 
@@ -91,7 +92,7 @@ def optimize_map(runner: JobRunner, tenant: str, map_id: str, window: str) -> di
         ids = window_ids(done, window) if len(done) >= 2 else list(done)  # type: ignore[arg-type]
         want = set(ids)
         for chain in chains.values():
-            for a, b in zip(chain[:-1], chain[1:], strict=True):
+            for a, b in itertools.pairwise(chain):
                 if (a in want or b in want) and set(subs[a].keyframe_ids) & set(subs[b].keyframe_ids):
                     link = overlap_link(subs[a], subs[b], max_points=config.submap_overlap_points)
                     if link is not None:

@@ -92,6 +92,10 @@ class JobQueue(ABC):
         """What is queued and running for one map: ``{"queued": {kind: n}, "running": {kind: n}}``."""
         return {"queued": {}, "running": {}}
 
+    def resume(self) -> int:
+        """Re-issue what the queue itself may have lost in a crash (distributed: map-lane drains)."""
+        return 0
+
     @contextlib.contextmanager
     def reconcile_lock(self) -> Iterator[None]:
         """Held while a reconciliation pass runs (several processes may start at once)."""
@@ -248,7 +252,7 @@ class EmbeddedQueue(JobQueue):
         try:
             assert self._handler is not None
             self._handler(job)
-        except Exception as e:  # noqa: BLE001 - every job failure is handled the same way
+        except Exception as e:
             can_retry = lane_retry if lane_retry is not None else job.attempt < self.retries
             if can_retry:
                 _count_retry(job.kind)
@@ -282,6 +286,31 @@ class EmbeddedQueue(JobQueue):
                     return True
             time.sleep(0.02)
         return False
+
+
+def instrumented(handler: JobHandler) -> JobHandler:
+    """``handler`` that also records its duration in the job-duration histogram."""
+    from scarf_service.metrics import JOB_SECONDS
+
+    def handle(job: Job) -> None:
+        t0 = time.perf_counter()
+        try:
+            handler(job)
+        finally:
+            JOB_SECONDS.labels(kind=job.kind).observe(time.perf_counter() - t0)
+
+    return handle
+
+
+def counted_failures(on_failure: FailureHandler) -> FailureHandler:
+    """``on_failure`` that also counts jobs failed for good."""
+    from scarf_service.metrics import JOB_FAILURES
+
+    def handle(job: Job, exc: BaseException) -> None:
+        JOB_FAILURES.labels(kind=job.kind).inc()
+        on_failure(job, exc)
+
+    return handle
 
 
 def _count_retry(kind: str) -> None:

@@ -30,7 +30,7 @@ from scarf_service.io.images import (
     sniff_format,
 )
 from scarf_service.io.ply import ply_bytes
-from scarf_service.jobs.kinds import MAP, SUBMAP
+from scarf_service.jobs.kinds import DEPTH, MAP, SUBMAP
 from scarf_service.jobs.queue import Job, JobQueue
 from scarf_service.jobs.tasks import JobRunner, current_pose
 from scarf_service.schemas import (
@@ -89,6 +89,7 @@ class MapService:
         self.settings = settings
         self.runner = runner
         self.assembler = GlobalMapAssembler()
+        runner.assemble_fn = self.fused_map  # the ASSEMBLE job pre-builds the cached fused map
 
     # -- maps -------------------------------------------------------------------------------------
     def create_map(self, tenant: str, name: str | None, config: dict) -> MapRecord:
@@ -164,7 +165,7 @@ class MapService:
             existing = self._existing(tenant, map_id, keyframe_id, content_hash)
             if existing is not None:
                 return UploadResult(False, existing)
-            if self.queue.pending(SUBMAP) >= self.settings.max_queue_depth:
+            if self.queue.pending(DEPTH) + self.queue.pending(SUBMAP) >= self.settings.max_queue_depth:
                 raise BackpressureError(retry_after=BACKPRESSURE_RETRY_S)
             try:
                 return self._store_keyframe(tenant, map_id, keyframe_id, meta, config, blobs, fmt, content_hash,
@@ -183,8 +184,8 @@ class MapService:
     def _store_keyframe(self, tenant: str, map_id: str, keyframe_id: str, meta: KeyframeMeta, config: MapConfig,
                         blobs: dict[str, bytes], fmt: str, content_hash: str, has_depth: bool,
                         has_confidence: bool) -> UploadResult:
-        """Blobs, then (under the map lock) selection, batching, meta.json and state.json; then the jobs."""
-        self.repo.put_keyframe_blobs(tenant, map_id, keyframe_id, blobs)
+        """Under the map lock: selection and batching, then blobs, meta.json and state.json stored together
+        (visible in that order, their fsyncs overlapping); then the jobs."""
         rec = KeyframeRecord(
             keyframe_id=keyframe_id, timestamp=meta.timestamp, session=meta.session,
             camera=meta.camera.model_dump(), position=meta.pose.position,
@@ -215,8 +216,7 @@ class MapService:
             sess.selector = selector.state_dict()
             sess.flushed = False
             state.keyframes_received += 1
-            self.repo.put_keyframe(tenant, map_id, rec)
-            self.repo.put_state(tenant, map_id, state)
+            self.repo.put_keyframe_with_state(tenant, map_id, rec, blobs, state)
         for j in jobs:
             self.queue.enqueue(j)
         return UploadResult(True, KeyframeOut(keyframe_id=keyframe_id, selected=rec.selected, reason=rec.reason,
@@ -239,7 +239,7 @@ class MapService:
                                           anchor_keyframe_id=batch[len(batch) // 2], d_max=d_max)
         state.submap_order.append(sid)
         state.sessions[session].submap_ids.append(sid)
-        jobs.append(Job(kind=SUBMAP, tenant=tenant, map_id=map_id, payload={"submap_id": sid}))
+        jobs.append(Job(kind=DEPTH, tenant=tenant, map_id=map_id, payload={"submap_id": sid}))
         return sid
 
     def get_keyframe(self, tenant: str, map_id: str, keyframe_id: str) -> KeyframeRecord:

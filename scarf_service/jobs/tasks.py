@@ -18,8 +18,8 @@ import numpy as np
 
 from scarf_service.config import Settings
 from scarf_service.engine.config import MapConfig
-from scarf_service.engine.keyframes import KeyframeSelector
 from scarf_service.engine.depth.base import DepthPrediction
+from scarf_service.engine.keyframes import KeyframeSelector
 from scarf_service.engine.pipeline import build_submap, predict_depth, prepare_batch
 from scarf_service.engine.types import Frame, Submap
 from scarf_service.errors import NotFoundError
@@ -121,7 +121,7 @@ class JobRunner:
         for fn in list(self.listeners):
             try:
                 fn({"tenant": tenant, "map_id": map_id, "event": event, "data": data})
-            except Exception:  # noqa: BLE001 - a broken listener must not fail the job
+            except Exception:
                 log.exception("event listener failed")
 
     def __call__(self, job: Job) -> None:
@@ -214,8 +214,7 @@ class JobRunner:
                                                      config.processing_resolution, config.use_pose_input)
             t1 = time.perf_counter()
             pred = predict_depth(batch, model, config.use_pose_input)
-            timings = {"depth_prepare": time.perf_counter() - t0 - (time.perf_counter() - t1),
-                       "depth": time.perf_counter() - t1}
+            timings = {"depth_prepare": t1 - t0, "depth": time.perf_counter() - t1}
             self.repo.storage.put_bytes(key, encode_prediction(pred, source, srec.keyframe_ids, timings))
         self.queue.enqueue(Job(kind=SUBMAP, tenant=tenant, map_id=map_id, payload={"submap_id": submap_id}))
 
@@ -265,13 +264,17 @@ class JobRunner:
                 sel.observe_batch(median_last)
                 sess.selector = sel.state_dict()
             n_done = sum(1 for s in state.submaps.values() if s.state == "done")
+            # the run is over (flushed) and this was the last submap in work: optimize the whole map, so that
+            # the final map does not depend on the order in which the last jobs happened to finish
+            settled = bool(state.sessions) and all(x.flushed for x in state.sessions.values()) and not any(
+                s.state in ("pending", "processing") for s in state.submaps.values())
             self.repo.put_state(tenant, map_id, state)
         observe_stages(srec2.timings)
         self.repo.storage.delete_prefix(key)  # the submap holds the (filtered, scaled) depth from now on
         self.emit(tenant, map_id, "submap", {"submap_id": submap_id, "state": "done",
                                              "point_count": len(sm.points), "timings": srec2.timings})
         if config.submap_scale_opt:
-            window = "latest10" if n_done % 5 == 0 else "latest3"
+            window = "all" if settled else "latest10" if n_done % 5 == 0 else "latest3"
             self.queue.enqueue(Job(kind=MAP, tenant=tenant, map_id=map_id, payload={"window": window}))
         else:
             self.emit(tenant, map_id, "map", {"map_version": state.map_version})

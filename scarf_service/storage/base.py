@@ -27,6 +27,12 @@ class Storage(ABC):
     def put_bytes(self, key: str, data: bytes) -> None:
         """Store ``data`` under ``key`` atomically (readers see the old or the new value, never half)."""
 
+    def put_many(self, items: list[tuple[str, bytes]]) -> None:
+        """Store several values, each atomically, made visible in the given order (a crash leaves a prefix of
+        them visible). Backends may overlap the writes; this default stores them one after the other."""
+        for key, data in items:
+            self.put_bytes(key, data)
+
     @abstractmethod
     def get_bytes(self, key: str) -> bytes:
         """Raise FileNotFoundError when missing."""

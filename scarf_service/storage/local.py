@@ -10,10 +10,31 @@ import shutil
 import tempfile
 import threading
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from scarf_service.errors import InvalidInputError, StorageError
 from scarf_service.storage.base import Storage
+
+_POOL: ThreadPoolExecutor | None = None
+_POOL_GUARD = threading.Lock()
+
+
+def _pool() -> ThreadPoolExecutor:
+    """Threads that overlap fsyncs (os.fsync releases the GIL; the filesystem commits them together)."""
+    global _POOL
+    with _POOL_GUARD:
+        if _POOL is None:
+            _POOL = ThreadPoolExecutor(max_workers=16, thread_name_prefix="scarf-fsync")
+        return _POOL
+
+
+def _fsync_dir(path: Path) -> None:
+    dfd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(dfd)
+    finally:
+        os.close(dfd)
 
 
 class LocalStorage(Storage):
@@ -52,6 +73,46 @@ class LocalStorage(Storage):
             if e.errno == errno.ENOSPC:
                 raise StorageError("storage is full (no space left on device)") from e
             raise StorageError(f"cannot write {key}: {e.strerror}") from e
+
+    def put_many(self, items: list[tuple[str, bytes]]) -> None:
+        """Temp files written and fsynced in parallel, renamed into place in order, then each touched folder
+        (and the parent of each new folder) fsynced once, in parallel: two fsync latencies for any number of
+        files instead of two per file. ext4 journals the renames in order, so a crash leaves a prefix."""
+        paths = [self._path(k) for k, _ in items]
+        new_dirs: set[Path] = set()
+        for p in paths:
+            d = p.parent
+            while not d.exists() and d != self.root:
+                new_dirs.add(d)
+                d = d.parent
+        tmps: list[str] = []
+        try:
+            for p in {p.parent for p in paths}:
+                p.mkdir(parents=True, exist_ok=True)
+
+            def write(item: tuple[Path, bytes]) -> str:
+                path, data = item
+                fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=path.parent)
+                tmps.append(tmp)
+                with os.fdopen(fd, "wb") as f:
+                    f.write(data)
+                    f.flush()
+                    os.fsync(f.fileno())
+                return tmp
+
+            written = list(_pool().map(write, zip(paths, [d for _, d in items], strict=True)))
+            for tmp, path in zip(written, paths, strict=True):
+                os.replace(tmp, path)
+                tmps.remove(tmp)
+            dirs = {p.parent for p in paths} | {d.parent for d in new_dirs}
+            list(_pool().map(_fsync_dir, dirs))
+        except OSError as e:
+            for tmp in tmps:
+                with contextlib.suppress(OSError):
+                    os.unlink(tmp)
+            if e.errno == errno.ENOSPC:
+                raise StorageError("storage is full (no space left on device)") from e
+            raise StorageError(f"cannot write {items[0][0] if items else ''}…: {e.strerror}") from e
 
     def get_bytes(self, key: str) -> bytes:
         return self._path(key).read_bytes()

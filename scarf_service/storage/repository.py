@@ -76,7 +76,8 @@ class MapRepository:
 
     def get_keyframe(self, tenant: str, map_id: str, kf: str) -> KeyframeRecord:
         try:
-            return KeyframeRecord.model_validate_json(self.storage.get_bytes(f"{self._kf(tenant, map_id, kf)}/meta.json"))
+            raw = self.storage.get_bytes(f"{self._kf(tenant, map_id, kf)}/meta.json")
+            return KeyframeRecord.model_validate_json(raw)
         except FileNotFoundError:
             raise NotFoundError(f"keyframe {kf!r} not found in map {map_id!r}") from None
 
@@ -90,6 +91,15 @@ class MapRepository:
 
     def put_keyframe(self, tenant: str, map_id: str, rec: KeyframeRecord) -> None:
         self.storage.put_bytes(f"{self._kf(tenant, map_id, rec.keyframe_id)}/meta.json", rec.model_dump_json().encode())
+
+    def put_keyframe_with_state(self, tenant: str, map_id: str, rec: KeyframeRecord, blobs: dict[str, bytes],
+                                state: MapState) -> None:
+        """A new keyframe in one go: its blobs, then meta.json (marks it complete), then the map state that counts
+        it, made visible in that order (``Storage.put_many``: the fsyncs overlap)."""
+        kf = self._kf(tenant, map_id, rec.keyframe_id)
+        self.storage.put_many([*((f"{kf}/{name}", data) for name, data in blobs.items()),
+                               (f"{kf}/meta.json", rec.model_dump_json().encode()),
+                               (f"{_map_prefix(tenant, map_id)}/state.json", state.model_dump_json().encode())])
 
     def get_keyframe_blob(self, tenant: str, map_id: str, kf: str, name: str) -> bytes:
         return self.storage.get_bytes(f"{self._kf(tenant, map_id, kf)}/{name}")

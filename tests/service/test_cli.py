@@ -25,7 +25,7 @@ def test_entry_point_is_installed() -> None:
 def test_parser_has_every_subcommand() -> None:
     p = build_parser()
     sub = next(a for a in p._actions if a.dest == "command")
-    assert SUBCOMMANDS <= set(sub.choices)  # type: ignore[arg-type]
+    assert set(sub.choices) >= SUBCOMMANDS  # type: ignore[arg-type]
     for name in SUBCOMMANDS:
         with pytest.raises(SystemExit) as e:
             p.parse_args([name, "--help"])

@@ -28,6 +28,6 @@ def test_published_document_matches_the_app() -> None:
 def test_contract_has_every_endpoint() -> None:
     doc = json.loads(openapi_json())
     have = {(m, p) for p, ops in doc["paths"].items() for m in ops}
-    assert ENDPOINTS <= have, ENDPOINTS - have
+    assert have >= ENDPOINTS, ENDPOINTS - have
     upload = doc["paths"]["/v1/maps/{map_id}/keyframes/{keyframe_id}"]["put"]
     assert "multipart/form-data" in upload["requestBody"]["content"]

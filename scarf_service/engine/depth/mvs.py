@@ -41,8 +41,9 @@ MIN_PATCH_STD = 2.0 / 255.0
 SOFTMAX_TEMPERATURE = 0.05
 #: A pixel whose best mean ZNCC is not above this has no reliable match (invalid).
 MIN_PEAK_ZNCC = 0.0
-#: Number of output pixels x planes processed at once (bounds memory: ~20 floats each).
-CHUNK_ELEMENTS = 4_000_000
+#: Output pixels x planes processed at once: small on CPU (cache-resident temporaries; measured
+#: 2.3x faster than whole-volume chunks at 252 px), large on GPU (~20 floats each).
+CHUNK_ELEMENTS = {"cpu": 100_000, "cuda": 8_000_000}
 
 
 def _to_gray(images: np.ndarray, device: torch.device) -> torch.Tensor:
@@ -187,7 +188,7 @@ class MVSDepth:
         rays = torch.from_numpy(np.linalg.inv(K_ref)).float().to(dev) @ pix  # z = 1 rays
         score_sum = torch.zeros(D, h, w, device=dev)
         count = torch.zeros(D, h, w, device=dev)
-        chunk = max(1, CHUNK_ELEMENTS // (h * w))
+        chunk = max(1, CHUNK_ELEMENTS.get(dev.type, CHUNK_ELEMENTS["cpu"]) // (h * w))
         for src, K_s, T_sr in zip(srcs, K_srcs, T_src_ref, strict=True):
             KR = torch.from_numpy(K_s @ T_sr[:3, :3]).float().to(dev)
             Kt = torch.from_numpy(K_s @ T_sr[:3, 3]).float().to(dev)

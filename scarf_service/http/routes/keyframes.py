@@ -72,16 +72,19 @@ def part_checker(max_pixels: int):  # type: ignore[no-untyped-def]
                                             f"{sorted(t for t in PART_TYPES[part.name] if t)}")
             return part.name == "meta"
         head = bytes(part.data[:HEADER_PROBE_BYTES])
+        accepted = " or ".join(PART_FORMATS[part.name])
         if len(head) >= 8:
-            fmt = sniff_format(head)
+            try:
+                fmt = sniff_format(head)
+            except UnsupportedFormatError:
+                raise UnsupportedFormatError(f"part {part.name!r} is not a {accepted} file") from None
             if fmt not in PART_FORMATS[part.name]:
-                raise UnsupportedFormatError(f"part {part.name!r} is {fmt}; accepted: {PART_FORMATS[part.name]}")
+                raise UnsupportedFormatError(f"part {part.name!r} is {fmt}; accepted: {accepted}")
         size = header_size(head)
         if size is None:
             if part.complete or len(part.data) >= HEADER_PROBE_BYTES:
                 if len(head) < 8:
-                    raise UnsupportedFormatError(f"part {part.name!r} is not a {' or '.join(PART_FORMATS[part.name])}"
-                                                 " file")
+                    raise UnsupportedFormatError(f"part {part.name!r} is not a {accepted} file")
                 raise InvalidInputError(f"part {part.name!r}: no readable image header")
             return False
         check_limits(*size, max_pixels, part.name)

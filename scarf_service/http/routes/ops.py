@@ -33,8 +33,8 @@ async def readyz(request: Request) -> JSONResponse:
     if ok:
         return JSONResponse(body)
     return JSONResponse({"type": "about:blank", "title": "Service Unavailable", "status": 503,
-                         "detail": "; ".join(f"{k}: {v}" for k, v in checks.items() if v != "ok"), **body},
-                        status_code=503, media_type="application/problem+json")
+                         "detail": "; ".join(f"{k}: {v}" for k, v in checks.items() if v != "ok"),
+                         "checks": checks}, status_code=503, media_type="application/problem+json")
 
 
 @router.get("/metrics", summary="Prometheus metrics", response_class=Response,

@@ -1,0 +1,323 @@
+"""`scarf bench service`: the REST API's own figures, with processing queued (no workers run).
+
+One server (`scarf serve`, a subprocess, ``SCARF_EMBEDDED_WORKERS=0`` and a large ``SCARF_MAX_QUEUE_DEPTH`` so that
+submap jobs only queue) and a load generator in another process (httpx + asyncio):
+
+1. open loop: ``robots`` simulated robots, each with its own map, each uploading a 640x480 JPEG keyframe with
+   metadata at ``rate_hz`` for ``duration_s`` on a fixed schedule (latency counted from the scheduled send time,
+   so a server that falls behind is not hidden by a waiting client);
+2. closed loop: ``concurrency`` clients uploading back to back, to find the largest sustained rate;
+3. a trajectory update of ``trajectory_poses`` poses (JSON) accepted;
+4. a cached fused map of ``map_points`` points served as ``map.ply``.
+
+Run: ``python -m scarf_service.bench.service [--size small] [--json out.json]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import multiprocessing as mp
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+SIZES = {
+    "default": {"robots": 50, "rate_hz": 3.0, "duration_s": 60.0, "closed_s": 20.0, "concurrency": (8, 16, 32),
+                "trajectory_poses": 10_000, "map_points": 1_000_000},
+    "small": {"robots": 10, "rate_hz": 3.0, "duration_s": 8.0, "closed_s": 4.0, "concurrency": (8,),
+              "trajectory_poses": 1_000, "map_points": 100_000},
+}
+W, H = 640, 480
+MAP_CONFIG = {"keyframe_selection": "all", "batch_size": 6}  # every upload selected and batched: the most work
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _images(n: int) -> list[bytes]:
+    """``n`` distinct 640x480 JPEGs of a rendered room (the size and texture of a real keyframe)."""
+    from PIL import Image
+
+    from scarf_service.datasets.loader import load_dataset
+    from scarf_service.io.images import encode_jpeg
+
+    ds = load_dataset(f"synthetic:room?frames={n}&seed=3&depth=none")
+    out = []
+    for i in range(n):
+        im = np.asarray(Image.fromarray(ds.frame(i).image).resize((W, H), Image.BILINEAR))
+        out.append(encode_jpeg(im, quality=90))
+    return out
+
+
+def _meta(i: int, robot: int) -> bytes:
+    return json.dumps({
+        "timestamp": i / 3.0, "session": "default",
+        "camera": {"model": "pinhole", "width": W, "height": H, "fx": 525.0, "fy": 525.0, "cx": 319.5, "cy": 239.5},
+        "pose": {"position": [0.05 * i, 0.01 * robot, 0.0], "orientation_xyzw": [0.0, 0.0, 0.0, 1.0]},
+        "depth_scale": 1000}).encode()
+
+
+def _stats(lat_s: list[float]) -> dict:
+    if not lat_s:
+        return {"n": 0}
+    a = np.asarray(lat_s) * 1e3
+    return {"n": len(a), "p50_ms": round(float(np.percentile(a, 50)), 2), "p95_ms": round(float(np.percentile(a, 95)), 2),
+            "p99_ms": round(float(np.percentile(a, 99)), 2), "max_ms": round(float(a.max()), 2)}
+
+
+# -- load generator (its own process) ----------------------------------------------------------------------
+async def _open_loop(url: str, maps: list[str], images: list[bytes], rate_hz: float, duration_s: float) -> dict:
+    limits = httpx.Limits(max_connections=len(maps) * 2, max_keepalive_connections=len(maps) * 2)
+    async with httpx.AsyncClient(base_url=url, timeout=30, limits=limits) as c:
+        lat: list[float] = []
+        lateness: list[float] = []
+        codes: dict[int, int] = {}
+        t0 = time.perf_counter() + 0.5
+        n_each = int(duration_s * rate_hz)
+
+        async def one(robot: int, i: int, due: float) -> None:
+            files = {"meta": ("meta.json", _meta(i, robot), "application/json"),
+                     "image": ("image.jpg", images[(robot + i) % len(images)], "image/jpeg")}
+            start = time.perf_counter()
+            lateness.append(start - due)
+            try:
+                r = await c.put(f"/v1/maps/{maps[robot]}/keyframes/r{robot:02d}-{i:05d}", files=files)
+                code = r.status_code
+            except httpx.HTTPError:
+                code = 0
+            lat.append(time.perf_counter() - due)
+            codes[code] = codes.get(code, 0) + 1
+
+        async def robot(r: int) -> None:
+            tasks = []
+            for i in range(n_each):
+                due = t0 + (i + r / len(maps)) / rate_hz  # robots evenly staggered within each period
+                await asyncio.sleep(max(0.0, due - time.perf_counter()))
+                tasks.append(asyncio.create_task(one(r, i, due)))
+            await asyncio.gather(*tasks)
+
+        await asyncio.gather(*(robot(r) for r in range(len(maps))))
+        wall = time.perf_counter() - t0
+    return {"offered_per_s": round(len(maps) * rate_hz, 1), "sent": len(lat), "codes": codes,
+            "achieved_per_s": round(len(lat) / wall, 1), "latency": _stats(lat),
+            "send_lateness_p99_ms": round(float(np.percentile(np.asarray(lateness) * 1e3, 99)), 2)}
+
+
+async def _closed_loop(url: str, maps: list[str], images: list[bytes], concurrency: int, seconds: float,
+                       tag: str) -> dict:
+    limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
+    async with httpx.AsyncClient(base_url=url, timeout=30, limits=limits) as c:
+        lat: list[float] = []
+        codes: dict[int, int] = {}
+        t_end = time.perf_counter() + seconds
+
+        async def client(k: int) -> None:
+            i = 0
+            while time.perf_counter() < t_end:
+                files = {"meta": ("meta.json", _meta(i, k), "application/json"),
+                         "image": ("image.jpg", images[(k + i) % len(images)], "image/jpeg")}
+                t = time.perf_counter()
+                r = await c.put(f"/v1/maps/{maps[k % len(maps)]}/keyframes/{tag}-{k:02d}-{i:05d}", files=files)
+                lat.append(time.perf_counter() - t)
+                codes[r.status_code] = codes.get(r.status_code, 0) + 1
+                i += 1
+
+        t0 = time.perf_counter()
+        await asyncio.gather(*(client(k) for k in range(concurrency)))
+        wall = time.perf_counter() - t0
+    return {"concurrency": concurrency, "uploads": len(lat), "codes": codes,
+            "per_s": round(codes.get(201, 0) / wall, 1), "latency": _stats(lat)}
+
+
+def _generator(conn, url: str, task: str, kw: dict) -> None:  # type: ignore[no-untyped-def]
+    images = _images(8)
+    fn = _open_loop if task == "open" else _closed_loop
+    conn.send(asyncio.run(fn(url, images=images, **kw)))
+    conn.close()
+
+
+def _in_generator_process(url: str, task: str, **kw: object) -> dict:
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe(duplex=False)
+    p = ctx.Process(target=_generator, args=(child, url, task, kw))
+    p.start()
+    out = parent.recv()
+    p.join(30)
+    return out
+
+
+# -- setup shortcuts for the trajectory and download figures ------------------------------------------------
+def _populate_keyframes(data_dir: Path, tenant: str, map_id: str, n: int) -> list[tuple[str, float]]:
+    """Write ``n`` keyframe records straight into the data directory (what an upload stores, minus the image):
+    uploading 10 000 keyframes through HTTP first would take minutes and is measured above anyway."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from scarf_service.storage.local import LocalStorage
+    from scarf_service.storage.records import KeyframeRecord
+    from scarf_service.storage.repository import MapRepository
+
+    repo = MapRepository(LocalStorage(data_dir))
+    cam = {"model": "pinhole", "width": W, "height": H, "fx": 525.0, "fy": 525.0, "cx": 319.5, "cy": 239.5}
+    ids = [(f"kf-{i:06d}", i / 30.0) for i in range(n)]
+
+    def put(item: tuple[str, float]) -> None:
+        kf, ts = item
+        repo.put_keyframe(tenant, map_id, KeyframeRecord(
+            keyframe_id=kf, timestamp=ts, camera=cam, position=[0.01 * ts, 0, 0], orientation_xyzw=[0, 0, 0, 1],
+            image_ext="jpg", content_hash=kf, received_at=time.time(), selected=True, reason="bench"))
+
+    with ThreadPoolExecutor(16) as ex:
+        list(ex.map(put, ids))
+    return ids
+
+
+def _trajectory_update(url: str, data_dir: Path, n: int, repeats: int = 5) -> dict:
+    c = httpx.Client(base_url=url, timeout=120)
+    m = c.post("/v1/maps", json={"name": "trajectory-bench"}).json()["map_id"]
+    ids = _populate_keyframes(data_dir, "default", m, n)
+    times = []
+    for k in range(repeats):
+        body = {"poses": [{"keyframe_id": kf, "position": [0.01 * ts, 0.001 * k, 0.0],
+                           "orientation_xyzw": [0.0, 0.0, 0.0, 1.0]} for kf, ts in ids]}
+        payload = json.dumps(body).encode()
+        t = time.perf_counter()
+        r = c.put(f"/v1/maps/{m}/trajectory", content=payload, headers={"content-type": "application/json"})
+        times.append(time.perf_counter() - t)
+        assert r.status_code == 202, r.text[:300]
+    c.close()
+    a = np.asarray(times) * 1e3
+    return {"poses": n, "repeats": repeats, "median_ms": round(float(np.median(a)), 1), "max_ms": round(float(a.max()), 1)}
+
+
+def _map_download(url: str, data_dir: Path, n_points: int, repeats: int = 5) -> dict:
+    from scarf_service.io.ply import ply_bytes
+
+    c = httpx.Client(base_url=url, timeout=120)
+    m = c.post("/v1/maps", json={"name": "download-bench"}).json()["map_id"]
+    query = {"voxel_size": 0.02, "confidence_percentile": 25}
+    assert c.get(f"/v1/maps/{m}/map.ply", params=query).status_code == 200  # the (empty) map is assembled, cached
+    cache = data_dir / "tenants" / "default" / "maps" / m / "cache"
+    cached = sorted(cache.glob("*.ply"))
+    assert len(cached) == 1, cached
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-5, 5, (n_points, 3)).astype(np.float32)
+    data = ply_bytes(pts, rng.integers(0, 255, (n_points, 3), dtype=np.uint8), rng.random(n_points, dtype=np.float32))
+    cached[0].write_bytes(data)  # the cached fused map of this version is now an n-point map
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        r = c.get(f"/v1/maps/{m}/map.ply", params=query)
+        times.append(time.perf_counter() - t)
+        assert r.status_code == 200 and len(r.content) == len(data)
+    c.close()
+    a = np.asarray(times) * 1e3
+    return {"points": n_points, "bytes": len(data), "median_ms": round(float(np.median(a)), 1),
+            "max_ms": round(float(a.max()), 1)}
+
+
+# -- the benchmark -----------------------------------------------------------------------------------------
+def _start_server(data_dir: Path, port: int) -> subprocess.Popen:
+    env = {**os.environ, "SCARF_DATA_DIR": str(data_dir), "SCARF_PORT": str(port), "SCARF_HOST": "127.0.0.1",
+           "SCARF_EMBEDDED_WORKERS": "0", "SCARF_MAX_QUEUE_DEPTH": "1000000000", "SCARF_LOG_LEVEL": "WARNING"}
+    for k in ("SCARF_API_KEYS", "SCARF_API_KEYS_FILE", "SCARF_REDIS_URL"):
+        env.pop(k, None)
+    proc = subprocess.Popen([sys.executable, "-m", "scarf_service.cli", "serve"], env=env)
+    t_end = time.monotonic() + 60
+    while time.monotonic() < t_end:
+        try:
+            if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1).status_code == 200:
+                return proc
+        except httpx.HTTPError:
+            pass
+        if proc.poll() is not None:
+            raise RuntimeError("the server exited during start-up")
+        time.sleep(0.1)
+    proc.kill()
+    raise RuntimeError("the server did not start within 60 s")
+
+
+def bench_service(size: str = "default", data_dir: Path | None = None) -> dict:
+    """Run the four measurements against one fresh server; returns the figures (see the module docstring)."""
+    p = SIZES[size]
+    tmp = tempfile.TemporaryDirectory(prefix="scarf-bench-service-") if data_dir is None else None
+    root = Path(tmp.name) if tmp else Path(data_dir)  # type: ignore[arg-type]
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}"
+    proc = _start_server(root, port)
+    try:
+        with httpx.Client(base_url=url, timeout=30) as c:
+            maps = [c.post("/v1/maps", json={"name": f"robot-{r:02d}", "config": MAP_CONFIG}).json()["map_id"]
+                    for r in range(p["robots"])]
+        out: dict = {"size": size, "cpus": os.cpu_count(), "image": f"{W}x{H} JPEG"}
+        out["open_loop"] = _in_generator_process(url, "open", maps=maps, rate_hz=p["rate_hz"],
+                                                 duration_s=p["duration_s"])
+        with httpx.Client(base_url=url, timeout=30) as c:
+            received = sum(c.get(f"/v1/maps/{m}").json()["keyframes"]["received"] for m in maps)
+            out["open_loop"]["stored"] = received
+            out["queued_submap_jobs"] = int(next(
+                (ln.split()[-1] for ln in c.get("/metrics").text.splitlines()
+                 if ln.startswith('scarf_queue_depth{kind="submap"}')), "0").split(".")[0])
+        out["closed_loop"] = [_in_generator_process(url, "closed", maps=maps, concurrency=k, seconds=p["closed_s"],
+                                                    tag=f"c{k}") for k in p["concurrency"]]
+        out["max_closed_loop_per_s"] = max(r["per_s"] for r in out["closed_loop"])
+        out["trajectory_update"] = _trajectory_update(url, root, p["trajectory_poses"])
+        out["map_download"] = _map_download(url, root, p["map_points"])
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        if tmp:
+            tmp.cleanup()
+    return out
+
+
+def markdown(res: dict) -> str:
+    """The result as the table of docs/benchmarks.md."""
+    ol = res["open_loop"]
+    lat = ol["latency"]
+    rows = [
+        "| figure | target | measured |", "|---|---|---|",
+        f"| open loop: {ol['offered_per_s']:.0f} uploads/s offered, stored | all {ol['sent']} | {ol['stored']} "
+        f"(codes {ol['codes']}) |",
+        f"| open loop: upload latency p50 | ≤ 20 ms | {lat['p50_ms']} ms |",
+        f"| open loop: upload latency p99 | ≤ 100 ms | {lat['p99_ms']} ms (p95 {lat['p95_ms']}, max {lat['max_ms']}) |",
+        f"| closed loop: max sustained uploads/s | - | {res['max_closed_loop_per_s']} "
+        + "(" + ", ".join(f"{r['concurrency']} clients: {r['per_s']}/s p50 {r['latency']['p50_ms']} ms"
+                          for r in res["closed_loop"]) + ") |",
+        f"| trajectory update, {res['trajectory_update']['poses']} poses | ≤ 200 ms | "
+        f"{res['trajectory_update']['median_ms']} ms median, {res['trajectory_update']['max_ms']} ms max |",
+        f"| cached map.ply, {res['map_download']['points']} points ({res['map_download']['bytes'] / 1e6:.1f} MB) | "
+        f"≤ 1 s | {res['map_download']['median_ms']} ms median, {res['map_download']['max_ms']} ms max |",
+    ]
+    return "\n".join(rows) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", choices=sorted(SIZES), default="default")
+    ap.add_argument("--json", help="write the result JSON here")
+    args = ap.parse_args(argv)
+    res = bench_service(args.size)
+    print(json.dumps(res, indent=2))
+    print(markdown(res))
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,107 @@
+"""``scarf eval``: metrics of a map .ply and/or an estimated trajectory against ground truth.
+
+Ground truth (``--gt``) is a dataset source (``synthetic:…``, a 7-Scenes or TUM folder: GT poses, and GT
+surface points: the synthetic world's ``gt_surface()`` or, for real data, sensor depth of up to
+``GT_MAX_VIEWS`` evenly spread frames back-projected with the GT poses) or a trajectory file (TUM,
+EuRoC ``.csv``, 7-Scenes folder of pose files: ATE only).
+
+- ATE: the estimate (TUM) associated to GT by timestamp (``ASSOC_MAX_DT``), SE(3) or Sim(3) (``--sim3``).
+- Map: with a trajectory, the map moves with the trajectory's alignment to GT (Sim(3) with ``--sim3``,
+  else SE(3)); without one it is assumed to be in the GT frame; then ICP (5 cm) and ``recon_metrics``
+  (25th-percentile confidence filter when the PLY confidences vary, ``--voxel`` on both sides).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from scarf_service.errors import InvalidInputError
+from scarf_service.eval.ate import associate_by_time, ate
+from scarf_service.eval.chunks import evaluate_global
+from scarf_service.eval.recon import DEFAULT_THRESHOLD, VOXEL_INDOOR, backproject_frames
+
+ASSOC_MAX_DT = 0.02
+GT_MAX_VIEWS = 100
+GT_PIXEL_STRIDE = 4
+
+
+def load_ground_truth(gt: str, with_surface: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """``--gt`` -> (timestamps (N,), GT poses (N, 4, 4), GT surface points (M, 3) or None; None too when
+    ``with_surface`` is False)."""
+    from scarf_service.datasets.loader import load_dataset
+    from scarf_service.io.trajectory import read_trajectory
+
+    base = gt.split("?", 1)[0]
+    p = Path(base)
+    if p.is_file() or (p.is_dir() and not _is_dataset_folder(p)):
+        ts, T = read_trajectory(p)
+        return ts, T, None
+    ds = load_dataset(gt)
+    ts, T = np.asarray(ds.timestamps), np.asarray(ds.poses_gt)  # type: ignore[attr-defined]
+    if not with_surface:
+        return ts, T, None
+    surface = ds.gt_surface()
+    if surface is None:
+        idx = np.unique(np.linspace(0, len(ds) - 1, min(GT_MAX_VIEWS, len(ds))).round().astype(int))
+        frames = [ds.frame(int(i)) for i in idx]
+        if all(f.depth_gt is not None for f in frames):
+            D = np.stack([f.depth_gt for f in frames])  # type: ignore[misc]
+            surface, _ = backproject_frames(D, frames[0].camera.K, T[idx], stride=GT_PIXEL_STRIDE)
+    return ts, T, None if surface is None else np.asarray(surface, np.float64)
+
+
+def _is_dataset_folder(p: Path) -> bool:
+    from scarf_service.datasets.sevenscenes import is_7scenes_folder
+    from scarf_service.datasets.tum import is_tum_folder
+
+    return is_7scenes_folder(p) or is_tum_folder(p)
+
+
+def evaluate(gt: str, *, map_ply: str | None = None, trajectory: str | None = None,
+             threshold: float = DEFAULT_THRESHOLD, voxel: float | None = VOXEL_INDOOR, sim3: bool = False) -> dict:
+    """The metrics as a JSON-ready dict with ``ate`` and/or ``map`` entries."""
+    from scarf_service.io.trajectory import read_trajectory
+
+    if map_ply is None and trajectory is None:
+        raise InvalidInputError("scarf eval needs --map and/or --trajectory")
+    ts_gt, T_gt, surface = load_ground_truth(gt, with_surface=map_ply is not None)
+    out: dict = {"gt": gt}
+    T_e = T_g = None
+    if trajectory is not None:
+        ts_e, T_est = read_trajectory(trajectory)
+        ie, ig = associate_by_time(ts_e, ts_gt, ASSOC_MAX_DT)
+        if len(ie) < 3:
+            raise InvalidInputError(f"only {len(ie)} poses of {trajectory} match GT timestamps within "
+                                    f"{ASSOC_MAX_DT} s; need >= 3")
+        T_e, T_g = T_est[ie], T_gt[ig]
+        res = ate(T_e, T_g, with_scale=sim3)
+        out["ate"] = {**res.to_dict(), "matched": len(ie), "estimated": len(ts_e)}
+    if map_ply is not None:
+        from scarf_service.io.ply import read_ply
+
+        if surface is None:
+            raise InvalidInputError(f"ground truth {gt!r} has no surface (a trajectory file): cannot score a map")
+        pts, _, conf = read_ply(map_ply)
+        varying = conf.size > 0 and float(conf.max()) > float(conf.min())
+        if T_e is None:
+            T_e = T_g = T_gt  # map assumed in the GT frame: identity alignment
+        m, S = evaluate_global(pts.astype(np.float64), T_e, T_g, surface, confidence=conf if varying else None,
+                               threshold=threshold, voxel=voxel, with_scale=sim3)
+        out["map"] = {**m.to_dict(), "alignment_scale": S.s, "confidence_filter": varying}
+    return out
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    """Entry point of ``scarf eval`` (arguments from ``scarf_service.cli``)."""
+    result = evaluate(args.gt, map_ply=args.map_ply, trajectory=args.trajectory, threshold=args.threshold,
+                      voxel=args.voxel if args.voxel and args.voxel > 0 else None, sim3=args.sim3)
+    text = json.dumps(result, indent=2)
+    if args.json_out:
+        Path(args.json_out).write_text(text + "\n")
+    sys.stdout.write(text + "\n")
+    return 0

@@ -1,0 +1,458 @@
+"""The distributed job queue: Dramatiq on Redis (decision record: docs/decisions/0001-task-queue.md).
+
+Dramatiq gives the delivery guarantees: a message is acknowledged only after its job returned, a
+worker process that stops heartbeating for ``visibility_timeout_s`` has its unacknowledged messages
+put back on the queue, failed messages are retried with exponential back-off. On top of it this
+module keeps a little bookkeeping of its own in Redis (keys under ``{namespace}:``):
+
+    out:{kind}            hash job_id -> job JSON: every job queued or running (status, idle, reconciliation)
+    run:{kind}            hash job_id -> who runs it (pid, host, broker id, start time)
+    lane:{tenant}/{map}   list of map-level jobs of one map, in enqueue order (the per-map lane)
+    lanelock:{…}          lock held by the one worker draining a lane (renewed while it runs)
+    seq:{…}, order:{…}    per-map sequence numbers of map jobs; the start/end log of applied map jobs
+    stats, waits          fleet-wide job counters and recent enqueue->start waits (metrics, benchmark)
+
+Map-level jobs are not Dramatiq messages themselves: they are pushed to their map's lane, and a
+``drain`` message for that map makes one worker run the lane's jobs one after another, removing each
+only after it finished, so map jobs of one map never overlap and apply in order; a crashed drainer's
+lock expires after ``visibility_timeout_s`` and its redelivered drain message picks the lane up again.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import socket
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator
+from typing import Any, TypeVar
+
+import dramatiq
+import redis
+from dramatiq.brokers.redis import MAINTENANCE_SCALE, RedisBroker
+from dramatiq.errors import BrokerConnectionError
+from dramatiq.middleware import CurrentMessage, Retries, ShutdownNotifications, TimeLimit, TimeLimitExceeded
+
+from scarf_service.config import Settings
+from scarf_service.jobs.kinds import ASSEMBLE, DEPTH, JOB_KINDS, MAP, SUBMAP
+from scarf_service.jobs.queue import FailureHandler, Job, JobHandler, JobQueue, backoff_delay
+from scarf_service.logs import job_id_var
+
+log = logging.getLogger("scarf.jobs.redis")
+T = TypeVar("T")
+
+#: Dramatiq priorities (lower runs first among messages a worker holds): finish what is under way first.
+PRIORITY = {MAP: 0, SUBMAP: 10, DEPTH: 20, ASSEMBLE: 30}
+#: How long a Redis call is retried while the server is unreachable (a restart) before it fails.
+REDIS_RETRY_S = 60.0
+ORDER_LOG_MAX = 10_000  # entries kept in a map's order log
+WAITS_MAX = 10_000  # enqueue->start samples kept
+UNSENT_GRACE_S = 10.0  # an out-entry never marked sent after this long is considered lost
+
+# KEYS: seq counter, out hash, lane. ARGV: job id, job JSON without its closing brace. The sequence number and
+# the lane position are taken together, so that lane order is seq order whichever process enqueues.
+_PUSH_MAP_JOB = """
+local seq = redis.call('incr', KEYS[1])
+local data = ARGV[2] .. ', "seq": ' .. seq .. '}'
+redis.call('hset', KEYS[2], ARGV[1], data)
+redis.call('rpush', KEYS[3], data)
+return seq
+"""
+
+_MARK_SENT = """
+if redis.call('hexists', KEYS[1], ARGV[1]) == 1 then
+  redis.call('hset', KEYS[1], ARGV[1], ARGV[2])
+end
+return 0
+"""
+
+
+def _map_key(tenant: str, map_id: str) -> str:
+    return f"{tenant}/{map_id}"
+
+
+class RedisQueue(JobQueue):
+    """Jobs in Redis through Dramatiq. The API enqueues; ``scarf worker`` processes call ``start``."""
+
+    def __init__(self, url: str, visibility_timeout_s: float = 60.0, retries: int = 3, *,
+                 namespace: str = "scarf", job_timeout_s: float = 600.0, backoff_s: float = 0.5) -> None:
+        self.url = url
+        self.ns = namespace
+        self.visibility_timeout_s = float(visibility_timeout_s)
+        self.retries = retries
+        self.job_timeout_s = job_timeout_s
+        self.backoff_s = backoff_s
+        self.client = redis.Redis.from_url(url, socket_connect_timeout=2, socket_timeout=30,
+                                           health_check_interval=10)
+        self.broker = RedisBroker(
+            client=self.client, namespace=f"{namespace}:q",
+            heartbeat_timeout=int(self.visibility_timeout_s * 1000),
+            maintenance_chance=MAINTENANCE_SCALE,  # every fetch looks for dead workers: redelivery is prompt
+            middleware=[TimeLimit(time_limit=int(job_timeout_s * 1000)), ShutdownNotifications(),
+                        Retries(max_retries=retries, min_backoff=int(backoff_s * 1000), max_backoff=60_000),
+                        CurrentMessage()],
+        )
+        self._mark_sent = self.client.register_script(_MARK_SENT)
+        self._push_map_job = self.client.register_script(_PUSH_MAP_JOB)
+        self._actors: dict[str, dramatiq.Actor] = {}
+        for kind in (DEPTH, SUBMAP, ASSEMBLE):
+            self._actors[kind] = dramatiq.actor(self._run_message, actor_name=f"scarf.{kind}", queue_name=kind,
+                                                broker=self.broker, priority=PRIORITY[kind], max_retries=retries)
+        self._actors[MAP] = dramatiq.actor(self._drain, actor_name="scarf.map-lane", queue_name=MAP,
+                                           broker=self.broker, priority=PRIORITY[MAP], max_retries=retries,
+                                           time_limit=int(max(job_timeout_s, 1.0) * 1000 * 1000))
+        self._handler: JobHandler | None = None
+        self._on_failure: FailureHandler | None = None
+        self._worker: dramatiq.Worker | None = None
+        self._host = socket.gethostname()
+
+    @classmethod
+    def from_settings(cls, settings: Settings, namespace: str = "scarf") -> RedisQueue:
+        return cls(settings.redis_url or "", visibility_timeout_s=settings.visibility_timeout_s,
+                   retries=settings.job_retries, namespace=namespace, job_timeout_s=settings.job_timeout_s)
+
+    # -- keys and resilience -----------------------------------------------------------------------
+    def _k(self, *parts: str) -> str:
+        return ":".join((self.ns, *parts))
+
+    def _retrying(self, fn: Callable[[], T]) -> T:
+        """Run ``fn``; while Redis is unreachable (restarting) retry with back-off for ``REDIS_RETRY_S``."""
+        t_end = time.monotonic() + REDIS_RETRY_S
+        delay = 0.1
+        while True:
+            try:
+                return fn()
+            except (redis.ConnectionError, redis.TimeoutError, BrokerConnectionError) as e:
+                if time.monotonic() > t_end:
+                    raise
+                log.warning("redis unreachable (%s); retrying in %.1fs", e, delay)
+                time.sleep(delay)
+                delay = min(2.0, delay * 2)
+
+    # -- enqueue side ------------------------------------------------------------------------------
+    def enqueue(self, job: Job, delay: float = 0.0) -> str:
+        """Record the job as outstanding, then hand it to Dramatiq (map jobs: to the map's lane)."""
+        mk = _map_key(job.tenant, job.map_id)
+        if job.kind == MAP:
+            body = json.dumps({k: v for k, v in job.to_dict().items() if k != "seq"} | {"sent": True})[:-1]
+            job.seq = int(self._retrying(lambda: self._push_map_job(
+                keys=[self._k("seq", mk), self._k("out", MAP), self._k("lane", mk)], args=[job.job_id, body])))
+            self._retrying(lambda: self._actors[MAP].send(job.tenant, job.map_id))
+            return job.job_id
+        if job.kind not in self._actors:
+            raise ValueError(f"unknown job kind {job.kind!r}")
+        data = job.to_dict()
+        self._retrying(lambda: self.client.hset(self._k("out", job.kind), job.job_id,
+                                                json.dumps({**data, "sent": False})))
+        self._retrying(lambda: self._actors[job.kind].send_with_options(
+            args=(data,), delay=int(delay * 1000) if delay > 0 else None))
+        self._retrying(lambda: self._mark_sent(keys=[self._k("out", job.kind)],
+                                               args=[job.job_id, json.dumps({**data, "sent": True})]))
+        return job.job_id
+
+    def resume(self) -> int:
+        """A drain message for every non-empty map lane (one may have been lost in a crash). Returns how many."""
+        n = 0
+        for key in self._retrying(lambda: list(self.client.scan_iter(match=self._k("lane", "*"), count=500))):
+            tenant, map_id = key.decode()[len(self._k("lane", "")):].split("/", 1)
+            if self._retrying(lambda key=key: self.client.llen(key)):
+                self._retrying(lambda t=tenant, m=map_id: self._actors[MAP].send(t, m))
+                n += 1
+        return n
+
+    def _out(self) -> dict[str, list[dict]]:
+        """Outstanding jobs by kind (decoded)."""
+        def read() -> list[dict[bytes, bytes]]:
+            pipe = self.client.pipeline(transaction=False)
+            for k in JOB_KINDS:
+                pipe.hgetall(self._k("out", k))
+            return pipe.execute()
+
+        res = self._retrying(read)
+        return {k: [json.loads(v) for v in h.values()] for k, h in zip(JOB_KINDS, res, strict=True)}
+
+    def _running_entries(self) -> dict[str, dict[str, dict]]:
+        """kind -> job_id -> runner info, only for workers that still heartbeat."""
+        def read() -> tuple[list[dict[bytes, bytes]], list[tuple[bytes, float]]]:
+            pipe = self.client.pipeline(transaction=False)
+            for k in JOB_KINDS:
+                pipe.hgetall(self._k("run", k))
+            res = pipe.execute()
+            beats = self.client.zrange(f"{self.ns}:q:__heartbeats__", 0, -1, withscores=True)
+            return res, beats
+
+        res, beats = self._retrying(read)
+        now_ms = time.time() * 1000
+        alive = {b.decode() for b, score in beats if score > now_ms - self.visibility_timeout_s * 1000}
+        out: dict[str, dict[str, dict]] = {}
+        for k, h in zip(JOB_KINDS, res, strict=True):
+            entries = {jid.decode(): json.loads(v) for jid, v in h.items()}
+            out[k] = {jid: e for jid, e in entries.items() if e.get("broker_id") in alive}
+        return out
+
+    def pending(self, kind: str | None = None) -> int:
+        kinds = [kind] if kind else list(JOB_KINDS)
+
+        def read() -> list[int]:
+            pipe = self.client.pipeline(transaction=False)
+            for k in kinds:
+                pipe.hlen(self._k("out", k))
+                pipe.hlen(self._k("run", k))
+            return pipe.execute()
+
+        res = self._retrying(read)
+        return sum(max(0, res[2 * i] - res[2 * i + 1]) for i in range(len(kinds)))
+
+    def running(self) -> int:
+        return sum(len(v) for v in self._running_entries().values())
+
+    def busy_maps(self) -> set[tuple[str, str]]:
+        return {(j["tenant"], j["map_id"]) for jobs in self._out().values() for j in jobs}
+
+    def outstanding(self, tenant: str, map_id: str) -> list[Job]:
+        """Queued or running jobs of one map; entries never handed to Dramatiq (a crash between the two
+        writes) are left out once ``UNSENT_GRACE_S`` old, so that reconciliation enqueues them again."""
+        now = time.time()
+        out = []
+        for jobs in self._out().values():
+            for j in jobs:
+                if (j["tenant"], j["map_id"]) != (tenant, map_id):
+                    continue
+                if not j.get("sent", True) and now - j.get("enqueued_at", now) > UNSENT_GRACE_S:
+                    self._retrying(lambda j=j: self.client.hdel(self._k("out", j["kind"]), j["job_id"]))
+                    continue
+                out.append(Job.from_dict(j))
+        return out
+
+    def map_jobs(self, tenant: str, map_id: str) -> dict[str, dict[str, int]]:
+        queued: Counter[str] = Counter()
+        running: Counter[str] = Counter()
+        run = self._running_entries()
+        for kind, jobs in self._out().items():
+            for j in jobs:
+                if (j["tenant"], j["map_id"]) == (tenant, map_id):
+                    (running if j["job_id"] in run[kind] else queued)[kind] += 1
+        return {"queued": dict(queued), "running": dict(running)}
+
+    def running_jobs(self) -> list[dict]:
+        """Every job running now, with who runs it: kind, job_id, tenant, map_id, pid, host, started_at."""
+        return [{"kind": k, "job_id": jid, **e} for k, v in self._running_entries().items() for jid, e in v.items()]
+
+    def healthy(self) -> bool:
+        try:
+            return bool(self.client.ping())
+        except redis.RedisError:
+            return False
+
+    @contextlib.contextmanager
+    def reconcile_lock(self) -> Iterator[None]:
+        lock = self.client.lock(self._k("reconcile"), timeout=300, blocking_timeout=300, thread_local=False)
+        got = self._retrying(lock.acquire)
+        try:
+            yield
+        finally:
+            if got:
+                with contextlib.suppress(redis.RedisError):
+                    lock.release()
+
+    def order_log(self, tenant: str, map_id: str) -> list[tuple[str, int, str]]:
+        """The map's applied map jobs as (event "start"/"end", seq, job_id), oldest first."""
+        raw = self._retrying(lambda: self.client.lrange(self._k("order", _map_key(tenant, map_id)), 0, -1))
+        out = []
+        for r in raw:
+            ev, seq, jid = r.decode().split(":")
+            out.append((ev, int(seq), jid))
+        return out
+
+    def stats(self) -> dict[str, float]:
+        """Fleet-wide counters: ``{kind}:done|failed|retries|seconds`` and histogram ``{kind}:le:{bound}``."""
+        raw = self._retrying(lambda: self.client.hgetall(self._k("stats")))
+        return {k.decode(): float(v) for k, v in raw.items()}
+
+    def waits(self) -> list[tuple[str, float]]:
+        """Recent (kind, enqueue->start seconds) samples, newest first."""
+        raw = self._retrying(lambda: self.client.lrange(self._k("waits"), 0, -1))
+        return [(k, float(v)) for k, v in (r.decode().split(":") for r in raw)]
+
+    def clear(self) -> None:
+        """Delete every key of this namespace (tests, benchmarks)."""
+        keys = list(self.client.scan_iter(match=f"{self.ns}:*", count=1000))
+        for i in range(0, len(keys), 500):
+            self.client.delete(*keys[i:i + 500])
+
+    # -- consume side ------------------------------------------------------------------------------
+    def start(self, handler: JobHandler, on_failure: FailureHandler, kinds: set[str] | None = None,
+              threads: int = 1) -> None:
+        """Consume the queues of ``kinds`` (default: all) in this process with ``threads`` worker threads.
+
+        Each queue is prefetched one message at a time, so a worker holds at most one message of each kind
+        beyond what it runs (the rest stays in Redis for other workers).
+        """
+        self._handler, self._on_failure = handler, on_failure
+        kinds = set(kinds or JOB_KINDS)
+        worker = dramatiq.Worker(self.broker, queues=kinds, worker_threads=threads, worker_timeout=500)
+        worker.queue_prefetch = 1
+        worker.start()
+        self._worker = worker
+        log.info("worker consuming %s (pid %d, visibility timeout %.0fs)", ",".join(sorted(kinds)), os.getpid(),
+                 self.visibility_timeout_s)
+
+    def stop(self, timeout: float = 10.0) -> None:
+        if self._worker is not None:
+            self._worker.stop(timeout=int(timeout * 1000))
+            self._worker = None
+
+    def _mark_running(self, job: Job) -> None:
+        info = {"tenant": job.tenant, "map_id": job.map_id, "pid": os.getpid(), "host": self._host,
+                "broker_id": self.broker.broker_id, "started_at": time.time(),
+                "payload": job.payload}
+        wait = max(0.0, time.time() - job.enqueued_at)
+
+        def write() -> None:
+            pipe = self.client.pipeline(transaction=False)
+            pipe.hset(self._k("run", job.kind), job.job_id, json.dumps(info))
+            if job.attempt == 0:
+                pipe.lpush(self._k("waits"), f"{job.kind}:{wait:.6f}")
+                pipe.ltrim(self._k("waits"), 0, WAITS_MAX - 1)
+            pipe.execute()
+
+        self._retrying(write)
+
+    def _record(self, job: Job, outcome: str, seconds: float | None = None, finished: bool = True) -> None:
+        """Job bookkeeping after a run: stats; when ``finished``, no longer outstanding or running."""
+        from scarf_service.metrics import JOB_BUCKETS
+
+        def write() -> None:
+            pipe = self.client.pipeline(transaction=True)
+            pipe.hincrby(self._k("stats"), f"{job.kind}:{outcome}", 1)
+            if seconds is not None:
+                pipe.hincrbyfloat(self._k("stats"), f"{job.kind}:seconds", seconds)
+                for b in JOB_BUCKETS:
+                    if seconds <= b:
+                        pipe.hincrby(self._k("stats"), f"{job.kind}:le:{b:g}", 1)
+            pipe.hdel(self._k("run", job.kind), job.job_id)
+            if finished:
+                pipe.hdel(self._k("out", job.kind), job.job_id)
+            pipe.execute()
+
+        self._retrying(write)
+
+    def _run_once(self, job: Job, can_retry: bool) -> bool:
+        """Run the handler once. True when finished (done, or failed for good after ``on_failure``)."""
+        assert self._handler is not None
+        self._mark_running(job)
+        token = job_id_var.set(job.job_id)
+        t0 = time.perf_counter()
+        try:
+            self._handler(job)
+        except (Exception, TimeLimitExceeded) as e:
+            if can_retry:
+                log.warning("job %s (%s) failed, attempt %d: %s", job.job_id, job.kind, job.attempt + 1, e)
+                from scarf_service.metrics import JOB_RETRIES
+
+                JOB_RETRIES.labels(kind=job.kind).inc()
+                self._record(job, "retries", finished=False)
+                return False
+            log.error("job %s (%s) failed for good: %s", job.job_id, job.kind, e, exc_info=True)
+            if self._on_failure is not None:
+                self._on_failure(job, e)
+            self._record(job, "failed", time.perf_counter() - t0)
+            return True
+        finally:
+            job_id_var.reset(token)
+        self._record(job, "done", time.perf_counter() - t0)
+        return True
+
+    def _run_message(self, data: dict) -> None:
+        """Actor of the depth/submap/assemble queues: one job; Dramatiq retries it when this raises."""
+        job = Job.from_dict(data)
+        msg = CurrentMessage.get_current_message()
+        job.attempt = int(msg.options.get("retries", 0)) if msg is not None else 0
+        if not self._run_once(job, can_retry=job.attempt < self.retries):
+            raise JobRetryError(f"job {job.job_id} ({job.kind}) failed; retrying")
+
+    def _drain(self, tenant: str, map_id: str) -> None:
+        """Actor of the map queue: run the map's lane in order while holding its lock."""
+        mk = _map_key(tenant, map_id)
+        lane, lock_key = self._k("lane", mk), self._k("lanelock", mk)
+        while True:
+            lock = self.client.lock(lock_key, timeout=self.visibility_timeout_s, thread_local=False)
+            if not self._retrying(lambda lock=lock: lock.acquire(blocking=False)):
+                self._wake_later(tenant, map_id)
+                return
+            keep = _KeepAlive(lock, self.visibility_timeout_s / 3)
+            try:
+                while True:
+                    raw = self._retrying(lambda: self.client.lindex(lane, 0))
+                    if raw is None:
+                        break
+                    job = Job.from_dict(json.loads(raw))
+                    self._run_lane_job(job)
+                    self._retrying(lambda raw=raw: self.client.lrem(lane, 1, raw))
+            finally:
+                keep.stop()
+                with contextlib.suppress(redis.RedisError):
+                    lock.release()
+            if not self._retrying(lambda: self.client.llen(lane)):
+                return
+
+    def _wake_later(self, tenant: str, map_id: str) -> None:
+        """The lane is locked: another worker drains it and re-checks it when it lets go. If that worker died,
+        its lock expires: a drain message comes back then (one wake-up per lane at a time)."""
+        mk = _map_key(tenant, map_id)
+        lock_key, lane, wake = self._k("lanelock", mk), self._k("lane", mk), self._k("lanewake", mk)
+        delay_ms = max(100, int(self._retrying(lambda: self.client.pttl(lock_key)))) + 500
+        if self._retrying(lambda: self.client.llen(lane)) and \
+                self._retrying(lambda: self.client.set(wake, 1, nx=True, px=delay_ms)):
+            self._retrying(lambda: self._actors[MAP].send_with_options(args=(tenant, map_id), delay=delay_ms))
+
+    def _run_lane_job(self, job: Job) -> None:
+        """One map-level job, retried in place (later map jobs of this map wait behind it)."""
+        order = self._k("order", _map_key(job.tenant, job.map_id))
+
+        def log_event(ev: str) -> None:
+            pipe = self.client.pipeline(transaction=False)
+            pipe.rpush(order, f"{ev}:{job.seq}:{job.job_id}")
+            pipe.ltrim(order, -ORDER_LOG_MAX, -1)
+            pipe.execute()
+
+        self._retrying(lambda: log_event("start"))
+        for attempt in range(self.retries + 1):
+            job.attempt = attempt
+            if self._run_once(job, can_retry=attempt < self.retries):
+                break
+            time.sleep(backoff_delay(self.backoff_s, attempt + 1))
+        self._retrying(lambda: log_event("end"))
+
+
+class JobRetryError(Exception):
+    """Raised by an actor so that Dramatiq retries the message with back-off."""
+
+
+class _KeepAlive:
+    """Renews a Redis lock every ``interval_s`` from a thread until ``stop``."""
+
+    def __init__(self, lock: Any, interval_s: float) -> None:
+        self._lock = lock
+        self._stop = threading.Event()
+        self._interval = max(0.2, interval_s)
+        self._t = threading.Thread(target=self._run, name="scarf-lane-keepalive", daemon=True)
+        self._t.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._interval):
+            try:
+                self._lock.reacquire()
+            except redis.exceptions.LockError:
+                log.warning("lost a map-lane lock (expired); another worker may take the lane over")
+                return
+            except redis.RedisError as e:
+                log.warning("cannot renew a map-lane lock: %s", e)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._t.join(2.0)

@@ -1,0 +1,63 @@
+"""`scarf worker`: a long-lived process that consumes jobs from Redis (distributed mode).
+
+It keeps its backends (depth model on the GPU, matcher) loaded between jobs, reconciles stored state
+with the queue at start-up, and stops gracefully on SIGTERM/SIGINT (the job under way finishes; what
+it had prefetched goes back to Redis). Killed hard, its unacknowledged job is redelivered to another
+worker once it has missed heartbeats for ``SCARF_VISIBILITY_TIMEOUT_S``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+
+from scarf_service.config import Settings
+from scarf_service.jobs.queue import counted_failures, instrumented, parse_kinds
+from scarf_service.jobs.reconcile import reconcile
+from scarf_service.jobs.redis_queue import RedisQueue
+from scarf_service.jobs.service import MapService
+from scarf_service.jobs.tasks import JobRunner
+from scarf_service.storage.local import LocalStorage
+from scarf_service.storage.repository import MapRepository
+
+log = logging.getLogger("scarf.worker")
+CONNECT_WAIT_S = 60.0  # how long a starting worker waits for Redis
+
+
+def run_worker(settings: Settings, kinds: set[str] | str | None = None, threads: int = 1) -> int:
+    """Consume jobs of ``kinds`` (default: the settings' worker kinds) until SIGTERM/SIGINT. Exit status."""
+    try:
+        wanted = parse_kinds(kinds if kinds else settings.worker_kinds)
+    except ValueError as e:
+        print(f"scarf worker: --kinds: {e}", file=sys.stderr)
+        return 2
+    queue = RedisQueue.from_settings(settings)
+    t_end = time.monotonic() + CONNECT_WAIT_S
+    while not queue.healthy():
+        if time.monotonic() > t_end:
+            print(f"scarf worker: Redis at {settings.redis_url} is unreachable", file=sys.stderr)
+            return 1
+        time.sleep(0.5)
+    repo = MapRepository(LocalStorage(settings.data_dir))
+    runner = JobRunner(repo, queue, settings)
+    MapService(repo, queue, settings, runner)  # attaches the fused-map assembler to the runner
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: object) -> None:
+        log.info("signal %d: stopping after the jobs under way", signum)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    reconcile(repo, queue)
+    queue.start(instrumented(runner), counted_failures(runner.on_failure), kinds=wanted, threads=threads)
+    log.info("scarf worker ready (pid %d, kinds %s, data_dir %s)", os.getpid(), ",".join(sorted(wanted)),
+             settings.data_dir)
+    while not stop.wait(1.0):
+        pass
+    queue.stop(timeout=settings.job_timeout_s)
+    return 0

@@ -1,0 +1,65 @@
+"""The submap pipeline (method steps 3-7) end to end on exact analytic frames."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from scarf_service.datasets.analytic import default_room, orbit_trajectory
+from scarf_service.engine.config import MapConfig
+from scarf_service.engine.depth.uploaded import UploadedDepth
+from scarf_service.engine.matching.sift import SiftMatcher
+from scarf_service.engine.pipeline import build_submap
+from scarf_service.engine.types import Frame
+from scarf_service.errors import InvalidInputError
+
+W, H = 320, 240
+K = np.array([[260.0, 0, (W - 1) / 2], [0, 260.0, (H - 1) / 2], [0, 0, 1]])
+SCALE_ERR = np.array([1.0, 1.06, 0.95, 1.0, 1.08, 0.93])
+
+
+@pytest.fixture(scope="module")
+def frames() -> list[Frame]:
+    scene = default_room(seed=2)
+    poses = orbit_trajectory(6, radius=1.0, arc_deg=40.0)
+    out = []
+    for i, T in enumerate(poses):
+        img, depth = scene.render(K, W, H, T)
+        out.append(Frame(keyframe_id=f"kf{i}", timestamp=0.5 * i, image=img, K=K, T_world_cam=T,
+                         depth=(depth * SCALE_ERR[i]).astype(np.float32)))
+    return out
+
+
+def test_full_pipeline_recovers_frame_scales_and_fuses(frames: list[Frame]) -> None:
+    scene = default_room(seed=2)
+    cfg = MapConfig(processing_resolution=322)
+    sm = build_submap("sm0", frames, cfg, UploadedDepth(), SiftMatcher())
+    # the middle frame (index 3, error 1.0) anchors; every other frame's error is undone
+    np.testing.assert_allclose(sm.frame_scales * SCALE_ERR, 1.0, atol=0.01)
+    assert sm.anchor_keyframe_id == "kf3" and sm.diagnostics["frame_opt"]["reason"].startswith("ok")
+    assert sm.diagnostics["fusion"]["fused_fraction"] > 0.3
+    world = sm.world_points()
+    assert np.median(scene.distance_to_surface(world)) < 0.01
+    assert sm.pixel_index.shape[0] == 6 and sm.pixel_index.max() == len(sm.points) - 1
+    assert set(sm.timings) >= {"prepare", "filter", "matching", "frame_opt", "fusion"}
+
+
+def test_ablation_switches(frames: list[Frame]) -> None:
+    scene = default_room(seed=2)
+    off = MapConfig(processing_resolution=322, frame_scale_opt=False, point_fusion=False)
+    sm = build_submap("sm0", frames, off, UploadedDepth(), SiftMatcher())
+    np.testing.assert_array_equal(sm.frame_scales, 1.0)
+    assert "matching" not in sm.timings and sm.diagnostics["fusion"]["fused_fraction"] == 0.0
+    full = build_submap("sm0", frames, MapConfig(processing_resolution=322), UploadedDepth(), SiftMatcher())
+    err_off = np.mean(scene.distance_to_surface(sm.world_points()))
+    err_full = np.mean(scene.distance_to_surface(full.world_points()))
+    assert err_full < 0.5 * err_off  # frame scales fix the per-frame errors the ablation keeps
+
+
+def test_bad_batches_are_refused(frames: list[Frame]) -> None:
+    cfg = MapConfig(processing_resolution=322)
+    with pytest.raises(InvalidInputError, match="at least 2 frames"):
+        build_submap("x", frames[:1], cfg, UploadedDepth(), SiftMatcher())
+    bad = [Frame(**{**f.__dict__, "depth": f.depth[:-1]}) if i == 2 else f for i, f in enumerate(frames)]
+    with pytest.raises(InvalidInputError, match="does not match image"):
+        build_submap("x", bad, cfg, UploadedDepth(), SiftMatcher())

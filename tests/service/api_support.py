@@ -1,0 +1,65 @@
+"""Helpers of the REST API tests (tests/service/test_api_*.py): small keyframes and multipart uploads."""
+
+from __future__ import annotations
+
+import io
+import json
+
+import httpx
+import numpy as np
+
+from scarf_service.io.images import encode_depth_png, encode_jpeg, encode_png
+
+SMALL_MAP = {"processing_resolution": 252, "keyframe_selection": "all", "batch_size": 4}
+PROBLEM = "application/problem+json"
+
+
+def meta(i: int = 0, w: int = 64, h: int = 48, **over: object) -> dict:
+    """Keyframe metadata: a pinhole camera ``w x h`` moving 0.1 m along x per index."""
+    m: dict = {"timestamp": 0.5 * i, "session": "default",
+               "camera": {"model": "pinhole", "width": w, "height": h, "fx": 50.0, "fy": 50.0,
+                          "cx": w / 2, "cy": h / 2},
+               "pose": {"position": [0.1 * i, 0.0, 0.0], "orientation_xyzw": [0.0, 0.0, 0.0, 1.0]},
+               "depth_scale": 1000}
+    m.update(over)
+    return m
+
+
+def jpeg(w: int = 64, h: int = 48, seed: int = 0) -> bytes:
+    return encode_jpeg(np.random.default_rng(seed).integers(0, 255, (h, w, 3), dtype=np.uint8))
+
+
+def png(w: int = 64, h: int = 48, seed: int = 0) -> bytes:
+    return encode_png(np.random.default_rng(seed).integers(0, 255, (h, w, 3), dtype=np.uint8))
+
+
+def depth_png(w: int = 64, h: int = 48, metres: float = 2.0) -> bytes:
+    return encode_depth_png(np.full((h, w), metres, np.float32))
+
+
+def npy(arr: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, arr)
+    return buf.getvalue()
+
+
+def upload(client: httpx.Client, map_id: str, kf: str, m: dict | str | bytes, image: bytes | None,
+           image_type: str = "image/jpeg", **extra: tuple[str, bytes, str]) -> httpx.Response:
+    """PUT one keyframe as multipart/form-data; ``extra`` adds parts (depth=..., confidence=...)."""
+    body = m if isinstance(m, bytes) else (m if isinstance(m, str) else json.dumps(m)).encode()
+    files: dict = {"meta": ("meta.json", body, "application/json")}
+    if image is not None:
+        files["image"] = ("image", image, image_type)
+    files.update(extra)
+    return client.put(f"/v1/maps/{map_id}/keyframes/{kf}", files=files)
+
+
+def assert_problem(r: httpx.Response, status: int, *needles: str) -> dict:
+    """``r`` is an RFC 9457 problem with ``status`` whose detail contains every needle."""
+    assert r.status_code == status, (r.status_code, r.text[:500])
+    assert r.headers["content-type"].startswith(PROBLEM), r.headers["content-type"]
+    body = r.json()
+    assert body["status"] == status and body["title"] and body["type"], body
+    for n in needles:
+        assert n in (body["detail"] or ""), (n, body["detail"])
+    return body

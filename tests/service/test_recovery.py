@@ -1,0 +1,182 @@
+"""Crash recovery with real processes: a worker SIGKILLed in the middle of a job of each kind, the API
+SIGKILLed and restarted mid-run (distributed and embedded), Redis restarted mid-run (append-only file).
+Every time the map still completes and no accepted keyframe is lost."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import httpx
+import numpy as np
+import open3d as o3d
+import pytest
+
+from scarf_service.client import ApiError, ScarfClient
+from scarf_service.datasets.loader import load_dataset
+from scarf_service.jobs.kinds import JOB_KINDS
+from tests.conftest import free_port
+from tests.service.test_distributed_support import SMALL, SOURCE, Cluster, assert_lane_order
+
+pytestmark = [pytest.mark.redis, pytest.mark.slow]
+
+
+def _upload_retrying(client: ScarfClient, map_id: str, frame: object, timeout: float = 120) -> dict:
+    """Upload until a 2xx: connection errors and 5xx (the API is down or restarting) are retried."""
+    t_end = time.monotonic() + timeout
+    while True:
+        try:
+            return client.upload(map_id, frame)  # type: ignore[arg-type]
+        except (httpx.TransportError, ApiError) as e:
+            if (isinstance(e, ApiError) and e.status_code < 500) or time.monotonic() > t_end:
+                raise
+            time.sleep(0.2)
+
+
+def _assert_complete(client: ScarfClient, map_id: str, n_frames: int, tmp_path, source: str = SOURCE) -> dict:  # type: ignore[no-untyped-def]
+    st = client.wait_idle(map_id, timeout=240)
+    assert st["keyframes"] == {"received": n_frames, "selected": n_frames}
+    assert st["submaps"]["done"] == st["submaps"]["total"] >= 3
+    assert st["submaps"]["failed"] == 0 and st["last_error"] is None
+    client.download_map(map_id, tmp_path / "map.ply")
+    pts = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "map.ply")).points)
+    assert len(pts) > 1000
+    assert np.median(load_dataset(source).world.distance_to_surface(pts)) < 0.01  # type: ignore[attr-defined]
+    return st
+
+
+def test_worker_sigkilled_mid_job_of_each_kind(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    c = Cluster(tmp_path, visibility_timeout_s=3.0)
+    try:
+        _, url = c.start_api()
+        c.start_worker(wait=False)
+        c.start_worker()
+        client = ScarfClient(url)
+        m = client.create_map("kill-workers", SMALL)
+        map_id = m["map_id"]
+        ds = load_dataset(SOURCE)
+        interrupted: dict[str, str] = {}  # kind -> id of a job whose worker died before it finished
+        n_frames = 0
+        for _round in range(4):  # each round: more frames and a flush -> jobs of every kind
+            for _ in range(8):
+                client.upload(map_id, ds.frame(n_frames))
+                n_frames += 1
+            client.flush(map_id)
+            while len(interrupted) < len(JOB_KINDS) and not client.map_status(map_id)["idle"]:
+                for kind in JOB_KINDS:
+                    if kind in interrupted:
+                        continue
+                    for jid, entry in c.running(kind).items():
+                        proc = next((p for p in c.procs if p.pid == entry["pid"] and p.alive()), None)
+                        if proc is None or entry["map_id"] != map_id:
+                            continue  # a dead worker's entry, waiting for redelivery
+                        c.kill(proc)
+                        if jid in c.running(kind):  # still marked running: it died in the middle of the job
+                            interrupted[kind] = jid
+                        c.start_worker(wait=False)  # a replacement: the job goes to it or the other worker
+                        break
+                time.sleep(0.005)
+            if len(interrupted) == len(JOB_KINDS):
+                break
+        assert set(interrupted) == set(JOB_KINDS), f"could not interrupt a job of every kind: {interrupted}"
+        _assert_complete(client, map_id, n_frames, tmp_path)
+        # the interrupted map job was started again and ended; map jobs never overlapped, in order
+        log = c.order_log("default", map_id)
+        assert ("end", next(s for e, s, j in log if j == interrupted["map"]), interrupted["map"]) in log
+        assert_lane_order(log)
+        client.close()
+    finally:
+        c.close()
+
+
+def test_api_sigkilled_and_restarted_mid_run_distributed(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    c = Cluster(tmp_path)
+    try:
+        port = free_port()
+        api, url = c.start_api(port=port)
+        c.start_worker()
+        client = ScarfClient(url, timeout=30)
+        map_id = client.create_map("kill-api", SMALL)["map_id"]
+        ds = load_dataset(SOURCE)
+        n = 12
+        accepted: list[str] = []
+
+        def upload_all() -> None:
+            for i in range(n):
+                _upload_retrying(client, map_id, ds.frame(i))
+                accepted.append(ds.frame(i).keyframe_id)
+
+        t = threading.Thread(target=upload_all)
+        t.start()
+        while len(accepted) < 5:
+            time.sleep(0.01)
+        c.kill(api)  # mid-run: uploads in flight, jobs queued and running
+        before = list(accepted)
+        c.start_api(port=port)
+        t.join(180)
+        assert len(accepted) == n
+        for kf in before:  # every keyframe accepted before the crash is still there
+            assert client.http.get(f"/v1/maps/{map_id}/keyframes/{kf}").status_code == 200
+        client.flush(map_id)
+        _assert_complete(client, map_id, n, tmp_path)
+        client.close()
+    finally:
+        c.close()
+
+
+def test_embedded_api_sigkilled_mid_run_reconciles(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """The embedded queue lives in the killed process: the restarted API's reconciliation pass finds the
+    unfinished submaps in the data directory and enqueues them again."""
+    c = Cluster(tmp_path)
+    try:
+        port = free_port()
+        api, url = c.start_api(port=port, embedded=True)
+        client = ScarfClient(url, timeout=30)
+        map_id = client.create_map("kill-embedded", SMALL)["map_id"]
+        ds = load_dataset(SOURCE)
+        n = 16
+        for i in range(n):
+            client.upload(map_id, ds.frame(i))
+        client.flush(map_id)
+        while True:  # kill once some submaps are done and some are not
+            sub = client.map_status(map_id)["submaps"]
+            if sub["done"] >= 1:
+                break
+            time.sleep(0.01)
+        c.kill(api)
+        assert sub["done"] < sub["total"]
+        api2, _ = c.start_api(port=port, embedded=True)
+        st = _assert_complete(client, map_id, n, tmp_path)
+        assert st["submaps"]["total"] == sub["total"]
+        assert "reconciliation: " in api2.text() and "nothing to do" not in api2.text()
+        client.close()
+    finally:
+        c.close()
+
+
+def test_redis_restarted_mid_run(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    c = Cluster(tmp_path)
+    try:
+        _, url = c.start_api()
+        workers = [c.start_worker(wait=False), c.start_worker()]
+        client = ScarfClient(url, timeout=90)
+        map_id = client.create_map("restart-redis", SMALL)["map_id"]
+        ds = load_dataset(SOURCE)
+        n = 12
+        for i in range(6):
+            client.upload(map_id, ds.frame(i))
+        t_end = time.monotonic() + 30
+        while not any(c.running(k) for k in JOB_KINDS) and time.monotonic() < t_end:  # a job under way
+            time.sleep(0.005)
+        c.stop_redis()
+        time.sleep(0.5)
+        c.start_redis()  # same port and directory: the append-only file is replayed
+        for i in range(6, n):
+            _upload_retrying(client, map_id, ds.frame(i))
+        client.flush(map_id)
+        _assert_complete(client, map_id, n, tmp_path)
+        assert all(w.alive() for w in workers)
+        assert_lane_order(c.order_log("default", map_id))
+        client.close()
+    finally:
+        c.close()
