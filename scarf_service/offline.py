@@ -48,9 +48,13 @@ def run_offline(source: str, out: Path, *, config: dict | None = None, with_dept
         for s in subs:
             if s.state == "done":
                 (out / "submaps" / f"{s.submap_id}.ply").write_bytes(svc.submap_ply(tenant, rec.map_id, s.submap_id))
+        pts, cols, _ = read_ply(out / "map.ply")
+        from scarf_service.io.preview import render_preview
+
+        render_preview(pts, cols, out / "map.png", title=f"{source}: {len(pts):,} points")
         status = svc.status(tenant, rec.map_id)
         report = write_report(out, status.model_dump(), [s.model_dump() for s in subs],
-                              {"source": source, "map_points": len(read_ply(out / "map.ply")[0]),
+                              {"source": source, "map_points": len(pts),
                                "map_bytes": (out / "map.ply").stat().st_size, "seconds": time.perf_counter() - t0})
     finally:
         svc.queue.stop()

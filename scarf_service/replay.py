@@ -11,6 +11,8 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+
 from scarf_service.client import ScarfClient
 from scarf_service.datasets.loader import load_dataset
 
@@ -48,10 +50,29 @@ def write_report(out: Path, status: dict, submaps: list[dict], extra: dict) -> d
              f"- keyframes received {status['keyframes']['received']}, selected {status['keyframes']['selected']}",
              f"- submaps done {status['submaps']['done']}, failed {status['submaps']['failed']}",
              f"- fused map: {extra.get('map_points', '?')} points, {extra.get('map_bytes', 0) / 1e6:.1f} MB",
-             f"- wall time: {extra.get('seconds', 0):.1f} s", "", "| stage | mean s per submap |", "|---|---|"]
+             f"- wall time: {extra.get('seconds', 0):.1f} s", "",
+             "![map preview](map.png)", "", "| stage | mean s per submap |", "|---|---|"]
     lines += [f"| {k} | {v:.3f} |" for k, v in report["stage_seconds_mean"].items()]
+    if "quality" in extra:
+        q = extra["quality"]
+        lines += ["", f"Quality ({extra['quality_note']}): precision {q.get('precision', 0):.3f}, "
+                      f"recall {q.get('recall', 0):.3f}, error {100 * q.get('error', 0):.2f} cm"]
     (out / "report.md").write_text("\n".join(lines) + "\n")
     return report
+
+
+def quality_vs_ground_truth(ds: object, points: np.ndarray, n_frames: int) -> dict:
+    """Precision / recall / error (3 cm, the paper's protocol) against the dataset's true surface, when it
+    has one (synthetic worlds); {} otherwise."""
+    gt = getattr(ds, "gt_surface", lambda: None)()
+    if gt is None or not len(points):
+        return {}
+    from scarf_service.eval.recon import recon_metrics
+
+    res = recon_metrics(points, gt, threshold=0.03)
+    return {"quality": {k: v for k, v in res.to_dict().items() if isinstance(v, float | int)},
+            "quality_note": f"fused map vs the true surface seen by all {len(ds)} frames "  # type: ignore[arg-type]
+                            f"({n_frames} uploaded), threshold 3 cm"}
 
 
 def replay(source: str, *, url: str, api_key: str | None, out: str | Path, name: str | None = None,
@@ -86,9 +107,14 @@ def replay(source: str, *, url: str, api_key: str | None, out: str | Path, name:
         submaps = client.submaps(map_id)
         from scarf_service.io.ply import read_ply
 
-        npts = len(read_ply(out / "map.ply")[0])
-        report = write_report(out, status, submaps, {"source": source, "map_bytes": nbytes, "map_points": npts,
-                                                     "seconds": time.perf_counter() - t0, "url": url})
+        pts, cols, _ = read_ply(out / "map.ply")
+        npts = len(pts)
+        from scarf_service.io.preview import render_preview
+
+        render_preview(pts, cols, out / "map.png", title=f"{source}: {npts:,} points")
+        extra = {"source": source, "map_bytes": nbytes, "map_points": npts, "seconds": time.perf_counter() - t0,
+                 "url": url, **quality_vs_ground_truth(ds, pts, n)}
+        report = write_report(out, status, submaps, extra)
     finally:
         client.close()
     return report
@@ -132,7 +158,7 @@ def demo(source: str, *, out: Path, port: int = 0, config: dict | None = None, k
             th.join(15)
     print(f"\nmap:        {out / 'map.ply'}  ({report['map_points']} points)")
     print(f"trajectory: {out / 'trajectory.txt'}")
-    print(f"report:     {out / 'report.md'}")
+    print(f"report:     {out / 'report.md'}  (preview: {out / 'map.png'})")
     print(f"data dir:   {data_dir}")
     if keep_serving:
         print(f"viewer:     {url}/viewer?map={report['map_id']}   (Ctrl-C to stop)")

@@ -73,8 +73,9 @@ def _stats(lat_s: list[float]) -> dict:
     if not lat_s:
         return {"n": 0}
     a = np.asarray(lat_s) * 1e3
-    return {"n": len(a), "p50_ms": round(float(np.percentile(a, 50)), 2), "p95_ms": round(float(np.percentile(a, 95)), 2),
-            "p99_ms": round(float(np.percentile(a, 99)), 2), "max_ms": round(float(a.max()), 2)}
+    return {"n": len(a), "p50_ms": round(float(np.percentile(a, 50)), 2),
+            "p95_ms": round(float(np.percentile(a, 95)), 2), "p99_ms": round(float(np.percentile(a, 99)), 2),
+            "max_ms": round(float(a.max()), 2)}
 
 
 # -- load generator (its own process) ----------------------------------------------------------------------
@@ -153,7 +154,12 @@ def _in_generator_process(url: str, task: str, **kw: object) -> dict:
     parent, child = ctx.Pipe(duplex=False)
     p = ctx.Process(target=_generator, args=(child, url, task, kw))
     p.start()
-    out = parent.recv()
+    child.close()
+    try:
+        out = parent.recv()
+    except EOFError:
+        p.join(5)
+        raise RuntimeError(f"the load generator died (exit code {p.exitcode})") from None
     p.join(30)
     return out
 
@@ -198,7 +204,8 @@ def _trajectory_update(url: str, data_dir: Path, n: int, repeats: int = 5) -> di
         assert r.status_code == 202, r.text[:300]
     c.close()
     a = np.asarray(times) * 1e3
-    return {"poses": n, "repeats": repeats, "median_ms": round(float(np.median(a)), 1), "max_ms": round(float(a.max()), 1)}
+    return {"poses": n, "repeats": repeats, "median_ms": round(float(np.median(a)), 1),
+            "max_ms": round(float(a.max()), 1)}
 
 
 def _map_download(url: str, data_dir: Path, n_points: int, repeats: int = 5) -> dict:

@@ -153,13 +153,14 @@ def _pixel_transform(M: np.ndarray, K: np.ndarray, z: np.ndarray, idx: np.ndarra
 
 
 def _match(proj: tuple[np.ndarray, np.ndarray, np.ndarray], depth_j: np.ndarray, index_j: np.ndarray,
-           h: int, w: int, threshold: float, best: np.ndarray, taken: np.ndarray | None
+           h: int, w: int, threshold: float, best: np.ndarray, slots: np.ndarray, taken: np.ndarray | None
            ) -> tuple[np.ndarray, np.ndarray]:
     """Correspondences in frame j of source points already multiplied by ``K_j [R | t]_{j<-i}``.
 
-    proj: (a, b, z_j), each (n,) float32, pixel = (a / z_j, b / z_j); a and b are overwritten.
+    proj: (a, b, z_j), each (n,) float32, pixel = (a / z_j, b / z_j); all three are overwritten.
     depth_j / index_j: (h * w,) frame j's depth and point index (-1 where invalid). taken: (P_total,)
-    bool, points frame i already feeds (or None). best: (h * w,) int64 scratch. Returns (source slots
+    bool, points frame i already feeds (or None). best: (h * w,) int64 scratch; slots: 0, 1, ... (>= n,)
+    int64. Returns (source slots
     into ``proj``, target point ids), one source per target pixel (the smallest depth difference, then
     the lowest slot).
     """
@@ -174,32 +175,31 @@ def _match(proj: tuple[np.ndarray, np.ndarray, np.ndarray], depth_j: np.ndarray,
         inside &= np.greater_equal(v, -0.5, out=tmp)
         inside &= np.less(v, h - 0.5, out=tmp)
         inside &= np.greater(qz, MIN_PROJECTED_Z, out=tmp)
-        sel = np.flatnonzero(inside)
-        # flat target pixel rint(v) * w + rint(u) in float32 (exact: h * w < _MAX_PIXELS), gathered once
+        # flat target pixel rint(v) * w + rint(u) in float32 (exact: h * w < _MAX_PIXELS); 0 outside
         np.rint(u, out=u)
         np.rint(v, out=v)
         v *= np.float32(w)
         v += u
-    tgt = np.take(v, sel).astype(np.int64)
+        tgt = np.where(inside, v, np.float32(0.0)).astype(np.int64)
     tp = np.take(index_j, tgt)
-    diff = np.take(qz, sel)
-    diff -= np.take(depth_j, tgt)
+    diff = np.subtract(qz, np.take(depth_j, tgt), out=qz)
     np.abs(diff, out=diff)
     ok = np.less_equal(diff, threshold)
+    ok &= inside
     ok &= tp >= 0
     if taken is not None:
         ok &= ~taken[np.maximum(tp, 0)]
     # key = (quantized depth difference << 32) | source slot; rejected candidates never win
     q = np.minimum(diff * np.float32(1.0 / _DIFF_QUANTUM), _MAX_Q).astype(np.int64)
     q <<= 32
-    q |= sel
+    q |= slots[: len(q)]
     np.putmask(q, ~ok, _NO_KEY)
     best.fill(_NO_KEY)
     np.minimum.at(best, tgt, q)
     win = np.take(best, tgt) == q
     win &= ok
     win = np.flatnonzero(win)
-    return np.take(sel, win), np.take(tp, win)
+    return win, np.take(tp, win)
 
 
 def fuse_frames(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, colors: np.ndarray,
@@ -244,6 +244,7 @@ def fuse_frames(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, co
     T_local = T.copy()
     T_local[:, :3, 3] -= origin
     best = np.empty(hw, np.int64)  # per target pixel: (quantized depth difference << 32) | source slot
+    slots = np.arange(hw, dtype=np.int64)
     n_points = 0
     for i in range(N):
         idx = v_idx[i]
@@ -264,7 +265,7 @@ def fuse_frames(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, co
                 break
             proj = _pixel_transform(K[j] @ (T_cam_world[j] @ T[i])[:3], K[i], z if rem is None else z[rem],
                                     (None if dense else idx) if rem is None else idx[rem], h, w)
-            src, tp = _match(proj, d_flat[j], pixel_index[j], h, w, threshold, best, taken)
+            src, tp = _match(proj, d_flat[j], pixel_index[j], h, w, threshold, best, slots, taken)
             if rem is not None:
                 src = rem[src]
             free[src] = False

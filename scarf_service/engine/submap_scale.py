@@ -189,19 +189,46 @@ class _LinkData:
             return (u, sA, -sB) if jac else (u, None, None)
         ha = (0.5 * s_a) * self.nA
         hb = (0.5 * s_b) * self.nB
-        inv_rho = 1.0 / np.maximum(ha + hb, 1e-9)
+        inv_rho = np.maximum(ha + hb, 1e-9)
+        np.divide(1.0, inv_rho, out=inv_rho)
         f = self.rho_bar * inv_rho
-        r = u * f
+        r = np.multiply(u, f, out=u)
         if not jac:
             return r, None, None
-        dr_a = sA * f - r * (ha * inv_rho)
-        dr_b = -sB * f - r * (hb * inv_rho)
-        return r, dr_a, dr_b
+        # dr_a = sA f - r (ha / rho), dr_b = -sB f - r (hb / rho), in place
+        sA *= f
+        ha *= inv_rho
+        sA -= r * ha
+        np.negative(f, out=f)
+        sB *= f
+        hb *= inv_rho
+        sB -= r * hb
+        return r, sA, sB
 
     def distance(self, s_a: float, s_b: float) -> float:
         """Median world-point distance (m) of the correspondences at scales (s_a, s_b)."""
         u = self.c + s_a * self.A - s_b * self.B
-        return float(np.median(np.sqrt(np.einsum("ij,ij->j", u, u))))
+        return _median(np.sqrt(np.einsum("ij,ij->j", u, u)))
+
+
+def _row_norms(p: np.ndarray) -> np.ndarray:
+    """Euclidean norms (M,) of the rows of p (M, 3), in p's dtype: ``np.linalg.norm(p, axis=1)``
+    (same sums, same order) without its per-call overhead."""
+    sq = p * p
+    return np.sqrt(sq[:, 0] + sq[:, 1] + sq[:, 2])
+
+
+def _median(x: np.ndarray) -> float:
+    """``np.median`` of a 1-D array (NaN if it holds one), by one SIMD sort: a fraction of
+    ``np.median``'s per-call overhead on the small arrays (~1000) of a link."""
+    n = len(x)
+    if n == 0:
+        return float(np.median(x))
+    srt = np.sort(x)
+    if np.isnan(srt[-1]):  # NaNs sort last
+        return float("nan")
+    h = n // 2
+    return float(srt[h]) if n % 2 else float((srt[h - 1] + srt[h]) / 2)
 
 
 def _huber_sqrt_weights(r: np.ndarray, k: float) -> np.ndarray:
@@ -258,20 +285,22 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
     if formulation not in ("world", "relative"):
         raise InvalidInputError(f"formulation must be 'world' or 'relative', got {formulation!r}")
     out_scales = {k: float(v) for k, v in scales.items()}
-    for k, v in out_scales.items():
-        if not (np.isfinite(v) and v > 0):
-            raise InvalidInputError(f"scale of submap {k!r} must be finite and > 0, got {v}")
+    vals = np.fromiter(out_scales.values(), np.float64, len(out_scales))
+    if not np.all(np.isfinite(vals) & (vals > 0)):  # one vectorized check; name the first bad one
+        k, v = next((k, v) for k, v in out_scales.items() if not (np.isfinite(v) and v > 0))
+        raise InvalidInputError(f"scale of submap {k!r} must be finite and > 0, got {v}")
 
-    link_ids: list[str] = []
+    linked: dict[str, None] = {}  # ids in link order (a dict: ordered, O(1) membership)
     for ln in links:
         for sid in (ln.a, ln.b):
-            if sid not in poses or sid not in out_scales:
-                raise InvalidInputError(f"link {ln.key} names submap {sid!r}, which has no pose or scale")
-            if sid not in link_ids:
-                link_ids.append(sid)
+            if sid not in linked:
+                if sid not in poses or sid not in out_scales:
+                    raise InvalidInputError(f"link {ln.key} names submap {sid!r}, which has no pose or scale")
+                linked[sid] = None
+    link_ids = list(linked)
     free_order = list(window) if window is not None else link_ids
-    free = [sid for sid in free_order if sid in set(link_ids)]
-    unlinked = [sid for sid in free_order if sid not in set(link_ids)]
+    free = [sid for sid in free_order if sid in linked]
+    unlinked = [sid for sid in free_order if sid not in linked]
     free_set = set(free)
     used = [ln for ln in links if (ln.a in free_set or ln.b in free_set) and len(ln) > 0]
     fixed = sorted({sid for ln in used for sid in (ln.a, ln.b) if sid not in free_set})
@@ -284,11 +313,11 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
         Tb = np.asarray(poses[ln.b], np.float64)
         A = Ta[:3, :3] @ ln.p_a.T.astype(np.float64)
         B = Tb[:3, :3] @ ln.p_b.T.astype(np.float64)
-        nA = np.linalg.norm(ln.p_a, axis=1).astype(np.float64)
-        nB = np.linalg.norm(ln.p_b, axis=1).astype(np.float64)
+        nA = _row_norms(ln.p_a).astype(np.float64)
+        nB = _row_norms(ln.p_b).astype(np.float64)
         rho0 = 0.5 * (out_scales[ln.a] * nA + out_scales[ln.b] * nB)
         c = (Ta[:3, 3] - Tb[:3, 3])[:, None]
-        data.append(_LinkData(ln, A, B, c, nA, nB, max(float(np.median(rho0)), 1e-6)))
+        data.append(_LinkData(ln, A, B, c, nA, nB, max(_median(rho0), 1e-6)))
 
     keys = _link_keys([d.link for d in data])
     residual_before = {k: d.distance(out_scales[d.link.a], out_scales[d.link.b])
@@ -363,40 +392,74 @@ def _link_factor(d: _LinkData, key_of: Mapping[str, int], scales: Mapping[str, f
     handed to GTSAM compressed to k + 1 rows: ``[R; 0]`` with ``R^T R = J^T J`` (Cholesky) and residual
     ``[R^-T J^T e, sqrt(|e|^2 - |R^-T J^T e|^2)]``. Same cost, gradient and Gauss-Newton Hessian as the
     3M rows, so the optimization is unchanged while GTSAM eliminates k + 1 rows instead of 3M.
+
+    Per-evaluation cost: GTSAM's Levenberg-Marquardt evaluates the error at new values and then, once
+    the step is accepted, linearizes at those same values. Every evaluation therefore computes the
+    weighted residual and Jacobian together and keeps them for the next call at the same scales, and
+    the k x k algebra (k <= 2) is written out in scalars instead of LAPACK calls.
     """
     a, b = d.link.a, d.link.b
     keys = [key_of[s] for s in (a, b) if s in key_of]
     free_a = a in key_of
     free_b = b in key_of
+    key_a = key_of.get(a)
+    key_b = key_of.get(b)
     k = len(keys)
     s_a_fixed = scales[a]
     s_b_fixed = scales[b]
     gain = np.sqrt(d.link.weight) / point_sigma
     noise = gtsam.noiseModel.Unit.Create(k + 1)
+    # last evaluation: (s_a, s_b) -> (|e|^2, J^T J entries, J^T e entries) of the whitened rows
+    cache: dict[str, tuple] = {}
+
+    def normal_equations(s_a: float, s_b: float) -> tuple:
+        hit = cache.get("last")
+        if hit is not None and hit[0] == s_a and hit[1] == s_b:
+            return hit[2]
+        r, dr_a, dr_b = d.residual(s_a, s_b, formulation, jac=True)
+        w = gain * _huber_sqrt_weights(r, huber_k)
+        e = r * w
+        e = e.reshape(-1)
+        cols = [c for c, f in ((dr_a, free_a), (dr_b, free_b)) if f]
+        J = [(c * w).reshape(-1) for c in cols]  # k columns (3M,)
+        ee = float(e @ e)
+        g00 = float(J[0] @ J[0])
+        b0 = float(J[0] @ e)
+        if k == 2:
+            g01 = float(J[0] @ J[1])
+            g11 = float(J[1] @ J[1])
+            b1 = float(J[1] @ e)
+            out = (ee, g00, g01, g11, b0, b1)
+        else:
+            out = (ee, g00, 0.0, 0.0, b0, 0.0)
+        cache["last"] = (s_a, s_b, out)
+        return out
 
     def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
-        s_a = float(np.exp(v.atVector(key_of[a])[0])) if free_a else s_a_fixed
-        s_b = float(np.exp(v.atVector(key_of[b])[0])) if free_b else s_b_fixed
-        r, dr_a, dr_b = d.residual(s_a, s_b, formulation, jac=H is not None)
-        w = gain * _huber_sqrt_weights(r, huber_k)
-        e = (r * w).reshape(-1)
-        ee = float(e @ e)
+        s_a = float(np.exp(v.atVector(key_a)[0])) if free_a else s_a_fixed
+        s_b = float(np.exp(v.atVector(key_b)[0])) if free_b else s_b_fixed
+        ee, g00, g01, g11, b0, b1 = normal_equations(s_a, s_b)
         out = np.zeros(k + 1)
         if H is None:
             out[k] = np.sqrt(ee)
             return out
-        cols = [c for c, f in ((dr_a, free_a), (dr_b, free_b)) if f]
-        J = np.stack([(c * w).reshape(-1) for c in cols], axis=1)  # (3M, k)
-        G = J.T @ J
-        G[np.diag_indices(k)] += 1e-12 * max(float(np.trace(G)), 1e-300)
-        L = np.linalg.cholesky(G)
-        top = np.linalg.solve(L, J.T @ e)
-        out[:k] = top
-        out[k] = np.sqrt(max(ee - float(top @ top), 0.0))
-        Rm = np.zeros((k + 1, k))
-        Rm[:k] = L.T
-        for j in range(k):
-            H[j] = Rm[:, j : j + 1].copy()
+        # Cholesky of G = J^T J (+ a relative 1e-12 ridge on the diagonal), L lower triangular
+        ridge = 1e-12 * max(g00 + g11, 1e-300)
+        l00 = np.sqrt(g00 + ridge)
+        top0 = b0 / l00
+        if k == 1:
+            out[0] = top0
+            out[1] = np.sqrt(max(ee - top0 * top0, 0.0))
+            H[0] = np.array([[l00], [0.0]])
+            return out
+        l10 = g01 / l00
+        l11 = np.sqrt(g11 + ridge - l10 * l10)
+        top1 = (b1 - l10 * top0) / l11
+        out[0] = top0
+        out[1] = top1
+        out[2] = np.sqrt(max(ee - (top0 * top0 + top1 * top1), 0.0))
+        H[0] = np.array([[l00], [0.0], [0.0]])
+        H[1] = np.array([[l10], [l11], [0.0]])
         return out
 
     return gtsam.CustomFactor(noise, keys, error)

@@ -226,6 +226,10 @@ class MapService:
         if not self.repo.keyframe_exists(tenant, map_id, keyframe_id):
             return None
         old = self.repo.get_keyframe(tenant, map_id, keyframe_id)
+        blobs = [f"image.{old.image_ext}"] + ["depth.bin"] * old.has_depth + ["confidence.bin"] * old.has_confidence
+        kf_prefix = f"{self.repo.map_prefix(tenant, map_id)}/keyframes/{keyframe_id}"
+        if not all(self.repo.storage.exists(f"{kf_prefix}/{b}") for b in blobs):
+            return None  # a crash left meta.json without its blobs (and uncounted): store it again
         if old.content_hash != content_hash:
             raise ConflictError(f"keyframe {keyframe_id!r} already exists with different content")
         return KeyframeOut(keyframe_id=keyframe_id, selected=old.selected, reason=old.reason,

@@ -75,9 +75,10 @@ class LocalStorage(Storage):
             raise StorageError(f"cannot write {key}: {e.strerror}") from e
 
     def put_many(self, items: list[tuple[str, bytes]]) -> None:
-        """Temp files written and fsynced in parallel, renamed into place in order, then each touched folder
-        (and the parent of each new folder) fsynced once, in parallel: two fsync latencies for any number of
-        files instead of two per file. ext4 journals the renames in order, so a crash leaves a prefix."""
+        """Every temp file written and fsynced in parallel; then, folder by folder in the given order, the renames
+        into place and one fsync of that folder (and of the parents of folders it created). A crash leaves
+        complete files only, and a later folder's files never without an earlier folder's. Three fsync
+        latencies for a keyframe (blobs + meta.json, state.json) instead of two per file."""
         paths = [self._path(k) for k, _ in items]
         new_dirs: set[Path] = set()
         for p in paths:
@@ -87,8 +88,8 @@ class LocalStorage(Storage):
                 d = d.parent
         tmps: list[str] = []
         try:
-            for p in {p.parent for p in paths}:
-                p.mkdir(parents=True, exist_ok=True)
+            for d in dict.fromkeys(p.parent for p in paths):
+                d.mkdir(parents=True, exist_ok=True)
 
             def write(item: tuple[Path, bytes]) -> str:
                 path, data = item
@@ -101,11 +102,19 @@ class LocalStorage(Storage):
                 return tmp
 
             written = list(_pool().map(write, zip(paths, [d for _, d in items], strict=True)))
-            for tmp, path in zip(written, paths, strict=True):
-                os.replace(tmp, path)
-                tmps.remove(tmp)
-            dirs = {p.parent for p in paths} | {d.parent for d in new_dirs}
-            list(_pool().map(_fsync_dir, dirs))
+            groups: list[list[int]] = []
+            for i, p in enumerate(paths):
+                if groups and paths[groups[-1][0]].parent == p.parent:
+                    groups[-1].append(i)
+                else:
+                    groups.append([i])
+            for g in groups:
+                for i in g:
+                    os.replace(written[i], paths[i])
+                    tmps.remove(written[i])
+                folder = paths[g[0]].parent
+                dirs = {folder} | {d.parent for d in new_dirs if d == folder or d in folder.parents}
+                list(_pool().map(_fsync_dir, dirs))
         except OSError as e:
             for tmp in tmps:
                 with contextlib.suppress(OSError):
