@@ -198,6 +198,12 @@ class TrajectoryUpdate(BaseModel):
     loop_closures: list[LoopClosure] = Field(default_factory=list)
 
 
+class FlushAccepted(BaseModel):
+    """The submaps that the flush created (queued for processing)."""
+
+    submap_ids: list[str]
+
+
 class TrajectoryAccepted(BaseModel):
     trajectory_version: int
 

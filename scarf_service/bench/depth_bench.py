@@ -58,7 +58,8 @@ def bench_depth(backend: str, repeats: int, resolution: int) -> dict[str, Any]:
     """Time ``repeats`` predictions of one 6-frame batch (640x480 analytic frames resized to the long
     side ``resolution``) on this machine's CPU. ``backend``: uploaded | mvs | da3-small (random weights).
 
-    Returns backend, grid [w, h], build_s, times_s (list), median_s, min_s, threads and, except for
+    Returns backend, grid [w, h], build_s, times_s (wall, list), median_s, min_s, cpu_s (process CPU
+    seconds, all threads; stabler than wall on a shared machine), median_cpu_s, threads and, except for
     random-weight DA3, the median absolute relative depth error against the exact depth on pixels
     above the 25th confidence percentile.
     """
@@ -70,12 +71,13 @@ def bench_depth(backend: str, repeats: int, resolution: int) -> dict[str, Any]:
     t0 = time.perf_counter()
     model = _make(backend, resolution)
     build_s = time.perf_counter() - t0
-    times = []
+    times, cpu = [], []
     pred = None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         pred = model.predict(images, K, poses, depth=gt_full if backend == "uploaded" else None)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     assert pred is not None
     out: dict[str, Any] = {
         "backend": backend,
@@ -85,6 +87,8 @@ def bench_depth(backend: str, repeats: int, resolution: int) -> dict[str, Any]:
         "times_s": times,
         "median_s": float(np.median(times)),
         "min_s": float(np.min(times)),
+        "cpu_s": cpu,
+        "median_cpu_s": float(np.median(cpu)),
         "torch_threads": torch.get_num_threads(),
         "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
     }

@@ -90,7 +90,7 @@ def confidence_mask(confidence: np.ndarray, percentile: float) -> np.ndarray | N
     nz = confidence[positive]
     if len(nz) == 0:
         return positive
-    thr = np.percentile(nz, percentile)
+    thr = np.percentile(nz, percentile, overwrite_input=True)  # nz is our own copy: partition it in place
     keep = confidence > thr
     if not keep.any():
         keep = positive
@@ -105,38 +105,70 @@ def confidence_filter(cloud: PointCloud, percentile: float) -> PointCloud:
     return PointCloud(cloud.points[keep], cloud.colors[keep], cloud.confidence[keep])
 
 
-def _voxel_groups(key_src: np.ndarray, ext: np.ndarray, index: np.ndarray | None
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Group integer voxel coordinates ``key_src`` (K, 3) int64 in [0, ext) -> (order (K,): the point
-    indices (``index[...]`` when given, else 0..K-1) sorted by voxel, starts (V,) of each voxel's run).
+def _voxel_groups(key: np.ndarray | None, n_keys: float, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Group points by voxel: ``key`` (K,) int64 packed voxel keys (None when the extents are too
+    large to pack) and ``cells`` (K, 3) float32 integer voxel coordinates -> (order (K,): point indices
+    sorted by voxel, then by index; starts (V,) of each voxel's run in ``order``).
 
-    Fast path: the packed voxel key and the point's position share one int64 that ``np.sort`` sorts
-    (numpy's SIMD sort: 0.1 s for 10 M keys here, against 0.6 s for ``argsort`` and 2.2 s for
-    ``np.unique(return_inverse=True)``); extents too large for that fall back to ``argsort``.
+    Fast path: the packed voxel key and the point's index share one int64 that ``np.sort`` sorts
+    (numpy's SIMD sort: ~0.1 s for 10 M keys, against 0.6 s for ``argsort`` and 2.2 s for
+    ``np.unique(return_inverse=True)``); larger products of key and index fall back to a stable
+    ``argsort``, absurd extents to ``lexsort`` of the rows.
     """
-    n = len(key_src)
+    n = len(cells)
     idx_bits = max(int(n - 1).bit_length(), 1)
-    n_keys = float(ext[0]) * float(ext[1]) * float(ext[2])
-    if n_keys < _MAX_PACKED:
-        key = (key_src[:, 0] * int(ext[1]) + key_src[:, 1]) * int(ext[2]) + key_src[:, 2]
-        if n_keys * 2.0**idx_bits < _MAX_PACKED:
-            key <<= idx_bits
-            key |= np.arange(n, dtype=np.int64)
-            key.sort()
-            order = key & ((1 << idx_bits) - 1)
-            key >>= idx_bits
-            skey = key
-        else:
-            order = np.argsort(key)
-            skey = key[order]
+    if key is not None and n_keys * 2.0**idx_bits < _MAX_PACKED:
+        key = key << idx_bits
+        key |= np.arange(n, dtype=np.int64)
+        key.sort()
+        order = key & ((1 << idx_bits) - 1)
+        key >>= idx_bits
+        starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    elif key is not None:
+        order = np.argsort(key, kind="stable")
+        skey = key[order]
         starts = np.flatnonzero(np.r_[True, skey[1:] != skey[:-1]])
     else:  # absurd extents: lexicographic rows (slower, but correct)
-        order = np.lexsort(key_src.T[::-1])
-        srt = key_src[order]
+        order = np.lexsort(cells.T[::-1])
+        srt = cells[order]
         starts = np.flatnonzero(np.r_[True, np.any(srt[1:] != srt[:-1], axis=1)])
-    if index is not None:
-        order = index[order]
     return order, starts
+
+
+_TABLE_CHUNK = 1 << 15
+"""Rows per block when filling the (K, 8) table: a block's rows stay in cache across its 8 column writes."""
+
+
+def _weighted_table(local: np.ndarray, cols: np.ndarray, conf: np.ndarray) -> np.ndarray:
+    """(K, 8) float32 rows ``[w x, w y, w z, w r, w g, w b, w, 0]`` of offsets ``local`` (K, 3) float32,
+    colours ``cols`` (K, 3) uint8 and weights ``w = max(conf, 1e-12)`` (K,), filled block by block."""
+    n = len(local)
+    tab = np.empty((n, 8), np.float32)
+    w = np.empty(min(n, _TABLE_CHUNK), np.float32)
+    for a in range(0, n, _TABLE_CHUNK):
+        b = min(a + _TABLE_CHUNK, n)
+        wb = np.maximum(conf[a:b], np.float32(1e-12), out=w[: b - a], dtype=np.float32)
+        t = tab[a:b]
+        for k in range(3):
+            np.multiply(local[a:b, k], wb, out=t[:, k])
+            np.multiply(cols[a:b, k], wb, out=t[:, 3 + k])
+        t[:, 6] = wb
+        t[:, 7] = 0.0
+    return tab
+
+
+def _segment_sums(table: np.ndarray, order: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """Sums (V, 8) float32 of the rows of ``table`` (K, 8) float32 over the runs ``starts`` (V,) of
+    ``order`` (K,): the rows are gathered in voxel order as 32-byte items (3x faster than a
+    row gather of 8 float32) and summed run by run in ``order`` (per voxel: in point order)."""
+    rows = np.take(table.view(np.complex128), order, axis=0).view(np.float32)  # (K, 8) in voxel order
+    import torch  # lazily: only the map assembly needs it here
+
+    lengths = np.diff(starts, append=len(order))
+    gid = np.repeat(np.arange(len(starts), dtype=np.int64), lengths)  # each row's run, 0 .. V-1
+    sums = torch.zeros((len(starts), table.shape[1]), dtype=torch.float32)
+    sums.index_add_(0, torch.from_numpy(gid), torch.from_numpy(rows))
+    return sums.numpy()
 
 
 def voxel_downsample(cloud: PointCloud, voxel_size: float, *, keep: np.ndarray | None = None,
@@ -147,43 +179,58 @@ def voxel_downsample(cloud: PointCloud, voxel_size: float, *, keep: np.ndarray |
 
     keep: optional (P,) bool mask of the points to use (saves compressing the cloud first).
     bounds: optional (lo (3,), hi (3,)) enclosing the points (saves two passes over them).
-    Vectorized numpy: one sort of packed voxel keys, one gather of a (K, 7) float32 table, one
-    ``np.add.reduceat`` over the runs. Open3D's ``voxel_down_sample`` would not weight by confidence
-    nor carry it.
+    Vectorized: the kept points are compacted once, one sort of packed voxel keys groups them, one
+    gather of a (K, 8) float32 table puts them in voxel order and one segmented sum reduces the runs.
+    Open3D's ``voxel_down_sample`` would not weight by confidence nor carry it.
     """
     if not (np.isfinite(voxel_size) and voxel_size > 0):
         raise InvalidInputError(f"voxel_size must be finite and > 0, got {voxel_size}")
     index = None if keep is None else np.flatnonzero(keep)
+    if index is not None and len(index) == len(cloud):
+        index = None
     if len(cloud) == 0 or (index is not None and len(index) == 0):
         return PointCloud.empty()
-    pts_all = cloud.points
+    if index is None:
+        pts, cols, conf = cloud.points, cloud.colors, cloud.confidence
+    else:  # compact once: everything below runs on the kept points only
+        pts = np.take(cloud.points, index, axis=0)
+        cols = np.take(cloud.colors, index, axis=0)
+        conf = np.take(cloud.confidence, index)
     if bounds is None:
-        sel = pts_all if index is None else pts_all[index]
-        lo, hi = sel.min(axis=0).astype(np.float64), sel.max(axis=0).astype(np.float64)
+        lo, hi = pts.min(axis=0).astype(np.float64), pts.max(axis=0).astype(np.float64)
     else:
         lo, hi = np.asarray(bounds[0], np.float64), np.asarray(bounds[1], np.float64)
     origin = (np.floor(lo / voxel_size) * voxel_size).astype(np.float32)
     ext = np.floor((hi - origin) / voxel_size).astype(np.int64) + 2  # +1 for float rounding at the top
-    grid = (pts_all - origin) * np.float32(1.0 / voxel_size)
+    grid = np.subtract(pts, origin, dtype=np.float32)
+    grid *= np.float32(1.0 / voxel_size)
     np.maximum(grid, 0, out=grid)  # float32 rounding at the lowest face
     cell = np.floor(grid)
-    ijk = cell.astype(np.int64)
     # Offsets inside the voxel, in [0, voxel_size): float32 sums of them stay accurate to ~1e-7 m.
-    local = np.subtract(grid, cell, out=cell)
+    local = np.subtract(grid, cell, out=grid)
     local *= np.float32(voxel_size)
-    del grid
-    order, starts = _voxel_groups(ijk if index is None else ijk[index], ext, index)
-    # One (P, 7) float32 table [w x, w y, w z, w r, w g, w b, w], gathered once into voxel order.
-    conf = cloud.confidence.astype(np.float32, copy=False)
-    w = np.maximum(conf, np.float32(1e-12))
-    tab = np.empty((len(local), 7), np.float32)
-    np.multiply(local, w[:, None], out=tab[:, 0:3])
-    np.multiply(cloud.colors, w[:, None], out=tab[:, 3:6])
-    tab[:, 6] = w
-    sums = np.add.reduceat(np.take(tab, order, axis=0), starts, axis=0)
+    n_keys = float(ext[0]) * float(ext[1]) * float(ext[2])
+    key = None
+    if n_keys < _MAX_PACKED:  # packed voxel key (i * ext_y + j) * ext_z + k, built column by column
+        key = cell[:, 0].astype(np.int64)
+        key *= int(ext[1])
+        key += cell[:, 1].astype(np.int64)
+        key *= int(ext[2])
+        key += cell[:, 2].astype(np.int64)
+    order, starts = _voxel_groups(key, n_keys, cell)
+    tab = _weighted_table(local, cols, conf)
+    del grid, local
+    sums = _segment_sums(tab, order, starts)
     del tab
     wsum = sums[:, 6:7]
-    corner = ijk[order[starts]] * voxel_size + origin.astype(np.float64)
+    if key is not None:  # voxel coordinates of each run, decoded from its packed key
+        vk = key[order[starts]]
+        ijk = np.empty((len(vk), 3), np.int64)
+        ijk[:, 0], rest = np.divmod(vk, int(ext[1]) * int(ext[2]))
+        ijk[:, 1], ijk[:, 2] = np.divmod(rest, int(ext[2]))
+    else:
+        ijk = cell[order[starts]].astype(np.int64)
+    corner = ijk * voxel_size + origin.astype(np.float64)
     out_p = (corner + sums[:, 0:3] / wsum).astype(np.float32)
     out_c = np.clip(np.rint(sums[:, 3:6] / wsum), 0, 255).astype(np.uint8)
     out_f = np.where(wsum[:, 0] > 1e-6, wsum[:, 0], 0.0).astype(np.float32)

@@ -18,7 +18,13 @@ from scarf_service.engine.fusion import fuse_frames
 from scarf_service.engine.matching.base import Matcher
 from scarf_service.engine.matching.pairs import select_pairs
 from scarf_service.engine.matching.verify import verify_matches
-from scarf_service.engine.resize import processing_size, resize_depth, resize_image, resize_intrinsics
+from scarf_service.engine.resize import (
+    processing_size,
+    resize_confidence,
+    resize_depth,
+    resize_image,
+    resize_intrinsics,
+)
 from scarf_service.engine.types import Frame, Submap
 from scarf_service.errors import InvalidInputError
 from scarf_service.geometry.se3 import invert_pose, transform_points, validate_pose
@@ -77,7 +83,7 @@ def prepare_batch(frames: Sequence[Frame], processing_resolution: int) -> Prepar
                     f"keyframe {f.keyframe_id}: depth {f.depth.shape} does not match image {(Hf, Wf)}")
             depths.append(resize_depth(f.depth, (w, h)))
             c = f.confidence if f.confidence is not None else (f.depth > 0).astype(np.float32)
-            confs.append(resize_depth(c.astype(np.float32), (w, h)))
+            confs.append(resize_confidence(c.astype(np.float32), (w, h)))
     return PreparedBatch(
         keyframe_ids=[f.keyframe_id for f in frames],
         images=np.stack(images),
@@ -88,10 +94,11 @@ def prepare_batch(frames: Sequence[Frame], processing_resolution: int) -> Prepar
     )
 
 
-def predict_depth(batch: PreparedBatch, model: DepthModel, use_pose_input: bool) -> DepthPrediction:
-    """Run the depth backend on a prepared batch (poses only when ``use_pose_input``)."""
-    pred = model.predict(batch.images, batch.K, batch.T_world_cam if use_pose_input else None,
-                         depth=batch.depth, confidence=batch.confidence)
+def predict_depth(batch: PreparedBatch, model: DepthModel, use_pose_input: bool = True) -> DepthPrediction:
+    """Run the depth backend on a prepared batch. The poses always go to the backend: whether they condition
+    the network is the backend's own ``use_pose_input`` (DA3 without pose input still fits its scale to them;
+    MVS needs them)."""
+    pred = model.predict(batch.images, batch.K, batch.T_world_cam, depth=batch.depth, confidence=batch.confidence)
     n, h, w = batch.images.shape[:3]
     if pred.depth.shape != (n, h, w):
         raise InvalidInputError(f"depth backend {model.name} returned {pred.depth.shape}, expected {(n, h, w)}")

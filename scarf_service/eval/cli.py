@@ -96,12 +96,32 @@ def evaluate(gt: str, *, map_ply: str | None = None, trajectory: str | None = No
     return out
 
 
+def metrics_table(result: dict) -> str:
+    """The metrics of ``evaluate`` as a small markdown table (ATE in m, map distances in cm, shares in %)."""
+    rows = ["| metric | value |", "|---|---|"]
+    if "ate" in result:
+        a = result["ate"]
+        kind = "Sim(3)" if a["with_scale"] else "SE(3)"
+        rows += [f"| ATE RMSE ({kind}, {a['matched']} poses) | {a['rmse']:.4f} m |",
+                 f"| ATE mean / median / max | {a['mean']:.4f} / {a['median']:.4f} / {a['max']:.4f} m |"]
+    if "map" in result:
+        m = result["map"]
+        rows += [f"| precision ({100 * m['threshold']:g} cm) | {100 * m['precision']:.1f} % |",
+                 f"| recall | {100 * m['recall']:.1f} % |", f"| F1 | {100 * m['f1']:.1f} % |",
+                 f"| reconstruction error (mean) | {100 * m['error']:.2f} cm |",
+                 f"| completion (mean) | {100 * m['completion']:.2f} cm |",
+                 f"| points evaluated / GT points | {m['n_recon']} / {m['n_gt']} |"]
+    return "\n".join(rows) + "\n"
+
+
 def run_eval(args: argparse.Namespace) -> int:
-    """Entry point of ``scarf eval`` (arguments from ``scarf_service.cli``)."""
+    """Entry point of ``scarf eval`` (arguments from ``scarf_service.cli``): the JSON on stdout (and in
+    ``--json``), the table on stderr."""
     result = evaluate(args.gt, map_ply=args.map_ply, trajectory=args.trajectory, threshold=args.threshold,
                       voxel=args.voxel if args.voxel and args.voxel > 0 else None, sim3=args.sim3)
     text = json.dumps(result, indent=2)
     if args.json_out:
         Path(args.json_out).write_text(text + "\n")
     sys.stdout.write(text + "\n")
+    sys.stderr.write(metrics_table(result))
     return 0

@@ -274,7 +274,7 @@ class JobRunner:
         self.emit(tenant, map_id, "submap", {"submap_id": submap_id, "state": "done",
                                              "point_count": len(sm.points), "timings": srec2.timings})
         if config.submap_scale_opt:
-            window = "all" if settled and False else "latest10" if n_done % 5 == 0 else "latest3"
+            window = "all" if settled else "latest10" if n_done % 5 == 0 else "latest3"
             self.queue.enqueue(Job(kind=MAP, tenant=tenant, map_id=map_id, payload={"window": window}))
         else:
             self.emit(tenant, map_id, "map", {"map_version": state.map_version})

@@ -142,3 +142,24 @@ def test_weights_round_trip(model: DA3Depth, scene_batch, tmp_path) -> None:
         DA3Depth("da3-base", weights_dir=tmp_path / "w", device="cpu")
     with pytest.raises(BackendUnavailableError):
         DA3Depth("da3-small", weights_dir=tmp_path / "missing", device="cpu")
+
+
+@pytest.mark.slow
+def test_gpu_check_script_small_mode_on_cpu(tmp_path) -> None:
+    """scripts/gpu-check --small runs end to end on CPU (~6 s CPU) and writes its numbers."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    out = tmp_path / "gpu.json"
+    env = {**os.environ, "PYTHONPATH": str(root), "CUDA_VISIBLE_DEVICES": ""}
+    proc = subprocess.run([sys.executable, str(root / "scripts" / "gpu-check"), "--small", "--skip-pipeline",
+                           "--json", str(out)], cwd=root, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    report = json.loads(out.read_text())
+    assert report["errors"] == {} and report["small"] is True
+    assert report["da3_variant"] == "da3-small" and report["da3_depth_finite"] is True
+    assert report["da3_first_call_s"] > 0 and report["mvs_s"] > 0
+    assert report["mvs_median_rel_error"] < 0.03

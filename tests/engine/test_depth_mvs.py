@@ -83,3 +83,18 @@ def test_neighbour_selection_and_explicit_range(scene_batch) -> None:
     assert m.depth_range(K1, W, 0.2) == (0.5, 8.0)
     lo, hi = MVSDepth().depth_range(K1, W, 0.2)
     assert lo == pytest.approx(180 * 0.2 / (0.5 * W)) and hi == pytest.approx(min(180 * 0.2 / 0.5, 20.0))
+
+
+def test_box_filter_matches_avg_pool() -> None:
+    import torch
+    from torch.nn import functional as F  # noqa: N812
+
+    x = torch.rand(2, 3, 17, 23, dtype=torch.float64)
+    for win in (1, 3, 5, 9, 25):
+        ref = F.avg_pool2d(x, win, 1, win // 2, count_include_pad=False) if win < 17 else None
+        out = MVSDepth(window=win)._box(x)
+        assert out.shape == x.shape
+        if ref is not None:
+            torch.testing.assert_close(out, ref)
+        else:  # window larger than the image: every pixel averages its whole clipped neighbourhood
+            torch.testing.assert_close(out[..., 8, 11], x.mean(dim=(-2, -1)))

@@ -162,9 +162,12 @@ class MVSDepth:
         r = self.window // 2
         h, w = x.shape[-2:]
         total = _running_sum(_running_sum(x, r, -1), r, -2)
-        ones = torch.ones(1, 1, h, w, dtype=x.dtype, device=x.device)
-        count = _running_sum(_running_sum(ones, r, -1), r, -2)
-        return total / count
+        # pixels inside the clipped patch: a product of per-axis counts
+        iu = torch.arange(w, device=x.device)
+        iv = torch.arange(h, device=x.device)
+        cu = (torch.clamp(iu + r, max=w - 1) - torch.clamp(iu - r, min=0) + 1).to(x.dtype)
+        cv = (torch.clamp(iv + r, max=h - 1) - torch.clamp(iv - r, min=0) + 1).to(x.dtype)
+        return total / (cv[:, None] * cu[None, :])
 
     def _sweep(
         self,

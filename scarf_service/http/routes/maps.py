@@ -7,7 +7,7 @@ from fastapi.concurrency import run_in_threadpool
 
 from scarf_service.http.deps import get_service, get_tenant, map_id_param
 from scarf_service.jobs.service import MapService
-from scarf_service.schemas import MapCreate, MapStatus
+from scarf_service.schemas import FlushAccepted, MapCreate, MapStatus
 
 router = APIRouter(prefix="/v1/maps", tags=["maps"])
 
@@ -38,8 +38,9 @@ async def delete_map(map_id: str = Depends(map_id_param), tenant: str = Depends(
     return Response(status_code=204)
 
 
-@router.post("/{map_id}/flush", status_code=202, summary="End of a run: the pending partial batch becomes a submap")
+@router.post("/{map_id}/flush", status_code=202, response_model=FlushAccepted,
+             summary="End of a run: the pending partial batch becomes a submap")
 async def flush(map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
-                svc: MapService = Depends(get_service)) -> dict:
+                svc: MapService = Depends(get_service)) -> FlushAccepted:
     new = await run_in_threadpool(svc.flush, tenant, map_id)
-    return {"submap_ids": new}
+    return FlushAccepted(submap_ids=new)
