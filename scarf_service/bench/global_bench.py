@@ -124,8 +124,8 @@ def _timed(fn: Callable[[], object]) -> tuple[float, float]:
 
 
 def bench_submap_opt(repeats: int = 5) -> dict[str, float]:
-    """Min wall and CPU seconds of a window of 3, a window of 10 (with a fixed neighbour) and a global
-    solve over 500 submaps, 1000 correspondences per overlap."""
+    """Min (and median) wall and CPU seconds of a window of 3, a window of 10 (with a fixed neighbour)
+    and a global solve over 500 submaps, 1000 correspondences per overlap."""
     from scarf_service.engine.submap_scale import optimize_submap_scales
 
     out: dict[str, float] = {}
@@ -138,6 +138,8 @@ def bench_submap_opt(repeats: int = 5) -> dict[str, float]:
                 for _ in range(repeats if n_links else max(1, repeats // 2))]
         out[f"{name}_wall_s"] = min(r[0] for r in runs)
         out[f"{name}_cpu_s"] = min(r[1] for r in runs)
+        out[f"{name}_wall_median_s"] = float(np.median([r[0] for r in runs]))
+        out[f"{name}_cpu_median_s"] = float(np.median([r[1] for r in runs]))
     return out
 
 
@@ -155,7 +157,7 @@ def bench_assembly(n_points: int = 10_000_000, n_submaps: int = 200, voxel_size:
                    layout: str = "image", repeats: int = 3) -> dict[str, float]:
     """Seconds to assemble ``n_points`` (in ``n_submaps`` submaps) into a confidence-filtered (25th
     percentile), voxelized global map: cold, warm (nothing moved), after moving 10% of the submaps,
-    and without voxels (min wall and CPU seconds over ``repeats``: this machine is shared).
+    and without voxels (min and median wall and CPU seconds over ``repeats``: this machine is shared).
     ``layout``: "image" (scan-ordered surfaces of consecutive, overlapping submaps 5 cm apart, like
     real maps) or "random" (uniform points in 4 m cubes: worst case, almost no voxel holds two points).
     """
@@ -193,6 +195,8 @@ def bench_assembly(n_points: int = 10_000_000, n_submaps: int = 200, voxel_size:
     for name, rs in runs.items():
         out[f"{name}_wall_s"] = min(x[0] for x in rs)
         out[f"{name}_cpu_s"] = min(x[1] for x in rs)
+        out[f"{name}_wall_median_s"] = float(np.median([x[0] for x in rs]))
+        out[f"{name}_cpu_median_s"] = float(np.median([x[1] for x in rs]))
     return out
 
 

@@ -79,12 +79,14 @@ class SceneSpec:
 
 @dataclass(frozen=True)
 class QualitySize:
-    """What one ``--size`` runs."""
+    """What one ``--size`` runs. ``mvs``: scene -> number of leading frames mapped with MVS depth (MVS costs
+    tens of seconds per batch on this CPU), each compared with raw sensor depth on the same frames when the
+    scene is real."""
 
     scenes: tuple[SceneSpec, ...]
     batch_sizes: tuple[int, ...]
     resolution: int
-    mvs_scenes: tuple[str, ...]  # scenes that also get an MVS run (chunk table)
+    mvs: dict[str, int]
     error_map_scenes: tuple[str, ...]
 
 
@@ -96,13 +98,13 @@ def _synthetic(layout: str, loop_frames: int, frames: int, w: int = 320, h: int 
 SIZES: dict[str, QualitySize] = {
     "small": QualitySize(
         scenes=(_synthetic("room", 45, 11),),
-        batch_sizes=(6,), resolution=252, mvs_scenes=(), error_map_scenes=("room",)),
+        batch_sizes=(6,), resolution=252, mvs={}, error_map_scenes=("room",)),
     "default": QualitySize(
         scenes=(_synthetic("room", 45, 45),  # the whole 9 m loop, 0.2 m apart
-                _synthetic("corridor", 232, 61),  # 15 m of the corridor, 0.25 m apart
-                _synthetic("open", 374, 61, voxel=VOXEL_OUTDOOR),  # 18 m of the open loop, 0.3 m apart
-                SceneSpec("7scenes", f"{SEVEN_SCENES_DIR}?stride=5", 67, gt_stride=4, real=True)),
-        batch_sizes=(6, 11), resolution=252, mvs_scenes=("room", "corridor", "7scenes"),
+                _synthetic("corridor", 232, 41),  # 10 m of the corridor, 0.25 m apart
+                _synthetic("open", 374, 41, voxel=VOXEL_OUTDOOR),  # 12 m of the open loop, 0.3 m apart
+                SceneSpec("7scenes", f"{SEVEN_SCENES_DIR}?stride=7", 46, gt_stride=4, real=True)),  # 0.7 s apart
+        batch_sizes=(6, 11), resolution=252, mvs={"7scenes": 16},
         error_map_scenes=("room", "corridor", "open", "7scenes")),
 }
 
@@ -197,6 +199,12 @@ class LoadedScene:
     extra: dict = field(default_factory=dict)
     _gt_vox: np.ndarray | None = None
 
+    def prefix(self, n: int) -> LoadedScene:
+        """The scene cut to its first ``n`` frames (GT points of those frames only)."""
+        keep = self.gt_frame_index < n
+        return LoadedScene(self.spec, self.frames[:n], self.gt_points[keep], self.gt_frame_index[keep],
+                           self.T_gt[:n], {**self.extra, "frames": n})
+
     def gt_voxelized(self) -> np.ndarray:
         """The GT points voxel-downsampled with the scene's evaluation voxel (cached)."""
         if self._gt_vox is None:
@@ -290,7 +298,7 @@ def bench_quality(size: str = "default", out: Path | None = None, *, work: Path 
     spec = SIZES[size]
     tmp = tempfile.TemporaryDirectory(prefix="scarf-bench-quality-") if work is None else None
     root = Path(tmp.name) if tmp else Path(work)  # type: ignore[arg-type]
-    t_start = time.perf_counter()
+    t_start, c_start = time.perf_counter(), time.process_time()
     res: dict = {"size": size, "resolution": spec.resolution, "batch_sizes": list(spec.batch_sizes),
                  "rows": list(ABLATION_ROWS), "scenes": {}, "ablation": {}, "chunkwise": {}, "plots": []}
     k = 0
@@ -318,19 +326,26 @@ def bench_quality(size: str = "default", out: Path | None = None, *, work: Path 
                         plot_runs[row] = run
                     if row == "full" and B == 6:
                         res["chunkwise"].setdefault(sc.name, {})["uploaded GFM-corrupted"] = m
-            if sc.real:  # raw Kinect depth, no confidence
+            if sc.real:  # raw sensor depth, no confidence
                 k += 1
                 run = map_frames(scene.frames, root / f"run{k:03d}", _config(6, spec.resolution),
                                  name=f"{sc.name} kinect")
-                res["chunkwise"][sc.name]["raw Kinect"] = evaluate_run(run, scene)
-                _log(f"{sc.name} raw Kinect: {res['chunkwise'][sc.name]['raw Kinect']['chunks']['mean']}")
-            if sc.name in spec.mvs_scenes:
+                res["chunkwise"][sc.name]["raw Kinect"] = m = evaluate_run(run, scene)
+                _log(f"{sc.name} raw Kinect: {m['chunks']['mean']} ({run.seconds:.0f} s)")
+            if sc.name in spec.mvs:
+                n = spec.mvs[sc.name]
+                part = scene.prefix(n)
                 k += 1
-                no_depth = [dataclasses.replace(f, depth=None, confidence=None) for f in scene.frames]
+                no_depth = [dataclasses.replace(f, depth=None, confidence=None) for f in part.frames]
                 run = map_frames(no_depth, root / f"run{k:03d}", _config(6, spec.resolution, depth_source="mvs"),
                                  name=f"{sc.name} mvs")
-                res["chunkwise"][sc.name]["mvs"] = evaluate_run(run, scene)
-                _log(f"{sc.name} mvs: {res['chunkwise'][sc.name]['mvs']['chunks']['mean']} ({run.seconds:.0f} s)")
+                res["chunkwise"][sc.name][f"mvs (first {n} frames)"] = m = evaluate_run(run, part)
+                _log(f"{sc.name} mvs: {m['chunks']['mean']} ({run.seconds:.0f} s)")
+                if sc.real:
+                    k += 1
+                    run = map_frames(part.frames, root / f"run{k:03d}", _config(6, spec.resolution),
+                                     name=f"{sc.name} kinect prefix")
+                    res["chunkwise"][sc.name][f"raw Kinect (first {n} frames)"] = evaluate_run(run, part)
             if out is not None and sc.name in spec.error_map_scenes and len(plot_runs) == 2:
                 panels = [(f"{row} (batch 6)", *distances_for_plot(r, scene)) for row, r in plot_runs.items()]
                 p = plots.error_map(Path(out) / f"quality_errormap_{sc.name}.png", panels,
@@ -340,6 +355,8 @@ def bench_quality(size: str = "default", out: Path | None = None, *, work: Path 
         if tmp:
             tmp.cleanup()
     res["seconds"] = time.perf_counter() - t_start
+    res["cpu_seconds"] = time.process_time() - c_start  # this process: the embedded workers run in it
+    res["load_avg"] = os.getloadavg()
     res["targets"] = check_targets(res)
     if out is not None:
         out = Path(out)
@@ -424,5 +441,6 @@ def markdown(res: dict) -> str:
             lines.append(f"| {s} | {src} | {len(m['chunks']['chunks'])} | {100 * c['precision']:.1f} | "
                          f"{100 * c['error']:.2f} | {100 * c['recall']:.1f} | {m['submaps']} | "
                          f"{st.get('depth', 0):.2f} / {st.get('matching', 0):.2f} / {st.get('fusion', 0):.2f} |")
-    lines += ["", f"Total {res['seconds']:.0f} s at processing resolution {res['resolution']}."]
+    lines += ["", f"Total {res['seconds']:.0f} s wall, {res['cpu_seconds']:.0f} s CPU of the benchmark process "
+              f"(load average {res['load_avg'][0]:.1f} at the end), processing resolution {res['resolution']}."]
     return "\n".join(lines) + "\n"

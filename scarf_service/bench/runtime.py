@@ -33,12 +33,13 @@ from typing import Any
 import numpy as np
 
 SIZES: dict[str, dict[str, Any]] = {
-    "small": {"repeats": 2, "depth_backends": ("uploaded", "mvs"), "depth_resolutions": (252,),
+    "small": {"repeats": 2, "depth_backends": ("uploaded",), "depth_repeats": {252: 1},
               "assembly_points": 200_000, "submap_opt_repeats": 1, "real_frames": 11, "real_resolution": 252,
               "real_mvs": False, "server_points": 200_000},
-    "default": {"repeats": 15, "depth_backends": ("uploaded", "mvs", "da3-small"), "depth_resolutions": (252, 504),
+    # MVS costs tens of seconds per 504x378 batch on this CPU: one repeat there, and no MVS real run
+    "default": {"repeats": 15, "depth_backends": ("uploaded", "mvs", "da3-small"), "depth_repeats": {252: 2, 504: 1},
                 "assembly_points": 10_000_000, "submap_opt_repeats": 5, "real_frames": 31, "real_resolution": 504,
-                "real_mvs": True, "server_points": 10_000_000},
+                "real_mvs": False, "server_points": 10_000_000},
 }
 ONE_CORE_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 #: Points per submap of the server-memory map: a fused 6-frame 504x378 submap (bench.fusion_bench: ~370 k).
@@ -84,15 +85,16 @@ def stage_benches(repeats: int) -> dict:
 
 
 # -- issue 4: depth backends ----------------------------------------------------------------------------------
-def depth_benches(backends: tuple[str, ...], resolutions: tuple[int, ...], repeats: int) -> list[dict]:
-    """Seconds per 6-frame batch of every backend at every processing resolution (this process's threads)."""
+def depth_benches(backends: tuple[str, ...], repeats: dict[int, int]) -> list[dict]:
+    """Seconds per 6-frame batch of every backend at every processing resolution (``repeats``: resolution ->
+    repeats; this process's threads)."""
     from scarf_service.bench.depth_bench import bench_depth
 
     rows = []
-    for res in resolutions:
+    for res, n in repeats.items():
         for b in backends:
             try:
-                rows.append(bench_depth(b, repeats, res))
+                rows.append(bench_depth(b, n, res))
             except Exception as e:  # a missing optional backend is a row that says so, not a crash
                 rows.append({"backend": b, "resolution": res, "error": f"{type(e).__name__}: {e}"})
             _log(f"depth {b} @ {res}: {rows[-1].get('median_s', rows[-1].get('error'))}")
@@ -259,7 +261,7 @@ def bench_runtime(size: str = "default", out: Path | None = None) -> dict:
     _log("stages (one core)")
     res["stages"] = stage_benches(p["repeats"])
     _log("depth backends")
-    res["depth"] = depth_benches(p["depth_backends"], p["depth_resolutions"], max(1, p["repeats"] // 5))
+    res["depth"] = depth_benches(p["depth_backends"], p["depth_repeats"])
     _log("map level")
     res["map"] = map_benches(p["assembly_points"], p["submap_opt_repeats"])
     _log("real-run breakdown")
@@ -330,31 +332,23 @@ def markdown(res: dict) -> str:
           f"{sm['assemble_and_serve_s']:.1f} s assembled, {sm['cached_serve_s']:.1f} s cached) | "
           f"{ok(sm['peak_rss_mib'], 2048)} |"]
     rr = res["real_run"]
-    L += ["", f"**Runtime per 6-frame submap (the paper's table)**: {rr['source']}, {rr['frames']} frames, "
-          f"processing resolution {rr['resolution']}, through the service's job code (mean wall s per submap on this "
-          "shared 2-core CPU; submap opt: the 3-submap window above)", "",
-          "| stage | paper (RTX PRO 3000) | uploaded Kinect depth | MVS depth |", "|---|---|---|---|"]
-    up, mv = rr["uploaded"]["stage_seconds"], rr.get("mvs", {}).get("stage_seconds", {})
-    da3 = [r for r in res["depth"] if r.get("backend") == "da3-small" and "median_s" in r]
-    paper = {"depth": 0.93, "matching": 0.32, "frame_opt": 0.047, "fusion": 0.10, "submap_opt": 0.12}
-    tot_u = tot_m = 0.0
-    for k in ("depth", "matching", "frame_opt", "fusion"):
-        u = up.get(k, 0.0) + (up.get("depth_prepare", 0.0) if k == "depth" else 0.0)
-        v = mv.get(k, 0.0) + (mv.get("depth_prepare", 0.0) if k == "depth" else 0.0)
-        tot_u, tot_m = tot_u + u, tot_m + v
-        L.append(f"| {k} | {paper[k]:.3f} | {u:.3f} | {v:.3f} |" if mv else f"| {k} | {paper[k]:.3f} | {u:.3f} | — |")
-    other = ("prepare", "filter")
-    ou, om = sum(up.get(k, 0.0) for k in other), sum(mv.get(k, 0.0) for k in other)
-    L.append(f"| prepare + filter | — | {ou:.3f} | {om:.3f} |")
-    L.append(f"| submap opt | {paper['submap_opt']:.3f} | {so['window3_wall_s']:.3f} | {so['window3_wall_s']:.3f} |")
-    tot_u += ou + so["window3_wall_s"]
-    tot_m += om + so["window3_wall_s"]
-    L.append(f"| total | 1.5 | {tot_u:.2f} | {tot_m:.2f} |")
-    if da3:
-        L.append("\nDA3-small (random weights: the network's cost, not its accuracy) takes "
-                 + ", ".join(f"{r['median_s']:.2f} s at {r['grid'][0]}x{r['grid'][1]}" for r in da3)
-                 + " per 6-frame batch on this CPU; with it the total would be "
-                 f"{tot_u - up.get('depth', 0.0) - up.get('depth_prepare', 0.0) + da3[-1]['median_s']:.2f} s.")
+    up = rr["uploaded"]["stage_seconds"]
+    grid = [r for r in res["depth"] if "median_s" in r and max(r["grid"]) == rr["resolution"]]
+    depth_alt = {r["backend"]: r["median_s"] for r in grid}
+    depth_alt["uploaded"] = up.get("depth", 0.0) + up.get("depth_prepare", 0.0)
+    L += ["", f"**Runtime per 6-frame submap (the paper's table)**: {rr['source']}, {rr['frames']} frames, every frame "
+          f"a keyframe, processing resolution {rr['resolution']}, through the service's job code with uploaded Kinect "
+          "depth (mean wall s per submap on this shared 2-core CPU). Depth of the other backends: the depth "
+          "benchmark above at the same grid; submap opt: the 3-submap window above.", "",
+          "| stage | paper (RTX PRO 3000) | this CPU |", "|---|---|---|",
+          "| depth | 0.93 (DA3) | " + ", ".join(f"{k}: {v:.2f}" for k, v in depth_alt.items()) + " |",
+          f"| matching | 0.32 (LightGlue) | {up.get('matching', 0.0):.3f} (SIFT) |",
+          f"| frame opt | 0.047 | {up.get('frame_opt', 0.0):.3f} |",
+          f"| fusion | 0.10 | {up.get('fusion', 0.0):.3f} |",
+          f"| prepare + filter | — | {up.get('prepare', 0.0) + up.get('filter', 0.0):.3f} |",
+          f"| submap opt | 0.12 | {so['window3_wall_s']:.3f} |"]
+    rest = sum(up.get(k, 0.0) for k in ("matching", "frame_opt", "fusion", "prepare", "filter")) + so["window3_wall_s"]
+    L.append("| total | 1.5 | " + ", ".join(f"with {k}: {v + rest:.2f}" for k, v in depth_alt.items()) + " |")
     L.append(f"\nLoad average {res['load_avg_start'][0]:.1f} at the start, {res['load_avg_end'][0]:.1f} at the end; "
              f"{res['seconds']:.0f} s in all.")
     return "\n".join(L) + "\n"

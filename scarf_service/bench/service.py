@@ -267,7 +267,8 @@ def bench_service(size: str = "default", data_dir: Path | None = None) -> dict:
         with httpx.Client(base_url=url, timeout=30) as c:
             maps = [c.post("/v1/maps", json={"name": f"robot-{r:02d}", "config": MAP_CONFIG}).json()["map_id"]
                     for r in range(p["robots"])]
-        out: dict = {"size": size, "cpus": os.cpu_count(), "image": f"{W}x{H} JPEG"}
+        out: dict = {"size": size, "cpus": os.cpu_count(), "image": f"{W}x{H} JPEG",
+                     "loadavg_1m_before": round(os.getloadavg()[0], 2)}
         out["open_loop"] = _in_generator_process(url, "open", maps=maps, rate_hz=p["rate_hz"],
                                                  duration_s=p["duration_s"])
         with httpx.Client(base_url=url, timeout=30) as c:
@@ -281,6 +282,7 @@ def bench_service(size: str = "default", data_dir: Path | None = None) -> dict:
         out["max_closed_loop_per_s"] = max(r["per_s"] for r in out["closed_loop"])
         out["trajectory_update"] = _trajectory_update(url, root, p["trajectory_poses"])
         out["map_download"] = _map_download(url, root, p["map_points"])
+        out["loadavg_1m_after"] = round(os.getloadavg()[0], 2)
     finally:
         proc.terminate()
         try:

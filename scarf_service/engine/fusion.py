@@ -213,6 +213,12 @@ def fuse_frames(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, co
     T_world_cam: (N, 4, 4) camera-to-world poses. threshold: depth-agreement threshold (m).
     neighbours: previous frames each frame is fused into (1 = the paper's i -> i-1).
     enabled: False gives :func:`stack_frames` (one point per valid pixel, nothing merged).
+
+    Cost (6 frames at 504x378, one core: ~0.75x the straightforward version, see
+    ``bench.fusion_bench``): per frame pair one separable projection and one scatter-min of packed
+    (depth difference, slot) keys over all candidates; then each frame adds its pixels' weighted
+    values straight into their points. A point holds at most one pixel per frame, so those adds have
+    distinct targets and run in frame order: bit-identical to one scatter-add over all pixels.
     """
     if not enabled:
         return stack_frames(depth, valid, confidence, colors, K, T_world_cam)
@@ -284,7 +290,8 @@ def fuse_frames(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, co
             n_new = len(new)
             perm = np.concatenate((new, src))
             ids = np.concatenate((ids_new[:n_new], tp))
-            pix, zp, cp = np.take(idx, perm), np.take(z, perm), np.take(ci, perm)
+            pix = perm if dense else np.take(idx, perm)
+            zp, cp = np.take(z, perm), np.take(ci, perm)
         else:
             n_new, ids, pix, zp, cp = n, ids_new, idx, z, ci
         pixel_index[i][pix] = ids

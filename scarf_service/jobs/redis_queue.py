@@ -51,6 +51,9 @@ PRIORITY = {MAP: 0, SUBMAP: 10, DEPTH: 20, ASSEMBLE: 30}
 REDIS_RETRY_S = 60.0
 ORDER_LOG_MAX = 10_000  # entries kept in a map's order log
 WAITS_MAX = 10_000  # enqueue->start samples kept
+#: Longest sleep (ms) of an idle consumer between polls of its queue: the Redis broker polls rather than blocks,
+#: so this bounds the enqueue->start latency of an idle worker (and costs a few Redis calls per second per queue).
+POLL_MS = 100
 UNSENT_GRACE_S = 10.0  # an out-entry never marked sent after this long is considered lost
 
 # KEYS: seq counter, out hash, lane. ARGV: job id, job JSON without its closing brace. The sequence number and
@@ -294,7 +297,7 @@ class RedisQueue(JobQueue):
         """
         self._handler, self._on_failure = handler, on_failure
         kinds = set(kinds or JOB_KINDS)
-        worker = dramatiq.Worker(self.broker, queues=kinds, worker_threads=threads, worker_timeout=500)
+        worker = dramatiq.Worker(self.broker, queues=kinds, worker_threads=threads, worker_timeout=POLL_MS)
         worker.queue_prefetch = 1
         worker.start()
         self._worker = worker

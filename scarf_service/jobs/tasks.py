@@ -286,7 +286,8 @@ class JobRunner:
         state = self.repo.get_state(job.tenant, job.map_id)
         self.repo.storage.put_json(map_applied_key(self.repo, job.tenant, job.map_id),
                                    {"map_version": state.map_version, "seq": job.seq, "job_id": job.job_id})
-        if job.payload.get("window") == "all":
+        in_work = any(s.state in ("pending", "processing") for s in state.submaps.values())
+        if job.payload.get("window") == "all" and not in_work:  # (with submaps in work it would be stale at once)
             self.queue.enqueue(Job(kind=ASSEMBLE, tenant=job.tenant, map_id=job.map_id, payload={}))
 
 

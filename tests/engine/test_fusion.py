@@ -232,3 +232,103 @@ def test_empty_input() -> None:
     out = fuse_frames(depth, valid, conf, colors, K, T)
     assert out.n_points == 0 and out.n_input == 0 and out.fused_fraction == 0.0
     assert out.points.shape == (0, 3) and np.all(out.pixel_index == -1)
+
+
+# --- The optimized fusion against the straightforward implementation it replaced -------------------
+
+def _ref_pixel_transform(M: np.ndarray, K: np.ndarray, z: np.ndarray, idx: np.ndarray, h: int, w: int) -> list:
+    ru = (np.arange(w, dtype=np.float64) - K[0, 2]) / K[0, 0]
+    rv = (np.arange(h, dtype=np.float64) - K[1, 2]) / K[1, 1]
+    out = []
+    for r in range(3):
+        g = (M[r, 0] * ru).astype(np.float32)[None, :] + (M[r, 1] * rv + M[r, 2]).astype(np.float32)[:, None]
+        out.append(np.take(g.reshape(-1), idx) * z + np.float32(M[r, 3]))
+    return out
+
+
+def _ref_match(proj: list, depth_j: np.ndarray, index_j: np.ndarray, h: int, w: int, thr: float,
+               taken: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    a, b, qz = proj
+    with np.errstate(divide="ignore", invalid="ignore"):
+        iz = np.float32(1.0) / qz
+        u, v = a * iz, b * iz
+        sel = np.flatnonzero((u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5) & (qz > 1e-6))
+    tgt = (np.rint(v[sel]) * np.float32(w) + np.rint(u[sel])).astype(np.int64)
+    tp = index_j[tgt]
+    diff = np.abs(qz[sel] - depth_j[tgt])
+    ok = (tp >= 0) & (diff <= thr)
+    if taken is not None:
+        ok &= ~taken[np.maximum(tp, 0)]
+    src, tgt, tp, diff = sel[ok], tgt[ok], tp[ok], diff[ok]
+    key = (np.minimum(diff * np.float32(1e6), float(np.iinfo(np.int32).max)).astype(np.int64) << 32) | src
+    best = np.full(h * w, np.iinfo(np.int64).max)
+    np.minimum.at(best, tgt, key)
+    win = best[tgt] == key
+    return src[win], tp[win]
+
+
+def _reference_fuse(depth: np.ndarray, valid: np.ndarray, conf: np.ndarray, colors: np.ndarray, K: np.ndarray,
+                    T: np.ndarray, threshold: float = 0.05, neighbours: int = 1) -> tuple:
+    """Per frame: project, match, then one ``np.add.at`` over all pixels (the pre-optimization code)."""
+    N, h, w = depth.shape
+    hw = h * w
+    d_flat, c_flat = depth.reshape(N, hw), conf.reshape(N, hw)
+    col = colors.reshape(N, hw, 3)
+    pixel_index = np.full((N, hw), -1, np.int32)
+    owners, weighted = [], []
+    T_cw = invert_pose(T)
+    origin = T[:, :3, 3].mean(axis=0)
+    T_local = T.copy()
+    T_local[:, :3, 3] -= origin
+    n_points = 0
+    for i in range(N):
+        idx = np.flatnonzero(valid[i].reshape(-1))
+        if len(idx) == 0:
+            continue
+        z, ci = d_flat[i][idx], np.maximum(c_flat[i][idx], np.float32(1e-6))
+        owner = np.full(len(idx), -1, np.int64)
+        taken = None
+        for j in range(i - 1, max(-1, i - 1 - neighbours), -1):
+            rem = np.arange(len(idx)) if j == i - 1 else np.flatnonzero(owner < 0)
+            proj = _ref_pixel_transform(K[j] @ (T_cw[j] @ T[i])[:3], K[i], z[rem], idx[rem], h, w)
+            src, tp = _ref_match(proj, d_flat[j], pixel_index[j], h, w, threshold, taken)
+            owner[rem[src]] = tp
+            if neighbours > 1:
+                taken = np.zeros(int(valid.sum()), bool) if taken is None else taken
+                taken[tp] = True
+        new = np.flatnonzero(owner < 0)
+        owner[new] = np.arange(n_points, n_points + len(new))
+        n_points += len(new)
+        pixel_index[i, idx] = owner
+        owners.append(owner)
+        xyz = _ref_pixel_transform(T_local[i][:3], K[i], z, idx, h, w)
+        weighted.append(np.stack([*(v * ci for v in xyz), *(col[i][idx, k] * ci for k in range(3)), ci]))
+    sums = np.zeros((7, n_points), np.float32)
+    if owners:
+        o, wt = np.concatenate(owners), np.concatenate(weighted, axis=1)
+        for k in range(7):
+            np.add.at(sums[k], o, wt[k])
+    inv = np.float32(1.0) / sums[6]
+    points = (sums[:3] * inv).T + origin.astype(np.float32)
+    colors_out = np.rint(sums[3:6] * inv).T.astype(np.uint8)
+    return pixel_index.reshape(N, h, w), points.astype(np.float32), colors_out, sums[6]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_optimized_fusion_equals_reference_implementation(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    sub = make_submap(n_frames=5, width=[61, 96, 80][seed], height=[47, 72, 60][seed], noise_m=0.005 + 0.01 * seed,
+                      arc_deg=40.0, seed=seed)
+    depth, valid, conf, colors, K, T = sub.arrays()
+    valid = valid & (rng.random(valid.shape) > [0.0, 0.3, 0.6][seed])  # dense, sparse and very sparse
+    conf = np.where(rng.random(conf.shape) < 0.05, 0.0, conf).astype(np.float32)  # some zero weights
+    if seed == 2:
+        valid[2] = False  # an empty frame in the middle
+    for k in (1, 2, 3):
+        thr = 0.03 + 0.02 * seed
+        out = fuse_frames(depth, valid, conf, colors, K, T, threshold=thr, neighbours=k)
+        pix, pts, col, cf = _reference_fuse(depth, valid, conf, colors, K, T, thr, k)
+        assert np.array_equal(out.pixel_index, pix)
+        assert np.array_equal(out.colors, col) and np.array_equal(out.confidence, cf)
+        np.testing.assert_array_equal(out.points, pts)
+        assert out.points.flags.c_contiguous and out.colors.flags.c_contiguous

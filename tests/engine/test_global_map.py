@@ -181,3 +181,24 @@ def test_new_point_array_is_retransformed(world: tuple) -> None:
     asm.invalidate(ids[1])
     asm.world_cloud(light, poses, truth)
     assert asm.stats.transformed == [ids[1]]
+
+
+@pytest.mark.parametrize("max_packed", [2**20, 8])
+def test_voxel_grouping_fallbacks_give_identical_maps(max_packed: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    # 2**20: voxel keys still pack but key|index does not (stable argsort); 8: no packing (lexsort rows)
+    from scarf_service.engine import global_map
+
+    rng = np.random.default_rng(11)
+    n = 30000
+    cloud = PointCloud((rng.normal(size=(n, 3)) * [1.0, 0.3, 0.6] + [-20.0, 4.0, 1.0]).astype(np.float32),
+                       rng.integers(0, 256, (n, 3), dtype=np.uint8), rng.uniform(0, 2, n).astype(np.float32))
+    keep = cloud.confidence > 0.2
+    fast = voxel_downsample(cloud, 0.05, keep=keep)
+    with monkeypatch.context() as m:
+        m.setattr(global_map, "_MAX_PACKED", max_packed)
+        slow = voxel_downsample(cloud, 0.05, keep=keep)
+    assert np.array_equal(fast.points, slow.points) and np.array_equal(fast.colors, slow.colors)
+    assert np.array_equal(fast.confidence, slow.confidence)
+    # voxel-key order: the voxel indices of the output increase lexicographically (x, then y, then z)
+    ijk = np.floor(fast.points.astype(np.float64) / 0.05).astype(np.int64)
+    assert np.all(np.diff(np.lexsort(ijk.T[::-1])) == 1)

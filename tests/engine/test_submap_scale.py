@@ -198,3 +198,71 @@ def test_implausible_solution_is_rejected_and_notes(exact: tuple) -> None:
                                  [*links, links[-1]], window=[*ids[-2:], "lonely"])
     assert res.scales["lonely"] == 1.2 and "lonely" in res.reason
     assert f"{links[-1].key} #2" in res.residual_before
+
+
+def _reference_link_factor(d: object, key_of: dict, scales: dict, huber_k: float, point_sigma: float,
+                           formulation: str) -> object:
+    """The factor before optimization: full residual + LAPACK algebra at every call, no caching."""
+    import gtsam
+
+    from scarf_service.engine.submap_scale import _huber_sqrt_weights
+
+    a, b = d.link.a, d.link.b
+    keys = [key_of[s] for s in (a, b) if s in key_of]
+    free_a, free_b, k = a in key_of, b in key_of, len(keys)
+    gain = np.sqrt(d.link.weight) / point_sigma
+
+    def error(this: object, v: object, H: list | None) -> np.ndarray:
+        s_a = float(np.exp(v.atVector(key_of[a])[0])) if free_a else scales[a]
+        s_b = float(np.exp(v.atVector(key_of[b])[0])) if free_b else scales[b]
+        r, dr_a, dr_b = d.residual(s_a, s_b, formulation, jac=H is not None)
+        w = gain * _huber_sqrt_weights(r, huber_k)
+        e = (r * w).reshape(-1)
+        out = np.zeros(k + 1)
+        if H is None:
+            out[k] = np.sqrt(float(e @ e))
+            return out
+        J = np.stack([(c * w).reshape(-1) for c, f in ((dr_a, free_a), (dr_b, free_b)) if f], axis=1)
+        G = J.T @ J
+        G[np.diag_indices(k)] += 1e-12 * max(float(np.trace(G)), 1e-300)
+        L = np.linalg.cholesky(G)
+        top = np.linalg.solve(L, J.T @ e)
+        out[:k] = top
+        out[k] = np.sqrt(max(float(e @ e) - float(top @ top), 0.0))
+        Rm = np.zeros((k + 1, k))
+        Rm[:k] = L.T
+        for j in range(k):
+            H[j] = Rm[:, j : j + 1].copy()
+        return out
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(k + 1), keys, error)
+
+
+@pytest.mark.parametrize("formulation", ["relative", "world"])
+def test_fast_factor_equals_reference_factor(noisy: tuple, formulation: str, monkeypatch: pytest.MonkeyPatch
+                                             ) -> None:
+    from scarf_service.bench.global_bench import _chain_problem
+    from scarf_service.engine import submap_scale
+
+    subs, _ = noisy
+    poses, scales, links = _problem(subs)
+    cposes, cscales, clinks = _chain_problem(40, 300, seed=2)
+    rng = np.random.default_rng(4)
+    cscales = {k: float(rng.uniform(0.8, 1.2)) for k in cscales}
+    ids = list(cposes)
+    cases = [(poses, scales, links, {}), (poses, scales, links[:2] + links[3:], {}),
+             (poses, scales, links, {"window": [s.submap_id for s in subs][-2:]}),
+             (cposes, cscales, clinks, {}), (cposes, cscales, clinks[-10:], {"window": ids[-10:]}),
+             (cposes, cscales, clinks, {"window": ids[-3:], "huber_k": 0.01})]
+    for P, S, L, kw in cases:
+        fast = optimize_submap_scales(P, S, L, formulation=formulation, **kw)
+        with monkeypatch.context() as m:
+            m.setattr(submap_scale, "_link_factor", _reference_link_factor)
+            ref = optimize_submap_scales(P, S, L, formulation=formulation, **kw)
+        assert fast.reason == ref.reason and fast.optimized == ref.optimized and fast.fixed == ref.fixed
+        assert fast.iterations == ref.iterations
+        for sid, v in ref.scales.items():
+            assert fast.scales[sid] == pytest.approx(v, rel=1e-12)
+        for key, v in ref.residual_after.items():
+            assert fast.residual_after[key] == pytest.approx(v, rel=1e-9, abs=1e-12)
+            assert fast.residual_before[key] == ref.residual_before[key]

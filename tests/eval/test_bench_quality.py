@@ -54,3 +54,14 @@ def test_bench_quality_small_writes_tables_and_plots(tmp_path: Path) -> None:
         assert (tmp_path / name).stat().st_size > 10_000, name
     md = (tmp_path / "quality.md").read_text()
     assert "| direct aggregation |" in md and "| full |" in md and "Chunk-wise" in md
+
+
+def test_eval_metrics_table_lists_every_metric() -> None:
+    from scarf_service.eval.cli import metrics_table
+
+    res = {"ate": {"rmse": 0.01, "mean": 0.009, "median": 0.008, "max": 0.03, "with_scale": True, "matched": 30},
+           "map": {"threshold": 0.03, "precision": 0.8, "recall": 0.5, "f1": 0.61, "error": 0.02, "completion": 0.04,
+                   "n_recon": 100, "n_gt": 200}}
+    t = metrics_table(res)
+    assert "ATE RMSE (Sim(3), 30 poses) | 0.0100 m" in t and "precision (3 cm) | 80.0 %" in t
+    assert "reconstruction error (mean) | 2.00 cm" in t

@@ -29,7 +29,7 @@ def test_bench_runtime_small_writes_tables(tmp_path: Path) -> None:
     for key in ("frame_scale", "filter_backproject"):
         assert math.isfinite(st[key]["median_ms"]) and st[key]["median_ms"] > 0
     assert st["fusion"]["n_points"] > 0 and st["matching_analytic"]["pairs"] > 0
-    assert {r["backend"] for r in res["depth"]} == {"uploaded", "mvs"}
+    assert [r["backend"] for r in res["depth"]] == ["uploaded"] and res["depth"][0]["median_s"] > 0
     assert res["map"]["ply"]["bytes_per_point"] > 0
     assert res["real_run"]["uploaded"]["submaps"] >= 2
     assert res["server_memory"]["peak_rss_mib"] > 0
