@@ -22,8 +22,9 @@ JOB_SECONDS = Histogram("scarf_job_seconds", "job duration (jobs run in this pro
                         buckets=(0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120, 300), registry=REGISTRY)
 JOB_FAILURES = Counter("scarf_job_failures_total", "jobs failed for good", ["kind"], registry=REGISTRY)
 JOB_RETRIES = Counter("scarf_job_retries_total", "job retries", ["kind"], registry=REGISTRY)
-STAGE_SECONDS = Histogram("scarf_stage_seconds", "engine stage duration per submap", ["stage"],
-                          buckets=(0.001, 0.005, 0.01, 0.03, 0.06, 0.1, 0.3, 1, 3, 10, 30), registry=REGISTRY)
+STAGE_BUCKETS: tuple[float, ...] = (0.001, 0.005, 0.01, 0.03, 0.06, 0.1, 0.3, 1, 3, 10, 30)
+STAGE_SECONDS = Histogram("scarf_stage_seconds", "engine stage duration per submap (submaps built in this process)",
+                          ["stage"], buckets=STAGE_BUCKETS, registry=REGISTRY)
 
 #: Upper bounds (s) of the job-duration histograms, shared by the per-process and the fleet-wide one.
 JOB_BUCKETS: tuple[float, ...] = (0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120, 300)
@@ -31,7 +32,8 @@ JOB_BUCKETS: tuple[float, ...] = (0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 1
 
 class FleetCollector(Collector):
     """Fleet-wide job metrics read from the distributed queue at scrape time (what every worker recorded):
-    ``scarf_fleet_jobs_total{kind,outcome}``, ``scarf_fleet_job_seconds{kind}``, ``scarf_fleet_jobs_running{kind}``.
+    ``scarf_fleet_jobs_total{kind,outcome}``, ``scarf_fleet_job_seconds{kind}``, ``scarf_fleet_jobs_running{kind}``,
+    ``scarf_fleet_stage_seconds{stage}``.
     """
 
     def __init__(self) -> None:
@@ -61,6 +63,18 @@ class FleetCollector(Collector):
         yield total
         yield hist
         yield run
+        try:
+            st = q.stage_stats()
+        except Exception:
+            return
+        stages = sorted({k.split(":")[0] for k in st})
+        sh = HistogramMetricFamily("scarf_fleet_stage_seconds", "engine stage duration per submap, all workers",
+                                   labels=["stage"])
+        for stage in stages:
+            buckets = [(f"{b:g}", st.get(f"{stage}:le:{b:g}", 0.0)) for b in STAGE_BUCKETS]
+            sh.add_metric([stage], [*buckets, ("+Inf", st.get(f"{stage}:count", 0.0))],
+                          st.get(f"{stage}:seconds", 0.0))
+        yield sh
 
 
 _FLEET = FleetCollector()

@@ -4,6 +4,16 @@ Also holds ``analytic_submaps``: exact synthetic submaps (one point per valid pi
 analytic room, shared by the tests of these stages and usable by anyone who needs ground-truth submaps.
 
 Run: ``OMP_NUM_THREADS=1 .venv/bin/python -m scarf_service.bench.global_bench``.
+
+Measured on the shared 2-vCPU VM (process CPU seconds, best / median, timed interleaved with the
+previous code at load average 5-13):
+
+- submap scale windows: latest 3 1.4 / 1.7 ms (was 2.8 / 3.3), latest 10 5.2 / 5.8 ms (was 9.2 / 10.5),
+  all 500 submaps 0.42 / 0.43 s (was 0.62 / 0.65): each LM step evaluates a factor once (the
+  linearization reuses the error evaluation at the same scales), scalar 2x2 algebra, cheaper medians.
+- assembly of 10 M points (warm): image layout 1.11 / 1.20 s (was 1.55 / 2.13), random layout
+  (7.3 M voxels) 3.0 / 3.1 s (was 3.9 / 3.9). Wall time on this box follows the load: 2.1-2.2 s at
+  load 6 (image), 6-7 s at load 10-12 for both versions.
 """
 
 from __future__ import annotations

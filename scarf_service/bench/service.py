@@ -79,41 +79,49 @@ def _stats(lat_s: list[float]) -> dict:
 
 
 # -- load generator (its own process) ----------------------------------------------------------------------
+BOUNDARY = "scarfbenchboundary7MA4YWxkTrZu0gW"
+
+
+def _multipart(meta: bytes, image: bytes) -> bytes:
+    """The upload body, built once per request without an encoder (keeps the generator's CPU low)."""
+    return b"".join([
+        f"--{BOUNDARY}\r\nContent-Disposition: form-data; name=\"meta\"\r\n"
+        "Content-Type: application/json\r\n\r\n".encode(), meta,
+        f"\r\n--{BOUNDARY}\r\nContent-Disposition: form-data; name=\"image\"; filename=\"image.jpg\"\r\n"
+        "Content-Type: image/jpeg\r\n\r\n".encode(), image, f"\r\n--{BOUNDARY}--\r\n".encode()])
+
+
+HEADERS = {"content-type": f"multipart/form-data; boundary={BOUNDARY}"}
+
+
 async def _open_loop(url: str, maps: list[str], images: list[bytes], rate_hz: float, duration_s: float) -> dict:
-    limits = httpx.Limits(max_connections=len(maps) * 2, max_keepalive_connections=len(maps) * 2)
-    async with httpx.AsyncClient(base_url=url, timeout=30, limits=limits) as c:
+    """Each robot sends on a fixed timetable over its own connection; latency is counted from the scheduled
+    send time, so a late answer also delays (and is charged to) the uploads queued behind it."""
+    limits = httpx.Limits(max_connections=len(maps), max_keepalive_connections=len(maps))
+    async with httpx.AsyncClient(base_url=url, timeout=60, limits=limits) as c:
         lat: list[float] = []
-        lateness: list[float] = []
         codes: dict[int, int] = {}
         t0 = time.perf_counter() + 0.5
         n_each = int(duration_s * rate_hz)
 
-        async def one(robot: int, i: int, due: float) -> None:
-            files = {"meta": ("meta.json", _meta(i, robot), "application/json"),
-                     "image": ("image.jpg", images[(robot + i) % len(images)], "image/jpeg")}
-            start = time.perf_counter()
-            lateness.append(start - due)
-            try:
-                r = await c.put(f"/v1/maps/{maps[robot]}/keyframes/r{robot:02d}-{i:05d}", files=files)
-                code = r.status_code
-            except httpx.HTTPError:
-                code = 0
-            lat.append(time.perf_counter() - due)
-            codes[code] = codes.get(code, 0) + 1
-
         async def robot(r: int) -> None:
-            tasks = []
             for i in range(n_each):
                 due = t0 + (i + r / len(maps)) / rate_hz  # robots evenly staggered within each period
                 await asyncio.sleep(max(0.0, due - time.perf_counter()))
-                tasks.append(asyncio.create_task(one(r, i, due)))
-            await asyncio.gather(*tasks)
+                body = _multipart(_meta(i, r), images[(r + i) % len(images)])
+                try:
+                    resp = await c.put(f"/v1/maps/{maps[r]}/keyframes/r{r:02d}-{i:05d}", content=body,
+                                       headers=HEADERS)
+                    code = resp.status_code
+                except httpx.HTTPError:
+                    code = 0
+                lat.append(time.perf_counter() - due)
+                codes[code] = codes.get(code, 0) + 1
 
         await asyncio.gather(*(robot(r) for r in range(len(maps))))
         wall = time.perf_counter() - t0
     return {"offered_per_s": round(len(maps) * rate_hz, 1), "sent": len(lat), "codes": codes,
-            "achieved_per_s": round(len(lat) / wall, 1), "latency": _stats(lat),
-            "send_lateness_p99_ms": round(float(np.percentile(np.asarray(lateness) * 1e3, 99)), 2)}
+            "achieved_per_s": round(len(lat) / wall, 1), "wall_s": round(wall, 1), "latency": _stats(lat)}
 
 
 async def _closed_loop(url: str, maps: list[str], images: list[bytes], concurrency: int, seconds: float,
@@ -127,10 +135,10 @@ async def _closed_loop(url: str, maps: list[str], images: list[bytes], concurren
         async def client(k: int) -> None:
             i = 0
             while time.perf_counter() < t_end:
-                files = {"meta": ("meta.json", _meta(i, k), "application/json"),
-                         "image": ("image.jpg", images[(k + i) % len(images)], "image/jpeg")}
+                body = _multipart(_meta(i, k), images[(k + i) % len(images)])
                 t = time.perf_counter()
-                r = await c.put(f"/v1/maps/{maps[k % len(maps)]}/keyframes/{tag}-{k:02d}-{i:05d}", files=files)
+                r = await c.put(f"/v1/maps/{maps[k % len(maps)]}/keyframes/{tag}-{k:02d}-{i:05d}", content=body,
+                                headers=HEADERS)
                 lat.append(time.perf_counter() - t)
                 codes[r.status_code] = codes.get(r.status_code, 0) + 1
                 i += 1
@@ -274,9 +282,8 @@ def bench_service(size: str = "default", data_dir: Path | None = None) -> dict:
         with httpx.Client(base_url=url, timeout=30) as c:
             received = sum(c.get(f"/v1/maps/{m}").json()["keyframes"]["received"] for m in maps)
             out["open_loop"]["stored"] = received
-            out["queued_submap_jobs"] = int(next(
-                (ln.split()[-1] for ln in c.get("/metrics").text.splitlines()
-                 if ln.startswith('scarf_queue_depth{kind="submap"}')), "0").split(".")[0])
+            out["queued_jobs"] = sum(int(float(ln.split()[-1])) for ln in c.get("/metrics").text.splitlines()
+                                     if ln.startswith("scarf_queue_depth{"))
         out["closed_loop"] = [_in_generator_process(url, "closed", maps=maps, concurrency=k, seconds=p["closed_s"],
                                                     tag=f"c{k}") for k in p["concurrency"]]
         out["max_closed_loop_per_s"] = max(r["per_s"] for r in out["closed_loop"])

@@ -159,16 +159,11 @@ def _weighted_table(local: np.ndarray, cols: np.ndarray, conf: np.ndarray) -> np
 
 def _segment_sums(table: np.ndarray, order: np.ndarray, starts: np.ndarray) -> np.ndarray:
     """Sums (V, 8) float32 of the rows of ``table`` (K, 8) float32 over the runs ``starts`` (V,) of
-    ``order`` (K,): the rows are gathered in voxel order as 32-byte items (3x faster than a
-    row gather of 8 float32) and summed run by run in ``order`` (per voxel: in point order)."""
-    rows = np.take(table.view(np.complex128), order, axis=0).view(np.float32)  # (K, 8) in voxel order
-    import torch  # lazily: only the map assembly needs it here
-
-    lengths = np.diff(starts, append=len(order))
-    gid = np.repeat(np.arange(len(starts), dtype=np.int64), lengths)  # each row's run, 0 .. V-1
-    sums = torch.zeros((len(starts), table.shape[1]), dtype=torch.float32)
-    sums.index_add_(0, torch.from_numpy(gid), torch.from_numpy(rows))
-    return sums.numpy()
+    ``order`` (K,). The rows are gathered in voxel order as 32-byte items (3x faster than a row gather
+    of 8 float32) and reduced as 4 complex64 per row (a complex add is two float32 adds; 1.5x faster
+    than ``reduceat`` over 8 float32 columns)."""
+    rows = np.take(table.view(np.complex128), order, axis=0)  # (K, 4) complex128 = (K, 8) float32
+    return np.add.reduceat(rows.view(np.complex64), starts, axis=0).view(np.float32)
 
 
 def voxel_downsample(cloud: PointCloud, voxel_size: float, *, keep: np.ndarray | None = None,
@@ -179,8 +174,9 @@ def voxel_downsample(cloud: PointCloud, voxel_size: float, *, keep: np.ndarray |
 
     keep: optional (P,) bool mask of the points to use (saves compressing the cloud first).
     bounds: optional (lo (3,), hi (3,)) enclosing the points (saves two passes over them).
-    Vectorized: the kept points are compacted once, one sort of packed voxel keys groups them, one
-    gather of a (K, 8) float32 table puts them in voxel order and one segmented sum reduces the runs.
+    Vectorized numpy: the kept points are compacted once, one sort of packed voxel keys groups them,
+    one gather of a (K, 8) float32 table puts them in voxel order and one ``np.add.reduceat`` sums the
+    runs.
     Open3D's ``voxel_down_sample`` would not weight by confidence nor carry it.
     """
     if not (np.isfinite(voxel_size) and voxel_size > 0):

@@ -92,6 +92,9 @@ class JobQueue(ABC):
         """What is queued and running for one map: ``{"queued": {kind: n}, "running": {kind: n}}``."""
         return {"queued": {}, "running": {}}
 
+    def record_stages(self, timings: dict[str, float]) -> None:  # noqa: B027 - optional
+        """Per-stage seconds of one submap, for fleet-wide metrics (distributed: kept in Redis)."""
+
     def resume(self) -> int:
         """Re-issue what the queue itself may have lost in a crash (distributed: map-lane drains)."""
         return 0

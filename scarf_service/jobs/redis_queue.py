@@ -54,7 +54,7 @@ WAITS_MAX = 10_000  # enqueue->start samples kept
 #: Longest sleep (ms) of an idle consumer between polls of its queue: the Redis broker polls rather than blocks,
 #: so this bounds the enqueue->start latency of an idle worker (and costs a few Redis calls per second per queue).
 POLL_MS = 100
-UNSENT_GRACE_S = 10.0  # an out-entry never marked sent after this long is considered lost
+UNSENT_GRACE_S = 1.0  # an out-entry not marked sent after this long is lost (a crash between two writes)
 
 # KEYS: seq counter, out hash, lane. ARGV: job id, job JSON without its closing brace. The sequence number and
 # the lane position are taken together, so that lane order is seq order whichever process enqueues.
@@ -261,6 +261,26 @@ class RedisQueue(JobQueue):
             if got:
                 with contextlib.suppress(redis.RedisError):
                     lock.release()
+
+    def record_stages(self, timings: dict[str, float]) -> None:
+        from scarf_service.metrics import STAGE_BUCKETS
+
+        def write() -> None:
+            pipe = self.client.pipeline(transaction=False)
+            for stage, seconds in timings.items():
+                pipe.hincrby(self._k("stages"), f"{stage}:count", 1)
+                pipe.hincrbyfloat(self._k("stages"), f"{stage}:seconds", seconds)
+                for b in STAGE_BUCKETS:
+                    if seconds <= b:
+                        pipe.hincrby(self._k("stages"), f"{stage}:le:{b:g}", 1)
+            pipe.execute()
+
+        self._retrying(write)
+
+    def stage_stats(self) -> dict[str, float]:
+        """Fleet-wide per-stage counters: ``{stage}:count|seconds`` and histogram ``{stage}:le:{bound}``."""
+        raw = self._retrying(lambda: self.client.hgetall(self._k("stages")))
+        return {k.decode(): float(v) for k, v in raw.items()}
 
     def order_log(self, tenant: str, map_id: str) -> list[tuple[str, int, str]]:
         """The map's applied map jobs as (event "start"/"end", seq, job_id), oldest first."""

@@ -270,6 +270,7 @@ class JobRunner:
                 s.state in ("pending", "processing") for s in state.submaps.values())
             self.repo.put_state(tenant, map_id, state)
         observe_stages(srec2.timings)
+        self.queue.record_stages(srec2.timings)
         self.repo.storage.delete_prefix(key)  # the submap holds the (filtered, scaled) depth from now on
         self.emit(tenant, map_id, "submap", {"submap_id": submap_id, "state": "done",
                                              "point_count": len(sm.points), "timings": srec2.timings})

@@ -119,6 +119,7 @@ def test_distributed_map_equals_embedded(cluster, live_server_factory, tmp_path)
     line = next(ln for ln in metrics.splitlines() if ln.startswith(done))
     assert float(line.split()[-1]) >= len(dist_subs)
     assert 'scarf_queue_depth{kind="depth"}' in metrics
+    assert 'scarf_fleet_stage_seconds_count{stage="fusion"}' in metrics  # per-stage timings of the workers
 
 
 def test_two_maps_concurrently_keep_order(cluster) -> None:  # type: ignore[no-untyped-def]

@@ -20,7 +20,11 @@ from scarf_service.io.ply import read_ply
 from scarf_service.jobs.service import MapService
 from scarf_service.schemas import KeyframeMeta, LoopClosure, TrajectoryPose, TrajectoryUpdate
 
-CONFIG = {"processing_resolution": 252, "keyframe_selection": "all", "batch_size": 6}
+# Synthetic GFM depth has independent per-frame scale errors and the poses' baselines are exact, so the
+# metric translations fix each frame's absolute scale; the anchored default (for real sensor depth, where
+# cm baselines cannot) keeps the anchor frame's simulated error. Measured on the drifted room: 14 % worse
+# than true poses with the anchor, 6 % without it; 0.0289 vs 0.0286 m with true poses.
+CONFIG = {"processing_resolution": 252, "keyframe_selection": "all", "batch_size": 6, "frame_scale_anchor": False}
 N = 60
 LOOPS = [(0, 58), (1, 59)]
 
