@@ -72,7 +72,7 @@ def _reconcile(service: MapService) -> None:
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     keys = settings.tenant_keys()
-    bus = EventBus()
+    bus = EventBus(settings.redis_url)
     service = build_service(settings, bus=bus)
 
     on_failure = jobs_queue.counted_failures(service.runner.on_failure)
@@ -86,9 +86,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         threading.Thread(target=_reconcile, args=(service,), name="scarf-reconcile", daemon=True).start()
         if not settings.embedded:
             metrics.watch_fleet(service.queue)
+            bus.start_relay()  # events of every worker and API process reach this process's SSE clients
         log.info("scarf %s serving (mode=%s, data_dir=%s)", __version__,
                  "embedded" if settings.embedded else "distributed", settings.data_dir)
         yield
+        bus.stop()
         service.queue.stop()
 
     app = FastAPI(title="scarf", version=__version__, description=DESCRIPTION, lifespan=lifespan,

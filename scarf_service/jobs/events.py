@@ -1,31 +1,85 @@
-"""Live map events (keyframe, submap, map, trajectory, error) fanned out to SSE subscribers."""
+"""Live map events (keyframe, submap, map, trajectory, error) fanned out to SSE subscribers.
+
+Embedded mode: an in-process publish/subscribe. Distributed mode (``redis_url``): every process (API
+or worker) publishes to one Redis pub/sub channel and every API process relays that channel to its own
+subscribers, so an SSE client sees the events of all workers and all API processes.
+"""
 
 from __future__ import annotations
 
 import asyncio
 import itertools
+import json
+import logging
 import threading
 import time
 from collections import defaultdict
 
+log = logging.getLogger("scarf.events")
+CHANNEL = "scarf:events"
+
 
 class EventBus:
-    """In-process publish/subscribe keyed by (tenant, map_id). Thread-safe publish, asyncio subscribers."""
+    """Publish/subscribe keyed by (tenant, map_id). Thread-safe publish, asyncio subscribers."""
 
-    def __init__(self) -> None:
+    def __init__(self, redis_url: str | None = None) -> None:
         self._subs: dict[tuple[str, str], set[tuple[asyncio.AbstractEventLoop, asyncio.Queue]]] = defaultdict(set)
         self._lock = threading.Lock()
         self._ids = itertools.count(1)
+        self._redis = None
+        self._relay: threading.Thread | None = None
+        self._stop = threading.Event()
+        if redis_url:
+            import redis
+
+            self._redis = redis.Redis.from_url(redis_url, socket_connect_timeout=2, socket_timeout=5)
 
     def publish(self, event: dict) -> None:
-        """``event`` = {tenant, map_id, event, data}. Adds an id and a timestamp."""
+        """``event`` = {tenant, map_id, event, data}. Never raises: a lost event must not fail a job."""
+        if self._redis is None:
+            self._dispatch(event)
+            return
+        try:
+            self._redis.publish(CHANNEL, json.dumps(event, default=str))
+        except Exception as e:
+            log.warning("event not published (%s): %s", event.get("event"), e)
+
+    def _dispatch(self, event: dict) -> None:
         key = (event["tenant"], event["map_id"])
-        msg = {"id": next(self._ids), "event": event["event"], "data": {**event["data"], "map_id": key[1],
-                                                                        "ts": time.time()}}
+        msg = {"id": next(self._ids), "event": event["event"],
+               "data": {**event["data"], "map_id": key[1], "ts": time.time()}}
         with self._lock:
             subs = list(self._subs.get(key, ()))
         for loop, q in subs:
-            loop.call_soon_threadsafe(self._put, q, msg)
+            try:
+                loop.call_soon_threadsafe(self._put, q, msg)
+            except RuntimeError:  # the subscriber's loop is closed
+                continue
+
+    def start_relay(self) -> None:
+        """Distributed mode: relay the Redis channel to this process's subscribers (a daemon thread that
+        reconnects after Redis restarts)."""
+        if self._redis is None or self._relay is not None:
+            return
+
+        def run() -> None:
+            while not self._stop.is_set():
+                try:
+                    ps = self._redis.pubsub(ignore_subscribe_messages=True)  # type: ignore[union-attr]
+                    ps.subscribe(CHANNEL)
+                    while not self._stop.is_set():
+                        msg = ps.get_message(timeout=1.0)
+                        if msg and msg.get("type") == "message":
+                            self._dispatch(json.loads(msg["data"]))
+                except Exception as e:
+                    log.warning("event relay interrupted: %s", e)
+                    self._stop.wait(1.0)
+
+        self._relay = threading.Thread(target=run, name="scarf-events", daemon=True)
+        self._relay.start()
+
+    def stop(self) -> None:
+        self._stop.set()
 
     @staticmethod
     def _put(q: asyncio.Queue, msg: dict) -> None:

@@ -16,6 +16,7 @@ import threading
 import time
 
 from scarf_service.config import Settings
+from scarf_service.jobs.events import EventBus
 from scarf_service.jobs.queue import counted_failures, instrumented, parse_kinds
 from scarf_service.jobs.reconcile import reconcile
 from scarf_service.jobs.redis_queue import RedisQueue
@@ -44,6 +45,7 @@ def run_worker(settings: Settings, kinds: set[str] | str | None = None, threads:
         time.sleep(0.5)
     repo = MapRepository(LocalStorage(settings.data_dir))
     runner = JobRunner(repo, queue, settings)
+    runner.listeners.append(EventBus(settings.redis_url).publish)  # live events reach the API's SSE clients
     MapService(repo, queue, settings, runner)  # attaches the fused-map assembler to the runner
     stop = threading.Event()
 

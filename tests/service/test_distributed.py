@@ -151,3 +151,47 @@ def test_two_maps_concurrently_keep_order(cluster) -> None:  # type: ignore[no-u
         n_map_jobs = int(c.redis().get(f"scarf:seq:default/{map_id}"))
         assert_lane_order(log, n_expected=n_map_jobs)
     assert results[0][0] != results[1][0]
+
+
+def test_events_reach_every_api(cluster) -> None:  # type: ignore[no-untyped-def]
+    """SSE on API #2 sees the keyframe events of uploads through API #1 and the workers' submap and map events."""
+    import json as _json
+    import time
+
+    import httpx
+
+    _, urls = cluster
+    ds = load_dataset(SOURCE)
+    up = ScarfClient(urls[0])
+    m = up.create_map("events", SMALL)
+    seen: list[tuple[str, dict]] = []
+    ready = threading.Event()
+    done = threading.Event()
+
+    def listen() -> None:
+        with httpx.stream("GET", f"{urls[1]}/v1/maps/{m['map_id']}/events", timeout=120) as r:
+            event = None
+            for line in r.iter_lines():
+                if line.startswith("event: "):
+                    event = line[7:]
+                elif line.startswith("data: ") and event:
+                    seen.append((event, _json.loads(line[6:])))
+                    ready.set()
+                if done.is_set() and any(e == "submap" and d.get("state") == "done" for e, d in seen[-3:]):
+                    return
+
+    t = threading.Thread(target=listen, daemon=True)
+    t.start()
+    assert ready.wait(30)  # the initial status event: the stream is open
+    for i in range(8):
+        up.upload(m["map_id"], ds.frame(i))
+    up.flush(m["map_id"])
+    up.wait_idle(m["map_id"], timeout=240)
+    time.sleep(1.0)  # the last events are in flight through Redis
+    done.set()
+    t.join(20)
+    kinds = [e for e, _ in seen]
+    assert kinds.count("keyframe") == 8
+    assert any(e == "submap" and d.get("state") == "done" for e, d in seen)
+    assert "map" in kinds[1:]
+    up.close()
