@@ -31,22 +31,31 @@ class EventReader(threading.Thread):
         self.connected = threading.Event()
         self.stop = threading.Event()
 
+        self.client = httpx.Client(timeout=httpx.Timeout(5, read=60))
+
     def run(self) -> None:
-        with httpx.Client(timeout=httpx.Timeout(5, read=60)) as c, \
-                c.stream("GET", self.url, headers=self.headers) as r:
-            self.content_type = r.headers["content-type"]
-            self.connected.set()
-            event, data = "message", ""
-            for line in r.iter_lines():
-                if self.stop.is_set():
-                    return
-                if line.startswith("event:"):
-                    event = line[6:].strip()
-                elif line.startswith("data:"):
-                    data += line[5:].strip()
-                elif line == "" and data:
-                    self.events.append((event, json.loads(data)))
-                    event, data = "message", ""
+        try:
+            with self.client.stream("GET", self.url, headers=self.headers) as r:
+                self.content_type = r.headers["content-type"]
+                self.connected.set()
+                event, data = "message", ""
+                for line in r.iter_lines():
+                    if line.startswith("event:"):
+                        event = line[6:].strip()
+                    elif line.startswith("data:"):
+                        data += line[5:].strip()
+                    elif line == "" and data:
+                        self.events.append((event, json.loads(data)))
+                        event, data = "message", ""
+        except (httpx.HTTPError, RuntimeError, OSError, ValueError):
+            if not self.stop.is_set():
+                raise
+
+    def close(self) -> None:
+        """Hang up (the server sees the disconnect and ends the stream)."""
+        self.stop.set()
+        self.client.close()
+        self.join(10)
 
     def wait_for(self, pred, timeout: float = 120) -> list[tuple[str, dict]]:  # type: ignore[no-untyped-def]
         t_end = time.monotonic() + timeout
@@ -199,7 +208,7 @@ def test_mapping_run_over_http(live_server) -> None:  # type: ignore[no-untyped-
     assert c.get(url).headers["etag"] != map_etag  # the fused map changed with the poses
     assert c.get(f"/v1/maps/{m}/submaps/sm-000000/points.ply", headers={"If-None-Match": sm_etag}).status_code == 200
 
-    sse.stop.set()
+    sse.close()
     r = c.delete(f"/v1/maps/{m}")
     assert r.status_code == 204
     assert not (live_server.data_dir / "tenants" / "default" / "maps" / m).exists()
@@ -230,4 +239,4 @@ def test_failing_job_error_event(live_server_factory) -> None:  # type: ignore[n
     sub = c.get(f"/v1/maps/{m}/submaps").json()[0]
     assert sub["state"] == "failed" and sub["error"]
     assert_problem(c.get(f"/v1/maps/{m}/submaps/sm-000000/points.ply"), 404, "failed")
-    sse.stop.set()
+    sse.close()
