@@ -123,6 +123,9 @@ class MapRun:
     submaps: list[dict]
     seconds: float
     failed: int = 0
+    #: False for uploaded sensor depth without confidence: every input pixel has the same confidence, so the
+    #: percentile filter would only drop the points fusion did not merge (as ``scarf eval`` does: no filter)
+    confidence_filter: bool = True
 
     def stage_seconds(self) -> dict[str, float]:
         """Mean seconds per submap of every timed stage."""
@@ -179,11 +182,12 @@ def map_frames(frames: list[FrameRecord], work: Path, config: dict, *, name: str
     finally:
         svc.queue.stop()
     done = [s for s in subs if s["state"] == "done"]
+    filt = not (config.get("depth_source") == "uploaded" and all(f.confidence is None for f in frames))
     if not pts:
         return MapRun(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros(0, np.float32), np.zeros(0, np.int64),
-                      done, seconds, failed=len(subs))
+                      done, seconds, failed=len(subs), confidence_filter=filt)
     return MapRun(np.concatenate(pts), np.concatenate(cols), np.concatenate(confs), np.concatenate(fids), done,
-                  seconds, failed=len(subs) - len(done))
+                  seconds, failed=len(subs) - len(done), confidence_filter=filt)
 
 
 # -- scenes, corruption, ground truth ------------------------------------------------------------------------
@@ -258,14 +262,16 @@ def corrupt_per_batch(frames: list[FrameRecord], batch_size: int, seed: int) -> 
 def evaluate_run(run: MapRun, scene: LoadedScene, *, chunks: bool = True) -> dict:
     """Global metrics (GT frame, no alignment) and, with ``chunks``, the chunk-wise evaluation."""
     v = scene.spec.voxel
-    g = recon_metrics(run.points, scene.gt_voxelized(), threshold=THRESHOLD_M, confidence=run.confidence, voxel=v,
+    conf = run.confidence if run.confidence_filter else None
+    g = recon_metrics(run.points, scene.gt_voxelized(), threshold=THRESHOLD_M, confidence=conf, voxel=v,
                       gt_voxel=None)
-    out: dict = {"global": g.to_dict(), "points": len(run.points), "submaps": len(run.submaps),
+    out: dict = {"global": g.to_dict(), "confidence_filter": run.confidence_filter, "points": len(run.points),
+                 "submaps": len(run.submaps),
                  "failed_submaps": run.failed, "seconds": run.seconds, "stage_seconds": run.stage_seconds(),
                  "submap_scales": [s.get("scale") for s in run.submaps]}
     if chunks and len(run.points):
         ev = evaluate_chunks(run.points, run.frame_index, scene.T_gt, scene.T_gt, scene.gt_points,
-                             gt_frame_index=scene.gt_frame_index, confidence=run.confidence,
+                             gt_frame_index=scene.gt_frame_index, confidence=conf,
                              chunk_length=CHUNK_LENGTH_M, threshold=THRESHOLD_M, voxel=v, include_global=False)
         out["chunks"] = ev.to_dict()
     return out
@@ -275,7 +281,8 @@ def distances_for_plot(run: MapRun, scene: LoadedScene) -> tuple[np.ndarray, np.
     """Confidence-filtered, voxelized points (P, 3) and their distance (P,) to the GT points (voxelized the
     same way): what the metrics see."""
     v = scene.spec.voxel
-    p = voxel_downsample(run.points[confidence_mask(run.confidence)], v)
+    p = run.points[confidence_mask(run.confidence)] if run.confidence_filter else run.points
+    p = voxel_downsample(p, v)
     return p, nearest_distances(p, scene.gt_voxelized())
 
 
@@ -430,8 +437,8 @@ def markdown(res: dict) -> str:
         for row, v in t["stages"].items():
             lines.append(f"| {bkey[1:]} | {row} | {', '.join(v['costs_accuracy_in']) or 'MISSED: none'} |")
     lines += ["", "**Chunk-wise** (10 m of GT travel, Sim(3) + ICP per chunk, 3 cm), full pipeline, batch 6", "",
-              "| scene | depth source | chunks | precision % | error cm | recall % | submaps | s per submap "
-              "(depth / matching / fusion) |", "|---|---|---|---|---|---|---|---|"]
+              "| scene | depth source | chunks | precision % | error cm | recall % | global map, no alignment: P % / "
+              "E cm / R % | submaps | s per submap (depth / matching / fusion) |", "|---" * 9 + "|"]
     for s, srcs in res["chunkwise"].items():
         for src, m in srcs.items():
             if "chunks" not in m:
@@ -439,7 +446,7 @@ def markdown(res: dict) -> str:
             c = m["chunks"]["mean"]
             st = m["stage_seconds"]
             lines.append(f"| {s} | {src} | {len(m['chunks']['chunks'])} | {100 * c['precision']:.1f} | "
-                         f"{100 * c['error']:.2f} | {100 * c['recall']:.1f} | {m['submaps']} | "
+                         f"{100 * c['error']:.2f} | {100 * c['recall']:.1f} | {_pe(m['global'])} | {m['submaps']} | "
                          f"{st.get('depth', 0):.2f} / {st.get('matching', 0):.2f} / {st.get('fusion', 0):.2f} |")
     lines += ["", f"Total {res['seconds']:.0f} s wall, {res['cpu_seconds']:.0f} s CPU of the benchmark process "
               f"(load average {res['load_avg'][0]:.1f} at the end), processing resolution {res['resolution']}."]

@@ -224,7 +224,13 @@ class MapService:
 
     def _existing(self, tenant: str, map_id: str, keyframe_id: str, content_hash: str) -> KeyframeOut | None:
         if not self.repo.keyframe_exists(tenant, map_id, keyframe_id):
-            return None
+            recent = self.repo.get_state(tenant, map_id).recent_keyframes.get(keyframe_id)
+            if recent is None:
+                return None
+            # counted in state.json but its meta.json was never written (a crash in between): complete it
+            if recent.content_hash != content_hash:
+                raise ConflictError(f"keyframe {keyframe_id!r} already exists with different content")
+            self.repo.put_keyframe(tenant, map_id, recent)
         old = self.repo.get_keyframe(tenant, map_id, keyframe_id)
         blobs = [f"image.{old.image_ext}"] + ["depth.bin"] * old.has_depth + ["confidence.bin"] * old.has_confidence
         kf_prefix = f"{self.repo.map_prefix(tenant, map_id)}/keyframes/{keyframe_id}"
@@ -280,7 +286,8 @@ class MapService:
         """Apply corrected poses (all or nothing). Returns the trajectory version; repeats are no-ops."""
         self.repo.get_map(tenant, map_id)
         ids = {p.keyframe_id for p in update.poses} | {x for lc in update.loop_closures for x in (lc.a, lc.b)}
-        unknown = sorted(k for k in ids if not self.repo.keyframe_exists(tenant, map_id, k))
+        stored = set(self.repo.list_keyframes(tenant, map_id))  # one directory listing, not one stat per pose
+        unknown = sorted(k for k in ids - stored if not self.repo.keyframe_exists(tenant, map_id, k))
         if unknown:
             shown = ", ".join(unknown[:20]) + (" …" if len(unknown) > 20 else "")
             raise InvalidInputError(f"unknown keyframes ({len(unknown)}): {shown}")
@@ -291,9 +298,10 @@ class MapService:
                 if seen.split(":")[0] == digest:
                     return int(seen.split(":")[1])
             overrides = self.repo.get_pose_overrides(tenant, map_id)
-            for p in update.poses:
-                T = pose_from_quat_t(np.asarray(p.orientation_xyzw), np.asarray(p.position))
-                overrides[p.keyframe_id] = T.reshape(-1).tolist()
+            if update.poses:
+                T = pose_from_quat_t(np.array([p.orientation_xyzw for p in update.poses]),
+                                     np.array([p.position for p in update.poses]))  # (N, 4, 4), one batched call
+                overrides.update(zip((p.keyframe_id for p in update.poses), T, strict=True))
             self.repo.put_pose_overrides(tenant, map_id, overrides)
             state.trajectory_version += 1
             state.map_version += 1

@@ -86,6 +86,9 @@ class MapState(BaseModel):
     last_error: str | None = None
     trajectory_hashes: list[str] = Field(default_factory=list)
     loop_closures: list[LoopRecord] = Field(default_factory=list)
+    #: the last few accepted keyframes: state.json is written before their meta.json, so an upload that
+    #: crashed between the two is completed from here when it is retried (never counted twice, never lost)
+    recent_keyframes: dict[str, KeyframeRecord] = Field(default_factory=dict)
 
 
 class LoopRecord(BaseModel):

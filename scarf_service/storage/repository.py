@@ -14,6 +14,8 @@ from scarf_service.errors import NotFoundError
 from scarf_service.storage.base import Storage
 from scarf_service.storage.records import KeyframeRecord, MapRecord, MapState
 
+RECENT_KEYFRAMES = 8
+
 
 def _map_prefix(tenant: str, map_id: str) -> str:
     return f"tenants/{tenant}/maps/{map_id}"
@@ -94,12 +96,17 @@ class MapRepository:
 
     def put_keyframe_with_state(self, tenant: str, map_id: str, rec: KeyframeRecord, blobs: dict[str, bytes],
                                 state: MapState) -> None:
-        """A new keyframe in one go: its blobs, then meta.json (marks it complete), then the map state that counts
-        it, made visible in that order (``Storage.put_many``: the fsyncs overlap)."""
+        """A new keyframe in one go, made visible in this order (``Storage.put_many``: the fsyncs overlap): its
+        blobs, then the map state that counts it (and keeps ``rec`` in ``recent_keyframes``), then meta.json,
+        which marks it complete. A crash before the state leaves uncounted blobs (the retry stores them
+        again); a crash after it is completed from ``recent_keyframes`` by the retry."""
         kf = self._kf(tenant, map_id, rec.keyframe_id)
+        state.recent_keyframes[rec.keyframe_id] = rec
+        while len(state.recent_keyframes) > RECENT_KEYFRAMES:
+            state.recent_keyframes.pop(next(iter(state.recent_keyframes)))
         self.storage.put_many([*((f"{kf}/{name}", data) for name, data in blobs.items()),
-                               (f"{kf}/meta.json", rec.model_dump_json().encode()),
-                               (f"{_map_prefix(tenant, map_id)}/state.json", state.model_dump_json().encode())])
+                               (f"{_map_prefix(tenant, map_id)}/state.json", state.model_dump_json().encode()),
+                               (f"{kf}/meta.json", rec.model_dump_json().encode())])
 
     def get_keyframe_blob(self, tenant: str, map_id: str, kf: str, name: str) -> bytes:
         return self.storage.get_bytes(f"{self._kf(tenant, map_id, kf)}/{name}")
@@ -108,15 +115,20 @@ class MapRepository:
         return self.storage.list(f"{_map_prefix(tenant, map_id)}/keyframes")
 
     # -- trajectory -------------------------------------------------------------------------------
-    def get_pose_overrides(self, tenant: str, map_id: str) -> dict[str, list[float]]:
-        """keyframe id -> 16 floats (row-major T_world_cam) from applied trajectory updates."""
+    def get_pose_overrides(self, tenant: str, map_id: str) -> dict[str, np.ndarray]:
+        """keyframe id -> (4, 4) T_world_cam from applied trajectory updates (``trajectory.npz``)."""
         try:
-            return json.loads(self.storage.get_bytes(f"{_map_prefix(tenant, map_id)}/trajectory.json"))
+            z = np.load(io.BytesIO(self.storage.get_bytes(f"{_map_prefix(tenant, map_id)}/trajectory.npz")))
         except FileNotFoundError:
             return {}
+        return dict(zip(z["ids"].tolist(), z["T"], strict=True))
 
-    def put_pose_overrides(self, tenant: str, map_id: str, poses: dict[str, list[float]]) -> None:
-        self.storage.put_bytes(f"{_map_prefix(tenant, map_id)}/trajectory.json", json.dumps(poses).encode())
+    def put_pose_overrides(self, tenant: str, map_id: str, poses: dict[str, np.ndarray]) -> None:
+        buf = io.BytesIO()
+        ids = list(poses)
+        T = np.stack([np.asarray(poses[k], np.float64).reshape(4, 4) for k in ids]) if ids else np.zeros((0, 4, 4))
+        np.savez(buf, ids=np.array(ids, dtype=str), T=T)
+        self.storage.put_bytes(f"{_map_prefix(tenant, map_id)}/trajectory.npz", buf.getvalue())
 
     # -- submaps ----------------------------------------------------------------------------------
     def put_submap(self, tenant: str, map_id: str, sm: Submap) -> None:

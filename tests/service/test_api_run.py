@@ -9,10 +9,12 @@ import time
 
 import httpx
 import numpy as np
+import pytest
 
 from scarf_service.client import keyframe_parts
 from scarf_service.datasets.loader import load_dataset
 from scarf_service.geometry.se3 import pose_to_quat_t
+from scarf_service.http.routes import events as sse_route
 from scarf_service.io.trajectory import parse_tum
 from tests.service.api_support import SMALL_MAP, assert_problem
 
@@ -40,6 +42,8 @@ class EventReader(threading.Thread):
                 self.connected.set()
                 event, data = "message", ""
                 for line in r.iter_lines():
+                    if self.stop.is_set():
+                        return
                     if line.startswith("event:"):
                         event = line[6:].strip()
                     elif line.startswith("data:"):
@@ -54,8 +58,8 @@ class EventReader(threading.Thread):
     def close(self) -> None:
         """Hang up (the server sees the disconnect and ends the stream)."""
         self.stop.set()
+        self.join(10)  # the next keep-alive line ends the reading loop
         self.client.close()
-        self.join(10)
 
     def wait_for(self, pred, timeout: float = 120) -> list[tuple[str, dict]]:  # type: ignore[no-untyped-def]
         t_end = time.monotonic() + timeout
@@ -105,6 +109,12 @@ def check_download(c: httpx.Client, url: str) -> tuple[str, bytes]:
     assert_problem(r416, 416)
     assert r416.headers["content-range"] == f"bytes */{len(r.content)}"
     return etag, r.content
+
+
+@pytest.fixture(autouse=True)
+def fast_keepalive(monkeypatch: pytest.MonkeyPatch) -> None:
+    """SSE keep-alive comments every 0.5 s instead of 15 s, so readers and servers stop without waiting."""
+    monkeypatch.setattr(sse_route, "KEEPALIVE_S", 0.5)
 
 
 def test_mapping_run_over_http(live_server) -> None:  # type: ignore[no-untyped-def]

@@ -1,0 +1,15 @@
+"""`scarf bench service --size small` runs end to end against a real server (figures: docs/benchmarks.md)."""
+
+from __future__ import annotations
+
+from scarf_service.bench.service import bench_service, markdown
+
+
+def test_service_benchmark_small() -> None:
+    res = bench_service("small")
+    ol = res["open_loop"]
+    assert ol["sent"] == 10 * 24 and ol["stored"] == ol["codes"].get(201, 0) > 0
+    assert res["queued_jobs"] > 0  # processing was queued, not run: the figures are the API's
+    assert res["max_closed_loop_per_s"] > 0 and res["closed_loop"][0]["codes"].get(201, 0) > 0
+    assert res["trajectory_update"]["poses"] == 1000 and res["map_download"]["points"] == 100_000
+    assert "| open loop: upload latency p50 |" in markdown(res)
