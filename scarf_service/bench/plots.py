@@ -32,7 +32,12 @@ def error_map(path: Path, panels: Sequence[tuple[str, np.ndarray, np.ndarray]], 
               clip: float = ERROR_MAP_CLIP) -> Path:
     """One top-down panel per (label, points (P, 3) world m, distance to GT (P,) m); writes ``path``."""
     plt = _plt()
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 4.6), squeeze=False)
+    ext = np.ptp(np.asarray(panels[0][1])[:, [0, 2]], axis=0) if len(panels[0][1]) else np.ones(2)
+    if ext[0] > 2.5 * max(ext[1], 1e-6):  # a long scene: panels stacked
+        fig, axes = plt.subplots(len(panels), 1, figsize=(11, 2.2 + 2.4 * len(panels)), squeeze=False)
+        axes = axes.T
+    else:
+        fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 4.6), squeeze=False)
     rng = np.random.default_rng(0)
     sc = None
     for ax, (label, pts, dist) in zip(axes[0], panels, strict=True):

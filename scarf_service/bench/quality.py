@@ -79,9 +79,8 @@ class SceneSpec:
 
 @dataclass(frozen=True)
 class QualitySize:
-    """What one ``--size`` runs. ``mvs``: scene -> number of leading frames mapped with MVS depth (MVS costs
-    tens of seconds per batch on this CPU), each compared with raw sensor depth on the same frames when the
-    scene is real."""
+    """What one ``--size`` runs. ``mvs``: scene -> number of leading frames mapped with MVS depth (when fewer
+    than the scene's, a real scene is also mapped with raw sensor depth on the same frames)."""
 
     scenes: tuple[SceneSpec, ...]
     batch_sizes: tuple[int, ...]
@@ -104,7 +103,7 @@ SIZES: dict[str, QualitySize] = {
                 _synthetic("corridor", 232, 41),  # 10 m of the corridor, 0.25 m apart
                 _synthetic("open", 374, 41, voxel=VOXEL_OUTDOOR),  # 12 m of the open loop, 0.3 m apart
                 SceneSpec("7scenes", f"{SEVEN_SCENES_DIR}?stride=7", 46, gt_stride=4, real=True)),  # 0.7 s apart
-        batch_sizes=(6, 11), resolution=252, mvs={"7scenes": 16},
+        batch_sizes=(6, 11), resolution=252, mvs={"room": 45, "corridor": 41, "open": 41, "7scenes": 46},
         error_map_scenes=("room", "corridor", "open", "7scenes")),
 }
 
@@ -346,9 +345,10 @@ def bench_quality(size: str = "default", out: Path | None = None, *, work: Path 
                 no_depth = [dataclasses.replace(f, depth=None, confidence=None) for f in part.frames]
                 run = map_frames(no_depth, root / f"run{k:03d}", _config(6, spec.resolution, depth_source="mvs"),
                                  name=f"{sc.name} mvs")
-                res["chunkwise"][sc.name][f"mvs (first {n} frames)"] = m = evaluate_run(run, part)
+                label = "mvs" if n >= len(scene.frames) else f"mvs (first {n} frames)"
+                res["chunkwise"][sc.name][label] = m = evaluate_run(run, part)
                 _log(f"{sc.name} mvs: {m['chunks']['mean']} ({run.seconds:.0f} s)")
-                if sc.real:
+                if sc.real and n < len(scene.frames):
                     k += 1
                     run = map_frames(part.frames, root / f"run{k:03d}", _config(6, spec.resolution),
                                      name=f"{sc.name} kinect prefix")

@@ -4,19 +4,18 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
-import uuid
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
 
-from fastapi import FastAPI, Request, Response
+from fastapi import FastAPI
 from fastapi.responses import HTMLResponse, RedirectResponse
 
 from scarf_service import __version__, metrics
 from scarf_service.config import Settings, get_settings
 from scarf_service.errors import ConfigError
 from scarf_service.http import errors
+from scarf_service.http.middleware import RequestContextMiddleware
 from scarf_service.http.routes import events, keyframes, maps, ops, submaps, trajectory
 from scarf_service.jobs import queue as jobs_queue
 from scarf_service.jobs.events import EventBus
@@ -24,8 +23,6 @@ from scarf_service.jobs.queue import EmbeddedQueue, JobHandler, JobQueue
 from scarf_service.jobs.reconcile import reconcile
 from scarf_service.jobs.service import MapService
 from scarf_service.jobs.tasks import JobRunner
-from scarf_service.logs import request_id_var
-from scarf_service.metrics import HTTP_LATENCY, HTTP_REQUESTS
 from scarf_service.storage.local import LocalStorage
 from scarf_service.storage.repository import MapRepository
 
@@ -101,26 +98,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.tenant_keys = keys
     errors.install(app)
 
-    @app.middleware("http")
-    async def request_context(request: Request, call_next):  # type: ignore[no-untyped-def]
-        rid = request.headers.get("x-request-id") or uuid.uuid4().hex[:16]
-        token = request_id_var.set(rid[:64])
-        t0 = time.perf_counter()
-        status = 500
-        try:
-            response: Response = await call_next(request)
-            status = response.status_code
-            response.headers["X-Request-ID"] = rid[:64]
-            return response
-        finally:
-            dt = time.perf_counter() - t0
-            route = request.scope.get("route")
-            path = getattr(route, "path", "unmatched")
-            HTTP_REQUESTS.labels(request.method, path, str(status)).inc()
-            HTTP_LATENCY.labels(request.method, path).observe(dt)
-            if path not in ("/healthz", "/metrics"):
-                log.info("%s %s %d %.1f ms", request.method, request.url.path, status, dt * 1e3)
-            request_id_var.reset(token)
+    app.add_middleware(RequestContextMiddleware)
 
     for r in (maps.router, keyframes.router, trajectory.router, submaps.router, events.router, ops.router):
         app.include_router(r)

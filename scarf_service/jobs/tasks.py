@@ -255,7 +255,10 @@ class JobRunner:
             srec2.error = None
             srec2.point_count = len(sm.points)
             srec2.timings = {k: round(v, 4) for k, v in sm.timings.items()}
-            srec2.diagnostics = sm.diagnostics
+            srec2.diagnostics = {  # a summary: the full diagnostics stay in the submap's npz, not in state.json
+                "depth_source": sm.diagnostics.get("depth_source"), "frame_scales": sm.frame_scales.tolist(),
+                "frame_opt": (sm.diagnostics.get("frame_opt") or {}).get("reason"),
+                "fused_fraction": (sm.diagnostics.get("fusion") or {}).get("fused_fraction")}
             srec2.version += 1
             state.map_version += 1
             sess = state.sessions.get(srec2.session)
