@@ -77,7 +77,7 @@ def load_dataset(source: str, **options: Any) -> Dataset:
     from scarf_service.datasets.tum import TUMDataset, is_tum_folder
 
     if is_7scenes_folder(path):
-        _check_options("7-Scenes", opts, _FOLDER_OPTIONS)
+        _check_options("7-Scenes", opts, _FOLDER_OPTIONS | {"color_focal"})
         return SevenScenesDataset(path, **opts)
     if is_tum_folder(path):
         _check_options("TUM", opts, _TUM_OPTIONS)

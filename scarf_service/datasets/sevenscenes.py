@@ -21,6 +21,11 @@ from scarf_service.io.trajectory import read_7scenes_pose
 SEVENSCENES_FPS = 30.0
 SEVENSCENES_DEPTH_SCALE = 1000.0  # uint16 units per metre
 SEVENSCENES_DEPTH_INVALID = 65535
+#: Focal length (px) of the Kinect v1 colour camera. The shipped ``camera-intrinsics.txt`` (f = 585) is the
+#: depth camera's; with it the colour images disagree with the metric poses by ~10 % in scale: plane-sweep
+#: MVS on the colour images comes out ~9 % too far (~0 with 525) and the frame-scale optimization pulls
+#: clean Kinect depth up by 5-9 % (~0 with 525), both measured on this sequence.
+SEVENSCENES_COLOR_FOCAL = 525.0
 
 
 def is_7scenes_folder(path: str | Path) -> bool:
@@ -50,10 +55,14 @@ def read_depth_png(path: Path, scale: float, invalid: int | None = None) -> np.n
 class SevenScenesDataset(SequenceDataset):
     """A 7-Scenes folder. ``start``/``stride``/``frames`` select from the sorted available frames
     (``frames=None``: all). ``depth``: "sensor" (Kinect depth, also ``depth_gt``) or "none".
-    ``drift`` (m per metre) > 0 gives drifted mapper poses (``sim.drift``), GT in ``T_world_cam_gt``."""
+    ``drift`` (m per metre) > 0 gives drifted mapper poses (``sim.drift``), GT in ``T_world_cam_gt``.
+    ``color_focal``: the colour camera's focal length (px); the sensor depth is resampled onto the colour
+    camera's pixel grid (same centre and orientation, nearest neighbour; pixels the depth camera does not see
+    are 0). ``None`` keeps the shipped K for both."""
 
     def __init__(self, root: str | Path, *, start: int = 0, stride: int = 1, frames: int | None = None,
-                 depth: str = "sensor", drift: float = 0.0, seed: int = 0, session: str = "default") -> None:
+                 depth: str = "sensor", drift: float = 0.0, seed: int = 0, session: str = "default",
+                 color_focal: float | None = SEVENSCENES_COLOR_FOCAL) -> None:
         self.root = Path(root)
         if not is_7scenes_folder(self.root):
             raise InvalidInputError(f"{self.root} is not a 7-Scenes folder (needs camera-intrinsics.txt and "
@@ -82,7 +91,19 @@ class SevenScenesDataset(SequenceDataset):
         self.numbers = nums[sel]
         first = read_rgb(self._color[0])
         H, W = first.shape[:2]
-        self.camera = Camera.pinhole(K, W, H)
+        self.depth_camera = Camera.pinhole(K, W, H)
+        Kc = K.copy()
+        if color_focal is not None:
+            if not (np.isfinite(color_focal) and color_focal > 0):
+                raise InvalidInputError(f"7-Scenes color_focal must be a positive focal length, got {color_focal}")
+            Kc[0, 0] = Kc[1, 1] = float(color_focal)
+        self.camera = Camera.pinhole(Kc, W, H)
+        self._depth_maps = None
+        if not np.allclose(Kc, K):
+            v, u = np.mgrid[0:H, 0:W].astype(np.float32)
+            map_x = (u - Kc[0, 2]) * np.float32(K[0, 0] / Kc[0, 0]) + np.float32(K[0, 2])
+            map_y = (v - Kc[1, 2]) * np.float32(K[1, 1] / Kc[1, 1]) + np.float32(K[1, 2])
+            self._depth_maps = (map_x.astype(np.float32), map_y.astype(np.float32))
         self.timestamps = self.numbers / SEVENSCENES_FPS
         self.poses_gt = np.stack([read_7scenes_pose(self._path(n, "pose.txt")) for n in self.numbers])
         if drift > 0:
@@ -102,6 +123,9 @@ class SevenScenesDataset(SequenceDataset):
         if self.depth_mode == "sensor":
             depth = read_depth_png(self._path(num, "depth.png"), SEVENSCENES_DEPTH_SCALE,
                                    SEVENSCENES_DEPTH_INVALID)
+            if self._depth_maps is not None:  # onto the colour camera's grid (z is unchanged: same centre)
+                depth = cv2.remap(depth, *self._depth_maps, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                                  borderValue=0.0)
         return FrameRecord(keyframe_id=f"frame-{num:06d}", timestamp=float(self.timestamps[i]),
                            camera=self.camera, T_world_cam=self.poses[i].copy(), image=img, depth=depth,
                            T_world_cam_gt=self.poses_gt[i].copy(), depth_gt=depth, session=self.session,

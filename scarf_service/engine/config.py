@@ -35,6 +35,9 @@ class MapConfig(BaseModel):
     huber_k: float = Field(0.1, gt=0, description="robust kernel width of the scale residuals")
     frame_scale_opt: bool = True
     frame_scale_anchor: bool = Field(True, description="pin the middle frame's scale (metric depth sources)")
+    frame_scale_min_gain: float = Field(
+        0.15, ge=0, lt=1, description="keep s = 1 unless the solved scales lower the median match residual by "
+                                      "at least this fraction (consistent depth needs no correction)")
     submap_scale_opt: bool = True
     point_fusion: bool = True
     processing_resolution: int = Field(504, ge=56, le=2016, description="long side in pixels (multiple of 14)")

@@ -167,10 +167,20 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
             res = optimize_frame_scales(depth, valid, K, batch.T_world_cam, pair_matches, huber_k=config.huber_k,
                                         anchor=n // 2 if config.frame_scale_anchor else None)
         scales = np.asarray(res.scales, np.float64)
+        before = float(res.residual_before.get("median", float("nan")))
+        after = float(res.residual_after.get("median", float("nan")))
+        gain = 1.0 - after / before if before > 0 and np.isfinite(after) else 0.0
+        gated = bool(np.any(scales != 1.0)) and gain < config.frame_scale_min_gain
+        if gated:
+            # Model selection: depth that is already consistent (sensor depth; measured on 7-Scenes Kinect
+            # frames: gain -0.13..0.07, against 0.36..0.73 with simulated GFM errors) keeps s = 1, so the
+            # optimizer does not fit registration noise.
+            scales = np.ones(n)
         diagnostics["frame_opt"] = {
             "scales": scales.tolist(), "reason": res.reason, "iterations": res.iterations,
             "n_matches": res.n_matches, "n_inliers": res.n_inliers,
             "residual_before": res.residual_before, "residual_after": res.residual_after,
+            "gain": gain, "applied": not gated,
         }
         depth = depth * scales[:, None, None].astype(np.float32)
     conf = np.where(valid, prediction.confidence, 0.0).astype(np.float32)

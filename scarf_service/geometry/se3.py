@@ -10,7 +10,7 @@ import numpy as np
 
 from scarf_service.errors import GeometryError
 
-ORTHONORMAL_TOL = 1e-4
+ORTHONORMAL_TOL = 1e-3  # real pose files (7-Scenes) are orthonormal to ~1e-4 only
 QUAT_UNIT_TOL = 1e-3
 
 

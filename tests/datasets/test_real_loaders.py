@@ -31,7 +31,15 @@ def test_7scenes_redkitchen() -> None:
     f = ds.frame(1)
     assert f.keyframe_id == "frame-000003"
     assert f.image.shape == (480, 640, 3) and f.image.dtype == np.uint8
-    assert (f.camera.fx, f.camera.fy, f.camera.cx, f.camera.cy) == (585.0, 585.0, 320.0, 240.0)
+    # the colour camera's focal length; the shipped K (585) is the depth camera's, whose depth is resampled
+    assert (f.camera.fx, f.camera.fy, f.camera.cx, f.camera.cy) == (525.0, 525.0, 320.0, 240.0)
+    assert ds.depth_camera.fx == 585.0
+    raw_depth = cv2.imread(str(REDKITCHEN / "frame-000003.depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32)
+    assert f.depth[240, 320] == pytest.approx(raw_depth[240, 320] / 1000.0)  # the centre ray is shared
+    u = 320 + 100  # 100 px right of the centre in colour = 100 * 585 / 525 px in the depth image
+    assert f.depth[240, u] == pytest.approx(raw_depth[240, round(320 + 100 * 585 / 525)] / 1000.0)
+    same = load_dataset(f"{REDKITCHEN}?frames=2&color_focal=585").frame(1)
+    np.testing.assert_array_equal(same.depth, np.where(raw_depth == 65535, 0, raw_depth) / 1000.0)
     assert f.depth is not None and f.depth.dtype == np.float32
     v = f.depth[f.depth > 0]
     assert 0.3 < np.median(v) < 4.5 and v.max() < 10.0  # metres, 65535 removed

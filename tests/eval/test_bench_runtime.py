@@ -36,3 +36,24 @@ def test_bench_runtime_small_writes_tables(tmp_path: Path) -> None:
     md = (tmp_path / "runtime.md").read_text()
     for text in ("frame-scale optimization", "fusion", "window optimization", "server peak RSS", "| total |"):
         assert text in md, text
+
+
+def test_bench_cli_dispatches_external_suites(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+    import types
+
+    from scarf_service.bench import cli as bench_cli
+    from scarf_service.errors import ConfigError
+
+    fake = types.ModuleType("fake_suite")
+    fake.bench_fake = lambda size: {"size": size, "value": 1}  # type: ignore[attr-defined]
+    fake.markdown = lambda res: f"| size | {res['size']} |\n"  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "fake_suite", fake)
+    monkeypatch.setitem(bench_cli.EXTERNAL_SUITES, "service", ("fake_suite", "bench_fake", "markdown"))
+    args = build_parser().parse_args(["bench", "service", "--size", "small", "--out", str(tmp_path)])
+    assert args.func(args) == 0
+    assert json.loads((tmp_path / "service.json").read_text()) == {"size": "small", "value": 1}
+    assert (tmp_path / "service.md").read_text() == "| size | small |\n"
+    monkeypatch.setitem(bench_cli.EXTERNAL_SUITES, "service", ("no_such_module_here", "bench_fake", "markdown"))
+    with pytest.raises(ConfigError, match="not available"):
+        bench_cli.run_bench(args)
