@@ -140,6 +140,13 @@ class SubmapCounts(BaseModel):
     failed: int
 
 
+class JobCounts(BaseModel):
+    """Jobs of one map by kind (depth, submap, map, assemble): queued and running right now."""
+
+    queued: dict[str, int] = Field(default_factory=dict)
+    running: dict[str, int] = Field(default_factory=dict)
+
+
 class MapStatus(BaseModel):
     map_id: str
     name: str | None
@@ -150,6 +157,7 @@ class MapStatus(BaseModel):
     map_version: int
     trajectory_version: int
     idle: bool
+    jobs: JobCounts = Field(default_factory=JobCounts, description="what is queued and running for this map")
     last_error: str | None = None
 
 

@@ -34,6 +34,7 @@ from scarf_service.jobs.kinds import DEPTH, MAP, SUBMAP
 from scarf_service.jobs.queue import Job, JobQueue
 from scarf_service.jobs.tasks import JobRunner, current_pose
 from scarf_service.schemas import (
+    JobCounts,
     KeyframeCounts,
     KeyframeMeta,
     KeyframeOut,
@@ -112,13 +113,15 @@ class MapService:
         counts = {k: 0 for k in ("pending", "processing", "done", "failed")}
         for s in st.submaps.values():
             counts[s.state] += 1
-        idle = (tenant, map_id) not in self.queue.busy_maps() and counts["pending"] == 0 \
-            and counts["processing"] == 0
+        jobs = self.queue.map_jobs(tenant, map_id)
+        busy = any(jobs["queued"].values()) or any(jobs["running"].values()) \
+            or (tenant, map_id) in self.queue.busy_maps()
+        idle = not busy and counts["pending"] == 0 and counts["processing"] == 0
         return MapStatus(
             map_id=map_id, name=rec.name, config=rec.config, created_at=rec.created_at,
             keyframes=KeyframeCounts(received=st.keyframes_received, selected=st.keyframes_selected),
             submaps=SubmapCounts(total=len(st.submaps), **counts), map_version=st.map_version,
-            trajectory_version=st.trajectory_version, idle=idle, last_error=st.last_error,
+            trajectory_version=st.trajectory_version, idle=idle, jobs=JobCounts(**jobs), last_error=st.last_error,
         )
 
     def delete_map(self, tenant: str, map_id: str) -> None:
