@@ -174,22 +174,10 @@ class SubmapOut(BaseModel):
     error: str | None = None
 
 
-class TrajectoryPose(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class TrajectoryPose(PoseIn):
+    """A corrected camera-to-world pose of one keyframe (the fields and checks of ``PoseIn``)."""
 
     keyframe_id: str
-    position: list[float] = Field(..., min_length=3, max_length=3)
-    orientation_xyzw: list[float] = Field(..., min_length=4, max_length=4)
-
-    @field_validator("position")
-    @classmethod
-    def _pos(cls, v: list[float]) -> list[float]:
-        return check_position(v)
-
-    @field_validator("orientation_xyzw")
-    @classmethod
-    def _quat(cls, v: list[float]) -> list[float]:
-        return unit_quaternion(v)
 
 
 class LoopClosure(BaseModel):
