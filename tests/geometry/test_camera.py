@@ -191,6 +191,14 @@ FISHEYE_CAMS = [
 _CRIT = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
 
 
+def _cv2_undistort(src: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """cv2.undistortPoints with our iteration criteria: OpenCV 5 takes ``criteria=``; OpenCV 4 has it in
+    ``undistortPointsIter`` (R = identity, P = None)."""
+    if hasattr(cv2, "undistortPointsIter"):
+        return cv2.undistortPointsIter(src, K, D, None, None, _CRIT)
+    return cv2.undistortPoints(src, K, D, criteria=_CRIT)
+
+
 def _points_in_front(n: int, seed: int, max_tan: float) -> np.ndarray:
     rng = np.random.default_rng(seed)
     xy = rng.uniform(-max_tan, max_tan, size=(n, 2))
@@ -213,7 +221,7 @@ def test_opencv_model_matches_cv2(cam: Camera) -> None:
     # OpenCV's fixed-point undistortion stalls near a fold of the radial polynomial (there our Newton
     # inverse is still exact, see above): compare where it converges, inside half the fold radius².
     sel = r2[valid] < 0.5 * max_valid_radius2(cam)
-    und = cv2.undistortPoints(uv[valid][sel][:, None], cam.K, np.array(cam.distortion), criteria=_CRIT)[:, 0]
+    und = _cv2_undistort(uv[valid][sel][:, None], cam.K, np.array(cam.distortion))[:, 0]
     np.testing.assert_allclose(rays[sel, :2] * [cam.fx, cam.fy], und * [cam.fx, cam.fy], atol=1e-6)
     # Behind the camera never projects.
     assert not project(cam, -p)[1].any()
