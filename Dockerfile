@@ -38,7 +38,8 @@ ENV PATH=/opt/venv/bin:$PATH \
     SCARF_DATA_DIR=/data \
     SCARF_HOST=0.0.0.0 \
     SCARF_PORT=8000 \
-    SCARF_LOG_FORMAT=json
+    SCARF_LOG_FORMAT=json \
+    NUMPY_MADVISE_HUGEPAGE=0
 USER scarf
 WORKDIR /home/scarf
 VOLUME ["/data"]
