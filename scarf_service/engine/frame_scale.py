@@ -233,6 +233,20 @@ def _gather(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T: np.ndarray,
                      T[fj, :3, 2].T.copy(), wts, pair)
 
 
+def _relative_core(ms: _MatchSet, sI: np.ndarray, sJ: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The depth-relative residual at per-match scales ``sI``, ``sJ`` (M,): (r (3, M), sA, sB (3, M) the
+    scaled rotated rays, hI, hJ (M,) half the scaled depths, invD (M,) = 1 / (hI + hJ))."""
+    sA = sI * ms.A
+    sB = sJ * ms.B
+    hI = 0.5 * sI * ms.dI
+    hJ = 0.5 * sJ * ms.dJ
+    invD = 1.0 / (hI + hJ)
+    r = sA - sB
+    r += ms.dt
+    r *= invD
+    return r, sA, sB, hI, hJ, invD
+
+
 def _residuals(ms: _MatchSet, a: np.ndarray, formulation: str, jacobians: bool = True
                ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Residuals ``(dim, M)`` at log-scales ``a`` (indexed like ms.fi/ms.fj) and their derivatives with
@@ -249,14 +263,7 @@ def _residuals(ms: _MatchSet, a: np.ndarray, formulation: str, jacobians: bool =
             return r, None, None
         return r, sA, -sB
     if formulation == "relative":
-        sA = sI * ms.A
-        sB = sJ * ms.B
-        hI = 0.5 * sI * ms.dI
-        hJ = 0.5 * sJ * ms.dJ
-        invD = 1.0 / (hI + hJ)
-        r = sA - sB
-        r += ms.dt
-        r *= invD
+        r, sA, sB, hI, hJ, invD = _relative_core(ms, sI, sJ)
         if not jacobians:
             return r, None, None
         jI = sA - r * hI
@@ -361,16 +368,7 @@ class _Objective:
         """Relative residuals with the least-squares offsets: (r, sA, sB, hI, hJ, invD, offset cost)."""
         ms = self.ms
         a = np.clip(a, -MAX_ABS_LOG_SCALE, MAX_ABS_LOG_SCALE)
-        sI = np.exp(a)[ms.fi]
-        sJ = np.exp(a)[ms.fj]
-        sA = sI * ms.A
-        sB = sJ * ms.B
-        hI = 0.5 * sI * ms.dI
-        hJ = 0.5 * sJ * ms.dJ
-        invD = 1.0 / (hI + hJ)
-        r = sA - sB
-        r += ms.dt
-        r *= invD
+        r, sA, sB, hI, hJ, invD = _relative_core(ms, np.exp(a)[ms.fi], np.exp(a)[ms.fj])
         wm = self.base_w * self.inv_sigma**2 * invD
         h = np.bincount(ms.pair, wm * invD, self.n_pairs) + self.inv_tsig2
         delta = -self._bincount3(wm * r) / h  # (3, P) metres, world frame
