@@ -365,7 +365,19 @@ class _Objective:
         return np.bincount(self._idx3, weights.ravel(), 3 * self.n_pairs).reshape(3, self.n_pairs)
 
     def _relative_terms(self, a: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Relative residuals with the least-squares offsets: (r, sA, sB, hI, hJ, invD, offset cost)."""
+        """Relative residuals with the least-squares offsets: (r, sA, sB, hI, hJ, invD, offset cost).
+
+        Memoized for the last ``a``: GTSAM evaluates the error at an accepted step and then linearizes at
+        the same values. Callers only read the returned arrays."""
+        key = np.asarray(a, np.float64).tobytes()
+        cached = getattr(self, "_memo", None)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        terms = self._relative_terms_at(a)
+        self._memo = (key, terms)
+        return terms
+
+    def _relative_terms_at(self, a: np.ndarray) -> tuple[np.ndarray, ...]:
         ms = self.ms
         a = np.clip(a, -MAX_ABS_LOG_SCALE, MAX_ABS_LOG_SCALE)
         r, sA, sB, hI, hJ, invD = _relative_core(ms, np.exp(a)[ms.fi], np.exp(a)[ms.fj])
