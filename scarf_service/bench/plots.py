@@ -28,6 +28,18 @@ def _plt():  # type: ignore[no-untyped-def]
     return plt
 
 
+def _save(plt, fig, path: Path, title: str, *, tight: bool) -> Path:  # type: ignore[no-untyped-def]
+    """Title, layout, write ``path`` (folders created) and close the figure."""
+    if title:
+        fig.suptitle(title)
+    if tight:
+        fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def error_map(path: Path, panels: Sequence[tuple[str, np.ndarray, np.ndarray]], *, title: str = "",
               clip: float = ERROR_MAP_CLIP) -> Path:
     """One top-down panel per (label, points (P, 3) world m, distance to GT (P,) m); writes ``path``."""
@@ -56,12 +68,7 @@ def error_map(path: Path, panels: Sequence[tuple[str, np.ndarray, np.ndarray]], 
     if sc is not None:
         cb = fig.colorbar(sc, ax=axes[0].tolist(), shrink=0.85)
         cb.set_label(f"distance to ground truth (m, clipped at {clip:g})")
-    if title:
-        fig.suptitle(title)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path, title, tight=False)
 
 
 def chunk_error_bars(path: Path, runs: Sequence[tuple[str, Sequence[dict]]], *, title: str = "") -> Path:
@@ -86,13 +93,7 @@ def chunk_error_bars(path: Path, runs: Sequence[tuple[str, Sequence[dict]]], *, 
     ax_p.set_yticklabels([])
     ax_e.set_xlabel("reconstruction error per chunk (cm)")
     ax_p.set_xlabel("precision per chunk (%, 3 cm)")
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path, title, tight=True)
 
 
 def ablation_bars(path: Path, results: dict[str, dict[str, dict]], rows: Sequence[str], *, title: str = "") -> Path:
@@ -113,10 +114,4 @@ def ablation_bars(path: Path, results: dict[str, dict[str, dict]], rows: Sequenc
         ax.set_ylabel(lab)
         ax.grid(axis="y", alpha=0.3)
     ax_p.legend(fontsize=7)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path, title, tight=True)

@@ -108,3 +108,13 @@ def travelled_distance(T_world_cam: np.ndarray) -> np.ndarray:
     p = np.asarray(T_world_cam, np.float64)[:, :3, 3]
     steps = np.linalg.norm(np.diff(p, axis=0), axis=1)
     return np.concatenate([[0.0], np.cumsum(steps)])
+
+
+def check_folder_options(kind: str, start: int, stride: int, frames: int | None, depth: str) -> str:
+    """Validate the options every folder loader takes; returns the depth mode ("sensor" or "none")."""
+    if stride < 1 or start < 0 or (frames is not None and frames < 1):
+        raise InvalidInputError(f"{kind} options need start >= 0, stride >= 1, frames >= 1; got "
+                                f"start={start}, stride={stride}, frames={frames}")
+    if depth not in ("sensor", "none", "gt"):
+        raise InvalidInputError(f"{kind} depth option must be 'sensor' or 'none', got {depth!r}")
+    return "none" if depth == "none" else "sensor"

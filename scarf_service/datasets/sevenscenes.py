@@ -13,7 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from scarf_service.datasets.base import FrameRecord, SequenceDataset
+from scarf_service.datasets.base import FrameRecord, SequenceDataset, check_folder_options
 from scarf_service.errors import InvalidInputError
 from scarf_service.geometry.camera import Camera
 from scarf_service.io.trajectory import read_7scenes_pose
@@ -67,14 +67,10 @@ class SevenScenesDataset(SequenceDataset):
         if not is_7scenes_folder(self.root):
             raise InvalidInputError(f"{self.root} is not a 7-Scenes folder (needs camera-intrinsics.txt and "
                                     "frame-XXXXXX.color.jpg)")
-        if stride < 1 or start < 0 or (frames is not None and frames < 1):
-            raise InvalidInputError(f"7-Scenes options need start >= 0, stride >= 1, frames >= 1; got "
-                                    f"start={start}, stride={stride}, frames={frames}")
-        if depth not in ("sensor", "none", "gt"):
-            raise InvalidInputError(f"7-Scenes depth option must be 'sensor' or 'none', got {depth!r}")
+        depth_mode = check_folder_options("7-Scenes", start, stride, frames, depth)
         self.name = f"7scenes:{self.root.name}"
         self.session = session
-        self.depth_mode = "none" if depth == "none" else "sensor"
+        self.depth_mode = depth_mode
         K = np.loadtxt(self.root / "camera-intrinsics.txt")
         if K.shape != (3, 3):
             raise InvalidInputError(f"{self.root}/camera-intrinsics.txt must hold a 3x3 matrix, got {K.shape}"

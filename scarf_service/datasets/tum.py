@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scarf_service.datasets.base import FrameRecord, SequenceDataset
+from scarf_service.datasets.base import FrameRecord, SequenceDataset, check_folder_options
 from scarf_service.datasets.sevenscenes import read_depth_png, read_rgb
 from scarf_service.errors import InvalidInputError
 from scarf_service.geometry.camera import Camera
@@ -88,14 +88,10 @@ class TUMDataset(SequenceDataset):
         if not is_tum_folder(self.root):
             raise InvalidInputError(
                 f"{self.root} is not a TUM RGB-D folder (needs rgb.txt, depth.txt, groundtruth.txt)")
-        if stride < 1 or start < 0 or (frames is not None and frames < 1):
-            raise InvalidInputError(f"TUM options need start >= 0, stride >= 1, frames >= 1; got "
-                                    f"start={start}, stride={stride}, frames={frames}")
-        if depth not in ("sensor", "none", "gt"):
-            raise InvalidInputError(f"TUM depth option must be 'sensor' or 'none', got {depth!r}")
+        depth_mode = check_folder_options("TUM", start, stride, frames, depth)
         self.name = f"tum:{self.root.name}"
         self.session = session
-        self.depth_mode = "none" if depth == "none" else "sensor"
+        self.depth_mode = depth_mode
         t_rgb, f_rgb = read_file_list(self.root / "rgb.txt")
         t_dep, f_dep = read_file_list(self.root / "depth.txt")
         t_gt, T_gt = read_tum(self.root / "groundtruth.txt")

@@ -37,6 +37,13 @@ def _fsync_dir(path: Path) -> None:
         os.close(dfd)
 
 
+def _storage_error(e: OSError, what: str) -> StorageError:
+    """A failed write as the StorageError the HTTP layer maps to 507."""
+    if e.errno == errno.ENOSPC:
+        return StorageError("storage is full (no space left on device)")
+    return StorageError(f"cannot write {what}: {e.strerror}")
+
+
 class LocalStorage(Storage):
     """Keys map to files under ``root``. Safe for several processes on one filesystem."""
 
@@ -70,9 +77,7 @@ class LocalStorage(Storage):
         except OSError as e:
             with contextlib.suppress(OSError):
                 os.unlink(tmp)
-            if e.errno == errno.ENOSPC:
-                raise StorageError("storage is full (no space left on device)") from e
-            raise StorageError(f"cannot write {key}: {e.strerror}") from e
+            raise _storage_error(e, key) from e
 
     def put_many(self, items: list[tuple[str, bytes]]) -> None:
         """Every temp file written and fsynced in parallel; then, folder by folder in the given order, the renames
@@ -119,9 +124,7 @@ class LocalStorage(Storage):
             for tmp in tmps:
                 with contextlib.suppress(OSError):
                     os.unlink(tmp)
-            if e.errno == errno.ENOSPC:
-                raise StorageError("storage is full (no space left on device)") from e
-            raise StorageError(f"cannot write {items[0][0] if items else ''}…: {e.strerror}") from e
+            raise _storage_error(e, f"{items[0][0] if items else ''}…") from e
 
     def get_bytes(self, key: str) -> bytes:
         return self._path(key).read_bytes()
