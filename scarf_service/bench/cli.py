@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import inspect
 import json
 import sys
 from pathlib import Path
@@ -32,7 +33,7 @@ def _external(suite: str, size: str, out: Path) -> str:
     fn = getattr(mod, fn_name, None)
     if fn is None:
         raise ConfigError(f"benchmark suite {suite!r}: {mod_name} has no {fn_name}()")
-    res = fn(size=size)
+    res = fn(size=size, out=out) if "out" in inspect.signature(fn).parameters else fn(size=size)
     md_fn = getattr(mod, md_name, None)
     text = md_fn(res) if callable(md_fn) and isinstance(res, dict) else "```\n" + json.dumps(res, indent=2) + "\n```\n"
     (out / f"{suite}.json").write_text(json.dumps(res, indent=1, default=str) + "\n")

@@ -3,7 +3,8 @@
 - ``error_map``: reconstructed points seen from above (world x-z plane; y points down in every dataset
   here), coloured by their distance to the ground truth, for several runs side by side;
 - ``chunk_error_bars``: per-chunk reconstruction error (and precision) of several runs;
-- ``ablation_bars``: precision and error of the ablation rows, one group per scene.
+- ``ablation_bars``: precision and error of the ablation rows, one group per scene;
+- ``latency_timeline``: upload latency percentiles over an open-loop run (``scarf bench service``).
 """
 
 from __future__ import annotations
@@ -114,4 +115,24 @@ def ablation_bars(path: Path, results: dict[str, dict[str, dict]], rows: Sequenc
         ax.set_ylabel(lab)
         ax.grid(axis="y", alpha=0.3)
     ax_p.legend(fontsize=7)
+    return _save(plt, fig, path, title, tight=True)
+
+
+def latency_timeline(path: Path, timeline: Sequence[dict], *, targets: dict[str, float] | None = None,
+                     title: str = "") -> Path:
+    """Upload latency over the run: p50 / p99 / max per window (``timeline`` rows: t_s, p50_ms, p99_ms,
+    max_ms), log scale, with the target lines (``{"p50 target": 20.0, ...}`` in ms)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    t = [r["t_s"] for r in timeline]
+    for key, label, style in (("max_ms", "max", ":"), ("p99_ms", "p99", "-"), ("p50_ms", "p50", "-")):
+        ax.plot(t, [r[key] for r in timeline], style, label=label, lw=1.6 if key != "max_ms" else 1.0)
+    for label, ms in (targets or {}).items():
+        ax.axhline(ms, color="0.4", lw=0.8, ls="--")
+        ax.text(t[-1] if t else 0, ms, f" {label}", va="bottom", ha="right", fontsize=8, color="0.3")
+    ax.set_yscale("log")
+    ax.set_xlabel("scheduled send time (s)")
+    ax.set_ylabel("latency (ms)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(loc="upper left", fontsize=8)
     return _save(plt, fig, path, title, tight=True)

@@ -1,7 +1,8 @@
 """`scarf bench service`: the REST API's own figures, with processing queued (no workers run).
 
 One server (`scarf serve`, a subprocess, ``SCARF_EMBEDDED_WORKERS=0`` and a large ``SCARF_MAX_QUEUE_DEPTH`` so that
-submap jobs only queue) and a load generator in another process (httpx + asyncio):
+submap jobs only queue) and a load generator in another process (asyncio streams with pre-built requests, so
+that the generator takes little of the CPU the server shares with it):
 
 1. open loop: ``robots`` simulated robots, each with its own map, each uploading a 640x480 JPEG keyframe with
    metadata at ``rate_hz`` for ``duration_s`` on a fixed schedule (latency counted from the scheduled send time,
@@ -91,69 +92,154 @@ def _multipart(meta: bytes, image: bytes) -> bytes:
         "Content-Type: image/jpeg\r\n\r\n".encode(), image, f"\r\n--{BOUNDARY}--\r\n".encode()])
 
 
-HEADERS = {"content-type": f"multipart/form-data; boundary={BOUNDARY}"}
+CONTENT_TYPE = f"multipart/form-data; boundary={BOUNDARY}"
+
+
+class _Connection:
+    """A minimal HTTP/1.1 keep-alive client over asyncio streams: a request is two writes, a response one
+    header read and one body read. The load generator shares the cores with the server, so it must cost
+    little CPU per request (httpx costs about 1 ms of CPU per upload; this about 0.1 ms)."""
+
+    def __init__(self, host: str, port: int) -> None:
+        self.host, self.port = host, port
+        self.reader: asyncio.StreamReader | None = None
+        self.writer: asyncio.StreamWriter | None = None
+
+    async def request(self, method: str, path: str, body: bytes, content_type: str, timeout: float) -> int:
+        """Send one request and read its response; returns the status code (0: no answer within ``timeout``
+        or the connection failed, after which the next request opens a new connection)."""
+        try:
+            return await asyncio.wait_for(self._request(method, path, body, content_type), timeout)
+        except (TimeoutError, OSError, asyncio.IncompleteReadError, ValueError):
+            self.close()
+            return 0
+
+    async def _request(self, method: str, path: str, body: bytes, content_type: str) -> int:
+        if self.writer is None:
+            self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
+        assert self.reader is not None
+        self.writer.write(f"{method} {path} HTTP/1.1\r\nhost: {self.host}:{self.port}\r\n"
+                          f"content-type: {content_type}\r\ncontent-length: {len(body)}\r\n\r\n".encode())
+        self.writer.write(body)
+        await self.writer.drain()
+        head = await self.reader.readuntil(b"\r\n\r\n")
+        lines = head.decode("latin-1").split("\r\n")
+        status = int(lines[0].split(" ", 2)[1])
+        fields = dict(ln.lower().split(": ", 1) for ln in lines[1:] if ": " in ln)
+        if "chunked" in fields.get("transfer-encoding", ""):
+            raise ValueError("chunked responses are not expected here")
+        await self.reader.readexactly(int(fields.get("content-length", "0")))
+        if fields.get("connection") == "close":
+            self.close()
+        return status
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+        self.reader = self.writer = None
+
+
+def _host_port(url: str) -> tuple[str, int]:
+    hostport = url.split("://", 1)[1].rstrip("/")
+    host, port = hostport.rsplit(":", 1)
+    return host, int(port)
 
 
 async def _open_loop(url: str, maps: list[str], images: list[bytes], rate_hz: float, duration_s: float) -> dict:
     """Each robot sends on a fixed timetable over its own connection; latency is counted from the scheduled
     send time, so a late answer also delays (and is charged to) the uploads queued behind it."""
-    limits = httpx.Limits(max_connections=len(maps), max_keepalive_connections=len(maps))
-    async with httpx.AsyncClient(base_url=url, timeout=60, limits=limits) as c:
-        lat: list[float] = []
-        codes: dict[int, int] = {}
-        t0 = time.perf_counter() + 0.5
-        n_each = int(duration_s * rate_hz)
+    host, port = _host_port(url)
+    samples: list[tuple[float, float, int]] = []  # (scheduled send time from the start s, latency s, status)
+    t0 = time.perf_counter() + 0.5
+    n_each = int(duration_s * rate_hz)
 
-        async def robot(r: int) -> None:
-            for i in range(n_each):
-                due = t0 + (i + r / len(maps)) / rate_hz  # robots evenly staggered within each period
-                await asyncio.sleep(max(0.0, due - time.perf_counter()))
-                body = _multipart(_meta(i, r), images[(r + i) % len(images)])
-                try:
-                    resp = await c.put(f"/v1/maps/{maps[r]}/keyframes/r{r:02d}-{i:05d}", content=body,
-                                       headers=HEADERS)
-                    code = resp.status_code
-                except httpx.HTTPError:
-                    code = 0
-                lat.append(time.perf_counter() - due)
-                codes[code] = codes.get(code, 0) + 1
+    async def robot(r: int) -> None:
+        conn = _Connection(host, port)
+        for i in range(n_each):
+            due = t0 + (i + r / len(maps)) / rate_hz  # robots evenly staggered within each period
+            await asyncio.sleep(max(0.0, due - time.perf_counter()))
+            body = _multipart(_meta(i, r), images[(r + i) % len(images)])
+            code = await conn.request("PUT", f"/v1/maps/{maps[r]}/keyframes/r{r:02d}-{i:05d}", body, CONTENT_TYPE,
+                                      timeout=60)
+            samples.append((due - t0, time.perf_counter() - due, code))
+        conn.close()
 
-        await asyncio.gather(*(robot(r) for r in range(len(maps))))
-        wall = time.perf_counter() - t0
-    return {"offered_per_s": round(len(maps) * rate_hz, 1), "sent": len(lat), "codes": codes,
-            "achieved_per_s": round(len(lat) / wall, 1), "wall_s": round(wall, 1), "latency": _stats(lat)}
+    lag = {"max_s": 0.0}
+
+    async def watch_lag() -> None:
+        """How late this generator's own event loop wakes up (a late generator would inflate the latencies)."""
+        while time.perf_counter() < t0 + duration_s:
+            t = time.perf_counter()
+            await asyncio.sleep(0.005)
+            lag["max_s"] = max(lag["max_s"], time.perf_counter() - t - 0.005)
+
+    await asyncio.gather(watch_lag(), *(robot(r) for r in range(len(maps))))
+    wall = time.perf_counter() - t0
+    codes: dict[int, int] = {}
+    for _, _, c in samples:
+        codes[c] = codes.get(c, 0) + 1
+    samples.sort()
+    return {"offered_per_s": round(len(maps) * rate_hz, 1), "sent": len(samples), "codes": codes,
+            "achieved_per_s": round(len(samples) / wall, 1), "wall_s": round(wall, 1),
+            "latency": _stats([lat for _, lat, _ in samples]),
+            "generator_max_lag_ms": round(lag["max_s"] * 1e3, 1), "timeline": _timeline(samples, window_s=2.0)}
+
+
+def _timeline(samples: list[tuple[float, float, int]], window_s: float) -> list[dict]:
+    """Latency percentiles per ``window_s`` of scheduled send time (for the plot)."""
+    if not samples:
+        return []
+    t = np.asarray([s[0] for s in samples])
+    lat = np.asarray([s[1] for s in samples]) * 1e3
+    out = []
+    for k in range(int(t.max() // window_s) + 1):
+        sel = lat[(t >= k * window_s) & (t < (k + 1) * window_s)]
+        if sel.size:
+            out.append({"t_s": round(k * window_s, 1), "n": int(sel.size),
+                        "p50_ms": round(float(np.percentile(sel, 50)), 2),
+                        "p99_ms": round(float(np.percentile(sel, 99)), 2), "max_ms": round(float(sel.max()), 2)})
+    return out
 
 
 async def _closed_loop(url: str, maps: list[str], images: list[bytes], concurrency: int, seconds: float,
                        tag: str) -> dict:
-    limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
-    async with httpx.AsyncClient(base_url=url, timeout=30, limits=limits) as c:
-        lat: list[float] = []
-        codes: dict[int, int] = {}
-        t_end = time.perf_counter() + seconds
+    host, port = _host_port(url)
+    lat: list[float] = []
+    codes: dict[int, int] = {}
+    t_end = time.perf_counter() + seconds
 
-        async def client(k: int) -> None:
-            i = 0
-            while time.perf_counter() < t_end:
-                body = _multipart(_meta(i, k), images[(k + i) % len(images)])
-                t = time.perf_counter()
-                r = await c.put(f"/v1/maps/{maps[k % len(maps)]}/keyframes/{tag}-{k:02d}-{i:05d}", content=body,
-                                headers=HEADERS)
-                lat.append(time.perf_counter() - t)
-                codes[r.status_code] = codes.get(r.status_code, 0) + 1
-                i += 1
+    async def client(k: int) -> None:
+        conn = _Connection(host, port)
+        i = 0
+        while time.perf_counter() < t_end:
+            body = _multipart(_meta(i, k), images[(k + i) % len(images)])
+            t = time.perf_counter()
+            code = await conn.request("PUT", f"/v1/maps/{maps[k % len(maps)]}/keyframes/{tag}-{k:02d}-{i:05d}", body,
+                                      CONTENT_TYPE, timeout=30)
+            lat.append(time.perf_counter() - t)
+            codes[code] = codes.get(code, 0) + 1
+            i += 1
+        conn.close()
 
-        t0 = time.perf_counter()
-        await asyncio.gather(*(client(k) for k in range(concurrency)))
-        wall = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    await asyncio.gather(*(client(k) for k in range(concurrency)))
+    wall = time.perf_counter() - t0
     return {"concurrency": concurrency, "uploads": len(lat), "codes": codes,
             "per_s": round(codes.get(201, 0) / wall, 1), "latency": _stats(lat)}
+
+
+def _run(coro):  # type: ignore[no-untyped-def]
+    try:
+        import uvloop
+    except ImportError:  # pragma: no cover - uvloop comes with uvicorn[standard]
+        return asyncio.run(coro)
+    return uvloop.run(coro)
 
 
 def _generator(conn, url: str, task: str, kw: dict) -> None:  # type: ignore[no-untyped-def]
     images = _images(8)
     fn = _open_loop if task == "open" else _closed_loop
-    conn.send(asyncio.run(fn(url, images=images, **kw)))
+    conn.send(_run(fn(url, images=images, **kw)))
     conn.close()
 
 
@@ -170,6 +256,15 @@ def _in_generator_process(url: str, task: str, **kw: object) -> dict:
         raise RuntimeError(f"the load generator died (exit code {p.exitcode})") from None
     p.join(30)
     return out
+
+
+def _cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of process ``pid`` so far (Linux ``/proc``; None elsewhere)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 # -- setup shortcuts for the trajectory and download figures ------------------------------------------------
@@ -263,8 +358,9 @@ def _start_server(data_dir: Path, port: int) -> subprocess.Popen:
     raise RuntimeError("the server did not start within 60 s")
 
 
-def bench_service(size: str = "default", data_dir: Path | None = None) -> dict:
-    """Run the four measurements against one fresh server; returns the figures (see the module docstring)."""
+def bench_service(size: str = "default", data_dir: Path | None = None, out: Path | None = None) -> dict:
+    """Run the four measurements against one fresh server; returns the figures (see the module docstring).
+    With ``out``, the open loop's latency over time is drawn in ``out/service_latency.png``."""
     p = SIZES[size]
     tmp = tempfile.TemporaryDirectory(prefix="scarf-bench-service-") if data_dir is None else None
     root = Path(tmp.name) if tmp else Path(data_dir)  # type: ignore[arg-type]
@@ -275,21 +371,25 @@ def bench_service(size: str = "default", data_dir: Path | None = None) -> dict:
         with httpx.Client(base_url=url, timeout=30) as c:
             maps = [c.post("/v1/maps", json={"name": f"robot-{r:02d}", "config": MAP_CONFIG}).json()["map_id"]
                     for r in range(p["robots"])]
-        out: dict = {"size": size, "cpus": os.cpu_count(), "image": f"{W}x{H} JPEG",
+        res: dict = {"size": size, "cpus": os.cpu_count(), "image": f"{W}x{H} JPEG",
                      "loadavg_1m_before": round(os.getloadavg()[0], 2)}
-        out["open_loop"] = _in_generator_process(url, "open", maps=maps, rate_hz=p["rate_hz"],
+        cpu0 = _cpu_seconds(proc.pid)
+        res["open_loop"] = _in_generator_process(url, "open", maps=maps, rate_hz=p["rate_hz"],
                                                  duration_s=p["duration_s"])
+        cpu1 = _cpu_seconds(proc.pid)
+        if cpu0 is not None and cpu1 is not None:
+            res["open_loop"]["server_cpu_ms_per_upload"] = round((cpu1 - cpu0) / res["open_loop"]["sent"] * 1e3, 2)
         with httpx.Client(base_url=url, timeout=30) as c:
             received = sum(c.get(f"/v1/maps/{m}").json()["keyframes"]["received"] for m in maps)
-            out["open_loop"]["stored"] = received
-            out["queued_jobs"] = sum(int(float(ln.split()[-1])) for ln in c.get("/metrics").text.splitlines()
+            res["open_loop"]["stored"] = received
+            res["queued_jobs"] = sum(int(float(ln.split()[-1])) for ln in c.get("/metrics").text.splitlines()
                                      if ln.startswith("scarf_queue_depth{"))
-        out["closed_loop"] = [_in_generator_process(url, "closed", maps=maps, concurrency=k, seconds=p["closed_s"],
+        res["closed_loop"] = [_in_generator_process(url, "closed", maps=maps, concurrency=k, seconds=p["closed_s"],
                                                     tag=f"c{k}") for k in p["concurrency"]]
-        out["max_closed_loop_per_s"] = max(r["per_s"] for r in out["closed_loop"])
-        out["trajectory_update"] = _trajectory_update(url, root, p["trajectory_poses"])
-        out["map_download"] = _map_download(url, root, p["map_points"])
-        out["loadavg_1m_after"] = round(os.getloadavg()[0], 2)
+        res["max_closed_loop_per_s"] = max(r["per_s"] for r in res["closed_loop"])
+        res["trajectory_update"] = _trajectory_update(url, root, p["trajectory_poses"])
+        res["map_download"] = _map_download(url, root, p["map_points"])
+        res["loadavg_1m_after"] = round(os.getloadavg()[0], 2)
     finally:
         proc.terminate()
         try:
@@ -298,7 +398,14 @@ def bench_service(size: str = "default", data_dir: Path | None = None) -> dict:
             proc.kill()
         if tmp:
             tmp.cleanup()
-    return out
+    if out is not None:
+        from scarf_service.bench.plots import latency_timeline
+
+        ol = res["open_loop"]
+        latency_timeline(Path(out) / "service_latency.png", ol["timeline"],
+                         targets={"p50 target": 20.0, "p99 target": 100.0},
+                         title=f"{ol['offered_per_s']:.0f} uploads/s offered by {p['robots']} robots: latency per 2 s")
+    return res
 
 
 def markdown(res: dict) -> str:
@@ -311,6 +418,8 @@ def markdown(res: dict) -> str:
         f"(codes {ol['codes']}) |",
         f"| open loop: upload latency p50 | ≤ 20 ms | {lat['p50_ms']} ms |",
         f"| open loop: upload latency p99 | ≤ 100 ms | {lat['p99_ms']} ms (p95 {lat['p95_ms']}, max {lat['max_ms']}) |",
+        f"| open loop: server CPU per upload; generator's own worst lag | - | "
+        f"{ol.get('server_cpu_ms_per_upload', '-')} ms; {ol.get('generator_max_lag_ms', '-')} ms |",
         f"| closed loop: max sustained uploads/s | - | {res['max_closed_loop_per_s']} "
         + "(" + ", ".join(f"{r['concurrency']} clients: {r['per_s']}/s p50 {r['latency']['p50_ms']} ms"
                           for r in res["closed_loop"]) + ") |",

@@ -133,6 +133,9 @@ def rotation_angle(R: np.ndarray) -> np.ndarray:
     return np.arctan2(sin, cos)
 
 
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+
+
 def validate_pose(T: np.ndarray, name: str = "T_world_cam", tol: float = ORTHONORMAL_TOL) -> np.ndarray:
     """Check pose(s) ``(..., 4, 4)``: finite, last row [0, 0, 0, 1], orthonormal rotation with det +1.
 
@@ -143,7 +146,7 @@ def validate_pose(T: np.ndarray, name: str = "T_world_cam", tol: float = ORTHONO
         raise GeometryError(f"{name} must have shape (..., 4, 4), got {T.shape}")
     if not np.all(np.isfinite(T)):
         raise GeometryError(f"{name} contains non-finite values")
-    if not np.allclose(T[..., 3, :], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
+    if np.abs(T[..., 3, :] - _LAST_ROW).max(initial=0.0) > 1e-9:
         raise GeometryError(f"{name} last row must be [0, 0, 0, 1]")
     R = T[..., :3, :3]
     err = np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max(axis=(-2, -1))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 import threading
 from collections.abc import AsyncIterator
@@ -76,6 +77,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        # the modules and objects of start-up live as long as the process: keep them out of the collector's
+        # full passes (tens of ms each, a pause of every request in flight)
+        gc.collect()
+        gc.freeze()
         if settings.embedded and settings.embedded_workers > 0:
             service.queue.start(instrumented(service.runner), on_failure)
         # work implied by stored state but not queued (a crash, a lost queue) is enqueued again; in a thread,

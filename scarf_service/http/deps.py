@@ -1,4 +1,7 @@
-"""FastAPI dependencies: settings, the map service, the authenticated tenant."""
+"""FastAPI dependencies: settings, the map service, the authenticated tenant.
+
+All ``async``: they do no I/O, and FastAPI would run a plain ``def`` dependency in a worker thread (a thread
+hand-off per dependency per request)."""
 
 from __future__ import annotations
 
@@ -17,19 +20,19 @@ OPEN_TENANT = "default"
 _bearer = HTTPBearer(auto_error=False, description="API key: `Authorization: Bearer <key>`")
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_service(request: Request) -> MapService:
+async def get_service(request: Request) -> MapService:
     return request.app.state.service
 
 
-def get_events(request: Request) -> EventBus:
+async def get_events(request: Request) -> EventBus:
     return request.app.state.events
 
 
-def get_tenant(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> str:
+async def get_tenant(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> str:
     """The tenant of the presented API key (constant-time comparison); open mode -> 'default'."""
     keys: dict[str, str] = request.app.state.tenant_keys
     if not keys:
@@ -47,7 +50,7 @@ def get_tenant(request: Request, creds: HTTPAuthorizationCredentials | None = De
     return tenant
 
 
-def map_id_param(map_id: str) -> str:
+async def map_id_param(map_id: str) -> str:
     try:
         return check_id(map_id, "map_id")
     except ValueError as e:

@@ -1,11 +1,15 @@
-"""Streaming multipart/form-data parsing with per-part size limits checked while the body arrives."""
+"""Streaming multipart/form-data parsing with per-part size limits checked while the body arrives.
+
+The body is scanned for the boundary with ``bytes.find`` (C), chunk by chunk: a part's bytes are copied once,
+into the part, and no Python code runs per byte or per line of data. This is the upload path of every
+keyframe, and a general-purpose callback parser cost several times as much CPU here."""
 
 from __future__ import annotations
 
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 
-from python_multipart.multipart import MultipartParser, parse_options_header
+from python_multipart.multipart import parse_options_header
 
 from scarf_service.errors import InvalidInputError
 
@@ -20,6 +24,8 @@ class UnsupportedMediaError(InvalidInputError):
 
 PartTooLarge = PartTooLargeError  # older names
 UnsupportedMedia = UnsupportedMediaError
+
+MAX_HEADER_BYTES = 16384  # the header block of one part
 
 
 @dataclass
@@ -37,6 +43,128 @@ PartHook = Callable[[Part], bool]
 the request, returns True when it has seen enough of the part; ``part.complete`` on the last call."""
 
 
+class _Parser:
+    """The state machine: preamble -> (headers -> data)* -> epilogue, fed with chunks of the body."""
+
+    def __init__(self, boundary: bytes, allowed: set[str], max_part_bytes: int, inspect: PartHook | None) -> None:
+        self.delim = b"\r\n--" + boundary  # every delimiter but the first starts with CRLF
+        self.allowed = allowed
+        self.max_part_bytes = max_part_bytes
+        self.inspect = inspect
+        self.buf = bytearray(b"\r\n")  # so that a first delimiter at offset 0 matches too
+        self.state = "preamble"
+        self.part: Part | None = None
+        self.parts: dict[str, Part] = {}
+
+    def feed(self, chunk: bytes) -> None:
+        self.buf += chunk
+        while self._step():
+            pass
+
+    def _step(self) -> bool:
+        """Advance as far as the buffered bytes allow; True when something was consumed."""
+        buf = self.buf
+        if self.state == "preamble":
+            i = buf.find(self.delim)
+            if i < 0:
+                del buf[:max(0, len(buf) - len(self.delim) + 1)]
+                return False
+            del buf[:i + len(self.delim)]
+            self.state = "after_delim"
+            return True
+        if self.state == "after_delim":
+            if len(buf) < 2:
+                return False
+            if buf[:2] == b"--":
+                self.state = "epilogue"
+                buf.clear()
+                return False
+            eol = buf.find(b"\r\n")  # transport padding (spaces, tabs) may precede the line break
+            if eol < 0:
+                if len(buf) > 256:
+                    raise InvalidInputError("malformed multipart body: no line break after a boundary")
+                return False
+            if buf[:eol].strip(b" \t"):
+                raise InvalidInputError("malformed multipart body: text after a boundary")
+            del buf[:eol + 2]
+            self.state = "headers"
+            return True
+        if self.state == "headers":
+            if len(buf) < 2:
+                return False
+            if buf[:2] == b"\r\n":
+                self._begin_part(b"")  # a part without header lines (refused: it has no name)
+            end = buf.find(b"\r\n\r\n")
+            if end < 0:
+                if len(buf) > MAX_HEADER_BYTES:
+                    raise InvalidInputError(f"multipart part headers exceed {MAX_HEADER_BYTES} bytes")
+                return False
+            self._begin_part(bytes(buf[:end]))
+            del buf[:end + 4]
+            self.state = "data"
+            return True
+        if self.state == "data":
+            i = buf.find(self.delim)
+            if i < 0:
+                keep = len(self.delim) - 1  # the start of a delimiter may be at the end of this chunk
+                if len(buf) > keep:
+                    self._data(memoryview(buf)[:len(buf) - keep])
+                    del buf[:len(buf) - keep]
+                return False
+            self._data(memoryview(buf)[:i])
+            self._end_part()
+            del buf[:i + len(self.delim)]
+            self.state = "after_delim"
+            return True
+        buf.clear()  # epilogue: ignored
+        return False
+
+    def _begin_part(self, raw: bytes) -> None:
+        headers: dict[str, bytes] = {}
+        for line in raw.split(b"\r\n"):
+            if not line:
+                continue
+            name, sep, value = line.partition(b":")
+            if not sep:
+                raise InvalidInputError("malformed multipart part header")
+            headers[name.strip().decode("latin-1").lower()] = value.strip()
+        disp, opts = parse_options_header(headers.get("content-disposition", b""))
+        name = opts.get(b"name", b"").decode("utf-8", "replace")
+        if disp != b"form-data" or not name:
+            raise InvalidInputError("a multipart part has no form-data name")
+        if name not in self.allowed:
+            raise InvalidInputError(f"unexpected part {name!r}; allowed: {sorted(self.allowed)}")
+        if name in self.parts:
+            raise InvalidInputError(f"part {name!r} given twice")
+        fn = opts.get(b"filename")
+        ct = headers.get("content-type")
+        part = Part(name=name, filename=fn.decode("utf-8", "replace") if fn else None,
+                    content_type=ct.decode("latin-1") if ct else None)
+        self.parts[name] = part
+        self.part = part
+        self._inspect(part)
+
+    def _data(self, data: memoryview) -> None:
+        part = self.part
+        if part is None or not len(data):
+            return
+        if len(part.data) + len(data) > self.max_part_bytes:
+            raise PartTooLargeError(f"part {part.name!r} exceeds {self.max_part_bytes} bytes")
+        part.data += data
+        self._inspect(part)
+
+    def _end_part(self) -> None:
+        part = self.part
+        if part is not None:
+            part.complete = True
+            self._inspect(part)
+        self.part = None
+
+    def _inspect(self, part: Part) -> None:
+        if self.inspect is not None and not part.checked:
+            part.checked = self.inspect(part)
+
+
 async def parse_multipart(content_type: str, body: AsyncIterator[bytes], allowed: set[str],
                           max_part_bytes: int, max_total_bytes: int,
                           inspect: PartHook | None = None) -> dict[str, Part]:
@@ -49,85 +177,16 @@ async def parse_multipart(content_type: str, body: AsyncIterator[bytes], allowed
     boundary = params.get(b"boundary")
     if not boundary:
         raise InvalidInputError("multipart/form-data without a boundary")
-    parts: dict[str, Part] = {}
-    cur: dict = {"headers": {}, "field": b"", "value": b"", "part": None}
-    errors: list[Exception] = []
-
-    def on_part_begin() -> None:
-        cur["headers"] = {}
-        cur["part"] = None
-
-    def on_header_field(data: bytes, start: int, end: int) -> None:
-        cur["field"] += data[start:end]
-
-    def on_header_value(data: bytes, start: int, end: int) -> None:
-        cur["value"] += data[start:end]
-
-    def on_header_end() -> None:
-        cur["headers"][cur["field"].decode("latin-1").lower()] = cur["value"]
-        cur["field"] = b""
-        cur["value"] = b""
-
-    def on_headers_finished() -> None:
-        disp, opts = parse_options_header(cur["headers"].get("content-disposition", b""))
-        name = opts.get(b"name", b"").decode("utf-8", "replace")
-        if disp != b"form-data" or not name:
-            errors.append(InvalidInputError("a multipart part has no form-data name"))
-            return
-        if name not in allowed:
-            errors.append(InvalidInputError(f"unexpected part {name!r}; allowed: {sorted(allowed)}"))
-            return
-        if name in parts:
-            errors.append(InvalidInputError(f"part {name!r} given twice"))
-            return
-        fn = opts.get(b"filename")
-        ct = cur["headers"].get("content-type")
-        part = Part(name=name, filename=fn.decode("utf-8", "replace") if fn else None,
-                    content_type=ct.decode("latin-1") if ct else None)
-        parts[name] = part
-        cur["part"] = part
-        _inspect(part)
-
-    def _inspect(part: Part) -> None:
-        if inspect is None or part.checked:
-            return
-        try:
-            part.checked = inspect(part)
-        except Exception as e:  # reported after the parser returns
-            errors.append(e)
-            cur["part"] = None
-
-    def on_part_data(data: bytes, start: int, end: int) -> None:
-        part = cur["part"]
-        if part is None:
-            return
-        if len(part.data) + (end - start) > max_part_bytes:
-            errors.append(PartTooLargeError(f"part {part.name!r} exceeds {max_part_bytes} bytes"))
-            cur["part"] = None
-            return
-        part.data += data[start:end]
-        _inspect(part)
-
-    def on_part_end() -> None:
-        part = cur["part"]
-        if part is not None:
-            part.complete = True
-            _inspect(part)
-
-    parser = MultipartParser(boundary, {
-        "on_part_begin": on_part_begin, "on_header_field": on_header_field, "on_header_value": on_header_value,
-        "on_header_end": on_header_end, "on_headers_finished": on_headers_finished, "on_part_data": on_part_data,
-        "on_part_end": on_part_end,
-    })
+    if len(boundary) > 70:
+        raise InvalidInputError("multipart boundary longer than 70 characters (RFC 2046)")
+    parser = _Parser(boundary, allowed, max_part_bytes, inspect)
     total = 0
     async for chunk in body:
         total += len(chunk)
         if total > max_total_bytes:
             raise PartTooLargeError(f"request body exceeds {max_total_bytes} bytes")
-        parser.write(chunk)
-        if errors:
-            raise errors[0]
-    parser.finalize()
-    if errors:
-        raise errors[0]
-    return parts
+        if chunk:
+            parser.feed(chunk)
+    if parser.state != "epilogue":
+        raise InvalidInputError("malformed multipart body: it ends before the closing boundary")
+    return parser.parts

@@ -9,7 +9,6 @@ import json
 import logging
 import time
 import uuid
-import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,7 +54,6 @@ from scarf_service.storage.records import (
 from scarf_service.storage.repository import MapRepository
 
 log = logging.getLogger("scarf.service")
-KEYFRAME_LOCK_STRIPES = 16  # per-map locks that serialize uploads of the same keyframe id
 BACKPRESSURE_RETRY_S = 5  # Retry-After of a 503 when the work queue is full
 
 
@@ -90,6 +88,7 @@ class MapService:
         self.settings = settings
         self.runner = runner
         self.assembler = GlobalMapAssembler()
+        self._configs: dict[tuple[str, str], tuple[MapRecord, MapConfig]] = {}
         runner.assemble_fn = self.fused_map  # the ASSEMBLE job pre-builds the cached fused map
 
     # -- maps -------------------------------------------------------------------------------------
@@ -134,8 +133,7 @@ class MapService:
                      depth: bytes | None = None, confidence: bytes | None = None) -> UploadResult:
         """Validate, store durably, select, batch, enqueue. Idempotent for identical content."""
         check_id(keyframe_id, "keyframe_id")
-        mrec = self.repo.get_map(tenant, map_id)
-        config = MapConfig(**mrec.config)
+        config = self._map_config(tenant, map_id)
         fmt = sniff_format(image)
         if fmt not in ("png", "jpeg"):
             raise UnsupportedFormatError("image must be PNG or JPEG")
@@ -161,18 +159,18 @@ class MapService:
             hasher.update(k.encode())
             hasher.update(hashlib.sha256(blobs[k]).digest())
         content_hash = hasher.hexdigest()
-        # one upload of a given keyframe id at a time (across processes): no blob is overwritten by a
-        # concurrent upload that then loses with a 409
-        stripe = zlib.crc32(keyframe_id.encode()) % KEYFRAME_LOCK_STRIPES
-        with self.repo.storage.lock(f"{tenant}/{map_id}/kf-{stripe}"):
-            existing = self._existing(tenant, map_id, keyframe_id, content_hash)
+        # one upload of a map at a time (across processes): the existence check, the selection and the store see
+        # one state, and no blob is overwritten by a concurrent upload of the same id that then loses with a 409
+        with self.repo.map_lock(tenant, map_id):
+            state = self.repo.get_state_for_update(tenant, map_id)
+            existing = self._existing(tenant, map_id, keyframe_id, content_hash, state)
             if existing is not None:
                 return UploadResult(False, existing)
             if self.queue.pending(DEPTH) + self.queue.pending(SUBMAP) >= self.settings.max_queue_depth:
                 raise BackpressureError(retry_after=BACKPRESSURE_RETRY_S)
             try:
-                return self._store_keyframe(tenant, map_id, keyframe_id, meta, config, blobs, fmt, content_hash,
-                                            depth is not None, confidence is not None)
+                res, jobs = self._store_keyframe(tenant, map_id, keyframe_id, meta, config, blobs, fmt, content_hash,
+                                                 depth is not None, confidence is not None, state)
             except BaseException as e:
                 # nothing half-stored: the keyframe's folder goes (meta.json may have been written before a
                 # failing state write), the state was not replaced, no job was enqueued
@@ -183,12 +181,27 @@ class MapService:
                         else f"cannot store keyframe: {e.strerror}"
                     raise StorageError(msg) from e
                 raise
+        for j in jobs:
+            self.queue.enqueue(j)
+        return res
+
+    def _map_config(self, tenant: str, map_id: str) -> MapConfig:
+        """The map's config, validated once per map record this process has read."""
+        mrec = self.repo.get_map(tenant, map_id)
+        hit = self._configs.get((tenant, map_id))
+        if hit is not None and hit[0] is mrec:
+            return hit[1]
+        config = MapConfig(**mrec.config)
+        self._configs[(tenant, map_id)] = (mrec, config)
+        if len(self._configs) > 1024:
+            self._configs.pop(next(iter(self._configs)), None)
+        return config
 
     def _store_keyframe(self, tenant: str, map_id: str, keyframe_id: str, meta: KeyframeMeta, config: MapConfig,
                         blobs: dict[str, bytes], fmt: str, content_hash: str, has_depth: bool,
-                        has_confidence: bool) -> UploadResult:
-        """Under the map lock: selection and batching, then blobs, meta.json and state.json stored together
-        (visible in that order, their fsyncs overlapping); then the jobs."""
+                        has_confidence: bool, state: MapState) -> tuple[UploadResult, list[Job]]:
+        """Under the map lock: selection and batching, then blobs, state.json and meta.json stored (visible in
+        that order). Returns the result and the jobs to enqueue."""
         rec = KeyframeRecord(
             keyframe_id=keyframe_id, timestamp=meta.timestamp, session=meta.session,
             camera=meta.camera.model_dump(), position=meta.pose.position,
@@ -197,37 +210,33 @@ class MapService:
             has_confidence=has_confidence, content_hash=content_hash, received_at=time.time(),
         )
         jobs: list[Job] = []
-        with self.repo.map_lock(tenant, map_id):
-            state = self.repo.get_state(tenant, map_id)
-            sess = state.sessions.setdefault(meta.session, SessionState())
-            selector = KeyframeSelector.from_state(config, sess.selector) if sess.selector \
-                else KeyframeSelector(config)
-            T = pose_from_quat_t(np.asarray(rec.orientation_xyzw), np.asarray(rec.position))
-            decision = selector.decide(rec.timestamp, T)
-            rec.selected = decision.selected
-            rec.reason = decision.reason
-            submap_id = None
-            if decision.selected:
-                batcher = SubmapBatcher.from_state(sess.batcher) if sess.batcher \
-                    else SubmapBatcher(config.batch_size, config.overlap)
-                batch = batcher.add(keyframe_id)
-                sess.batcher = batcher.state_dict()
-                state.keyframes_selected += 1
-                if batch is not None:
-                    submap_id = self._new_submap(state, meta.session, batch, selector.d_max, jobs, tenant, map_id)
-                    rec.submap_ids.append(submap_id)
-            sess.selector = selector.state_dict()
-            sess.flushed = False
-            state.keyframes_received += 1
-            self.repo.put_keyframe_with_state(tenant, map_id, rec, blobs, state)
-        for j in jobs:
-            self.queue.enqueue(j)
+        sess = state.sessions.setdefault(meta.session, SessionState())
+        selector = KeyframeSelector.from_state(config, sess.selector) if sess.selector else KeyframeSelector(config)
+        T = pose_from_quat_t(np.asarray(rec.orientation_xyzw), np.asarray(rec.position))
+        decision = selector.decide(rec.timestamp, T)
+        rec.selected = decision.selected
+        rec.reason = decision.reason
+        submap_id = None
+        if decision.selected:
+            batcher = SubmapBatcher.from_state(sess.batcher) if sess.batcher \
+                else SubmapBatcher(config.batch_size, config.overlap)
+            batch = batcher.add(keyframe_id)
+            sess.batcher = batcher.state_dict()
+            state.keyframes_selected += 1
+            if batch is not None:
+                submap_id = self._new_submap(state, meta.session, batch, selector.d_max, jobs, tenant, map_id)
+                rec.submap_ids.append(submap_id)
+        sess.selector = selector.state_dict()
+        sess.flushed = False
+        state.keyframes_received += 1
+        self.repo.put_keyframe_with_state(tenant, map_id, rec, blobs, state)
         return UploadResult(True, KeyframeOut(keyframe_id=keyframe_id, selected=rec.selected, reason=rec.reason,
-                                              submap_id=submap_id))
+                                              submap_id=submap_id)), jobs
 
-    def _existing(self, tenant: str, map_id: str, keyframe_id: str, content_hash: str) -> KeyframeOut | None:
+    def _existing(self, tenant: str, map_id: str, keyframe_id: str, content_hash: str,
+                  state: MapState) -> KeyframeOut | None:
         if not self.repo.keyframe_exists(tenant, map_id, keyframe_id):
-            recent = self.repo.get_state(tenant, map_id).recent_keyframes.get(keyframe_id)
+            recent = state.recent_keyframes.get(keyframe_id)
             if recent is None:
                 return None
             # counted in state.json but its meta.json was never written (a crash in between): complete it

@@ -7,30 +7,18 @@ import errno
 import fcntl
 import os
 import shutil
-import tempfile
 import threading
 from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from scarf_service.errors import InvalidInputError, StorageError
 from scarf_service.storage.base import Storage
 
-_POOL: ThreadPoolExecutor | None = None
-_POOL_GUARD = threading.Lock()
+MAX_OPEN_LOCKS = 512  # lock files kept open by one LocalStorage
 
 
-def _pool() -> ThreadPoolExecutor:
-    """Threads that overlap fsyncs (os.fsync releases the GIL; the filesystem commits them together)."""
-    global _POOL
-    with _POOL_GUARD:
-        if _POOL is None:
-            _POOL = ThreadPoolExecutor(max_workers=16, thread_name_prefix="scarf-fsync")
-        return _POOL
-
-
-def _fsync_dir(path: Path) -> None:
-    dfd = os.open(path, os.O_RDONLY)
+def _fsync_dir(path: str) -> None:
+    dfd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
     try:
         os.fsync(dfd)
     finally:
@@ -44,124 +32,145 @@ def _storage_error(e: OSError, what: str) -> StorageError:
     return StorageError(f"cannot write {what}: {e.strerror}")
 
 
+def _write_synced(path: str, data: bytes) -> str:
+    """``data`` in a new temp file beside ``path``, fsynced; returns the temp file's path."""
+    tmp = f"{os.path.dirname(path)}/.tmp-{os.path.basename(path)}-{os.urandom(6).hex()}"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644)
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view):]
+        os.fsync(fd)
+    except BaseException:
+        os.close(fd)
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    os.close(fd)
+    return tmp
+
+
 class LocalStorage(Storage):
-    """Keys map to files under ``root``. Safe for several processes on one filesystem."""
+    """Keys map to files under ``root``. Safe for several processes on one filesystem.
+
+    Plain string paths and a few system calls per write (this is the upload path: a 640x480 keyframe costs
+    three files, three file fsyncs and three folder fsyncs)."""
 
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root).resolve()
         self.root.mkdir(parents=True, exist_ok=True)
-        self._thread_locks: dict[str, threading.Lock] = {}
+        self._root = str(self.root)
+        self._lock_dir = f"{self._root}/.locks"
+        os.makedirs(self._lock_dir, exist_ok=True)
+        self._locks: dict[str, tuple[threading.Lock, int]] = {}  # key -> (thread lock, open lock-file fd)
         self._guard = threading.Lock()
 
-    def _path(self, key: str) -> Path:
+    def _p(self, key: str) -> str:
         parts = [p for p in key.split("/") if p]
         if not parts or any(p in (".", "..") or "\\" in p or "\0" in p for p in parts):
             raise InvalidInputError(f"bad storage key {key!r}")
-        return self.root.joinpath(*parts)
+        return self._root + "/" + "/".join(parts)
+
+    def _path(self, key: str) -> Path:
+        return Path(self._p(key))
 
     def put_bytes(self, key: str, data: bytes) -> None:
-        path = self._path(key)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-            dfd = os.open(path.parent, os.O_RDONLY)
-            try:
-                os.fsync(dfd)
-            finally:
-                os.close(dfd)
-        except OSError as e:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
-            raise _storage_error(e, key) from e
+        self.put_many([(key, data)])
 
     def put_many(self, items: list[tuple[str, bytes]]) -> None:
-        """Every temp file written and fsynced in parallel; then, folder by folder in the given order, the renames
-        into place and one fsync of that folder (and of the parents of folders it created). A crash leaves
-        complete files only, and a later folder's files never without an earlier folder's. Three fsync
-        latencies for a keyframe (blobs + meta.json, state.json) instead of two per file."""
-        paths = [self._path(k) for k, _ in items]
-        new_dirs: set[Path] = set()
-        for p in paths:
-            d = p.parent
-            while not d.exists() and d != self.root:
-                new_dirs.add(d)
-                d = d.parent
+        """Every value written to a temp file and fsynced; then, folder by folder in the given order, the
+        renames into place and one fsync of that folder (and of the parents of folders it created). A crash
+        leaves complete files only, and a later folder's files never without an earlier folder's."""
+        paths = [self._p(k) for k, _ in items]
         tmps: list[str] = []
         try:
-            for d in dict.fromkeys(p.parent for p in paths):
-                d.mkdir(parents=True, exist_ok=True)
-
-            def write(item: tuple[Path, bytes]) -> str:
-                path, data = item
-                fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=path.parent)
-                tmps.append(tmp)
-                with os.fdopen(fd, "wb") as f:
-                    f.write(data)
-                    f.flush()
-                    os.fsync(f.fileno())
-                return tmp
-
-            written = list(_pool().map(write, zip(paths, [d for _, d in items], strict=True)))
-            groups: list[list[int]] = []
-            for i, p in enumerate(paths):
-                if groups and paths[groups[-1][0]].parent == p.parent:
-                    groups[-1].append(i)
-                else:
-                    groups.append([i])
-            for g in groups:
-                for i in g:
-                    os.replace(written[i], paths[i])
-                    tmps.remove(written[i])
-                folder = paths[g[0]].parent
-                dirs = {folder} | {d.parent for d in new_dirs if d == folder or d in folder.parents}
-                list(_pool().map(_fsync_dir, dirs))
+            created: list[str] = []  # folders this call made, parents first
+            for d in dict.fromkeys(os.path.dirname(p) for p in paths):
+                if not os.path.isdir(d):
+                    missing = []
+                    while not os.path.isdir(d) and d != self._root:
+                        missing.append(d)
+                        d = os.path.dirname(d)
+                    for m in reversed(missing):
+                        with contextlib.suppress(FileExistsError):
+                            os.mkdir(m)
+                        created.append(m)
+            for p, (_, data) in zip(paths, items, strict=True):
+                tmps.append(_write_synced(p, data))
+            i = 0
+            while i < len(paths):
+                folder = os.path.dirname(paths[i])
+                while i < len(paths) and os.path.dirname(paths[i]) == folder:
+                    os.replace(tmps[i], paths[i])
+                    tmps[i] = ""
+                    i += 1
+                _fsync_dir(folder)
+                for c in [c for c in created if c == folder or folder.startswith(c + "/")]:
+                    _fsync_dir(os.path.dirname(c))  # the new folder's own entry, up to the first that existed
+                    created.remove(c)
         except OSError as e:
             for tmp in tmps:
-                with contextlib.suppress(OSError):
-                    os.unlink(tmp)
+                if tmp:
+                    with contextlib.suppress(OSError):
+                        os.unlink(tmp)
             raise _storage_error(e, f"{items[0][0] if items else ''}…") from e
 
     def get_bytes(self, key: str) -> bytes:
-        return self._path(key).read_bytes()
+        with open(self._p(key), "rb") as f:
+            return f.read()
 
     def exists(self, key: str) -> bool:
-        return self._path(key).exists()
+        return os.path.exists(self._p(key))
 
     def list(self, prefix: str) -> list[str]:
-        p = self._path(prefix)
-        if not p.is_dir():
+        p = self._p(prefix)
+        try:
+            return sorted(n for n in os.listdir(p) if not n.startswith("."))
+        except (FileNotFoundError, NotADirectoryError):
             return []
-        return sorted(n for n in os.listdir(p) if not n.startswith("."))
 
     def delete_prefix(self, prefix: str) -> None:
-        p = self._path(prefix)
-        if p.is_dir():
+        p = self._p(prefix)
+        if os.path.isdir(p):
             # rename first so that readers never see a half-deleted tree
-            trash = p.with_name(f".deleted-{p.name}-{os.getpid()}-{threading.get_ident()}")
+            trash = f"{os.path.dirname(p)}/.deleted-{os.path.basename(p)}-{os.getpid()}-{threading.get_ident()}"
             os.replace(p, trash)
             shutil.rmtree(trash, ignore_errors=True)
-        elif p.exists():
-            p.unlink()
+        elif os.path.exists(p):
+            os.unlink(p)
 
     def local_path(self, key: str) -> Path | None:
         return self._path(key)
 
     @contextlib.contextmanager
     def lock(self, key: str) -> Iterator[None]:
-        """Exclusive lock: a thread lock (threads of this process) plus flock (other processes)."""
-        with self._guard:
-            tl = self._thread_locks.setdefault(key, threading.Lock())
-        with tl:
-            path = self.root / ".locks" / (key.replace("/", "__") + ".lock")
-            path.parent.mkdir(parents=True, exist_ok=True)
-            with open(path, "a+b") as f:
-                fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+        """Exclusive lock: a thread lock (threads of this process) plus flock (other processes). The lock file
+        stays open for the next time; at most ``MAX_OPEN_LOCKS`` of them, idle ones are closed beyond that."""
+        while True:
+            entry = self._locks.get(key) or self._open_lock(key)
+            tl, fd = entry
+            with tl:
+                if self._locks.get(key) is not entry:
+                    continue  # closed while this thread waited for it: open it again
+                fcntl.flock(fd, fcntl.LOCK_EX)
                 try:
                     yield
                 finally:
-                    fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+                    fcntl.flock(fd, fcntl.LOCK_UN)
+                return
+
+    def _open_lock(self, key: str) -> tuple[threading.Lock, int]:
+        with self._guard:
+            entry = self._locks.get(key)
+            if entry is not None:
+                return entry
+            if len(self._locks) >= MAX_OPEN_LOCKS:
+                for k, (tl, fd) in list(self._locks.items()):
+                    if tl.acquire(blocking=False):  # not held: close it
+                        del self._locks[k]
+                        os.close(fd)
+                        tl.release()
+            path = f"{self._lock_dir}/{key.replace('/', '__')}.lock"
+            entry = (threading.Lock(), os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644))
+            self._locks[key] = entry
+            return entry

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import io
 import json
+import threading
+from collections import OrderedDict
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -15,6 +17,7 @@ from scarf_service.storage.base import Storage
 from scarf_service.storage.records import KeyframeRecord, MapRecord, MapState
 
 RECENT_KEYFRAMES = 8
+PARSED_CACHE = 256  # maps whose last parsed map.json / written state.json this process keeps
 
 
 def _map_prefix(tenant: str, map_id: str) -> str:
@@ -26,6 +29,18 @@ class MapRepository:
 
     def __init__(self, storage: Storage) -> None:
         self.storage = storage
+        # parsed records keyed by the exact bytes they were parsed from: a file that changed (another process,
+        # a job) no longer matches and is parsed again
+        self._maps: OrderedDict[tuple[str, str], tuple[bytes, MapRecord]] = OrderedDict()
+        self._states: OrderedDict[tuple[str, str], tuple[bytes, MapState]] = OrderedDict()
+        self._cache_guard = threading.Lock()
+
+    def _remember(self, cache: OrderedDict, key: tuple[str, str], value: tuple) -> None:
+        with self._cache_guard:
+            cache[key] = value
+            cache.move_to_end(key)
+            while len(cache) > PARSED_CACHE:
+                cache.popitem(last=False)
 
     # -- maps -------------------------------------------------------------------------------------
     def map_prefix(self, tenant: str, map_id: str) -> str:
@@ -35,10 +50,17 @@ class MapRepository:
         self.storage.put_bytes(f"{_map_prefix(rec.tenant, rec.map_id)}/map.json", rec.model_dump_json().encode())
 
     def get_map(self, tenant: str, map_id: str) -> MapRecord:
+        """The map record (shared between callers: do not modify it)."""
         try:
-            return MapRecord.model_validate_json(self.storage.get_bytes(f"{_map_prefix(tenant, map_id)}/map.json"))
+            raw = self.storage.get_bytes(f"{_map_prefix(tenant, map_id)}/map.json")
         except FileNotFoundError:
             raise NotFoundError(f"map {map_id!r} not found") from None
+        hit = self._maps.get((tenant, map_id))
+        if hit is not None and hit[0] == raw:
+            return hit[1]
+        rec = MapRecord.model_validate_json(raw)
+        self._remember(self._maps, (tenant, map_id), (raw, rec))
+        return rec
 
     def map_exists(self, tenant: str, map_id: str) -> bool:
         return self.storage.exists(f"{_map_prefix(tenant, map_id)}/map.json")
@@ -68,6 +90,19 @@ class MapRepository:
             return MapState.model_validate_json(self.storage.get_bytes(f"{_map_prefix(tenant, map_id)}/state.json"))
         except FileNotFoundError:
             return MapState()
+
+    def get_state_for_update(self, tenant: str, map_id: str) -> MapState:
+        """Under the map lock: the state to change and store with :meth:`put_keyframe_with_state`. When the file
+        holds exactly what this process's last such store wrote, that object is returned (no parsing)."""
+        try:
+            raw = self.storage.get_bytes(f"{_map_prefix(tenant, map_id)}/state.json")
+        except FileNotFoundError:
+            return MapState()
+        with self._cache_guard:
+            hit = self._states.pop((tenant, map_id), None)  # the caller owns the object now
+        if hit is not None and hit[0] == raw:
+            return hit[1]
+        return MapState.model_validate_json(raw)
 
     def put_state(self, tenant: str, map_id: str, state: MapState) -> None:
         self.storage.put_bytes(f"{_map_prefix(tenant, map_id)}/state.json", state.model_dump_json().encode())
@@ -104,9 +139,11 @@ class MapRepository:
         state.recent_keyframes[rec.keyframe_id] = rec
         while len(state.recent_keyframes) > RECENT_KEYFRAMES:
             state.recent_keyframes.pop(next(iter(state.recent_keyframes)))
+        raw = state.model_dump_json().encode()
         self.storage.put_many([*((f"{kf}/{name}", data) for name, data in blobs.items()),
-                               (f"{_map_prefix(tenant, map_id)}/state.json", state.model_dump_json().encode()),
+                               (f"{_map_prefix(tenant, map_id)}/state.json", raw),
                                (f"{kf}/meta.json", rec.model_dump_json().encode())])
+        self._remember(self._states, (tenant, map_id), (raw, state))
 
     def get_keyframe_blob(self, tenant: str, map_id: str, kf: str, name: str) -> bytes:
         return self.storage.get_bytes(f"{self._kf(tenant, map_id, kf)}/{name}")
