@@ -53,6 +53,7 @@ class _Parser:
         self.inspect = inspect
         self.buf = bytearray(b"\r\n")  # so that a first delimiter at offset 0 matches too
         self.state = "preamble"
+        self.scan = 0  # where the search for the end of a header block resumes
         self.part: Part | None = None
         self.parts: dict[str, Part] = {}
 
@@ -94,11 +95,13 @@ class _Parser:
                 return False
             if buf[:2] == b"\r\n":
                 self._begin_part(b"")  # a part without header lines (refused: it has no name)
-            end = buf.find(b"\r\n\r\n")
+            end = buf.find(b"\r\n\r\n", self.scan)
             if end < 0:
                 if len(buf) > MAX_HEADER_BYTES:
                     raise InvalidInputError(f"multipart part headers exceed {MAX_HEADER_BYTES} bytes")
+                self.scan = max(0, len(buf) - 3)  # the next chunk is searched from here, not from the start
                 return False
+            self.scan = 0
             self._begin_part(bytes(buf[:end]))
             del buf[:end + 4]
             self.state = "data"

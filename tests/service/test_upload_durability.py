@@ -45,3 +45,30 @@ def test_retry_after_a_crash_between_state_and_meta(tmp_path: Path) -> None:
     meta4, img4, depth4 = _parts(ds.frame(3))
     with pytest.raises(ConflictError):
         svc.add_keyframe("default", m.map_id, kf, meta4, img4, depth4)
+
+
+def test_uploads_see_state_written_by_another_process(tmp_path: Path) -> None:
+    """The upload path reuses the state object of its own last write only while state.json holds exactly those
+    bytes: a state written by another process (a worker, a second API) in between is read and used."""
+    settings = load_settings(data_dir=tmp_path, redis_url=None, api_keys=None, api_keys_file=None,
+                             embedded_workers=0)
+    api, other = build_service(settings), build_service(settings)  # two processes sharing the data directory
+    ds = load_dataset("synthetic:room?frames=6&seed=5")
+    m = api.create_map("default", "shared", {"keyframe_selection": "all", "batch_size": 3})
+    for i in range(2):
+        meta, img, depth = _parts(ds.frame(i))
+        api.add_keyframe("default", m.map_id, ds.frame(i).keyframe_id, meta, img, depth)
+    with other.repo.map_lock("default", m.map_id):  # e.g. a job of another process changes the state
+        st = other.repo.get_state("default", m.map_id)
+        st.last_error = "written by the other process"
+        st.map_version += 7
+        other.repo.put_state("default", m.map_id, st)
+    meta, img, depth = _parts(ds.frame(2))
+    api.add_keyframe("default", m.map_id, ds.frame(2).keyframe_id, meta, img, depth)
+    after = api.status("default", m.map_id)
+    assert after.last_error == "written by the other process" and after.map_version == 7
+    assert after.keyframes.received == 3 and after.submaps.total == 1  # and the upload's own changes are there
+    # the other process's uploads continue from the API's state in turn
+    meta, img, depth = _parts(ds.frame(3))
+    other.add_keyframe("default", m.map_id, ds.frame(3).keyframe_id, meta, img, depth)
+    assert api.status("default", m.map_id).keyframes.received == 4
