@@ -19,10 +19,8 @@ Parts (each a function returning a JSON-ready dict; ``bench_runtime`` runs them 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -31,6 +29,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from scarf_service.bench.server import free_port, start_server, stop_server
 
 SIZES: dict[str, dict[str, Any]] = {
     "small": {"repeats": 2, "depth_backends": ("uploaded",), "depth_repeats": {252: 1},
@@ -147,12 +147,6 @@ def real_run_breakdown(frames: int, resolution: int, with_mvs: bool) -> dict:
 
 
 # -- issue 5: server memory -----------------------------------------------------------------------------------
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _rss(pid: int) -> dict[str, float]:
     """VmRSS and VmHWM (peak) of ``pid`` in MiB (Linux /proc)."""
     out = {}
@@ -211,22 +205,10 @@ def server_memory(n_points: int) -> dict:
     import httpx
 
     with tempfile.TemporaryDirectory(prefix="scarf-bench-rss-") as d:
-        data_dir, port = Path(d), _free_port()
-        env = {**os.environ, "SCARF_DATA_DIR": str(data_dir), "SCARF_PORT": str(port), "SCARF_HOST": "127.0.0.1",
-               "SCARF_EMBEDDED_WORKERS": "0", "SCARF_LOG_LEVEL": "WARNING"}
-        for k in ("SCARF_API_KEYS", "SCARF_API_KEYS_FILE", "SCARF_REDIS_URL"):
-            env.pop(k, None)
-        proc = subprocess.Popen([sys.executable, "-m", "scarf_service.cli", "serve"], env=env)
+        data_dir, port = Path(d), free_port()
+        proc = start_server(data_dir, port)
         url = f"http://127.0.0.1:{port}"
         try:
-            t_end = time.monotonic() + 90
-            while True:
-                with contextlib.suppress(httpx.HTTPError):
-                    if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
-                        break
-                if proc.poll() is not None or time.monotonic() > t_end:
-                    raise RuntimeError("scarf serve did not start")
-                time.sleep(0.2)
             idle = _rss(proc.pid)
             with httpx.Client(base_url=url, timeout=600) as c:
                 m = c.post("/v1/maps", json={"name": "rss-bench"}).json()["map_id"]
@@ -242,11 +224,7 @@ def server_memory(n_points: int) -> dict:
                     sizes.append(len(r.content))
             after = _rss(proc.pid)
         finally:
-            proc.terminate()
-            try:
-                proc.wait(15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            stop_server(proc)
     return {"points": n_points, "submaps": n_sub, "ply_bytes": sizes[0], "bytes_per_point": sizes[0] / n_points,
             "assemble_and_serve_s": times[0], "cached_serve_s": times[1], "idle": idle, "after": after,
             "peak_rss_mib": after["vmhwm_mib"]}

@@ -21,8 +21,6 @@ import asyncio
 import json
 import multiprocessing as mp
 import os
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -30,6 +28,8 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+
+from scarf_service.bench.server import free_port, start_server, stop_server
 
 SIZES = {
     "default": {"robots": 50, "rate_hz": 3.0, "duration_s": 60.0, "closed_s": 20.0, "concurrency": (8, 16, 32),
@@ -39,12 +39,6 @@ SIZES = {
 }
 W, H = 640, 480
 MAP_CONFIG = {"keyframe_selection": "all", "batch_size": 6}  # every upload selected and batched: the most work
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _images(n: int) -> list[bytes]:
@@ -338,35 +332,15 @@ def _map_download(url: str, data_dir: Path, n_points: int, repeats: int = 5) -> 
 
 
 # -- the benchmark -----------------------------------------------------------------------------------------
-def _start_server(data_dir: Path, port: int) -> subprocess.Popen:
-    env = {**os.environ, "SCARF_DATA_DIR": str(data_dir), "SCARF_PORT": str(port), "SCARF_HOST": "127.0.0.1",
-           "SCARF_EMBEDDED_WORKERS": "0", "SCARF_MAX_QUEUE_DEPTH": "1000000000", "SCARF_LOG_LEVEL": "WARNING"}
-    for k in ("SCARF_API_KEYS", "SCARF_API_KEYS_FILE", "SCARF_REDIS_URL"):
-        env.pop(k, None)
-    proc = subprocess.Popen([sys.executable, "-m", "scarf_service.cli", "serve"], env=env)
-    t_end = time.monotonic() + 60
-    while time.monotonic() < t_end:
-        try:
-            if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1).status_code == 200:
-                return proc
-        except httpx.HTTPError:
-            pass
-        if proc.poll() is not None:
-            raise RuntimeError("the server exited during start-up")
-        time.sleep(0.1)
-    proc.kill()
-    raise RuntimeError("the server did not start within 60 s")
-
-
 def bench_service(size: str = "default", data_dir: Path | None = None, out: Path | None = None) -> dict:
     """Run the four measurements against one fresh server; returns the figures (see the module docstring).
     With ``out``, the open loop's latency over time is drawn in ``out/service_latency.png``."""
     p = SIZES[size]
     tmp = tempfile.TemporaryDirectory(prefix="scarf-bench-service-") if data_dir is None else None
     root = Path(tmp.name) if tmp else Path(data_dir)  # type: ignore[arg-type]
-    port = _free_port()
+    port = free_port()
     url = f"http://127.0.0.1:{port}"
-    proc = _start_server(root, port)
+    proc = start_server(root, port, SCARF_MAX_QUEUE_DEPTH="1000000000")
     try:
         with httpx.Client(base_url=url, timeout=30) as c:
             maps = [c.post("/v1/maps", json={"name": f"robot-{r:02d}", "config": MAP_CONFIG}).json()["map_id"]
@@ -391,11 +365,7 @@ def bench_service(size: str = "default", data_dir: Path | None = None, out: Path
         res["map_download"] = _map_download(url, root, p["map_points"])
         res["loadavg_1m_after"] = round(os.getloadavg()[0], 2)
     finally:
-        proc.terminate()
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_server(proc)
         if tmp:
             tmp.cleanup()
     if out is not None:

@@ -28,20 +28,14 @@ from pathlib import Path
 
 import numpy as np
 
+from scarf_service.bench.server import free_port
+
 SIZES = {
     "default": {"frames": 49, "overhead_jobs": 200},
     "small": {"frames": 25, "overhead_jobs": 50},
 }
 MAP_CONFIG = {"processing_resolution": 252, "keyframe_selection": "all", "batch_size": 4}
 SOURCE = "synthetic:room?frames={frames}&seed=1"
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class _Stack:
@@ -51,7 +45,7 @@ class _Stack:
         if shutil.which("redis-server") is None:
             raise RuntimeError("the throughput benchmark needs redis-server on PATH")
         self.root = root
-        self.redis_port = _free_port()
+        self.redis_port = free_port()
         self.redis_url = f"redis://127.0.0.1:{self.redis_port}/0"
         (root / "redis").mkdir(parents=True)
         pidfile = root / "redis" / "redis.pid"
@@ -64,7 +58,7 @@ class _Stack:
         env.update({"SCARF_REDIS_URL": self.redis_url, "SCARF_DATA_DIR": str(root / "data"),
                     "SCARF_LOG_LEVEL": "WARNING", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"})
         cmd = [sys.executable, "-m", "scarf_service.cli"]
-        self.port = _free_port()
+        self.port = free_port()
         self.procs = [subprocess.Popen([*cmd, "serve", "--port", str(self.port)], env=env,
                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
         self.url = f"http://127.0.0.1:{self.port}"
