@@ -168,17 +168,22 @@ def test_events_reach_every_api(cluster) -> None:  # type: ignore[no-untyped-def
     ready = threading.Event()
     done = threading.Event()
 
+    streams: list[httpx.Response] = []
+
     def listen() -> None:
         with httpx.stream("GET", f"{urls[1]}/v1/maps/{m['map_id']}/events", timeout=120) as r:
+            streams.append(r)
             event = None
-            for line in r.iter_lines():
-                if line.startswith("event: "):
-                    event = line[7:]
-                elif line.startswith("data: ") and event:
-                    seen.append((event, _json.loads(line[6:])))
-                    ready.set()
-                if done.is_set() and any(e == "submap" and d.get("state") == "done" for e, d in seen[-3:]):
-                    return
+            try:
+                for line in r.iter_lines():
+                    if line.startswith("event: "):
+                        event = line[7:]
+                    elif line.startswith("data: ") and event:
+                        seen.append((event, _json.loads(line[6:])))
+                        ready.set()
+            except (httpx.HTTPError, OSError, ValueError):
+                if not done.is_set():  # closed by the test once it has seen enough; anything else is an error
+                    raise
 
     t = threading.Thread(target=listen, daemon=True)
     t.start()
@@ -189,7 +194,9 @@ def test_events_reach_every_api(cluster) -> None:  # type: ignore[no-untyped-def
     up.wait_idle(m["map_id"], timeout=240)
     time.sleep(1.0)  # the last events are in flight through Redis
     done.set()
+    streams[0].close()
     t.join(20)
+    assert not t.is_alive()
     kinds = [e for e, _ in seen]
     assert kinds.count("keyframe") == 8
     assert any(e == "submap" and d.get("state") == "done" for e, d in seen)
