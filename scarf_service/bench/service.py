@@ -233,7 +233,13 @@ def _run(coro):  # type: ignore[no-untyped-def]
 def _generator(conn, url: str, task: str, kw: dict) -> None:  # type: ignore[no-untyped-def]
     images = _images(8)
     fn = _open_loop if task == "open" else _closed_loop
-    conn.send(_run(fn(url, images=images, **kw)))
+    t0 = os.times()
+    res = _run(fn(url, images=images, **kw))
+    t1 = os.times()
+    n = res.get("sent", res.get("uploads", 0))
+    if n:  # what the generator itself cost: it shares the cores with the server
+        res["generator_cpu_ms_per_upload"] = round((t1.user + t1.system - t0.user - t0.system) / n * 1e3, 3)
+    conn.send(res)
     conn.close()
 
 
@@ -388,8 +394,9 @@ def markdown(res: dict) -> str:
         f"(codes {ol['codes']}) |",
         f"| open loop: upload latency p50 | ≤ 20 ms | {lat['p50_ms']} ms |",
         f"| open loop: upload latency p99 | ≤ 100 ms | {lat['p99_ms']} ms (p95 {lat['p95_ms']}, max {lat['max_ms']}) |",
-        f"| open loop: server CPU per upload; generator's own worst lag | - | "
-        f"{ol.get('server_cpu_ms_per_upload', '-')} ms; {ol.get('generator_max_lag_ms', '-')} ms |",
+        f"| open loop: CPU per upload, server; generator (its own worst lag) | - | "
+        f"{ol.get('server_cpu_ms_per_upload', '-')} ms; {ol.get('generator_cpu_ms_per_upload', '-')} ms "
+        f"({ol.get('generator_max_lag_ms', '-')} ms) |",
         f"| closed loop: max sustained uploads/s | - | {res['max_closed_loop_per_s']} "
         + "(" + ", ".join(f"{r['concurrency']} clients: {r['per_s']}/s p50 {r['latency']['p50_ms']} ms"
                           for r in res["closed_loop"]) + ") |",
