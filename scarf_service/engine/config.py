@@ -34,7 +34,10 @@ class MapConfig(BaseModel):
     max_pairs_per_frame: int = Field(5, ge=1, le=16, description="previous frames matched per frame")
     huber_k: float = Field(0.1, gt=0, description="robust kernel width of the scale residuals")
     frame_scale_opt: bool = True
-    frame_scale_anchor: bool = Field(True, description="pin the middle frame's scale (metric depth sources)")
+    frame_scale_anchor: bool = Field(True, description="tie the absolute scale to the depth (metric depth sources)")
+    frame_scale_anchor_mode: Literal["mean", "middle"] = Field(
+        "mean", description="what the anchor ties: the mean log-scale of the submap's frames (prior "
+                            "sigma/sqrt(n)) or the middle frame's scale alone (prior sigma)")
     frame_scale_min_gain: float = Field(
         0.15, ge=0, lt=1, description="keep s = 1 unless the solved scales lower the median match residual by "
                                       "at least this fraction (consistent depth needs no correction)")

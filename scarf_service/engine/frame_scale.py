@@ -446,7 +446,7 @@ class _Objective:
 
 def _solve_component(ms: _MatchSet, frames: list[int], formulation: str, *, huber_k: float, sigma: float,
                      prior_sigma: float, anchor: int | None, anchor_sigma: float, max_iterations: int,
-                     reject_outliers: bool, translation_sigma: float | None
+                     reject_outliers: bool, translation_sigma: float | None, mean_anchor: bool = False
                      ) -> tuple[np.ndarray, int, np.ndarray]:
     """Robust solve of one component (ms indexes frames locally, 0..len(frames)-1) -> (log-scales,
     Levenberg-Marquardt iterations, final residuals ``(dim, M)``).
@@ -465,6 +465,8 @@ def _solve_component(ms: _MatchSet, frames: list[int], formulation: str, *, hube
     prior_info = np.full(nc, 1.0 / prior_sigma**2)
     if anchor_local is not None:
         prior_info[anchor_local] += 1.0 / anchor_sigma**2
+    # mean anchor: the mean log-scale of the component ~ N(0, (anchor_sigma / sqrt(nc))^2), a rank-one term
+    w_mean = nc / anchor_sigma**2 if mean_anchor else 0.0
     inv_sigma = 1.0 / sigma
     inv_tsig2 = None if translation_sigma is None else 1.0 / translation_sigma**2
 
@@ -472,13 +474,15 @@ def _solve_component(ms: _MatchSet, frames: list[int], formulation: str, *, hube
         def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
             a = np.array([values.atDouble(c) for c in range(nc)])
             out = np.zeros(nc + 1)
-            prior_cost = float(prior_info @ (a * a))
+            mean = float(a.mean())
+            prior_cost = float(prior_info @ (a * a)) + w_mean * mean * mean
             if H is None:
                 out[nc] = np.sqrt(obj.cost(a) + prior_cost)
                 return out
             cost, g, Hm = obj.linearize(a)
-            g = g + prior_info * a
+            g = g + prior_info * a + w_mean * mean / nc
             Hm[np.diag_indices(nc)] += prior_info
+            Hm += w_mean / nc**2
             L = np.linalg.cholesky(Hm)
             top = np.linalg.solve(L, g)
             out[:nc] = top
@@ -526,7 +530,8 @@ def _solve_component(ms: _MatchSet, frames: list[int], formulation: str, *, hube
 def optimize_frame_scales(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
                           pairs: Sequence[PairMatches], *, huber_k: float = DEFAULT_HUBER_K,
                           prior_sigma: float = DEFAULT_PRIOR_SIGMA, anchor: int | None = None,
-                          anchor_sigma: float = DEFAULT_ANCHOR_SIGMA, min_matches: int = DEFAULT_MIN_MATCHES,
+                          anchor_sigma: float = DEFAULT_ANCHOR_SIGMA, mean_anchor: bool = False,
+                          min_matches: int = DEFAULT_MIN_MATCHES,
                           min_frames: int = DEFAULT_MIN_FRAMES, max_iterations: int = DEFAULT_MAX_ITERATIONS,
                           reject_outliers: bool = True, formulation: Formulation = "relative",
                           sigma: float | None = None,
@@ -539,7 +544,10 @@ def optimize_frame_scales(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T
     matches are not edges; components of the remaining graph with fewer than ``min_frames`` frames keep
     s = 1. ``huber_k``: Huber threshold on the per-match residual norm (formulation units);
     ``prior_sigma``: weak prior on every log-scale toward 0 (s = 1); ``anchor``: frame whose log-scale
-    gets a prior of ``anchor_sigma`` (None: none; the relative formulation needs none);
+    gets a prior of ``anchor_sigma`` (None: none; the relative formulation needs none); ``mean_anchor``:
+    instead, the mean log-scale of each component gets a prior of ``anchor_sigma / sqrt(frames)``: a depth
+    source that is metric on average (independent per-frame scale errors of about ``anchor_sigma``) fixes
+    the absolute scale by all its frames, not by one;
     ``max_iterations``: Levenberg-Marquardt iterations per solve (Huber weights renewed at each);
     ``reject_outliers``: after the Huber solve, drop matches beyond ``huber_k`` and solve again;
     ``sigma``: expected inlier residual size that whitens the data against the priors (default per
@@ -559,6 +567,8 @@ def optimize_frame_scales(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T
     n = depth.shape[0]
     if anchor is not None and not 0 <= int(anchor) < n:
         raise InvalidInputError(f"anchor must be a frame index in [0, {n}), got {anchor}")
+    if anchor is not None and mean_anchor:
+        raise InvalidInputError("give either anchor (one frame) or mean_anchor (all frames), not both")
     sig = DEFAULT_SIGMA[formulation] if sigma is None else float(sigma)
     if not (np.isfinite(sig) and sig > 0):
         raise InvalidInputError(f"sigma must be positive and finite, got {sigma}")
@@ -613,7 +623,8 @@ def optimize_frame_scales(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T
                                         prior_sigma=prior_sigma,
                                         anchor=None if anchor is None else int(anchor),
                                         anchor_sigma=anchor_sigma, max_iterations=max_iterations,
-                                        reject_outliers=reject_outliers, translation_sigma=translation_sigma)
+                                        reject_outliers=reject_outliers, translation_sigma=translation_sigma,
+                                        mean_anchor=mean_anchor)
         final_norm[sel] = _norms(r_fin)
         iterations += it
         scales[frames] = np.exp(a)

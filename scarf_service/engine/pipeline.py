@@ -162,10 +162,15 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
         diagnostics["matching"] = mstats
         with timer.stage("frame_opt"):
             # The depth backends all deliver metric depth (uploaded sensor depth, MVS on the SLAM poses, DA3
-            # aligned to the poses), so one frame per submap anchors the absolute scale, as in the authors'
-            # configuration; measured on 7-Scenes with SIFT matches, baselines of a few cm cannot.
-            res = optimize_frame_scales(depth, valid, K, batch.T_world_cam, pair_matches, huber_k=config.huber_k,
-                                        anchor=n // 2 if config.frame_scale_anchor else None)
+            # aligned to the poses), so the depth anchors the absolute scale: baselines of a few cm cannot
+            # (measured on 7-Scenes with SIFT matches). By default the mean log-scale of all frames is tied to
+            # it (per-frame errors average out: 7-Scenes batch 6 precision 43.5 -> 60.5 %), not one frame as in
+            # the authors' configuration ("middle").
+            anchor_on = config.frame_scale_anchor
+            res = optimize_frame_scales(
+                depth, valid, K, batch.T_world_cam, pair_matches, huber_k=config.huber_k,
+                anchor=n // 2 if anchor_on and config.frame_scale_anchor_mode == "middle" else None,
+                mean_anchor=anchor_on and config.frame_scale_anchor_mode == "mean")
         scales = np.asarray(res.scales, np.float64)
         before = float(res.residual_before.get("median", float("nan")))
         after = float(res.residual_after.get("median", float("nan")))

@@ -117,6 +117,38 @@ def test_anchor_pins_its_frame(orbit: SyntheticSubmap) -> None:
     np.testing.assert_allclose(res.scales * (1 + e) / (1 + e[2]), 1.0, atol=0.005)
 
 
+def test_mean_anchor_pins_the_mean_log_scale(orbit: SyntheticSubmap) -> None:
+    """With a tight mean anchor the relative scales still come from the matches, and the absolute scale from
+    all frames together: s_i = gmean(1 + e) / (1 + e_i)."""
+    e = scale_errors(9)
+    depth = perturbed(orbit, e)
+    res = optimize_frame_scales(depth, depth > 0, orbit.K, orbit.T_world_cam, orbit.pairs, mean_anchor=True,
+                                anchor_sigma=1e-6)
+    assert np.mean(np.log(res.scales)) == pytest.approx(0.0, abs=1e-5)
+    gmean = np.exp(np.mean(np.log1p(e)))
+    np.testing.assert_allclose(res.scales * (1 + e) / gmean, 1.0, atol=0.005)
+    # one frame or the mean, not both
+    with pytest.raises(InvalidInputError, match="not both"):
+        optimize_frame_scales(depth, depth > 0, orbit.K, orbit.T_world_cam, orbit.pairs, anchor=1, mean_anchor=True)
+
+
+def test_mean_anchor_beats_a_one_frame_anchor_when_the_baselines_cannot_fix_the_scale() -> None:
+    """2 cm baselines and matches with 0.5 px noise: the absolute scale comes from the anchor. Zero-mean
+    per-frame errors (5 %) average out over the frames; one anchored frame carries its own error into all."""
+    sm = synthetic_submap(6, W, H, trajectory="line", baseline=0.02, matches_per_pair=150, seed=1)
+    rng = np.random.default_rng(0)
+    noisy = [PairMatches(p.i, p.j, p.uv_i, p.uv_j + rng.normal(0.0, 0.5, p.uv_j.shape)) for p in sm.pairs]
+    err_one, err_mean = [], []
+    for seed in range(8):
+        e = np.random.default_rng(100 + seed).normal(0.0, 0.05, 6)
+        depth = perturbed(sm, e)
+        one = optimize_frame_scales(depth, depth > 0, sm.K, sm.T_world_cam, noisy, anchor=3)
+        mean = optimize_frame_scales(depth, depth > 0, sm.K, sm.T_world_cam, noisy, mean_anchor=True)
+        err_one.append(np.abs(np.log(one.scales * (1 + e))).mean())  # remaining scale error per frame
+        err_mean.append(np.abs(np.log(mean.scales * (1 + e))).mean())
+    assert np.mean(err_mean) < 0.6 * np.mean(err_one)
+
+
 def test_rigid_change_of_world_frame_does_not_change_scales(orbit: SyntheticSubmap) -> None:
     e = scale_errors(8)
     depth = perturbed(orbit, e)
