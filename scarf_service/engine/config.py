@@ -42,6 +42,9 @@ class MapConfig(BaseModel):
         0.15, ge=0, lt=1, description="keep s = 1 unless the solved scales lower the median match residual by "
                                       "at least this fraction (consistent depth needs no correction)")
     submap_scale_opt: bool = True
+    submap_link_sigma: float | None = Field(
+        0.05, gt=0, description="the most one overlap or loop link counts for in submap opt, as a measurement of "
+                                "the log-scale ratio of its two submaps (None: one per correspondence)")
     point_fusion: bool = True
     processing_resolution: int = Field(504, ge=56, le=2016, description="long side in pixels (multiple of 14)")
     submap_overlap_points: int = Field(1000, ge=10, le=100000, description="correspondences per overlap")

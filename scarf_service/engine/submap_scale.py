@@ -262,7 +262,8 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
                            huber_k: float = 0.1, prior_sigma: float = 1.0, anchor_sigma: float = 0.05,
                            anchor: str | None = None, formulation: Formulation = "relative",
                            point_sigma: float = POINT_SIGMA, max_iterations: int = 50,
-                           max_scale_change: float = MAX_SCALE_CHANGE) -> SubmapScaleResult:
+                           max_scale_change: float = MAX_SCALE_CHANGE,
+                           link_sigma: float | None = None) -> SubmapScaleResult:
     """Solve one scale per submap from inter-submap correspondences; poses stay fixed.
 
     poses: submap id -> current ``T_world_anchor`` (4, 4). scales: submap id -> current scale (> 0),
@@ -274,12 +275,16 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
     ``anchor`` picks it (else the component's first id in ``window``/link order). point_sigma: noise of
     one correspondence (m). max_scale_change: a solution that changes any scale by more than this
     factor (or is not finite) is rejected and the scales are kept (``reason`` says so): a collapsed
-    map is worse than an unrefined one. Returns a ``SubmapScaleResult``.
+    map is worse than an unrefined one. link_sigma: at most this much is one link worth, as a measurement
+    of the log-scale of one submap against the other (None: as many independent points as it has). Its
+    points are not independent: an overlap link ties the submaps through one shared frame whose scale
+    each submap estimated with an error of a few percent, and a thousand points do not average that out.
+    Returns a ``SubmapScaleResult``.
     """
     if not max_scale_change > 1:
         raise InvalidInputError(f"max_scale_change must be > 1, got {max_scale_change}")
     for name, v in (("huber_k", huber_k), ("prior_sigma", prior_sigma), ("anchor_sigma", anchor_sigma),
-                    ("point_sigma", point_sigma)):
+                    ("point_sigma", point_sigma), ("link_sigma", 1.0 if link_sigma is None else link_sigma)):
         if not (np.isfinite(v) and v > 0):
             raise InvalidInputError(f"{name} must be finite and > 0, got {v}")
     if formulation not in ("world", "relative"):
@@ -329,7 +334,7 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
         values.insert(key_of[sid], np.array([np.log(out_scales[sid])]))
     graph = gtsam.NonlinearFactorGraph()
     for d in data:
-        graph.add(_link_factor(d, key_of, out_scales, huber_k, point_sigma, formulation))
+        graph.add(_link_factor(d, key_of, out_scales, huber_k, point_sigma, formulation, link_sigma))
     prior_noise = gtsam.noiseModel.Isotropic.Sigma(1, prior_sigma)
     for sid in free:
         graph.add(gtsam.PriorFactorVector(key_of[sid], np.zeros(1), prior_noise))
@@ -385,7 +390,8 @@ def _link_keys(links: Sequence[SubmapLink]) -> list[str]:
 
 
 def _link_factor(d: _LinkData, key_of: Mapping[str, int], scales: Mapping[str, float], huber_k: float,
-                 point_sigma: float, formulation: Formulation) -> gtsam.CustomFactor:
+                 point_sigma: float, formulation: Formulation, link_sigma: float | None = None
+                 ) -> gtsam.CustomFactor:
     """One GTSAM factor for all of a link's residuals, Huber-reweighted at each evaluation.
 
     The link's whitened residual ``e`` (3M,) with Jacobian ``J`` (3M, k) (k = 1 or 2 free scales) is
@@ -408,6 +414,11 @@ def _link_factor(d: _LinkData, key_of: Mapping[str, int], scales: Mapping[str, f
     s_a_fixed = scales[a]
     s_b_fixed = scales[b]
     gain = np.sqrt(d.link.weight) / point_sigma
+    if link_sigma is not None:  # cap the link's information on the log-scale at 1 / link_sigma^2
+        _, dr_a, _ = d.residual(scales[a], scales[b], formulation, jac=True)
+        info = float(np.sum((gain * dr_a) ** 2))
+        if info > 1.0 / link_sigma**2:
+            gain = gain / (link_sigma * np.sqrt(info))
     noise = gtsam.noiseModel.Unit.Create(k + 1)
     # last evaluation: (s_a, s_b) -> (|e|^2, J^T J entries, J^T e entries) of the whitened rows
     cache: dict[str, tuple] = {}

@@ -107,7 +107,8 @@ def optimize_map(runner: JobRunner, tenant: str, map_id: str, window: str) -> di
         scales = {s: state.submaps[s].scale for s in done}
         res = None
         if config.submap_scale_opt and links:
-            res = optimize_submap_scales(poses, scales, links, window=ids, huber_k=config.huber_k)
+            res = optimize_submap_scales(poses, scales, links, window=ids, huber_k=config.huber_k,
+                                         link_sigma=config.submap_link_sigma)
         with repo.map_lock(tenant, map_id):
             st = repo.get_state(tenant, map_id)
             for i, s_, key, why in loops:

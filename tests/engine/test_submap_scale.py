@@ -201,8 +201,9 @@ def test_implausible_solution_is_rejected_and_notes(exact: tuple) -> None:
 
 
 def _reference_link_factor(d: object, key_of: dict, scales: dict, huber_k: float, point_sigma: float,
-                           formulation: str) -> object:
+                           formulation: str, link_sigma: float | None = None) -> object:
     """The factor before optimization: full residual + LAPACK algebra at every call, no caching."""
+    assert link_sigma is None  # the comparison runs without the information cap
     import gtsam
 
     from scarf_service.engine.submap_scale import _huber_sqrt_weights
@@ -266,3 +267,23 @@ def test_fast_factor_equals_reference_factor(noisy: tuple, formulation: str, mon
         for key, v in ref.residual_after.items():
             assert fast.residual_after[key] == pytest.approx(v, rel=1e-9, abs=1e-12)
             assert fast.residual_before[key] == ref.residual_before[key]
+
+
+def test_link_sigma_caps_what_one_link_is_worth() -> None:
+    """Two submaps, one link of 300 exact correspondences that says b must be 10 % larger; b also has a prior
+    toward s = 1 of sigma 0.05. Uncapped, the points win outright; capped at the prior's own sigma, link and
+    prior count the same and b lands halfway (in log-scale)."""
+    rng = np.random.default_rng(3)
+    Ta, Tb = np.eye(4), np.eye(4)
+    Tb[:3, 3] = [1.0, 0.0, 0.0]
+    w = rng.uniform(-2, 2, (300, 3)) + np.array([0.5, 0.0, 4.0])
+    link = SubmapLink("a", "b", (w - Ta[:3, 3]).astype(np.float32), ((w - Tb[:3, 3]) / 1.1).astype(np.float32))
+    poses, scales = {"a": Ta, "b": Tb}, {"a": 1.0, "b": 1.0}
+    kw = {"window": ["b"], "prior_sigma": 0.05, "huber_k": 10.0}  # no robust down-weighting in this test
+    free = optimize_submap_scales(poses, scales, [link], **kw)
+    capped = optimize_submap_scales(poses, scales, [link], link_sigma=0.05, **kw)
+    assert free.scales["b"] == pytest.approx(1.1, rel=1e-3)  # three hundred points outweigh the prior
+    assert np.log(capped.scales["b"]) == pytest.approx(0.5 * np.log(1.1), abs=0.005)
+    assert free.scales["a"] == capped.scales["a"] == 1.0  # held fixed outside the window
+    with pytest.raises(InvalidInputError, match="link_sigma"):
+        optimize_submap_scales(poses, scales, [link], link_sigma=0.0)
