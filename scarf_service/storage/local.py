@@ -65,14 +65,11 @@ class LocalStorage(Storage):
         self._locks: dict[str, tuple[threading.Lock, int]] = {}  # key -> (thread lock, open lock-file fd)
         self._guard = threading.Lock()
 
-    def _p(self, key: str) -> str:
+    def _path(self, key: str) -> str:
         parts = [p for p in key.split("/") if p]
         if not parts or any(p in (".", "..") or "\\" in p or "\0" in p for p in parts):
             raise InvalidInputError(f"bad storage key {key!r}")
         return self._root + "/" + "/".join(parts)
-
-    def _path(self, key: str) -> Path:
-        return Path(self._p(key))
 
     def put_bytes(self, key: str, data: bytes) -> None:
         self.put_many([(key, data)])
@@ -81,7 +78,7 @@ class LocalStorage(Storage):
         """Every value written to a temp file and fsynced; then, folder by folder in the given order, the
         renames into place and one fsync of that folder (and of the parents of folders it created). A crash
         leaves complete files only, and a later folder's files never without an earlier folder's."""
-        paths = [self._p(k) for k, _ in items]
+        paths = [self._path(k) for k, _ in items]
         tmps: list[str] = []
         try:
             created: list[str] = []  # folders this call made, parents first
@@ -116,21 +113,21 @@ class LocalStorage(Storage):
             raise _storage_error(e, f"{items[0][0] if items else ''}…") from e
 
     def get_bytes(self, key: str) -> bytes:
-        with open(self._p(key), "rb") as f:
+        with open(self._path(key), "rb") as f:
             return f.read()
 
     def exists(self, key: str) -> bool:
-        return os.path.exists(self._p(key))
+        return os.path.exists(self._path(key))
 
     def list(self, prefix: str) -> list[str]:
-        p = self._p(prefix)
+        p = self._path(prefix)
         try:
             return sorted(n for n in os.listdir(p) if not n.startswith("."))
         except (FileNotFoundError, NotADirectoryError):
             return []
 
     def delete_prefix(self, prefix: str) -> None:
-        p = self._p(prefix)
+        p = self._path(prefix)
         if os.path.isdir(p):
             # rename first so that readers never see a half-deleted tree
             trash = f"{os.path.dirname(p)}/.deleted-{os.path.basename(p)}-{os.getpid()}-{threading.get_ident()}"
@@ -140,7 +137,7 @@ class LocalStorage(Storage):
             os.unlink(p)
 
     def local_path(self, key: str) -> Path | None:
-        return self._path(key)
+        return Path(self._path(key))
 
     @contextlib.contextmanager
     def lock(self, key: str) -> Iterator[None]:
