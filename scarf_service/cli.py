@@ -160,10 +160,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", dest="json_out", help="write the metrics JSON here")
     s.set_defaults(func=cmd_eval)
 
-    s = sub.add_parser("bench", help="benchmarks: runtime, quality, service")
-    s.add_argument("suite", choices=["runtime", "quality", "service", "throughput"])
+    s = sub.add_parser("bench", help="benchmarks: runtime, quality, service, throughput, generalization")
+    s.add_argument("suite", choices=["runtime", "quality", "service", "throughput", "generalization"])
     s.add_argument("--size", choices=["small", "default"], default="default")
     s.add_argument("--out", default="docs/bench", help="folder for markdown tables and plots")
+    from scarf_service.bench.cli import GENERALIZATION_HELP, add_generalization_arguments
+
+    add_generalization_arguments(s.add_argument_group("generalization", GENERALIZATION_HELP))
     s.set_defaults(func=cmd_bench)
 
     s = sub.add_parser("openapi", help="print the OpenAPI document")
