@@ -1,13 +1,19 @@
-"""Plane-sweep MVS against the exact analytic scene."""
+"""Plane-sweep MVS against exact ray-cast scenes: accuracy, near surfaces, consistency check, floor."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from scarf_service.datasets.analytic import default_room, orbit_trajectory
+from scarf_service.datasets.analytic import AnalyticScene, Box, default_room, orbit_trajectory
 from scarf_service.engine.depth.base import DepthModel
-from scarf_service.engine.depth.mvs import MVSDepth, select_neighbours
+from scarf_service.engine.depth.mvs import (
+    CONFIDENCE_FLOOR,
+    MVSDepth,
+    consistency_counts,
+    consistency_filter,
+    select_neighbours,
+)
 from scarf_service.errors import ConfigError, InvalidInputError
 
 W, H = 224, 168
@@ -24,36 +30,154 @@ def scene_batch() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return images, np.stack([K1] * 6), poses, gt
 
 
-def test_mvs_accuracy_on_analytic_scene(scene_batch) -> None:
-    images, K, poses, gt = scene_batch
-    model = MVSDepth()
-    assert isinstance(model, DepthModel)
-    pred = model.predict(images, K, poses)
+@pytest.fixture(scope="module")
+def room_prediction(scene_batch):
+    images, K, poses, _ = scene_batch
+    return MVSDepth().predict(images, K, poses)
+
+
+@pytest.mark.slow
+def test_mvs_accuracy_on_analytic_scene(scene_batch, room_prediction) -> None:
+    gt = scene_batch[3]
+    pred = room_prediction
+    assert isinstance(MVSDepth(), DepthModel)
     assert pred.depth.shape == (6, H, W) and pred.confidence.shape == (6, H, W)
     assert pred.depth.dtype == np.float32 and pred.confidence.dtype == np.float32
     c = pred.confidence
     assert (c >= 0).all() and (c <= 1).all()
     assert ((c > 0) == (pred.depth > 0)).all()
-    assert pred.diagnostics["valid_fraction"] > 0.9
-    sel = c > np.percentile(c[c > 0], 25)
+    assert pred.diagnostics["valid_fraction"] > 0.5
+    valid = c > 0
+    rel_all = np.abs(pred.depth - gt)[valid] / gt[valid]
+    assert np.mean(rel_all <= 0.02) > 0.85  # what survives the consistency check is mostly right
+    sel = c > np.percentile(c[valid], 25)
     rel = np.abs(pred.depth - gt)[sel] / gt[sel]
     assert np.median(rel) <= 0.03  # the issue's target
-    assert np.mean(rel < 0.05) > 0.85
+    assert np.mean(rel < 0.05) > 0.9
     # confidence ranks errors: the kept pixels are better than the dropped ones
-    dropped = (c > 0) & ~sel
-    assert np.median(rel) < np.median(np.abs(pred.depth - gt)[dropped] / gt[dropped])
+    dropped = valid & ~sel
+    assert np.mean(rel <= 0.02) > np.mean(np.abs(pred.depth - gt)[dropped] / gt[dropped] <= 0.02)
     # the range derived from the poses contains the scene
     lo, hi = pred.diagnostics["depth_range"][0]
     assert lo < gt[0][gt[0] > 0].min() and hi > gt[0].max()
 
 
+@pytest.mark.slow
+def test_diagnostics_say_what_was_cut(room_prediction) -> None:
+    d = room_prediction.diagnostics
+    assert len(d["depth_range"]) == 6 and all(0 < lo < hi for lo, hi in d["depth_range"])
+    assert len(d["floor_removed"]) == 6 and len(d["consistency_removed"]) == 6
+    assert d["confidence_floor"] == CONFIDENCE_FLOOR and d["consistency_views"] == 2
+    assert d["consistency_removed_fraction"] > 0  # some matches are always inconsistent
+    # every matched pixel is either cut by the floor, cut by the check, or kept
+    total = d["floor_removed_fraction"] + d["consistency_removed_fraction"] + d["valid_fraction"]
+    assert total == pytest.approx(d["matched_fraction"], abs=1e-6)
+    assert np.mean(d["consistency_removed"]) == pytest.approx(d["consistency_removed_fraction"], abs=1e-6)
+    assert all(set(cs) <= set(nb) for cs, nb in zip(d["coarse_neighbours"], d["neighbours"], strict=True))
+
+
+@pytest.mark.slow
+def test_near_surface_is_recovered_where_the_old_range_missed_it() -> None:
+    """A textured wall 0.2 m in front of a camera that moves 0.15 m, plus one view 0.8 m to the side (the
+    widest baseline, which set the old near plane)."""
+    scene = AnalyticScene(boxes=[Box((-3.0, -3.0, 0.2), (3.0, 3.0, 1.0))], seed=3,
+                          texture_scales=(0.04, 0.01, 0.004))
+    poses = np.stack([np.eye(4)] * 5)
+    poses[:, 0, 3] = [0.0, 0.05, 0.10, 0.15, 0.8]
+    renders = [scene.render(K1, W, H, T) for T in poses]
+    images = np.stack([r[0] for r in renders])
+    gt = np.stack([r[1] for r in renders])
+    K = np.stack([K1] * 5)
+    pred = MVSDepth().predict(images, K, poses)
+    # the old range: the two widest neighbours, near = f b_median / (0.5 w)
+    b_old = np.median(np.sort(np.abs(poses[:, 0, 3] - poses[1, 0, 3]))[-2:])
+    old_near = 180.0 * b_old / (0.5 * W)
+    assert old_near > 0.5  # the wall at 0.2 m was outside the old sweep
+    assert pred.diagnostics["depth_range"][1][0] < 0.2
+    for i in (1, 2):
+        ok = pred.depth[i] > 0
+        assert ok.mean() > 0.5
+        rel = np.abs(pred.depth[i][ok] - gt[i][ok]) / gt[i][ok]
+        assert np.median(rel) < 0.01 and np.mean(rel <= 0.03) > 0.95
+    old = MVSDepth(min_depth=old_near, num_depths=32, refine_levels=0).predict(images[:3], K[:3], poses[:3])
+    ok = old.depth[1] > 0
+    assert np.mean(np.abs(old.depth[1][ok] - gt[1][ok]) / gt[1][ok] <= 0.03) * ok.mean() < 0.05
+
+
+def test_consistency_check_removes_a_corrupted_view(scene_batch) -> None:
+    _, K, poses, gt = scene_batch
+    agree, checkable = consistency_counts(gt, K, poses)
+    assert (agree <= checkable).all()
+    keep, share = consistency_filter(gt, K, poses, 2)
+    assert keep.mean() > 0.9 and share[keep].min() > 0 and share.max() <= 1  # exact depth: consistent
+    bad = gt.copy()
+    bad[2, 40:120, 60:160] *= 1.08  # one view 8 % too far in a block
+    keep, _ = consistency_filter(bad, K, poses, 2)
+    assert keep[2, 40:120, 60:160].mean() < 0.05
+    assert keep[2, :, 170:].mean() > 0.9  # the rest of that view stays
+    others = np.delete(np.arange(6), 2)
+    assert keep[others].mean() > 0.85  # the other views still find 2 agreeing views
+
+
+def test_occluder_does_not_remove_occluded_pixels() -> None:
+    """Three views of a wall; a box in front of the wall hides part of it from view 1 only. Pixels of view 0
+    on the hidden wall are confirmed by view 2 alone: view 1's nearer depth there is occlusion, not
+    disagreement, so they stay (with the agreement share 1). A view that sees *farther* than the point
+    (free space where the point should be) disagrees and removes it."""
+    scene = AnalyticScene(boxes=[Box((-4.0, -4.0, 2.0), (4.0, 4.0, 3.0)), Box((0.35, -0.3, 1.2), (0.75, 0.3, 1.6))],
+                          seed=5)
+    poses = np.stack([np.eye(4)] * 3)
+    poses[:, 0, 3] = [-0.6, 0.6, -0.3]
+    gt = np.stack([scene.render(K1, W, H, T)[1] for T in poses])
+    K = np.stack([K1] * 3)
+    agree, checkable = consistency_counts(gt, K, poses)
+    keep, share = consistency_filter(gt, K, poses, 2)
+    # view 0's wall pixels that view 1 cannot see (its depth there is the box, much nearer)
+    v, u = np.mgrid[0:H, 0:W]
+    X = np.stack([(u - K1[0, 2]) / K1[0, 0], (v - K1[1, 2]) / K1[1, 1], np.ones((H, W))], -1) * gt[0][..., None]
+    X1 = X + (poses[0, :3, 3] - poses[1, :3, 3])  # same orientation: view 1's frame
+    u1 = np.round(K1[0, 0] * X1[..., 0] / X1[..., 2] + K1[0, 2]).astype(int)
+    v1 = np.round(K1[1, 1] * X1[..., 1] / X1[..., 2] + K1[1, 2]).astype(int)
+    inside = (u1 >= 1) & (u1 < W - 1) & (v1 >= 1) & (v1 < H - 1)
+    d1 = np.where(inside, gt[1][v1.clip(0, H - 1), u1.clip(0, W - 1)], 0.0)
+    hidden = (gt[0] > 1.99) & inside & (d1 < 1.5) & (agree[0] == 1) & (checkable[0] == 1)
+    assert hidden.sum() > 200
+    assert keep[0][hidden].all() and (share[0][hidden] == 1).all()
+    # the same depth maps with view 1's box pushed behind the wall: now view 1 disagrees there
+    far = gt.copy()
+    far[1][gt[1] < 1.99] = 2.8
+    keep_far, _ = consistency_filter(far, K, poses, 2)
+    assert keep_far[0][hidden].mean() < 0.05
+
+
+@pytest.mark.slow
+def test_confidence_floor_zeroes_low_confidence(scene_batch) -> None:
+    images, K, poses, _ = scene_batch
+    raw = MVSDepth(num_depths=32, refine_levels=1, consistency_views=0, confidence_floor=0.0).predict(
+        images[:3], K[:3], poses[:3])
+    floored = MVSDepth(num_depths=32, refine_levels=1, consistency_views=0, confidence_floor=0.5).predict(
+        images[:3], K[:3], poses[:3])
+    c0 = raw.confidence
+    low = (c0 > 0) & (c0 < 0.5)
+    assert low.any() and (c0 >= 0.5).any()
+    np.testing.assert_array_equal(floored.confidence, np.where(c0 >= 0.5, c0, 0.0))
+    assert (floored.depth[low] == 0).all()
+    assert floored.diagnostics["floor_removed_fraction"] == pytest.approx(low.mean())
+    assert raw.diagnostics["floor_removed_fraction"] == 0 and raw.diagnostics["consistency_removed_fraction"] == 0
+    with pytest.raises(ConfigError):
+        MVSDepth(confidence_floor=1.5)
+
+
+@pytest.mark.slow
 def test_mvs_scales_with_pose_units(scene_batch) -> None:
     images, K, poses, _ = scene_batch
     a = MVSDepth(num_depths=32).predict(images[:3], K[:3], poses[:3])
     p10 = poses[:3].copy()
     p10[:, :3, 3] *= 10.0
     b = MVSDepth(num_depths=32).predict(images[:3], K[:3], p10)
-    np.testing.assert_allclose(b.depth, 10.0 * a.depth, rtol=1e-3, atol=1e-4)
+    both = (a.depth > 0) & (b.depth > 0)
+    assert np.mean((a.depth > 0) != (b.depth > 0)) < 1e-3  # float32 ties at a threshold may flip a pixel
+    np.testing.assert_allclose(b.depth[both], 10.0 * a.depth[both], rtol=1e-3, atol=1e-4)
 
 
 def test_mvs_needs_poses_and_parallax(scene_batch) -> None:
@@ -67,6 +191,8 @@ def test_mvs_needs_poses_and_parallax(scene_batch) -> None:
         MVSDepth(window=4)
     with pytest.raises(ConfigError):
         MVSDepth(min_depth=2.0, max_depth=1.0)
+    with pytest.raises(ConfigError):
+        MVSDepth(refine_levels=1, refine_depths=2)
 
 
 def test_neighbour_selection_and_explicit_range(scene_batch) -> None:
@@ -74,15 +200,21 @@ def test_neighbour_selection_and_explicit_range(scene_batch) -> None:
     line = np.stack([np.eye(4)] * 6)
     line[:, 0, 3] = [0.0, 0.1, 0.2, 0.3, 0.0, 0.05]
     line[5, :3, :3] = [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]  # looks sideways
-    # frame 4 duplicates frame 0 (no parallax); the sideways frame only fills up
-    assert select_neighbours(line, 2) == [[3, 2], [3, 0], [0, 4], [0, 4], [3, 2], [0, 1]]
-    assert select_neighbours(line, 5)[0] == [3, 2, 1, 5]
-    for i, nb in enumerate(select_neighbours(poses, 2)):
-        assert len(nb) == 2 and i not in nb
+    # frame 4 duplicates frame 0 (no parallax); the sideways frame only fills up; nearest to widest
+    assert select_neighbours(line, 2) == [[1, 3], [0, 3], [3, 4], [2, 4], [1, 3], [0, 1]]
+    assert select_neighbours(line, 3)[0] == [1, 2, 3]
+    assert select_neighbours(line, 5)[0] == [5, 1, 2, 3]
+    # neighbours below MIN_BASELINE_RATIO of the widest are not preferred: they only fill up
+    far = line.copy()
+    far[3, 0, 3] = 3.0
+    assert select_neighbours(far, 1)[0] == [3]
+    assert select_neighbours(far, 2)[0] == [1, 3]
+    for i, nb in enumerate(select_neighbours(poses, 3)):
+        assert len(nb) == 3 and i not in nb
     m = MVSDepth(min_depth=0.5, max_depth=8.0)
-    assert m.depth_range(K1, W, 0.2) == (0.5, 8.0)
-    lo, hi = MVSDepth().depth_range(K1, W, 0.2)
-    assert lo == pytest.approx(180 * 0.2 / (0.5 * W)) and hi == pytest.approx(min(180 * 0.2 / 0.5, 20.0))
+    assert m.depth_range(K1, W, [0.1, 0.2]) == (0.5, 8.0)
+    lo, hi = MVSDepth().depth_range(K1, W, [0.05, 0.2])
+    assert lo == pytest.approx(180 * 0.05 / (0.75 * W)) and hi == pytest.approx(min(180 * 0.2 / 0.5, 20.0))
 
 
 def test_box_filter_matches_avg_pool() -> None:

@@ -1,27 +1,47 @@
 """The ``mvs`` depth backend: classical plane-sweep multi-view stereo on the known poses (torch).
 
-For each reference frame of the batch, ``neighbours`` source frames (largest baseline among the
-frames that look the same way, see ``select_neighbours``) are warped onto ``num_depths``
-fronto-parallel planes of the reference camera, sampled uniformly in inverse depth. The photometric
-cost is ZNCC over a ``window`` x ``window`` patch (box filters by running sums), averaged over the
-neighbours that see the point. Winner-take-all over the planes with
-a parabola fit on the three scores around the peak gives sub-plane inverse depth.
+Poses are camera-to-world ``T_world_cam`` (4, 4), OpenCV axes, in pose units (metres in the service);
+depth is z-depth in the same units.
 
-Confidence in [0, 1]: ``max(peak ZNCC, 0) * sharpness``, where sharpness is the softmax mass
-(temperature ``SOFTMAX_TEMPERATURE``) of the peak and its two neighbouring planes; 0 where invalid
-(no neighbour sees the pixel, textureless patch, peak ZNCC <= 0, peak at the first or last
-plane).
+**Neighbours** (``select_neighbours``): per reference frame, up to ``neighbours`` source frames
+whose optical axis is within ``max_view_angle_deg`` of the reference's, spread over the range of
+baselines (the nearest useful one, the widest one, evenly in between): a short baseline sees near
+surfaces, a wide one gives precise depth for far ones. "Useful": at least ``MIN_BASELINE`` (pose
+units) and at least ``MIN_BASELINE_RATIO`` of the widest candidate's baseline.
 
-Depth range when not given, from the poses (per reference frame, ``b`` = median baseline to its
-neighbours, ``f`` = mean focal length in pixels, ``w`` = image width):
-``min_depth = f b / (MAX_DISPARITY_FRACTION w)`` (the largest plausible disparity is a fraction of
-the image), ``max_depth = min(f b / MIN_DISPARITY_PX, MAX_DEPTH_BASELINES b)`` (below half a pixel of
-disparity the depth is unobservable; beyond ~100 baselines it is too uncertain to be useful).
+**Depth range** (per reference; ``f`` = mean focal length in pixels, ``w`` = image width,
+``b_min``/``b_max`` = smallest/largest baseline of the neighbours used):
+``near = f b_min / (NEAR_DISPARITY_FRACTION w)`` (nearer than that the nearest neighbour's
+disparity exceeds that fraction of the image and the views barely overlap),
+``far = min(f b_max / MIN_DISPARITY_PX, MAX_DEPTH_BASELINES b_max)`` (below half a pixel of
+disparity in the widest pair the depth is unobservable). The old range took ``near`` from the
+median (i.e. widest) baseline, ``f b / (0.5 w)``: 0.9-2.8 m on 7-Scenes, so every nearer surface was
+lost. Explicit ``min_depth``/``max_depth`` (e.g. a fixed near limit of 0.1 m) override either end.
+The range is scale-free: poses x10 give depths x10.
+
+**Sweep, coarse to fine**, uniform in inverse depth: a coarse level of ``num_depths``
+fronto-parallel planes over the whole range, scored with the neighbours whose disparity step per
+plane is at most ``COARSE_MAX_STEP_PX`` (always at least the nearest; a wide baseline stepping tens
+of pixels per plane only adds aliasing noise), then ``refine_levels`` levels of ``refine_depths``
+per-pixel hypotheses spanning +-1.5 steps of the previous level around its winner, the last with
+every neighbour. Cost: ``num_depths`` x (coarse neighbours) + ``refine_levels`` x ``refine_depths``
+x ``neighbours`` warps per frame. Score: mean ZNCC over a ``window`` x ``window`` patch (box filters
+by running sums) over the neighbours that see the point; winner-take-all with a parabola fit on the
+three scores around the peak.
+
+**Confidence** in [0, 1], higher = more likely correct: ``max(final peak ZNCC, 0) * sharpness *
+agreement``: sharpness is the softmax mass (temperature ``SOFTMAX_TEMPERATURE``) of the coarse peak
+and its two neighbouring planes (uniqueness over the whole range), agreement the share of the
+checkable views that agree in the consistency check. 0 where invalid: no neighbour sees the pixel,
+textureless patch, peak ZNCC <= ``MIN_PEAK_ZNCC``, coarse peak at the first or last plane, final
+peak at the edge of its window, matching confidence below ``CONFIDENCE_FLOOR``, or rejected by the
+multi-view consistency check (``consistency_filter``; rule in ``MVSDepth``).
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -31,16 +51,33 @@ from torch.nn import functional as F  # noqa: N812
 from scarf_service.engine.depth.base import DepthPrediction
 from scarf_service.errors import ConfigError, GeometryError, InvalidInputError
 
-MAX_DISPARITY_FRACTION = 0.5
+#: The near plane: where the nearest neighbour's disparity is this fraction of the image width.
+NEAR_DISPARITY_FRACTION = 0.75
 MIN_DISPARITY_PX = 0.5
 MAX_DEPTH_BASELINES = 100.0
 #: Neighbours closer than this (pose units) to the reference camera carry no parallax.
 MIN_BASELINE = 1e-3
+#: A neighbour is useful only with at least this share of the widest candidate's baseline (a tiny one
+#: would set the near plane at a few baselines and spend the coarse planes on sub-pixel steps).
+MIN_BASELINE_RATIO = 0.1
+#: A neighbour takes part in a sweep level only if its disparity changes by at most this many pixels
+#: from one plane to the next (the nearest neighbour always does; the last level uses all).
+COARSE_MAX_STEP_PX = 4.0
 #: Patches whose intensity standard deviation is below this (intensity in [0, 1]) are textureless.
 MIN_PATCH_STD = 2.0 / 255.0
 SOFTMAX_TEMPERATURE = 0.05
 #: A pixel whose best mean ZNCC is not above this has no reliable match (invalid).
 MIN_PEAK_ZNCC = 0.0
+#: Absolute confidence floor: a pixel whose matching confidence (final peak ZNCC x coarse softmax
+#: sharpness, before the consistency check) is below this gets confidence 0 (and no depth). Measured on
+#: the synthetic room / corridor and 7-Scenes (``bench.mvs_bench``): below it most pixels are off by more
+#: than 2 %.
+CONFIDENCE_FLOOR = 0.1
+#: Consistency check: depths agree when within this relative difference (of the depth in the other view).
+CONSISTENCY_REL_TOL = 0.02
+#: A view whose own depth at the projection is smaller than (1 - this) x the projected depth sees a
+#: surface in front of the point: it is occluding (cannot confirm or refute), not disagreeing.
+OCCLUSION_MARGIN = 0.1
 #: Output pixels x planes processed at once: small on CPU (cache-resident temporaries; measured
 #: 2.3x faster than whole-volume chunks at 252 px), large on GPU (~20 floats each).
 CHUNK_ELEMENTS = {"cpu": 100_000, "cuda": 8_000_000}
@@ -55,9 +92,12 @@ def _to_gray(images: np.ndarray, device: torch.device) -> torch.Tensor:
 
 
 def select_neighbours(T_world_cam: np.ndarray, count: int, max_angle_deg: float = 25.0) -> list[list[int]]:
-    """For each frame of (N, 4, 4) poses, up to ``count`` source frames: those whose optical axis is
-    within ``max_angle_deg`` of the reference's, largest baseline first (most parallax while the views
-    still overlap); then, if too few, the remaining frames by smallest axis angle. Frames within
+    """For each frame of (N, 4, 4) poses, up to ``count`` source frames, ordered by increasing baseline.
+
+    Preferred: the useful frames (baseline > ``MIN_BASELINE`` and >= ``MIN_BASELINE_RATIO`` x the
+    widest) whose optical axis is within ``max_angle_deg`` of the reference's, picked evenly over their
+    baseline-sorted list (the nearest and the widest always, when ``count`` >= 2). If too few, the
+    remaining frames at a non-zero baseline fill up by smallest axis angle. Frames within
     ``MIN_BASELINE`` of the reference (no parallax) are never used."""
     T = np.asarray(T_world_cam, dtype=np.float64)
     C = T[:, :3, 3]
@@ -67,10 +107,103 @@ def select_neighbours(T_world_cam: np.ndarray, count: int, max_angle_deg: float 
     out = []
     for i in range(len(T)):
         cand = [j for j in range(len(T)) if j != i and base[i, j] > MIN_BASELINE]
-        close = sorted((j for j in cand if angle[i, j] <= max_angle_deg), key=lambda j: -base[i, j])
-        rest = sorted((j for j in cand if angle[i, j] > max_angle_deg), key=lambda j: angle[i, j])
-        out.append((close + rest)[:count])
+        close = sorted((j for j in cand if angle[i, j] <= max_angle_deg), key=lambda j: base[i, j])
+        if close:
+            widest = base[i, close[-1]]
+            close = [j for j in close if base[i, j] >= MIN_BASELINE_RATIO * widest]
+        if len(close) > count:
+            pick = np.unique(np.round(np.linspace(0, len(close) - 1, count)).astype(int))
+            close = [close[k] for k in pick]
+        rest = sorted((j for j in cand if j not in close), key=lambda j: angle[i, j])
+        chosen = (close + rest)[:count]
+        out.append(sorted(chosen, key=lambda j: base[i, j]))
     return out
+
+
+def _sample_depth(depth: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Bilinear sample of a depth map (h, w) (0 = invalid) at pixel coordinates ``u``, ``v`` (M,) (pixel
+    centres at integers), weighting only the valid taps; 0 where no tap is valid or outside."""
+    h, w = depth.shape
+    x0 = np.floor(u).astype(np.int64)
+    y0 = np.floor(v).astype(np.int64)
+    fx = (u - x0).astype(np.float32)
+    fy = (v - y0).astype(np.float32)
+    acc = np.zeros(u.shape, np.float32)
+    wsum = np.zeros(u.shape, np.float32)
+    for dx, dy, wt in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+        x, y = x0 + dx, y0 + dy
+        ok = (x >= 0) & (x < w) & (y >= 0) & (y < h)
+        d = np.zeros(u.shape, np.float32)
+        d[ok] = depth[y[ok], x[ok]]
+        wt = np.where(d > 0, wt, 0.0).astype(np.float32)
+        acc += wt * d
+        wsum += wt
+    return np.where(wsum > 1e-6, acc / np.maximum(wsum, 1e-6), 0.0).astype(np.float32)
+
+
+def consistency_counts(depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray, *,
+                       rel_tol: float = CONSISTENCY_REL_TOL, occlusion_margin: float = OCCLUSION_MARGIN
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Multi-view geometric check of a batch of depth maps (N, h, w) (pose units, 0 = invalid), K (N, 3, 3),
+    camera-to-world poses (N, 4, 4).
+
+    Every valid pixel of frame i is back-projected, moved into every other frame j and projected; j's
+    depth there (``_sample_depth``) is compared with the point's z in j. Returns per pixel (each (N, h, w)
+    int32): ``agree`` = number of other views whose depth is within ``rel_tol`` (relative to the point's z
+    in j), ``checkable`` = number of other views that see the point in their image, in front, with a valid
+    depth there, and are not occluding (their depth is not below (1 - ``occlusion_margin``) x z: a nearer
+    surface hides the point from j, which then says nothing about it). A view whose depth is farther, or
+    only slightly nearer, than the point disagrees (it sees through where i puts a surface)."""
+    D = np.asarray(depth, np.float32)
+    n, h, w = D.shape
+    T = np.asarray(T_world_cam, np.float64)
+    Kd = np.asarray(K, np.float64)
+    Tcw = np.linalg.inv(T)
+    v, u = np.mgrid[0:h, 0:w]
+    pix = np.stack([u.ravel(), v.ravel(), np.ones(h * w)], 0).astype(np.float64)  # (3, hw)
+    agree = np.zeros((n, h, w), np.int32)
+    checkable = np.zeros((n, h, w), np.int32)
+    for i in range(n):
+        di = D[i].ravel()
+        sel = np.flatnonzero(di > 0)
+        if not len(sel):
+            continue
+        X = (np.linalg.inv(Kd[i]) @ pix[:, sel]) * di[sel]  # (3, m) camera i
+        a_i = np.zeros(len(sel), np.int32)
+        c_i = np.zeros(len(sel), np.int32)
+        for j in range(n):
+            if j == i:
+                continue
+            T_ji = Tcw[j] @ T[i]
+            Xj = T_ji[:3, :3] @ X + T_ji[:3, 3:4]
+            z = Xj[2]
+            front = z > 1e-9
+            zs = np.where(front, z, 1.0)
+            p = Kd[j] @ Xj
+            uj, vj = p[0] / zs, p[1] / zs
+            inside = front & (uj >= -0.5) & (uj <= w - 0.5) & (vj >= -0.5) & (vj <= h - 0.5)
+            dj = np.zeros(len(sel), np.float32)
+            dj[inside] = _sample_depth(D[j], uj[inside], vj[inside])
+            seen = inside & (dj > 0)
+            occluding = seen & (dj < (1.0 - occlusion_margin) * z)
+            a_i += (seen & (np.abs(dj - z) <= rel_tol * z)).astype(np.int32)
+            c_i += (seen & ~occluding).astype(np.int32)
+        agree[i].ravel()[sel] = a_i
+        checkable[i].ravel()[sel] = c_i
+    return agree, checkable
+
+
+def consistency_filter(depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray, min_views: int = 2
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """The keep rule of the consistency check on a batch of depth maps (N, h, w) (pose units, 0 = invalid),
+    K (N, 3, 3), camera-to-world poses (N, 4, 4): a valid pixel is kept iff
+    ``agree >= max(1, min(min_views, checkable))`` (``consistency_counts``). Returns keep (N, h, w) bool
+    and the agreement share ``agree / checkable`` (N, h, w) float32 in [0, 1] (0 where invalid)."""
+    agree, checkable = consistency_counts(depth, K, T_world_cam)
+    valid = np.asarray(depth) > 0
+    keep = valid & (agree >= np.maximum(1, np.minimum(int(min_views), checkable)))
+    share = np.where(valid, agree / np.maximum(checkable, 1), 0.0).astype(np.float32)
+    return keep, share
 
 
 def _running_sum(x: torch.Tensor, r: int, dim: int) -> torch.Tensor:
@@ -106,32 +239,52 @@ def _running_sum_small(x: torch.Tensor, r: int, dim: int) -> torch.Tensor:
 
 
 class MVSDepth:
-    """Plane-sweep MVS over the batch's known poses.
+    """Plane-sweep MVS over the batch's known poses, with a multi-view consistency check.
 
-    ``num_depths`` planes (inverse-depth sampling) between ``min_depth`` and ``max_depth`` (metres;
-    None = from the poses, see the module docstring), ``neighbours`` source frames per reference,
-    ZNCC ``window`` (odd, pixels), ``device`` cpu|cuda|auto, ``max_view_angle_deg`` the largest optical
-    axis angle of a preferred source frame.
+    ``num_depths`` coarse planes (inverse-depth sampling) between ``min_depth`` and ``max_depth``
+    (pose units; None = from the poses, see the module docstring), then ``refine_levels`` levels of
+    ``refine_depths`` per-pixel hypotheses; ``neighbours`` source frames per reference, ZNCC ``window``
+    (odd, pixels), ``device`` cpu|cuda|auto, ``max_view_angle_deg`` the largest optical axis angle of a
+    preferred source frame. ``confidence_floor``: matching confidences below it become 0.
+
+    Consistency check (``consistency_views`` >= 1; 0 = off), on the floored depth maps of the whole
+    batch (``consistency_counts``): a pixel with ``agree`` agreeing and ``checkable`` checkable other
+    views is kept iff ``agree >= max(1, min(consistency_views, checkable))``: normally
+    ``consistency_views`` other views must agree; where fewer views can check the point (it leaves their
+    image, they have no depth there, or they are occluding: their depth is much smaller), all of those
+    must agree, and at least one always must (a 2-frame batch: the other frame). So an occluder in one
+    view does not remove a correct pixel that the remaining views confirm, and a pixel that no other view
+    can check is dropped (nothing supports it).
     """
 
     name = "mvs"
 
     def __init__(
         self,
-        num_depths: int = 64,
+        num_depths: int = 96,
         min_depth: float | None = None,
         max_depth: float | None = None,
-        neighbours: int = 2,
-        window: int = 9,
+        neighbours: int = 3,
+        window: int = 15,
         device: str = "cpu",
         max_view_angle_deg: float = 25.0,
+        refine_depths: int = 12,
+        refine_levels: int = 2,
+        consistency_views: int = 2,
+        confidence_floor: float = CONFIDENCE_FLOOR,
     ) -> None:
         if num_depths < 3:
             raise ConfigError(f"num_depths must be >= 3, got {num_depths}")
+        if refine_levels < 0 or (refine_levels and refine_depths < 3):
+            raise ConfigError(f"need refine_levels >= 0 and refine_depths >= 3, got {refine_levels}, {refine_depths}")
         if window < 1 or window % 2 == 0:
             raise ConfigError(f"window must be a positive odd number of pixels, got {window}")
         if neighbours < 1:
             raise ConfigError(f"neighbours must be >= 1, got {neighbours}")
+        if consistency_views < 0:
+            raise ConfigError(f"consistency_views must be >= 0, got {consistency_views}")
+        if not 0 <= confidence_floor < 1:
+            raise ConfigError(f"confidence_floor must be in [0, 1), got {confidence_floor}")
         if min_depth is not None and max_depth is not None and not 0 < min_depth < max_depth:
             raise ConfigError(f"need 0 < min_depth < max_depth, got {min_depth}, {max_depth}")
         if device == "auto":
@@ -142,14 +295,19 @@ class MVSDepth:
         self.neighbours = int(neighbours)
         self.window = int(window)
         self.max_view_angle_deg = float(max_view_angle_deg)
+        self.refine_depths = int(refine_depths)
+        self.refine_levels = int(refine_levels)
+        self.consistency_views = int(consistency_views)
+        self.confidence_floor = float(confidence_floor)
         self.device = torch.device(device)
 
-    def depth_range(self, K: np.ndarray, width: int, baseline: float) -> tuple[float, float]:
-        """(min, max) depth in pose units for a reference with intrinsics ``K`` (3, 3), image ``width``
-        and median neighbour ``baseline``; explicit ``min_depth``/``max_depth`` win."""
+    def depth_range(self, K: np.ndarray, width: int, baselines: Sequence[float]) -> tuple[float, float]:
+        """(near, far) depth in pose units for a reference with intrinsics ``K`` (3, 3), image ``width``
+        and the ``baselines`` (pose units) of its neighbours; explicit ``min_depth``/``max_depth`` win."""
         f = 0.5 * float(K[0, 0] + K[1, 1])
-        lo = f * baseline / (MAX_DISPARITY_FRACTION * width)
-        hi = min(f * baseline / MIN_DISPARITY_PX, MAX_DEPTH_BASELINES * baseline)
+        b_min, b_max = float(min(baselines)), float(max(baselines))
+        lo = f * b_min / (NEAR_DISPARITY_FRACTION * width)
+        hi = min(f * b_max / MIN_DISPARITY_PX, MAX_DEPTH_BASELINES * b_max)
         lo = self.min_depth if self.min_depth is not None else lo
         hi = self.max_depth if self.max_depth is not None else max(hi, 2.0 * lo)
         if not hi > lo:
@@ -228,8 +386,8 @@ class MVSDepth:
         score: torch.Tensor, inv_depths: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Winner-take-all over a score volume (D, h, w) (higher = better) of hypotheses ``inv_depths``
-        (D, h, w), evenly spaced per pixel: refined inverse depth, confidence, peak score, validity
-        (each (h, w))."""
+        (D, h, w), evenly spaced per pixel: refined inverse depth, softmax mass of the peak and its two
+        neighbours, peak score, winning plane index (each (h, w))."""
         D = score.shape[0]
         best, k = score.max(0)
         km = (k - 1).clamp(0, D - 1)
@@ -244,9 +402,47 @@ class MVSDepth:
         prob = torch.softmax(score / SOFTMAX_TEMPERATURE, dim=0)
         mass = prob.gather(0, k[None])[0] + torch.where(km != k, prob.gather(0, km[None])[0], 0.0) \
             + torch.where(kp != k, prob.gather(0, kp[None])[0], 0.0)
-        conf = best.clamp_min(0) * mass
-        valid = (best > MIN_PEAK_ZNCC) & (k > 0) & (k < D - 1) & (inv > 0)
-        return inv, conf, best, valid
+        return inv, mass, best, k
+
+    def _match_frame(self, gray: torch.Tensor, i: int, nbrs: list[int], baselines: list[float], K: np.ndarray,
+                     T_src_ref: list[np.ndarray], lo: float, hi: float
+                     ) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
+        """Coarse-to-fine sweep of reference ``i`` against ``nbrs`` (baselines in pose units, ascending)
+        over [``lo``, ``hi``]: depth (h, w) (0 = no valid match) and matching confidence (h, w) in [0, 1]
+        (before floor and consistency check), and the neighbours of the coarse level."""
+        h, w = gray.shape[-2:]
+        f = 0.5 * float(K[i, 0, 0] + K[i, 1, 1])
+        srcs = [gray[j:j + 1] for j in nbrs]
+        K_srcs = [K[j] for j in nbrs]
+
+        def users(step: float, last: bool) -> list[int]:
+            if last:
+                return list(range(len(nbrs)))
+            return [k for k, b in enumerate(baselines) if f * b * step <= COARSE_MAX_STEP_PX] or [0]
+
+        def sweep(sel: list[int], hyp: torch.Tensor) -> torch.Tensor:
+            return self._sweep(gray[i:i + 1], [srcs[k] for k in sel], K[i], [K_srcs[k] for k in sel],
+                               [T_src_ref[k] for k in sel], hyp)
+
+        D, R = self.num_depths, self.refine_depths
+        step = (1.0 / lo - 1.0 / hi) / (D - 1)
+        coarse_sel = users(step, self.refine_levels == 0)
+        hyp = torch.linspace(1.0 / lo, 1.0 / hi, D, device=self.device)[:, None, None].expand(-1, h, w)
+        inv, mass, best, k = self._winner(sweep(coarse_sel, hyp), hyp)
+        valid = (best > MIN_PEAK_ZNCC) & (k > 0) & (k < D - 1)
+        offsets = torch.arange(R, device=self.device, dtype=torch.float32) - 0.5 * (R - 1)
+        for level in range(self.refine_levels):
+            last = level == self.refine_levels - 1
+            step = 3.0 * step / (R - 1)  # R planes over +-1.5 steps of the previous level
+            hyp = (inv[None] + offsets[:, None, None] * step).clamp_min(1e-3 / hi)
+            inv, _, best, k = self._winner(sweep(users(step, last), hyp), hyp)
+            valid &= best > MIN_PEAK_ZNCC
+            if last:
+                valid &= (k > 0) & (k < R - 1)
+        valid &= inv >= 0.5 / hi
+        depth = torch.where(valid, 1.0 / inv.clamp_min(1e-12), 0.0)
+        conf = torch.where(valid, best.clamp(0, 1) * mass, 0.0)
+        return depth, conf, [nbrs[k] for k in coarse_sel]
 
     def predict(
         self,
@@ -257,7 +453,13 @@ class MVSDepth:
         depth: np.ndarray | None = None,
         confidence: np.ndarray | None = None,
     ) -> DepthPrediction:
-        """Depth (N, h, w) float32 in pose units and confidence (N, h, w) float32 in [0, 1]."""
+        """Depth (N, h, w) float32 in pose units and confidence (N, h, w) float32 in [0, 1] (0 = invalid).
+
+        Diagnostics: ``neighbours`` and ``coarse_neighbours`` (per frame, batch indices),
+        ``depth_range`` ([near, far] per frame, pose units, None without a neighbour), ``matched_fraction``
+        (share of all pixels with a valid match), ``floor_removed_fraction`` / ``consistency_removed_fraction``
+        (share of all pixels removed by the confidence floor / by the consistency check; per frame in
+        ``floor_removed`` / ``consistency_removed``), ``valid_fraction`` (share with a depth in the end)."""
         images = np.asarray(images)
         if images.ndim != 4 or images.shape[-1] != 3:
             raise InvalidInputError(f"images must be (N, h, w, 3), got shape {images.shape}")
@@ -279,27 +481,47 @@ class MVSDepth:
         out_d = np.zeros((n, h, w), np.float32)
         out_c = np.zeros((n, h, w), np.float32)
         ranges: list[list[float] | None] = []
+        coarse: list[list[int]] = []
         with torch.inference_mode():
             for i in range(n):
                 if not nbrs[i]:
                     ranges.append(None)
+                    coarse.append([])
                     continue
                 baselines = [float(np.linalg.norm(T[j, :3, 3] - T[i, :3, 3])) for j in nbrs[i]]
-                lo, hi = self.depth_range(K[i], w, float(np.median(baselines)))
+                lo, hi = self.depth_range(K[i], w, baselines)
                 ranges.append([lo, hi])
-                inv_planes = torch.linspace(1.0 / lo, 1.0 / hi, self.num_depths, device=self.device)
-                args = (gray[i:i + 1], [gray[j:j + 1] for j in nbrs[i]], K[i], [K[j] for j in nbrs[i]],
-                        [T_cam_world[j] @ T[i] for j in nbrs[i]])
-                coarse = inv_planes[:, None, None].expand(-1, h, w)
-                inv, conf, _, valid = self._winner(self._sweep(*args, coarse), coarse)
-                d = torch.where(valid, 1.0 / inv.clamp_min(1e-12), 0.0)
+                d, c, cs = self._match_frame(gray, i, nbrs[i], baselines, K, [T_cam_world[j] @ T[i] for j in nbrs[i]],
+                                             lo, hi)
+                coarse.append(cs)
                 out_d[i] = d.cpu().numpy()
-                out_c[i] = torch.where(valid, conf, 0.0).cpu().numpy()
+                out_c[i] = c.cpu().numpy()
+        matched = out_d > 0
+        floored = matched & (out_c < self.confidence_floor)
+        out_d[floored] = 0.0
+        out_c[floored] = 0.0
+        inconsistent = np.zeros_like(matched)
+        if self.consistency_views > 0:
+            keep, agreement = consistency_filter(out_d, K, T, self.consistency_views)
+            inconsistent = (out_d > 0) & ~keep
+            out_c *= agreement
+            out_d[inconsistent] = 0.0
+            out_c[inconsistent] = 0.0
+        pix = float(h * w)
         diag: dict[str, Any] = {
             "backend": self.name,
             "neighbours": nbrs,
+            "coarse_neighbours": coarse,
             "depth_range": ranges,
             "num_depths": self.num_depths,
+            "refine": [self.refine_levels, self.refine_depths],
+            "confidence_floor": self.confidence_floor,
+            "consistency_views": self.consistency_views,
+            "matched_fraction": float(matched.mean()),
+            "floor_removed_fraction": float(floored.mean()),
+            "consistency_removed_fraction": float(inconsistent.mean()),
+            "floor_removed": [float(x) / pix for x in floored.sum(axis=(1, 2))],
+            "consistency_removed": [float(x) / pix for x in inconsistent.sum(axis=(1, 2))],
             "valid_fraction": float((out_d > 0).mean()),
             "seconds": time.perf_counter() - t0,
         }
