@@ -172,6 +172,10 @@ class SubmapOut(BaseModel):
     version: int
     timings: dict[str, float]
     error: str | None = None
+    diagnostics: dict = Field(
+        default_factory=dict,
+        description="what the engine did to this submap: depth source, per-frame scales and whether each was "
+                    "solved, the confidence filter's threshold and what it cut, fused fraction")
 
 
 class TrajectoryPose(PoseIn):

@@ -28,7 +28,18 @@ class MapConfig(BaseModel):
     min_dt: float = Field(0.32, ge=0, le=60, description="minimum time between keyframes (s)")
     alpha: float = Field(20.0, gt=0, description="range filter d_max = alpha * tau_t")
     d_max_cap: float = Field(50.0, gt=0, description="upper bound of the range filter (m)")
-    confidence_percentile: float = Field(25.0, ge=0, lt=100)
+    confidence_filter: Literal["adaptive", "percentile"] = Field(
+        "adaptive", description="how the confidence threshold is chosen: 'adaptive' cuts only as deep as low "
+                                "confidence marks depth that disagrees across views (nothing for an uninformative "
+                                "confidence); 'percentile' cuts confidence_percentile of every submap (the paper)")
+    confidence_percentile: float = Field(25.0, ge=0, lt=100, description="the cut of confidence_filter 'percentile'")
+    scene_range_factor: float = Field(
+        3.0, ge=0, le=100, description="the range filter is widened to this multiple of a batch's median depth "
+                                       "(at most d_max_cap): open scenes keep their far surfaces")
+    dense_correspondences: bool = Field(
+        True, description="frame-scale optimization also uses correspondences from the depth itself (each frame's "
+                          "depth transferred into its pair frames): frames on weak texture get a scale too")
+    dense_per_pair: int = Field(400, ge=10, le=20000, description="dense correspondences per frame pair")
     fusion_depth_threshold: float = Field(0.05, gt=0, description="fusion correspondence threshold (m)")
     fusion_neighbours: int = Field(1, ge=1, le=8, description="previous frames each frame is fused into")
     max_pairs_per_frame: int = Field(5, ge=1, le=16, description="previous frames matched per frame")
@@ -45,6 +56,15 @@ class MapConfig(BaseModel):
     submap_link_sigma: float | None = Field(
         0.05, gt=0, description="the most one overlap or loop link counts for in submap opt, as a measurement of "
                                 "the log-scale ratio of its two submaps (None: one per correspondence)")
+    submap_prior_sigma: float | None = Field(
+        0.02, gt=0, description="uncertainty (log-scale) of a submap's own absolute scale, a prior toward s = 1 in "
+                                "submap opt: the mean of its frames' metric depth (about 5 % per frame / sqrt(6)); "
+                                "None: the paper's weak prior (sigma 1) and one anchor")
+    submap_link_solved_sigma: float = Field(
+        0.01, gt=0, description="uncertainty (log-scale) of an overlap frame's scale in a submap whose frame opt "
+                                "solved it; an unsolved one counts submap_link_sigma")
+    submap_accept_gate: bool = Field(
+        True, description="keep a submap-scale correction only where it lowers the residual of that submap's links")
     point_fusion: bool = True
     processing_resolution: int = Field(504, ge=56, le=2016, description="long side in pixels (multiple of 14)")
     submap_overlap_points: int = Field(1000, ge=10, le=100000, description="correspondences per overlap")

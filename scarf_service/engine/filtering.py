@@ -10,11 +10,24 @@ from functools import lru_cache
 
 import numpy as np
 
+from scarf_service.engine.consistency import DepthTransfer, consistency_tolerance, neighbour_transfers
 from scarf_service.errors import InvalidInputError
 from scarf_service.geometry.projection import pixel_grid
 from scarf_service.geometry.se3 import validate_pose
 
 DEFAULT_CONFIDENCE_PERCENTILE = 25.0
+#: Candidate cuts (percentiles of the positive confidences) of the adaptive filter, finest at the bottom:
+#: the slices between consecutive cuts are tested one after another from the lowest.
+ADAPTIVE_CUTS: tuple[float, ...] = (0.5, 1.0, 2.0, 3.0, 5.0, 7.5, 10.0, 15.0, 20.0, 25.0, 30.0, 40.0, 50.0)
+#: A slice is cut when its inconsistency rate is at least this many times the rate of the upper half ...
+ADAPTIVE_RATE_RATIO = 2.0
+#: ... and at least this much above it (absolute share of pixels).
+ADAPTIVE_RATE_MARGIN = 0.05
+#: ... or when its median deviation from the other views is at least this many times the upper half's (a
+#: confidence that ranks noise levels: heteroscedastic depth, matching cost).
+ADAPTIVE_NOISE_RATIO = 1.5
+#: Fewest transferred pixels a slice needs for its rate to count (a smaller slice joins the next one).
+ADAPTIVE_MIN_SAMPLES = 30
 
 
 def _check_stack(name: str, a: np.ndarray) -> None:
@@ -54,14 +67,73 @@ def confidence_threshold(confidence: np.ndarray, percentile: float) -> float:
     return thr
 
 
+def adaptive_confidence_threshold(confidence: np.ndarray, transfers: list[DepthTransfer]) -> tuple[float, dict]:
+    """A confidence threshold chosen by what the confidence says about the depth's own consistency.
+
+    confidence ``(N, h, w)``; transfers: cross-view depth transfers of the submap (``engine.consistency``), each
+    transferred pixel with its deviation ``|rho - median|`` from the other view and tagged inconsistent beyond
+    ``consistency_tolerance``. The positive confidences are cut into slices at ``ADAPTIVE_CUTS`` percentiles;
+    going up from the lowest, a slice is dropped while it is clearly worse than the pixels above the median
+    confidence: an inconsistency rate at least ``ADAPTIVE_RATE_RATIO`` times and ``ADAPTIVE_RATE_MARGIN`` above
+    theirs (gross errors), or a median deviation at least ``ADAPTIVE_NOISE_RATIO`` times theirs (noisier
+    depth). The first slice that is not worse stops the cut. So an uninformative confidence (constant, or unrelated to the error) cuts nothing, a
+    confidence that flags a few bad pixels cuts those few, and an informative one cuts as deep as it separates
+    (at most the median). Returns (threshold: keep ``confidence > threshold``, report dict).
+    """
+    c = np.asarray(confidence)
+    with np.errstate(invalid="ignore"):
+        pos = c[(c > 0) & (c < np.inf)]
+    report: dict = {"mode": "adaptive", "cut_percentile": 0.0, "samples": 0}
+    if pos.size == 0 or not transfers:
+        report["reason"] = "no positive confidence" if pos.size == 0 else "no overlapping frames"
+        return 0.0, report
+    tol = consistency_tolerance(transfers)
+    conf_s = np.concatenate([c[t.i].reshape(-1)[t.flat_i] for t in transfers]).astype(np.float64)
+    dev_s = np.concatenate([t.deviation() for t in transfers])
+    bad_s = dev_s > tol
+    report.update(samples=len(conf_s), tolerance=tol)
+    if len(conf_s) < 4 * ADAPTIVE_MIN_SAMPLES:
+        report["reason"] = "too few transferred pixels to judge the confidence"
+        return 0.0, report
+    cuts = np.percentile(pos, ADAPTIVE_CUTS)
+    top = conf_s > np.median(pos)
+    ref = top if top.sum() >= ADAPTIVE_MIN_SAMPLES else np.ones_like(top)
+    base = float(bad_s[ref].mean())
+    base_dev = float(np.median(dev_s[ref]))
+    report.update(inconsistent_upper_half=base, deviation_upper_half=base_dev)
+    thr, lo, slices = 0.0, -np.inf, []
+    for q, hi in zip(ADAPTIVE_CUTS, cuts, strict=True):
+        sl = (conf_s > lo) & (conf_s <= hi)
+        if sl.sum() < ADAPTIVE_MIN_SAMPLES:
+            continue  # too few pixels (or tied confidences): the slice joins the next one
+        rate = float(bad_s[sl].mean())
+        dev = float(np.median(dev_s[sl]))
+        slices.append({"percentile": q, "threshold": float(hi), "inconsistent": rate, "deviation": dev,
+                       "samples": int(sl.sum())})
+        gross = rate >= ADAPTIVE_RATE_RATIO * base and rate >= base + ADAPTIVE_RATE_MARGIN
+        noisier = dev >= ADAPTIVE_NOISE_RATIO * base_dev
+        if not (gross or noisier):
+            break
+        thr, lo = float(hi), float(hi)
+        report["cut_percentile"] = q
+    report["slices"] = slices
+    if thr >= float(pos.max()):
+        thr = 0.0
+    return thr, report
+
+
 def filter_depth(depth: np.ndarray, confidence: np.ndarray, *,
-                 percentile: float = DEFAULT_CONFIDENCE_PERCENTILE, d_max: float | None = None,
-                 sky: np.ndarray | None = None) -> np.ndarray:
+                 percentile: float | None = DEFAULT_CONFIDENCE_PERCENTILE, d_max: float | None = None,
+                 sky: np.ndarray | None = None, K: np.ndarray | None = None,
+                 T_world_cam: np.ndarray | None = None, report: dict | None = None) -> np.ndarray:
     """Pixels to keep ``(N, h, w)`` bool.
 
-    Drops: confidence at or below the submap's ``percentile`` threshold (see ``confidence_threshold``),
-    depth <= 0, depth > ``d_max`` (metres, when given), ``sky`` (``(N, h, w)`` bool, True = sky), and
-    non-finite depth or confidence.
+    Drops: confidence at or below the submap's threshold, depth <= 0, depth > ``d_max`` (metres, when
+    given), ``sky`` (``(N, h, w)`` bool, True = sky), and non-finite depth or confidence. The threshold:
+    ``percentile`` (0-100) of the positive confidences (see ``confidence_threshold``), or with
+    ``percentile=None`` the adaptive threshold (``adaptive_confidence_threshold``, needs ``K`` ``(N, 3, 3)`` and
+    ``T_world_cam`` ``(N, 4, 4)``), chosen on the pixels that pass every other test. ``report``, when given, is
+    filled with what was cut: the threshold, the share of pixels it removed, the adaptive filter's evidence.
     """
     depth = np.asarray(depth)
     confidence = np.asarray(confidence)
@@ -71,16 +143,30 @@ def filter_depth(depth: np.ndarray, confidence: np.ndarray, *,
             f"confidence shape {confidence.shape} does not match depth shape {depth.shape}")
     if d_max is not None and not (np.isfinite(d_max) and d_max > 0):
         raise InvalidInputError(f"d_max must be a positive finite distance in metres, got {d_max}")
-    thr = confidence_threshold(confidence, percentile)
     with np.errstate(invalid="ignore"):
-        valid = (depth > 0) & np.isfinite(depth) & np.isfinite(confidence) & (confidence > thr)
+        base = (depth > 0) & np.isfinite(depth) & np.isfinite(confidence) & (confidence > 0)
         if d_max is not None:
-            valid &= depth <= d_max
+            base &= depth <= d_max
     if sky is not None:
         sky = np.asarray(sky)
         if sky.shape != depth.shape:
             raise InvalidInputError(f"sky mask shape {sky.shape} does not match depth shape {depth.shape}")
-        valid &= ~sky.astype(bool, copy=False)
+        base &= ~sky.astype(bool, copy=False)
+    info: dict
+    if percentile is None:
+        if K is None or T_world_cam is None:
+            raise InvalidInputError("the adaptive confidence filter (percentile=None) needs K and T_world_cam")
+        transfers = neighbour_transfers(depth, base, np.asarray(K, np.float64), validate_pose(T_world_cam))
+        thr, info = adaptive_confidence_threshold(np.where(base, confidence, 0.0), transfers)
+    else:
+        thr = confidence_threshold(confidence, percentile)
+        info = {"mode": "percentile", "percentile": float(percentile)}
+    with np.errstate(invalid="ignore"):
+        valid = base & (confidence > thr)
+    if report is not None:
+        n_base = int(base.sum())
+        report.update(info, threshold=float(thr), kept=int(valid.sum()),
+                      cut_share=float(1.0 - valid.sum() / n_base) if n_base else 0.0)
     return valid
 
 

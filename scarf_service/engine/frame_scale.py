@@ -61,13 +61,15 @@ _MIN_TRANSFER_Z = 1e-3  # metres; transferred depths below this are clamped (log
 @dataclass
 class PairMatches:
     """Matches between frames ``i`` and ``j`` of the submap: pixels ``(M, 2)`` float32 (x, y) in each,
-    optional prior weights ``(M,)`` (non-negative, 1 = normal)."""
+    optional prior weights ``(M,)`` (non-negative, 1 = normal). kind: "sparse" (feature matches) or "dense"
+    (depth transferred from i into j, ``engine.consistency``)."""
 
     i: int
     j: int
     uv_i: np.ndarray
     uv_j: np.ndarray
     weight: np.ndarray | None = None
+    kind: str = "sparse"
 
 
 @dataclass

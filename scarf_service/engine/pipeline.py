@@ -11,9 +11,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from scarf_service.engine.config import MapConfig
+from scarf_service.engine.consistency import dense_correspondences
 from scarf_service.engine.depth.base import DepthModel, DepthPrediction
 from scarf_service.engine.filtering import filter_depth
-from scarf_service.engine.frame_scale import PairMatches, optimize_frame_scales
+from scarf_service.engine.frame_scale import FrameScaleResult, PairMatches, optimize_frame_scales
 from scarf_service.engine.fusion import fuse_frames
 from scarf_service.engine.matching.base import Matcher
 from scarf_service.engine.matching.pairs import select_pairs
@@ -28,6 +29,12 @@ from scarf_service.engine.resize import (
 from scarf_service.engine.types import Frame, Submap
 from scarf_service.errors import InvalidInputError
 from scarf_service.geometry.se3 import invert_pose, transform_points, validate_pose
+
+
+DENSE_RETRANSFERS = 5
+"""Most re-transfers of the dense correspondences at the solved scales (each then solved again)."""
+DENSE_SETTLED_LOG = 3e-4
+"""The scales have settled when no log-scale moved more than this in the last solve."""
 
 
 @dataclass
@@ -105,13 +112,44 @@ def predict_depth(batch: PreparedBatch, model: DepthModel, use_pose_input: bool 
     return pred
 
 
-def match_batch(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, matcher: Matcher,
+def scene_range_limit(d_max: float | None, depth: np.ndarray, config: MapConfig) -> float | None:
+    """The range filter (m) for one batch: the selector's ``d_max`` (alpha times the keyframe spacing), widened
+    to ``config.scene_range_factor`` times the median depth of the batch, at most ``config.d_max_cap``.
+
+    The spacing rule alone removes an open scene (buildings at 5-40 m seen from keyframes 0.3 m apart: d_max
+    ~7 m) whole, matches included; depth within a small multiple of the scene's own median is what the
+    views of this batch are about. None stays None (no range filter).
+    """
+    if d_max is None:
+        return None
+    d = depth[(depth > 0) & np.isfinite(depth)]
+    scene = config.scene_range_factor * float(np.median(d)) if d.size else 0.0
+    return float(min(config.d_max_cap, max(d_max, scene)))
+
+
+def dense_pair_matches(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, config: MapConfig,
+                       pairs: list[tuple[int, int]] | None = None) -> list[PairMatches]:
+    """Dense geometric correspondences (``engine.consistency.dense_correspondences``) of ``pairs`` (default:
+    every frame with each of up to ``config.max_pairs_per_frame`` previous ones) as ``PairMatches`` of kind
+    "dense"."""
+    n = depth.shape[0]
+    if pairs is None:
+        pairs = [(i, j) for i in range(n) for j in range(max(0, i - config.max_pairs_per_frame), i)]
+    return [PairMatches(i=i, j=j, uv_i=uv_i.astype(np.float32), uv_j=uv_j.astype(np.float32), kind="dense")
+            for i, j, uv_i, uv_j in dense_correspondences(depth, valid, batch.K, batch.T_world_cam, pairs,
+                                                          max_per_pair=config.dense_per_pair)]
+
+
+def match_batch(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, matcher: Matcher | None,
                 config: MapConfig) -> tuple[list[PairMatches], dict]:
-    """Features per frame, pairs by frustum overlap, pose-aware verification -> matches per pair."""
+    """Pairs by frustum overlap; per pair the feature matches (``matcher``; pose-aware verification) and, with
+    ``config.dense_correspondences``, geometric correspondences from the depth itself (frame i's depth
+    transferred into frame j: no texture needed). -> matches per pair (sparse and dense pairs listed apart),
+    counts."""
     _, h, w = depth.shape
     masked = np.where(valid, depth, 0.0)
     med = np.array([float(np.median(d[d > 0])) if np.any(d > 0) else 0.0 for d in masked])
-    stats = {"pairs": 0, "raw": 0, "verified": 0}
+    stats = {"pairs": 0, "raw": 0, "verified": 0, "dense": 0}
     has_depth = med > 0
     if has_depth.sum() < 2:
         return [], stats
@@ -119,9 +157,14 @@ def match_batch(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, matc
     pairs = [(i, j) for i, j in select_pairs(batch.K, batch.T_world_cam, (h, w), med,
                                               max_previous=config.max_pairs_per_frame)
              if has_depth[i] and has_depth[j]]
-    feats = [matcher.extract(img) for img in batch.images]
     out: list[PairMatches] = []
     stats["pairs"] = len(pairs)
+    if config.dense_correspondences:
+        out = dense_pair_matches(batch, depth, valid, config, pairs)
+        stats["dense"] = sum(len(p.uv_i) for p in out)
+    if matcher is None:
+        return out, stats
+    feats = [matcher.extract(img) for img in batch.images]
     for i, j in pairs:
         m = matcher.match(feats[i], feats[j])
         stats["raw"] += len(m)
@@ -133,6 +176,34 @@ def match_batch(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, matc
         if len(v):
             out.append(PairMatches(i=i, j=j, uv_i=v.uv_a, uv_j=v.uv_b, weight=None))
     return out, stats
+
+
+def submap_summary(sm: Submap) -> dict:
+    """What a submap's record says about it (the full diagnostics stay with the submap): depth source, range
+    limit (m), the confidence threshold and the share of pixels it cut, per frame the solved scale, whether
+    frame opt solved it (an unsolved frame keeps its depth source's own scale error) and its matches, the
+    share of points fused."""
+    d = sm.diagnostics
+    fo = d.get("frame_opt") or {}
+    flt = d.get("filter") or {}
+    return {
+        "depth_source": d.get("depth_source"), "frame_scales": sm.frame_scales.tolist(),
+        "frame_opt": fo.get("reason"), "frames_solved": fo.get("solved", [False] * len(sm.keyframe_ids)),
+        "frame_matches": fo.get("frame_matches"), "frame_opt_gain": fo.get("gain"),
+        "d_max": d.get("d_max"), "confidence_filter": flt.get("mode"),
+        "confidence_threshold": flt.get("threshold"), "confidence_cut_share": flt.get("cut_share"),
+        "fused_fraction": (d.get("fusion") or {}).get("fused_fraction"),
+    }
+
+
+def _frame_match_counts(pairs: Sequence[PairMatches], n: int) -> dict[str, list[int]]:
+    """Matches touching each of the ``n`` frames, by kind ("sparse" features, "dense" depth transfers)."""
+    out = {"sparse": [0] * n, "dense": [0] * n}
+    for p in pairs:
+        counts = out.setdefault(p.kind, [0] * n)
+        counts[p.i] += len(p.uv_i)
+        counts[p.j] += len(p.uv_i)
+    return out
 
 
 def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, depth_model: DepthModel,
@@ -150,13 +221,17 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
             prediction = predict_depth(batch, depth_model, config.use_pose_input)
     depth = np.asarray(prediction.depth, np.float32)
     K = np.asarray(prediction.K, np.float64)
+    d_max = scene_range_limit(d_max, depth, config)
     with timer.stage("filter"):
-        valid = filter_depth(depth, prediction.confidence, percentile=config.confidence_percentile,
-                             d_max=d_max, sky=prediction.sky)
-    diagnostics: dict = {"depth": prediction.diagnostics, "d_max": d_max}
+        filter_report: dict = {}
+        pct = None if config.confidence_filter == "adaptive" else config.confidence_percentile
+        valid = filter_depth(depth, prediction.confidence, percentile=pct,
+                             d_max=d_max, sky=prediction.sky, K=K, T_world_cam=batch.T_world_cam,
+                             report=filter_report)
+    diagnostics: dict = {"depth": prediction.diagnostics, "d_max": d_max, "filter": filter_report}
     n = len(frames)
     scales = np.ones(n)
-    if config.frame_scale_opt and matcher is not None:
+    if config.frame_scale_opt and (matcher is not None or config.dense_correspondences):
         with timer.stage("matching"):
             pair_matches, mstats = match_batch(batch, depth, valid, matcher, config)
         diagnostics["matching"] = mstats
@@ -167,10 +242,28 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
             # it (per-frame errors average out: 7-Scenes batch 6 precision 43.5 -> 60.5 %), not one frame as in
             # the authors' configuration ("middle").
             anchor_on = config.frame_scale_anchor
-            res = optimize_frame_scales(
-                depth, valid, K, batch.T_world_cam, pair_matches, huber_k=config.huber_k,
-                anchor=n // 2 if anchor_on and config.frame_scale_anchor_mode == "middle" else None,
-                mean_anchor=anchor_on and config.frame_scale_anchor_mode == "mean")
+
+            def solve(pm: list[PairMatches]) -> FrameScaleResult:
+                return optimize_frame_scales(
+                    depth, valid, K, batch.T_world_cam, pm, huber_k=config.huber_k,
+                    anchor=n // 2 if anchor_on and config.frame_scale_anchor_mode == "middle" else None,
+                    mean_anchor=anchor_on and config.frame_scale_anchor_mode == "mean")
+
+            res = solve(pair_matches)
+            sparse = [p for p in pair_matches if p.kind != "dense"]
+            for _ in range(DENSE_RETRANSFERS if len(sparse) < len(pair_matches) else 0):
+                # A dense correspondence is where frame i's point lands in j with i's depth as it was; once the
+                # scales move the point, its correspondence moves too. Transferred again with the solved scales
+                # until they settle, it no longer ties a frame to its old scale (measured on a 6-frame orbit
+                # with exact depth: one transfer at s = 1 left every scale 0.8 % small, then 0.25 %, ...).
+                if not res.optimized.any():
+                    break
+                previous = res.scales
+                rescaled = depth * previous[:, None, None].astype(np.float32)
+                pair_matches = sparse + dense_pair_matches(batch, rescaled, valid, config)
+                res = solve(pair_matches)
+                if np.max(np.abs(np.log(res.scales / previous))) < DENSE_SETTLED_LOG:
+                    break
         scales = np.asarray(res.scales, np.float64)
         before = float(res.residual_before.get("median", float("nan")))
         after = float(res.residual_after.get("median", float("nan")))
@@ -186,6 +279,8 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
             "n_matches": res.n_matches, "n_inliers": res.n_inliers,
             "residual_before": res.residual_before, "residual_after": res.residual_after,
             "gain": gain, "applied": not gated,
+            "solved": [bool(x) and not gated for x in res.optimized],
+            "frame_matches": _frame_match_counts(pair_matches, n),
         }
         depth = depth * scales[:, None, None].astype(np.float32)
     conf = np.where(valid, prediction.confidence, 0.0).astype(np.float32)

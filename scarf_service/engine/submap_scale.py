@@ -32,6 +32,7 @@ from typing import Literal
 import gtsam
 import numpy as np
 
+from scarf_service.engine.config import MapConfig
 from scarf_service.engine.types import Submap
 from scarf_service.errors import InvalidInputError
 
@@ -55,6 +56,8 @@ class SubmapLink:
     p_a, p_b: (M, 3) float32 points in each submap's anchor frame (unscaled, metres before scale).
     kind: "overlap" (shared keyframe) or "loop" (verified loop-closure matches).
     weight: multiplies the link's information (1 = as many points as it has).
+    sigma: the most this link counts for, as a measurement of the log-scale ratio of its submaps (None: the
+    solver's ``link_sigma``): ``overlap_link`` sets it from how well the shared frame's scale was solved.
     """
 
     a: str
@@ -64,6 +67,7 @@ class SubmapLink:
     kind: str = "overlap"
     weight: float = 1.0
     info: dict = field(default_factory=dict)
+    sigma: float | None = None
 
     def __post_init__(self) -> None:
         self.p_a = np.asarray(self.p_a, np.float32)
@@ -76,6 +80,8 @@ class SubmapLink:
             raise InvalidInputError(f"SubmapLink links submap {self.a!r} to itself")
         if not (np.isfinite(self.weight) and self.weight > 0):
             raise InvalidInputError(f"SubmapLink weight must be finite and > 0, got {self.weight}")
+        if self.sigma is not None and not (np.isfinite(self.sigma) and self.sigma > 0):
+            raise InvalidInputError(f"SubmapLink sigma must be finite and > 0, got {self.sigma}")
 
     def __len__(self) -> int:
         return len(self.p_a)
@@ -102,13 +108,23 @@ class SubmapScaleResult:
     reason: str
 
 
-def overlap_link(sub_a: Submap, sub_b: Submap, *, max_points: int = 1000, seed: int = 0) -> SubmapLink | None:
+def frame_solved(sub: Submap, index: int) -> bool:
+    """Whether frame ``index`` of ``sub`` got its scale from frame-scale optimization (its diagnostics say so)."""
+    fo = sub.diagnostics.get("frame_opt") if isinstance(sub.diagnostics, dict) else None
+    solved = (fo or {}).get("solved")
+    return bool(solved[index]) if isinstance(solved, list) and index < len(solved) else False
+
+
+def overlap_link(sub_a: Submap, sub_b: Submap, *, max_points: int = 1000, seed: int = 0,
+                 solved_sigma: float | None = None, unsolved_sigma: float | None = None) -> SubmapLink | None:
     """Correspondences between two submaps from their shared keyframe(s): the same pixel of a shared
     frame maps, through each submap's ``pixel_index`` row, to one point in each submap.
 
     At most ``max_points`` pixels are kept (uniform random subsample, deterministic in ``seed``).
     Returns None when the submaps share no keyframe or fewer than ``MIN_LINK_POINTS`` pixels hold a
-    point in both.
+    point in both. With ``solved_sigma`` and ``unsolved_sigma`` (log-scale), the link's ``sigma`` is
+    ``sqrt(q_a^2 + q_b^2)`` with q the uncertainty of the shared frame's scale in each submap: solved by
+    frame-scale optimization or not (then it carries the depth source's own per-frame error).
     """
     if max_points < 1:
         raise InvalidInputError(f"max_points must be >= 1, got {max_points}")
@@ -140,8 +156,30 @@ def overlap_link(sub_a: Submap, sub_b: Submap, *, max_points: int = 1000, seed: 
         sel.sort()
         idx_a = idx_a[sel]
         idx_b = idx_b[sel]
+    sigma = None
+    if solved_sigma is not None and unsolved_sigma is not None:
+        kf = shared[0]
+        q = [solved_sigma if frame_solved(sm, sm.keyframe_ids.index(kf)) else unsolved_sigma
+             for sm in (sub_a, sub_b)]
+        sigma = float(np.hypot(q[0], q[1]))
     return SubmapLink(sub_a.submap_id, sub_b.submap_id, sub_a.points[idx_a], sub_b.points[idx_b],
-                      kind="overlap", info={"shared_keyframes": shared})
+                      kind="overlap", info={"shared_keyframes": shared}, sigma=sigma)
+
+
+#: Depth sources whose scale comes from the SLAM poses themselves (plane sweep on the poses): their submaps
+#: have no scale error of their own to correct, so submap opt holds them (measured on held-out scenes: per-submap
+#: precision 0.47-0.82 at S = 1, 0.02-0.64 at the solved S).
+POSE_SCALED_SOURCES: frozenset[str] = frozenset({"mvs"})
+
+
+def submap_priors(subs: Mapping[str, Submap], config: MapConfig) -> dict[str, float | None] | None:
+    """Per submap, the prior sigma of its own absolute scale for ``optimize_submap_scales(prior_sigmas=...)``:
+    None (held) for pose-scaled depth (``POSE_SCALED_SOURCES``, from the submap's diagnostics), else
+    ``config.submap_prior_sigma``. Returns None when the config asks for the paper's weak prior."""
+    if config.submap_prior_sigma is None:
+        return None
+    return {sid: None if sm.diagnostics.get("depth_source") in POSE_SCALED_SOURCES else config.submap_prior_sigma
+            for sid, sm in subs.items()}
 
 
 def window_ids(ordered_ids: Sequence[str], kind: WindowKind) -> list[str]:
@@ -263,7 +301,9 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
                            anchor: str | None = None, formulation: Formulation = "relative",
                            point_sigma: float = POINT_SIGMA, max_iterations: int = 50,
                            max_scale_change: float = MAX_SCALE_CHANGE,
-                           link_sigma: float | None = None) -> SubmapScaleResult:
+                           link_sigma: float | None = None,
+                           prior_sigmas: Mapping[str, float | None] | None = None,
+                           accept_gate: bool = False) -> SubmapScaleResult:
     """Solve one scale per submap from inter-submap correspondences; poses stay fixed.
 
     poses: submap id -> current ``T_world_anchor`` (4, 4). scales: submap id -> current scale (> 0),
@@ -278,7 +318,14 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
     map is worse than an unrefined one. link_sigma: at most this much is one link worth, as a measurement
     of the log-scale of one submap against the other (None: as many independent points as it has). Its
     points are not independent: an overlap link ties the submaps through one shared frame whose scale
-    each submap estimated with an error of a few percent, and a thousand points do not average that out.
+    each submap estimated with an error of a few percent, and a thousand points do not average that out;
+    a link's own ``sigma`` overrides it.
+    prior_sigmas: per submap id, the uncertainty (log-scale) of its own absolute scale, as a prior toward
+    s = 1 (the depth source's metric scale); None for a submap means its scale is not to be corrected (held
+    at its current value: pose-scaled MVS depth). When given, these priors fix the gauge (no anchor prior)
+    and replace ``prior_sigma`` for the ids they name.
+    accept_gate: keep a submap's new scale only where it lowers the summed median residual (m) of that
+    submap's links (the metric constraints: SLAM poses and correspondences); elsewhere the old scale stays.
     Returns a ``SubmapScaleResult``.
     """
     if not max_scale_change > 1:
@@ -304,7 +351,8 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
                 linked[sid] = None
     link_ids = list(linked)
     free_order = list(window) if window is not None else link_ids
-    free = [sid for sid in free_order if sid in linked]
+    held = {sid for sid, sg in (prior_sigmas or {}).items() if sg is None}
+    free = [sid for sid in free_order if sid in linked and sid not in held]
     unlinked = [sid for sid in free_order if sid not in linked]
     free_set = set(free)
     used = [ln for ln in links if (ln.a in free_set or ln.b in free_set) and len(ln) > 0]
@@ -334,10 +382,13 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
         values.insert(key_of[sid], np.array([np.log(out_scales[sid])]))
     graph = gtsam.NonlinearFactorGraph()
     for d in data:
-        graph.add(_link_factor(d, key_of, out_scales, huber_k, point_sigma, formulation, link_sigma))
+        graph.add(_link_factor(d, key_of, out_scales, huber_k, point_sigma, formulation,
+                               d.link.sigma if d.link.sigma is not None else link_sigma))
     prior_noise = gtsam.noiseModel.Isotropic.Sigma(1, prior_sigma)
+    own_prior = {sid: sg for sid, sg in (prior_sigmas or {}).items() if sg is not None}
     for sid in free:
-        graph.add(gtsam.PriorFactorVector(key_of[sid], np.zeros(1), prior_noise))
+        noise = gtsam.noiseModel.Isotropic.Sigma(1, own_prior[sid]) if sid in own_prior else prior_noise
+        graph.add(gtsam.PriorFactorVector(key_of[sid], np.zeros(1), noise))
 
     # One anchor per component of free submaps that no fixed submap ties down.
     edges = [(d.link.a, d.link.b) for d in data if d.link.a in free_set and d.link.b in free_set]
@@ -345,7 +396,7 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
             | {d.link.b for d in data if d.link.a not in free_set})
     anchors: list[str] = []
     for comp in _components(free, edges):
-        if tied.intersection(comp):
+        if tied.intersection(comp) or own_prior.keys() >= set(comp):
             continue
         pick = anchor if anchor in comp else comp[0]
         anchors.append(pick)
@@ -370,12 +421,35 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
                   f"{solved[worst] / out_scales[worst]:.3g} (limit {max_scale_change:g}); scales kept")
         return SubmapScaleResult(out_scales, int(optimizer.iterations()), [], fixed, residual_before,
                                  dict(residual_before), reason)
+    if accept_gate:
+        solved, kept = _gate_by_residual(data, out_scales, solved)
+        if kept:
+            notes.append(f"kept (no lower link residual): {', '.join(kept)}")
     out_scales.update(solved)
     residual_after = {k: d.distance(out_scales[d.link.a], out_scales[d.link.b])
                       for k, d in zip(keys, data, strict=True)}
     reason = "ok" + (f" ({'; '.join(notes)})" if notes else "")
     return SubmapScaleResult(out_scales, int(optimizer.iterations()), free, fixed, residual_before,
                              residual_after, reason)
+
+
+def _gate_by_residual(data: Sequence[_LinkData], old: Mapping[str, float], new: Mapping[str, float]
+                      ) -> tuple[dict[str, float], list[str]]:
+    """Per submap (in order), keep the new scale only where the summed median distance (m) of its links is
+    lower with it than with its old scale (the others at their current choice). -> (scales, ids kept old)."""
+    cur = {**old, **new}
+    kept = []
+    for sid in new:
+        mine = [d for d in data if sid in (d.link.a, d.link.b)]
+
+        def cost(v: float, mine: list[_LinkData] = mine, sid: str = sid) -> float:
+            sc = {**cur, sid: v}
+            return sum(d.distance(sc[d.link.a], sc[d.link.b]) for d in mine)
+
+        if cost(new[sid]) >= cost(old[sid]):
+            cur[sid] = old[sid]
+            kept.append(sid)
+    return {sid: cur[sid] for sid in new}, kept
 
 
 def _link_keys(links: Sequence[SubmapLink]) -> list[str]:

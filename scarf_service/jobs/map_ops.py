@@ -13,7 +13,13 @@ from typing import TYPE_CHECKING
 
 from scarf_service.engine.config import MapConfig
 from scarf_service.engine.loops import loop_link
-from scarf_service.engine.submap_scale import SubmapLink, optimize_submap_scales, overlap_link, window_ids
+from scarf_service.engine.submap_scale import (
+    SubmapLink,
+    optimize_submap_scales,
+    overlap_link,
+    submap_priors,
+    window_ids,
+)
 from scarf_service.engine.types import Submap
 from scarf_service.jobs import backends
 from scarf_service.storage.records import MapState
@@ -94,7 +100,9 @@ def optimize_map(runner: JobRunner, tenant: str, map_id: str, window: str) -> di
         for chain in chains.values():
             for a, b in itertools.pairwise(chain):
                 if (a in want or b in want) and set(subs[a].keyframe_ids) & set(subs[b].keyframe_ids):
-                    link = overlap_link(subs[a], subs[b], max_points=config.submap_overlap_points)
+                    link = overlap_link(subs[a], subs[b], max_points=config.submap_overlap_points,
+                                        solved_sigma=config.submap_link_solved_sigma,
+                                        unsolved_sigma=config.submap_link_sigma)
                     if link is not None:
                         links.append(link)
         linked_keys = [lc.link_key for lc in state.loop_closures if lc.state == "linked" and lc.link_key]
@@ -108,7 +116,8 @@ def optimize_map(runner: JobRunner, tenant: str, map_id: str, window: str) -> di
         res = None
         if config.submap_scale_opt and links:
             res = optimize_submap_scales(poses, scales, links, window=ids, huber_k=config.huber_k,
-                                         link_sigma=config.submap_link_sigma)
+                                         link_sigma=config.submap_link_sigma, prior_sigmas=submap_priors(subs, config),
+                                         accept_gate=config.submap_accept_gate)
         with repo.map_lock(tenant, map_id):
             st = repo.get_state(tenant, map_id)
             for i, s_, key, why in loops:

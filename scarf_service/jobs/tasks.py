@@ -20,7 +20,7 @@ from scarf_service.config import Settings
 from scarf_service.engine.config import MapConfig
 from scarf_service.engine.depth.base import DepthPrediction
 from scarf_service.engine.keyframes import KeyframeSelector
-from scarf_service.engine.pipeline import build_submap, predict_depth, prepare_batch
+from scarf_service.engine.pipeline import build_submap, predict_depth, prepare_batch, submap_summary
 from scarf_service.engine.types import Frame, Submap
 from scarf_service.errors import NotFoundError
 from scarf_service.geometry.camera import Camera
@@ -255,10 +255,7 @@ class JobRunner:
             srec2.error = None
             srec2.point_count = len(sm.points)
             srec2.timings = {k: round(v, 4) for k, v in sm.timings.items()}
-            srec2.diagnostics = {  # a summary: the full diagnostics stay in the submap's npz, not in state.json
-                "depth_source": sm.diagnostics.get("depth_source"), "frame_scales": sm.frame_scales.tolist(),
-                "frame_opt": (sm.diagnostics.get("frame_opt") or {}).get("reason"),
-                "fused_fraction": (sm.diagnostics.get("fusion") or {}).get("fused_fraction")}
+            srec2.diagnostics = submap_summary(sm)
             srec2.version += 1
             state.map_version += 1
             sess = state.sessions.get(srec2.session)

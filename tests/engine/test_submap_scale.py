@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import numpy as np
@@ -287,3 +288,50 @@ def test_link_sigma_caps_what_one_link_is_worth() -> None:
     assert free.scales["a"] == capped.scales["a"] == 1.0  # held fixed outside the window
     with pytest.raises(InvalidInputError, match="link_sigma"):
         optimize_submap_scales(poses, scales, [link], link_sigma=0.0)
+
+
+def _two_submap_link(ratio: float) -> tuple[dict, dict, SubmapLink]:
+    """Submaps a and b 1 m apart and one link of 300 exact correspondences that says b is ``ratio`` too small."""
+    rng = np.random.default_rng(3)
+    Ta, Tb = np.eye(4), np.eye(4)
+    Tb[:3, 3] = [1.0, 0.0, 0.0]
+    w = rng.uniform(-2, 2, (300, 3)) + np.array([0.5, 0.0, 4.0])
+    link = SubmapLink("a", "b", (w - Ta[:3, 3]).astype(np.float32), ((w - Tb[:3, 3]) / ratio).astype(np.float32))
+    return {"a": Ta, "b": Tb}, {"a": 1.0, "b": 1.0}, link
+
+
+def test_per_submap_priors_follow_the_depth_source() -> None:
+    """Own priors toward s = 1 replace the weak prior and the anchor; a submap whose depth is scaled by the poses
+    (prior None) is held; a link's own sigma overrides the solver's link_sigma."""
+    poses, scales, link = _two_submap_link(1.1)
+    kw = {"huber_k": 10.0}
+    both = optimize_submap_scales(poses, scales, [link], prior_sigmas={"a": 0.05, "b": 0.05}, link_sigma=0.05, **kw)
+    # link and two priors of the same sigma: the 10 % split three ways, a shrinks and b grows by a third each
+    assert np.log(both.scales["b"]) == pytest.approx(np.log(1.1) / 3, abs=0.005)
+    assert np.log(both.scales["a"]) == pytest.approx(-np.log(1.1) / 3, abs=0.005)
+    held = optimize_submap_scales(poses, scales, [link], prior_sigmas={"a": None, "b": 0.05}, link_sigma=0.05, **kw)
+    assert held.scales["a"] == 1.0 and "a" not in held.optimized
+    assert np.log(held.scales["b"]) == pytest.approx(0.5 * np.log(1.1), abs=0.005)
+    weak = SubmapLink(link.a, link.b, link.p_a, link.p_b, sigma=0.5)  # an unsolved overlap frame: worth little
+    little = optimize_submap_scales(poses, scales, [weak], prior_sigmas={"a": None, "b": 0.05}, link_sigma=0.05, **kw)
+    assert abs(np.log(little.scales["b"])) < 0.02 * np.log(1.1) * 10
+
+
+def test_overlap_link_sigma_from_how_well_the_shared_frame_was_solved(exact: tuple) -> None:
+    a, b = exact[0][0], exact[0][1]
+    assert overlap_link(a, b).sigma is None  # no sigmas asked for: the solver's link_sigma applies
+    solved = {"frame_opt": {"solved": [True] * len(a.keyframe_ids)}}
+    a2 = dataclasses.replace(a, diagnostics=solved)
+    b2 = dataclasses.replace(b, diagnostics=solved)
+    assert overlap_link(a2, b2, solved_sigma=0.01, unsolved_sigma=0.05).sigma == pytest.approx(np.hypot(0.01, 0.01))
+    assert overlap_link(a2, b, solved_sigma=0.01, unsolved_sigma=0.05).sigma == pytest.approx(np.hypot(0.01, 0.05))
+
+
+def test_accept_gate_never_raises_a_submaps_link_residual(noisy: tuple) -> None:
+    subs, _ = noisy
+    poses, scales, links = _problem(subs)
+    priors = dict.fromkeys(poses, 0.02)
+    res = optimize_submap_scales(poses, scales, links, prior_sigmas=priors, accept_gate=True)
+    for sid in poses:
+        mine = [k for k in res.residual_before if sid in k.split("->")]
+        assert sum(res.residual_after[k] for k in mine) <= sum(res.residual_before[k] for k in mine) + 1e-9

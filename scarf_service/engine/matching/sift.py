@@ -114,7 +114,9 @@ class SiftMatcher:
 
     max_features: strongest keypoints kept per image; ratio: Lowe's ratio on descriptor distances;
     contrast_threshold / edge_threshold: OpenCV SIFT detector settings; rootsift: Hellinger-normalise
-    descriptors (L1, sqrt), which then are unit L2.
+    descriptors (L1, sqrt), which then are unit L2. Weak texture: when an image gives fewer than
+    ``min_keypoints`` keypoints at ``contrast_threshold``, it is detected again at ``weak_contrast_threshold``
+    (close-ups of weakly textured faces give SIFT 49-108 keypoints at 0.04), keeping the stronger result.
     """
 
     name = "sift"
@@ -126,6 +128,8 @@ class SiftMatcher:
         contrast_threshold: float = 0.04,
         edge_threshold: float = 10.0,
         rootsift: bool = True,
+        min_keypoints: int = 500,
+        weak_contrast_threshold: float = 0.01,
     ) -> None:
         if max_features < 1:
             raise ConfigError(f"max_features must be >= 1, got {max_features}")
@@ -136,17 +140,20 @@ class SiftMatcher:
         self.contrast_threshold = float(contrast_threshold)
         self.edge_threshold = float(edge_threshold)
         self.rootsift = bool(rootsift)
+        self.min_keypoints = int(min_keypoints)
+        self.weak_contrast_threshold = float(weak_contrast_threshold)
         self._local = threading.local()
 
-    def _detector(self) -> cv2.SIFT:
-        det = getattr(self._local, "sift", None)
+    def _detector(self, weak: bool = False) -> cv2.SIFT:
+        name = "sift_weak" if weak else "sift"
+        det = getattr(self._local, name, None)
         if det is None:
             det = cv2.SIFT_create(
                 nfeatures=self.max_features,
-                contrastThreshold=self.contrast_threshold,
+                contrastThreshold=self.weak_contrast_threshold if weak else self.contrast_threshold,
                 edgeThreshold=self.edge_threshold,
             )
-            self._local.sift = det
+            setattr(self._local, name, det)
         return det
 
     def extract(self, image: np.ndarray) -> Features:
@@ -155,6 +162,10 @@ class SiftMatcher:
         image = check_rgb_image(image)
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
         kps, desc = self._detector().detectAndCompute(gray, None)
+        if len(kps) < self.min_keypoints and self.weak_contrast_threshold < self.contrast_threshold:
+            kps2, desc2 = self._detector(weak=True).detectAndCompute(gray, None)
+            if desc2 is not None and len(kps2) > len(kps):
+                kps, desc = kps2, desc2
         if desc is None or len(kps) == 0:
             return Features(np.zeros((0, 2), np.float32), np.zeros((0, SIFT_DIM), np.float32))
         xy = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)  # one tuple per keypoint: unavoidable
