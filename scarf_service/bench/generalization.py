@@ -413,11 +413,9 @@ def bench_generalization(size: str = "default", out: Path | None = None, *, seed
                                       else None) if work is None else None
     root = Path(tmp.name) if tmp else Path(work)  # type: ignore[arg-type]
     t0, c0 = time.perf_counter(), time.process_time()
-    units = []
-    for seed in range(n_seeds):
-        for kind in kinds_:
-            rws = main + (abl if seed < n_abl else ())
-            units.append((kind, seed, spec, models_, rws, root, cache_dir))
+    # the main rows of every seed first, the ablation rows after: an interrupted run has whole seeds
+    units = [(kind, seed, spec, models_, main, root, cache_dir) for seed in range(n_seeds) for kind in kinds_]
+    units += [(kind, seed, spec, models_, abl, root, cache_dir) for seed in range(n_abl) for kind in kinds_ if abl]
     runs: list[dict] = []
     partial = Path(out) / "generalization.partial.jsonl" if out is not None else None
     if partial is not None:

@@ -170,21 +170,24 @@ def value_noise(u: np.ndarray, v: np.ndarray, seed: np.ndarray) -> np.ndarray:
 
 
 def texture(uv: np.ndarray, seed: np.ndarray, cell: float, pattern: np.ndarray) -> np.ndarray:
-    """Texture signal in about [-1, 1] at surface coordinates ``uv`` (P, 2) metres: a mix (weights
-    ``pattern`` (4,)) of 3-octave value noise with cell ``cell`` m, stripes, checkers and blobs; ``seed`` (P,)
-    selects the lattice (one per face)."""
+    """Texture signal in [-1, 1] at surface coordinates ``uv`` (P, 2) metres: a mix (weights ``pattern``
+    (4,)) of 4-octave value noise with cell ``cell`` m (octave gain 0.75: fine grain keeps its energy),
+    stripes, checkers and blobs, plus a fine speckle (cell / 6); ``seed`` (P,) selects the lattice (one per
+    face). The mix is amplified (×1.8) and clipped, so that strong texture has hard, corner-rich edges."""
     u, v = uv[:, 0] / cell, uv[:, 1] / cell
     fbm = np.zeros(len(u))
-    for o in range(3):
+    for o in range(4):
         f = 2.0 ** o
-        fbm += value_noise(u * f + 17.3 * o, v * f - 5.1 * o, seed + 101 * o) / f
-    fbm = (fbm / 1.75 - 0.5) * 2.8
+        fbm += (value_noise(u * f + 17.3 * o, v * f - 5.1 * o, seed + 101 * o) - 0.5) * 0.75 ** o
+    fbm *= 2.0 / 2.73
     ang = _hash(seed, seed + 7, seed + 3) * np.pi
     stripes = np.tanh(3.0 * np.sin(2 * np.pi * (np.cos(ang) * u + np.sin(ang) * v) / 1.7))
     checks = np.sign(np.sin(np.pi * u / 1.3) * np.sin(np.pi * v / 1.3))
     blobs = np.tanh(12.0 * (value_noise(u * 0.45 + 3.7, v * 0.45 + 1.9, seed + 977) - 0.6))
     sig = np.stack([fbm, stripes, checks, blobs], 1)
-    return np.clip(sig @ pattern / max(float(pattern.sum()), 1e-9), -1.0, 1.0)
+    speckle = value_noise(u * 6.0 + 0.37, v * 6.0 + 0.71, seed + 4243) - 0.5
+    mix = sig @ pattern / max(float(pattern.sum()), 1e-9) + 0.8 * speckle
+    return np.clip(1.8 * mix, -1.0, 1.0)
 
 
 # -- rendering --------------------------------------------------------------------------------------------
@@ -232,12 +235,12 @@ def _shade(scene: Scene, o: np.ndarray, d: np.ndarray, t: np.ndarray, pid: np.nd
         sig = texture(uv, seeds, pr.cell, pr.pattern)
         tint = 0.92 + 0.16 * _hash(seeds, seeds + 11, seeds + 5)  # per-face brightness variation
         lam = 0.55 + 0.45 * np.clip(-(n @ scene.light), 0.0, 1.0)
-        shade = tint * (1.0 + 0.6 * pr.contrast * scene.texture_strength * sig) * lam
+        shade = tint * (1.0 + 0.8 * pr.contrast * scene.texture_strength * sig) * lam
         rgb[idx] = pr.color[None] * shade[:, None]
     return rgb
 
 
-def render(scene: Scene, camera: Camera, T_world_cam: np.ndarray, *, blur: float = 0.7,
+def render(scene: Scene, camera: Camera, T_world_cam: np.ndarray, *, blur: float = 0.5,
            rng: np.random.Generator | None = None, image_noise: float = 1.2) -> tuple[np.ndarray, np.ndarray]:
     """Render one view: (image (H, W, 3) uint8 RGB, z-depth (H, W) float32 metres, 0 = sky / beyond
     ``scene.max_range``). One ray per pixel centre; the colour is blurred (Gaussian, ``blur`` px) and gets
