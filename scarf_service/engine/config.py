@@ -40,6 +40,9 @@ class MapConfig(BaseModel):
         True, description="frame-scale optimization also uses correspondences from the depth itself (each frame's "
                           "depth transferred into its pair frames): frames on weak texture get a scale too")
     dense_per_pair: int = Field(400, ge=10, le=20000, description="dense correspondences per frame pair")
+    dense_min_sparse: int = Field(
+        20, ge=0, le=100000, description="a pair gets dense correspondences when it has fewer verified feature "
+                                          "matches than this (0: never; a large number: always)")
     fusion_depth_threshold: float = Field(0.05, gt=0, description="fusion correspondence threshold (m)")
     fusion_neighbours: int = Field(1, ge=1, le=8, description="previous frames each frame is fused into")
     max_pairs_per_frame: int = Field(5, ge=1, le=16, description="previous frames matched per frame")

@@ -34,6 +34,15 @@ MAX_TOLERANCE = 0.10
 """Largest consistency tolerance (10 %)."""
 
 
+SAMPLES_PER_TRANSFER = 4000
+"""About this many pixels of a frame are transferred to judge consistency (``sample_stride``)."""
+
+
+def sample_stride(h: int, w: int, samples: int = SAMPLES_PER_TRANSFER) -> int:
+    """Row and column stride that samples about ``samples`` of an ``(h, w)`` frame's pixels (at least 2)."""
+    return max(2, round(float(np.sqrt(h * w / max(samples, 1)))))
+
+
 @dataclass
 class DepthTransfer:
     """Frame ``i``'s sampled valid pixels transferred into frame ``j``.
@@ -135,19 +144,21 @@ def dense_correspondences(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T
                           pairs: list[tuple[int, int]], *, stride: int = 4, max_per_pair: int = 400,
                           seed: int = 0) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
     """Geometric correspondences from the depth itself: for each pair (i, j), frame i's valid pixels
-    transferred into j, kept where not occluded (``|rho - median| < OCCLUSION_LOG``), at most
+    transferred into j, kept where consistent (``|rho - median|`` within twice ``consistency_tolerance`` of
+    all the pairs' transfers: occluded points and flying pixels would bias the scale ratio), at most
     ``max_per_pair`` (uniform subsample, deterministic in ``seed``).
 
     Returns (i, j, uv_i ``(M, 2)``, uv_j ``(M, 2)``) per pair with any correspondence. The pixels of j are
     where frame i's (unscaled) point lands: a transfer, not a photometric match, so it needs no texture.
     """
     rng = np.random.default_rng(seed)
+    transfers = [transfer_depth(depth, valid, K, T_world_cam, i, j, stride=stride) for i, j in pairs]
+    limit = min(2.0 * consistency_tolerance(transfers), OCCLUSION_LOG)
     out = []
-    for i, j in pairs:
-        t = transfer_depth(depth, valid, K, T_world_cam, i, j, stride=stride)
-        keep = np.flatnonzero(t.deviation() < OCCLUSION_LOG)
+    for t in transfers:
+        keep = np.flatnonzero(t.deviation() < limit)
         if len(keep) > max_per_pair:
             keep = np.sort(rng.choice(keep, size=max_per_pair, replace=False))
         if len(keep):
-            out.append((i, j, t.uv_i[keep], t.uv_j[keep]))
+            out.append((t.i, t.j, t.uv_i[keep], t.uv_j[keep]))
     return out

@@ -10,7 +10,12 @@ from functools import lru_cache
 
 import numpy as np
 
-from scarf_service.engine.consistency import DepthTransfer, consistency_tolerance, neighbour_transfers
+from scarf_service.engine.consistency import (
+    DepthTransfer,
+    consistency_tolerance,
+    neighbour_transfers,
+    sample_stride,
+)
 from scarf_service.errors import InvalidInputError
 from scarf_service.geometry.projection import pixel_grid
 from scarf_service.geometry.se3 import validate_pose
@@ -25,9 +30,9 @@ ADAPTIVE_RATE_RATIO = 2.0
 ADAPTIVE_RATE_MARGIN = 0.05
 #: ... or when its median deviation from the other views is at least this many times the upper half's (a
 #: confidence that ranks noise levels: heteroscedastic depth, matching cost).
-ADAPTIVE_NOISE_RATIO = 1.5
+ADAPTIVE_NOISE_RATIO = 1.3
 #: Fewest transferred pixels a slice needs for its rate to count (a smaller slice joins the next one).
-ADAPTIVE_MIN_SAMPLES = 30
+ADAPTIVE_MIN_SAMPLES = 200
 
 
 def _check_stack(name: str, a: np.ndarray) -> None:
@@ -76,48 +81,51 @@ def adaptive_confidence_threshold(confidence: np.ndarray, transfers: list[DepthT
     going up from the lowest, a slice is dropped while it is clearly worse than the pixels above the median
     confidence: an inconsistency rate at least ``ADAPTIVE_RATE_RATIO`` times and ``ADAPTIVE_RATE_MARGIN`` above
     theirs (gross errors), or a median deviation at least ``ADAPTIVE_NOISE_RATIO`` times theirs (noisier
-    depth). The first slice that is not worse stops the cut. So an uninformative confidence (constant, or unrelated to the error) cuts nothing, a
-    confidence that flags a few bad pixels cuts those few, and an informative one cuts as deep as it separates
-    (at most the median). Returns (threshold: keep ``confidence > threshold``, report dict).
+    depth). The first slice that is not worse stops the cut. So an uninformative confidence (constant, or
+    unrelated to the error) cuts nothing, a confidence that flags a few bad pixels cuts those few, and an
+    informative one cuts as deep as it separates (at most the median). Returns (threshold: keep
+    ``confidence > threshold``, report dict).
     """
     c = np.asarray(confidence)
-    with np.errstate(invalid="ignore"):
-        pos = c[(c > 0) & (c < np.inf)]
     report: dict = {"mode": "adaptive", "cut_percentile": 0.0, "samples": 0}
-    if pos.size == 0 or not transfers:
-        report["reason"] = "no positive confidence" if pos.size == 0 else "no overlapping frames"
+    if not transfers:
+        report["reason"] = "no overlapping frames"
         return 0.0, report
     tol = consistency_tolerance(transfers)
     conf_s = np.concatenate([c[t.i].reshape(-1)[t.flat_i] for t in transfers]).astype(np.float64)
     dev_s = np.concatenate([t.deviation() for t in transfers])
-    bad_s = dev_s > tol
     report.update(samples=len(conf_s), tolerance=tol)
     if len(conf_s) < 4 * ADAPTIVE_MIN_SAMPLES:
         report["reason"] = "too few transferred pixels to judge the confidence"
         return 0.0, report
-    cuts = np.percentile(pos, ADAPTIVE_CUTS)
-    top = conf_s > np.median(pos)
-    ref = top if top.sum() >= ADAPTIVE_MIN_SAMPLES else np.ones_like(top)
-    base = float(bad_s[ref].mean())
-    base_dev = float(np.median(dev_s[ref]))
+    # the transferred pixels are a regular subsample of the valid ones: their confidences stand for all
+    order = np.argsort(conf_s, kind="stable")
+    cs, ds = conf_s[order], dev_s[order]
+    bad_cum = np.concatenate([[0], np.cumsum(ds > tol)])
+    cuts = np.percentile(cs, ADAPTIVE_CUTS)
+    ends = np.searchsorted(cs, cuts, side="right")
+    top = int(np.searchsorted(cs, np.median(cs), side="right"))
+    if len(cs) - top < ADAPTIVE_MIN_SAMPLES:
+        top = 0
+    base = float((bad_cum[-1] - bad_cum[top]) / (len(cs) - top))
+    base_dev = float(np.median(ds[top:]))
     report.update(inconsistent_upper_half=base, deviation_upper_half=base_dev)
-    thr, lo, slices = 0.0, -np.inf, []
-    for q, hi in zip(ADAPTIVE_CUTS, cuts, strict=True):
-        sl = (conf_s > lo) & (conf_s <= hi)
-        if sl.sum() < ADAPTIVE_MIN_SAMPLES:
+    thr, start, slices = 0.0, 0, []
+    for q, hi, end in zip(ADAPTIVE_CUTS, cuts, ends, strict=True):
+        if end - start < ADAPTIVE_MIN_SAMPLES:
             continue  # too few pixels (or tied confidences): the slice joins the next one
-        rate = float(bad_s[sl].mean())
-        dev = float(np.median(dev_s[sl]))
+        rate = float((bad_cum[end] - bad_cum[start]) / (end - start))
+        dev = float(np.median(ds[start:end]))
         slices.append({"percentile": q, "threshold": float(hi), "inconsistent": rate, "deviation": dev,
-                       "samples": int(sl.sum())})
+                       "samples": int(end - start)})
         gross = rate >= ADAPTIVE_RATE_RATIO * base and rate >= base + ADAPTIVE_RATE_MARGIN
         noisier = dev >= ADAPTIVE_NOISE_RATIO * base_dev
         if not (gross or noisier):
             break
-        thr, lo = float(hi), float(hi)
+        thr, start = float(hi), int(end)
         report["cut_percentile"] = q
     report["slices"] = slices
-    if thr >= float(pos.max()):
+    if thr >= float(cs[-1]):
         thr = 0.0
     return thr, report
 
@@ -156,7 +164,8 @@ def filter_depth(depth: np.ndarray, confidence: np.ndarray, *,
     if percentile is None:
         if K is None or T_world_cam is None:
             raise InvalidInputError("the adaptive confidence filter (percentile=None) needs K and T_world_cam")
-        transfers = neighbour_transfers(depth, base, np.asarray(K, np.float64), validate_pose(T_world_cam))
+        transfers = neighbour_transfers(depth, base, np.asarray(K, np.float64), validate_pose(T_world_cam),
+                                        stride=sample_stride(*depth.shape[1:]))
         thr, info = adaptive_confidence_threshold(np.where(base, confidence, 0.0), transfers)
     else:
         thr = confidence_threshold(confidence, percentile)

@@ -51,6 +51,11 @@ DEFAULT_MAX_ITERATIONS = 20  # Levenberg-Marquardt iterations per solve (Huber w
 OUTLIER_PASS_REL_TOL = 1e-4  # the first (Huber) solve only has to tell inliers from outliers
 MAX_ABS_LOG_SCALE = 5.0  # residuals are evaluated with |a| clipped to this (s in [0.0067, 148])
 DEFAULT_TRANSLATION_SIGMA = 0.02  # m: uncertainty of a pair's relative translation (SLAM, ~2 cm)
+#: m: the translation offset of a pair of dense correspondences is as good as free: a transfer of frame i's depth
+#: into j is where i's (wrongly scaled) point lands, so it says how the two depths compare (relative scale) but
+#: nothing trustworthy about the absolute scale (measured: with the 2 cm of feature matches they moved whole
+#: GFM-corrupted submaps by 2-9 %); the absolute scale stays with the feature matches and the anchor.
+DENSE_TRANSLATION_SIGMA = 10.0
 # Expected inlier residual size per formulation (its units): whitens the data against the log-scale priors.
 DEFAULT_SIGMA: dict[str, float] = {"relative": 0.02, "world3d": 0.05, "logdepth": 0.02}
 _DIM: dict[str, int] = {"relative": 3, "world3d": 3, "logdepth": 2}
@@ -349,10 +354,12 @@ class _Objective:
     base_w: np.ndarray
     huber_k: float | None
     inv_sigma: float
-    inv_tsig2: float | None
+    inv_tsig2: float | np.ndarray | None
 
     def __post_init__(self) -> None:
         self.n_pairs = int(self.ms.pair.max()) + 1 if len(self.ms) else 0
+        if isinstance(self.inv_tsig2, np.ndarray):  # one prior per input pair
+            self.inv_tsig2 = self.inv_tsig2[: self.n_pairs]
         # world3d: the offsets would absorb the baseline term, its only defence against collapse
         self.use_offsets = self.inv_tsig2 is not None and self.formulation == "relative"
         if self.use_offsets:
@@ -387,7 +394,7 @@ class _Objective:
         h = np.bincount(ms.pair, wm * invD, self.n_pairs) + self.inv_tsig2
         delta = -self._bincount3(wm * r) / h  # (3, P) metres, world frame
         r += delta[:, ms.pair] * invD
-        return r, sA, sB, hI, hJ, invD, float(self.inv_tsig2 * np.einsum("kp,kp->", delta, delta))
+        return r, sA, sB, hI, hJ, invD, float(np.sum(self.inv_tsig2 * np.einsum("kp,kp->p", delta, delta)))
 
     def cost(self, a: np.ndarray) -> float:
         """sum 2 rho(|r|) / sigma^2 (+ offset prior)."""
@@ -448,7 +455,7 @@ class _Objective:
 
 def _solve_component(ms: _MatchSet, frames: list[int], formulation: str, *, huber_k: float, sigma: float,
                      prior_sigma: float, anchor: int | None, anchor_sigma: float, max_iterations: int,
-                     reject_outliers: bool, translation_sigma: float | None, mean_anchor: bool = False
+                     reject_outliers: bool, translation_sigma: float | np.ndarray | None, mean_anchor: bool = False
                      ) -> tuple[np.ndarray, int, np.ndarray]:
     """Robust solve of one component (ms indexes frames locally, 0..len(frames)-1) -> (log-scales,
     Levenberg-Marquardt iterations, final residuals ``(dim, M)``).
@@ -577,6 +584,9 @@ def optimize_frame_scales(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T
     if translation_sigma is not None and not (np.isfinite(translation_sigma) and translation_sigma > 0):
         raise InvalidInputError(f"translation_sigma must be positive and finite (m) or None, "
                                 f"got {translation_sigma}")
+    # per pair: dense correspondences carry no absolute scale (DENSE_TRANSLATION_SIGMA)
+    tsig = None if translation_sigma is None else np.array(
+        [DENSE_TRANSLATION_SIGMA if p.kind == "dense" else translation_sigma for p in pairs] or [translation_sigma])
     units = "m" if formulation == "world3d" else ("log" if formulation == "logdepth" else "fraction of depth")
 
     scales = np.ones(n)
@@ -625,7 +635,7 @@ def optimize_frame_scales(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T
                                         prior_sigma=prior_sigma,
                                         anchor=None if anchor is None else int(anchor),
                                         anchor_sigma=anchor_sigma, max_iterations=max_iterations,
-                                        reject_outliers=reject_outliers, translation_sigma=translation_sigma,
+                                        reject_outliers=reject_outliers, translation_sigma=tsig,
                                         mean_anchor=mean_anchor)
         final_norm[sel] = _norms(r_fin)
         iterations += it

@@ -30,7 +30,6 @@ from scarf_service.engine.types import Frame, Submap
 from scarf_service.errors import InvalidInputError
 from scarf_service.geometry.se3 import invert_pose, transform_points, validate_pose
 
-
 DENSE_RETRANSFERS = 5
 """Most re-transfers of the dense correspondences at the solved scales (each then solved again)."""
 DENSE_SETTLED_LOG = 3e-4
@@ -128,13 +127,9 @@ def scene_range_limit(d_max: float | None, depth: np.ndarray, config: MapConfig)
 
 
 def dense_pair_matches(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, config: MapConfig,
-                       pairs: list[tuple[int, int]] | None = None) -> list[PairMatches]:
-    """Dense geometric correspondences (``engine.consistency.dense_correspondences``) of ``pairs`` (default:
-    every frame with each of up to ``config.max_pairs_per_frame`` previous ones) as ``PairMatches`` of kind
-    "dense"."""
-    n = depth.shape[0]
-    if pairs is None:
-        pairs = [(i, j) for i in range(n) for j in range(max(0, i - config.max_pairs_per_frame), i)]
+                       pairs: list[tuple[int, int]]) -> list[PairMatches]:
+    """Dense geometric correspondences (``engine.consistency.dense_correspondences``) of ``pairs`` as
+    ``PairMatches`` of kind "dense"."""
     return [PairMatches(i=i, j=j, uv_i=uv_i.astype(np.float32), uv_j=uv_j.astype(np.float32), kind="dense")
             for i, j, uv_i, uv_j in dense_correspondences(depth, valid, batch.K, batch.T_world_cam, pairs,
                                                           max_per_pair=config.dense_per_pair)]
@@ -159,22 +154,29 @@ def match_batch(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, matc
              if has_depth[i] and has_depth[j]]
     out: list[PairMatches] = []
     stats["pairs"] = len(pairs)
+    sparse_count = dict.fromkeys(pairs, 0)
+    if matcher is not None:
+        feats = [matcher.extract(img) for img in batch.images]
+        for i, j in pairs:
+            m = matcher.match(feats[i], feats[j])
+            stats["raw"] += len(m)
+            if len(m) == 0:
+                continue
+            v, _ = verify_matches(m, batch.K[i], batch.K[j], batch.T_world_cam[i], batch.T_world_cam[j],
+                                  masked[i], masked[j])
+            stats["verified"] += len(v)
+            sparse_count[(i, j)] = len(v)
+            if len(v):
+                out.append(PairMatches(i=i, j=j, uv_i=v.uv_a, uv_j=v.uv_b, weight=None))
     if config.dense_correspondences:
-        out = dense_pair_matches(batch, depth, valid, config, pairs)
-        stats["dense"] = sum(len(p.uv_i) for p in out)
-    if matcher is None:
-        return out, stats
-    feats = [matcher.extract(img) for img in batch.images]
-    for i, j in pairs:
-        m = matcher.match(feats[i], feats[j])
-        stats["raw"] += len(m)
-        if len(m) == 0:
-            continue
-        v, _ = verify_matches(m, batch.K[i], batch.K[j], batch.T_world_cam[i], batch.T_world_cam[j],
-                              masked[i], masked[j])
-        stats["verified"] += len(v)
-        if len(v):
-            out.append(PairMatches(i=i, j=j, uv_i=v.uv_a, uv_j=v.uv_b, weight=None))
+        # where texture gives too few feature matches: measured on textured GFM-corrupted submaps, dense
+        # correspondences next to hundreds of feature matches made the relative scales slightly worse
+        # (0.18-0.31 % -> 0.28-0.38 % mean error), so they fill in, they do not replace
+        weak = [pq for pq, c in sparse_count.items() if c < config.dense_min_sparse]
+        dense = dense_pair_matches(batch, depth, valid, config, weak)
+        out += dense
+        stats["dense"] = sum(len(p.uv_i) for p in dense)
+        stats["dense_pairs"] = len(dense)
     return out, stats
 
 
@@ -260,7 +262,8 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
                     break
                 previous = res.scales
                 rescaled = depth * previous[:, None, None].astype(np.float32)
-                pair_matches = sparse + dense_pair_matches(batch, rescaled, valid, config)
+                dense_pairs = [(p.i, p.j) for p in pair_matches if p.kind == "dense"]
+                pair_matches = sparse + dense_pair_matches(batch, rescaled, valid, config, dense_pairs)
                 res = solve(pair_matches)
                 if np.max(np.abs(np.log(res.scales / previous))) < DENSE_SETTLED_LOG:
                     break

@@ -98,7 +98,7 @@ def test_dense_correspondences_land_on_the_same_surface_point(views: tuple) -> N
 
 def test_texture_less_frames_get_their_scale_from_dense_correspondences(views: tuple) -> None:
     """Flat grey images: SIFT finds nothing, so only the depth can tie the frames together."""
-    _, depth, K, T = views
+    _, depth, _, T = views
     flat = np.full((H, W, 3), 128, np.uint8)
     frames = [Frame(keyframe_id=f"kf{i}", timestamp=0.5 * i, image=flat, K=K1, T_world_cam=T[i],
                     depth=(depth[i] * SCALE_ERR[i]).astype(np.float32)) for i in range(6)]
