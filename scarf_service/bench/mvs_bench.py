@@ -201,6 +201,42 @@ def bench_mvs(model_factory: Callable[[], DepthModel], *, raw: bool = True, pipe
     return res
 
 
+def _kind_rows(res: dict[str, Any]) -> dict[str, dict[str, float]]:
+    """Raw metrics per scene kind: mean over all frames of all seeds and the worst frame."""
+    frames: dict[str, list[dict[str, float]]] = {}
+    for name, e in res.items():
+        if "raw_frames" in e:
+            frames.setdefault(name.split("-")[0], []).extend(e["raw_frames"])
+    return {k: {**summarize(v), "n_frames": float(len(v))} for k, v in frames.items()}
+
+
+def _fmt_pipeline(p: dict | None) -> str:
+    return "-" if p is None else f"{100 * p['precision']:.1f} % / {p['error_cm']:.2f} cm / {100 * p['recall']:.1f} %"
+
+
+def markdown_table(before: dict[str, Any], after: dict[str, Any]) -> str:
+    """Before/after markdown tables of two ``bench_mvs`` results: raw metrics per scene kind (mean / worst
+    frame) and the pipeline figures per scene."""
+    b, a = _kind_rows(before), _kind_rows(after)
+    lines = ["| scene (frames) | kept | within 2 % | within 3 cm | median rel. error | within 2 %, above p25 |",
+             "|---|---|---|---|---|---|"]
+
+    def cell(r: dict[str, float], k: str, pct: bool = True) -> str:
+        f = (lambda x: f"{100 * x:.1f}") if pct else (lambda x: f"{100 * x:.1f} %")
+        return f"{f(r[k])} / {f(r[k + '_worst'])}" if k in r else "-"
+
+    for kind in a:
+        for label, r in (("before", b.get(kind, {})), ("after", a[kind])):
+            lines.append(f"| {kind} ({int(r.get('n_frames', 0))}) {label} | {cell(r, 'kept')} | {cell(r, 'rel2')} | "
+                         f"{cell(r, 'abs3cm')} | {cell(r, 'medrel', False)} | {cell(r, 'rel2_p25')} |")
+    lines += ["", "| scene | before: precision / error / recall | after: precision / error / recall |", "|---|---|---|"]
+    for name in after:
+        pa, pb = after[name].get("pipeline"), before.get(name, {}).get("pipeline")
+        if pa is not None:
+            lines.append(f"| {name} ({after[name]['frames']} frames) | {_fmt_pipeline(pb)} | {_fmt_pipeline(pa)} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description="raw and pipeline quality of the MVS depth backend")
     ap.add_argument("--raw", action="store_true")
@@ -211,7 +247,19 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--frames", type=int, default=21, help="leading frames of the room and corridor")
     ap.add_argument("--frames-7scenes", type=int, default=26, help="leading frames of 7-Scenes")
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--compare", nargs="+", type=Path, default=None, metavar="JSON",
+                    help="print the before/after tables: BEFORE.json[,MORE] AFTER.json[,MORE] (no run)")
     args = ap.parse_args(argv)
+    if args.compare:
+        def merged(arg: Path) -> dict[str, Any]:
+            out: dict[str, Any] = {}
+            for p in str(arg).split(","):
+                for k, v in json.loads(Path(p).read_text()).items():
+                    out.setdefault(k, {}).update(v)
+            return out
+
+        print(markdown_table(merged(args.compare[0]), merged(args.compare[1])))
+        return
     from scarf_service.engine.depth.mvs import MVSDepth
 
     res = bench_mvs(lambda: MVSDepth(device="cpu"), raw=args.raw or not args.pipeline, pipeline=args.pipeline,

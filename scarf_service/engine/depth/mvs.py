@@ -70,8 +70,9 @@ SOFTMAX_TEMPERATURE = 0.05
 MIN_PEAK_ZNCC = 0.0
 #: Absolute confidence floor: a pixel whose matching confidence (final peak ZNCC x coarse softmax
 #: sharpness, before the consistency check) is below this gets confidence 0 (and no depth). Measured on
-#: the synthetic room / corridor and 7-Scenes (``bench.mvs_bench``): below it most pixels are off by more
-#: than 2 %.
+#: one 6-frame batch each (252 px, ``bench.mvs_bench`` frames): 1.3 % (room) / 2.5 % (7-Scenes) of the
+#: matched pixels are below it, and only 4 % / 20 % of those are within 10 % of the true depth, against
+#: 92 % / 61 % of the pixels above it.
 CONFIDENCE_FLOOR = 0.1
 #: Consistency check: depths agree when within this relative difference (of the depth in the other view).
 CONSISTENCY_REL_TOL = 0.02
