@@ -34,15 +34,17 @@ class MapConfig(BaseModel):
                                 "confidence); 'percentile' cuts confidence_percentile of every submap (the paper)")
     confidence_percentile: float = Field(25.0, ge=0, lt=100, description="the cut of confidence_filter 'percentile'")
     scene_range_factor: float = Field(
-        3.0, ge=0, le=100, description="the range filter is widened to this multiple of a batch's median depth "
-                                       "(at most d_max_cap): open scenes keep their far surfaces")
+        3.0, ge=0, le=100, description="where the range filter would remove most of a batch's depth (an open scene), "
+                                       "it is widened to this multiple of the batch's median depth (at most "
+                                       "d_max_cap)")
     dense_correspondences: bool = Field(
         True, description="frame-scale optimization also uses correspondences from the depth itself (each frame's "
                           "depth transferred into its pair frames): frames on weak texture get a scale too")
     dense_per_pair: int = Field(400, ge=10, le=20000, description="dense correspondences per frame pair")
     dense_min_sparse: int = Field(
-        20, ge=0, le=100000, description="a pair gets dense correspondences when it has fewer verified feature "
-                                          "matches than this (0: never; a large number: always)")
+        100, ge=0, le=100000, description="a frame with fewer verified feature matches than this (over all its "
+                                          "pairs) gets dense correspondences with its pair frames (0: never; a "
+                                          "large number: always)")
     fusion_depth_threshold: float = Field(0.05, gt=0, description="fusion correspondence threshold (m)")
     fusion_neighbours: int = Field(1, ge=1, le=8, description="previous frames each frame is fused into")
     max_pairs_per_frame: int = Field(5, ge=1, le=16, description="previous frames matched per frame")

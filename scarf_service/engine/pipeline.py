@@ -30,6 +30,8 @@ from scarf_service.engine.types import Frame, Submap
 from scarf_service.errors import InvalidInputError
 from scarf_service.geometry.se3 import invert_pose, transform_points, validate_pose
 
+OPEN_SCENE_SHARE = 0.5
+"""A batch is an open scene when the selector's range filter would remove more than this share of its depth."""
 DENSE_RETRANSFERS = 5
 """Most re-transfers of the dense correspondences at the solved scales (each then solved again)."""
 DENSE_SETTLED_LOG = 3e-4
@@ -112,18 +114,20 @@ def predict_depth(batch: PreparedBatch, model: DepthModel, use_pose_input: bool 
 
 
 def scene_range_limit(d_max: float | None, depth: np.ndarray, config: MapConfig) -> float | None:
-    """The range filter (m) for one batch: the selector's ``d_max`` (alpha times the keyframe spacing), widened
-    to ``config.scene_range_factor`` times the median depth of the batch, at most ``config.d_max_cap``.
+    """The range filter (m) for one batch: the selector's ``d_max`` (alpha times the keyframe spacing), unless it
+    would remove most of what the batch sees: then ``config.scene_range_factor`` times the batch's median depth,
+    at most ``config.d_max_cap``.
 
     The spacing rule alone removes an open scene (buildings at 5-40 m seen from keyframes 0.3 m apart: d_max
-    ~7 m) whole, matches included; depth within a small multiple of the scene's own median is what the
-    views of this batch are about. None stays None (no range filter).
+    ~7 m) whole, matches included, so frame opt never runs. Indoors it stays as it is: widened there, the far
+    walls' points (larger absolute depth errors) cost precision (measured). None stays None (no range filter).
     """
     if d_max is None:
         return None
     d = depth[(depth > 0) & np.isfinite(depth)]
-    scene = config.scene_range_factor * float(np.median(d)) if d.size else 0.0
-    return float(min(config.d_max_cap, max(d_max, scene)))
+    if d.size == 0 or np.mean(d > d_max) <= OPEN_SCENE_SHARE:
+        return d_max
+    return float(min(config.d_max_cap, max(d_max, config.scene_range_factor * float(np.median(d)))))
 
 
 def dense_pair_matches(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, config: MapConfig,
@@ -169,10 +173,14 @@ def match_batch(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, matc
             if len(v):
                 out.append(PairMatches(i=i, j=j, uv_i=v.uv_a, uv_j=v.uv_b, weight=None))
     if config.dense_correspondences:
-        # where texture gives too few feature matches: measured on textured GFM-corrupted submaps, dense
-        # correspondences next to hundreds of feature matches made the relative scales slightly worse
-        # (0.18-0.31 % -> 0.28-0.38 % mean error), so they fill in, they do not replace
-        weak = [pq for pq, c in sparse_count.items() if c < config.dense_min_sparse]
+        # for frames whose texture gives too few feature matches: next to hundreds of feature matches, dense
+        # correspondences made the relative scales worse (measured: GFM-corrupted room submaps 0.18-0.31 % ->
+        # 0.28-0.38 % mean error; with a smooth tilt per frame, precision 0.71 -> 0.64), so they fill in for
+        # weakly textured frames, they do not replace feature matches
+        per_frame = np.zeros(len(depth), np.int64)
+        for (i, j), c in sparse_count.items():
+            per_frame[[i, j]] += c
+        weak = [(i, j) for i, j in pairs if min(per_frame[i], per_frame[j]) < config.dense_min_sparse]
         dense = dense_pair_matches(batch, depth, valid, config, weak)
         out += dense
         stats["dense"] = sum(len(p.uv_i) for p in dense)
