@@ -70,6 +70,11 @@ class MapConfig(BaseModel):
                                 "solved it; an unsolved one counts submap_link_sigma")
     submap_accept_gate: bool = Field(
         True, description="keep a submap-scale correction only where it lowers the residual of that submap's links")
+    rebuild_on_update: bool = Field(
+        True, description="after a trajectory update, build again (frame scales and fusion, from the stored depth) "
+                          "the submaps whose frames moved relative to each other; the others only move rigidly")
+    rebuild_min_translation: float = Field(0.005, gt=0, description="relative frame move that triggers it (m)")
+    rebuild_min_rotation_deg: float = Field(0.2, gt=0, description="relative frame rotation that triggers it (deg)")
     point_fusion: bool = True
     processing_resolution: int = Field(504, ge=56, le=2016, description="long side in pixels (multiple of 14)")
     submap_overlap_points: int = Field(1000, ge=10, le=100000, description="correspondences per overlap")

@@ -322,3 +322,34 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
         timings=timer.timings,
         diagnostics=diagnostics,
     )
+
+
+def stored_prediction(sm: Submap) -> DepthPrediction:
+    """The depth a submap was built from, as a prediction to build it again: its stored (filtered) depth with
+    the frame scales undone, its confidence and intrinsics. Pixels the filter dropped stay dropped."""
+    scales = np.asarray(sm.frame_scales, np.float64)
+    depth = np.where(sm.depth > 0, sm.depth / scales[:, None, None], 0.0).astype(np.float32)
+    return DepthPrediction(depth=depth, confidence=np.where(depth > 0, sm.depth_confidence, 0.0).astype(np.float32),
+                           K=np.asarray(sm.K, np.float64), diagnostics={"rebuilt_from": sm.submap_id})
+
+
+def relative_pose_change(T_before: np.ndarray, T_now: np.ndarray, anchor: int) -> tuple[float, float]:
+    """How much a batch's poses moved relative to its anchor frame: ``T_before``, ``T_now`` ``(N, 4, 4)``
+    camera-to-world -> (largest change of a frame's position in the anchor frame (m), largest change of its
+    rotation relative to the anchor (degrees)). A rigid move of the whole batch gives (0, 0)."""
+    def rel(T: np.ndarray) -> np.ndarray:
+        return np.einsum("ij,njk->nik", invert_pose(T[anchor]), T)
+
+    a, b = rel(np.asarray(T_before, np.float64)), rel(np.asarray(T_now, np.float64))
+    dt = float(np.max(np.linalg.norm(a[:, :3, 3] - b[:, :3, 3], axis=1)))
+    R = np.einsum("nji,njk->nik", a[:, :3, :3], b[:, :3, :3])
+    cos = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    return dt, float(np.degrees(np.max(np.arccos(cos))))
+
+
+def needs_rebuild(sm: Submap, T_now: np.ndarray, config: MapConfig) -> bool:
+    """Whether a trajectory update changed the submap's frames relative to each other enough that its frame
+    scales and fusion should be solved again (``config.rebuild_min_translation`` m or
+    ``config.rebuild_min_rotation_deg``); a rigid move of the batch only moves the submap."""
+    dt, dr = relative_pose_change(sm.T_world_cam, T_now, sm.anchor_index)
+    return dt > config.rebuild_min_translation or dr > config.rebuild_min_rotation_deg

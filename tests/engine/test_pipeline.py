@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -9,7 +11,7 @@ from scarf_service.datasets.analytic import default_room, orbit_trajectory
 from scarf_service.engine.config import MapConfig
 from scarf_service.engine.depth.uploaded import UploadedDepth
 from scarf_service.engine.matching.sift import SiftMatcher
-from scarf_service.engine.pipeline import build_submap
+from scarf_service.engine.pipeline import build_submap, needs_rebuild, relative_pose_change, stored_prediction
 from scarf_service.engine.types import Frame
 from scarf_service.errors import InvalidInputError
 
@@ -63,3 +65,35 @@ def test_bad_batches_are_refused(frames: list[Frame]) -> None:
     bad = [Frame(**{**f.__dict__, "depth": f.depth[:-1]}) if i == 2 else f for i, f in enumerate(frames)]
     with pytest.raises(InvalidInputError, match="does not match image"):
         build_submap("x", bad, cfg, UploadedDepth(), SiftMatcher())
+
+
+def test_rebuild_after_a_trajectory_update_uses_the_corrected_poses(frames: list[Frame]) -> None:
+    """Built under drifted poses (baselines 5 % too long about the anchor), then built again from its own stored
+    depth with the corrected poses: the points land on the surface as a submap built right from the start."""
+    scene = default_room(seed=2)
+    cfg = MapConfig(processing_resolution=322)
+    anchor = len(frames) // 2
+    t_a = frames[anchor].T_world_cam[:3, 3]
+    drifted = []
+    for f in frames:
+        T = f.T_world_cam.copy()
+        T[:3, 3] = t_a + 1.05 * (T[:3, 3] - t_a)
+        drifted.append(dataclasses.replace(f, T_world_cam=T))
+    T_true = np.stack([f.T_world_cam for f in frames])
+    sm = build_submap("sm0", drifted, cfg, UploadedDepth(), SiftMatcher())
+    assert needs_rebuild(sm, T_true, cfg)
+    moved = T_true.copy()
+    moved[:, :3, 3] += [0.3, 0.0, -0.2]  # a rigid move of the corrected batch is no reason to rebuild
+    rigid = np.einsum("ij,njk->nik", moved[anchor] @ np.linalg.inv(sm.T_world_cam[anchor]), sm.T_world_cam)
+    assert not needs_rebuild(sm, rigid, cfg)
+    assert relative_pose_change(T_true, moved, anchor) == pytest.approx((0.0, 0.0), abs=1e-4)
+    pred = stored_prediction(sm)
+    np.testing.assert_allclose(pred.depth[sm.depth > 0] * np.repeat(sm.frame_scales, (sm.depth > 0).sum(axis=(1, 2))),
+                               sm.depth[sm.depth > 0], rtol=1e-5)
+    again = build_submap("sm0", frames, cfg, None, SiftMatcher(), prediction=pred)  # type: ignore[arg-type]
+    fresh = build_submap("sm0", frames, cfg, UploadedDepth(), SiftMatcher())
+    err_drift = np.mean(scene.distance_to_surface(sm.world_points()))
+    err_again = np.mean(scene.distance_to_surface(again.world_points()))
+    err_fresh = np.mean(scene.distance_to_surface(fresh.world_points()))
+    assert err_again < 0.7 * err_drift
+    assert err_again < 1.2 * err_fresh + 1e-3
