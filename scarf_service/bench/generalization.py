@@ -355,14 +355,21 @@ def markdown(res: dict) -> str:
             L.append(f"| {x['kind']} | {x['model']} | {x['seed']} | {x['texture_strength']:.2f} | "
                      f"{100 * x['direct_precision']:.1f} / {100 * x['direct_error']:.2f} | "
                      f"{100 * x['full_precision']:.1f} / {100 * x['full_error']:.2f} |")
-    L += ["", f"{len(res['runs'])} mapped runs, {res['seconds']:.0f} s wall in {res.get('jobs', 1)} process(es) "
-          f"({res['cpu_seconds']:.0f} s CPU of "
-          f"this process and its workers), load average {res['load_avg'][0]:.1f} at the end; code {res['commit']}."]
+    if np.isfinite(res.get("seconds", float("nan"))):
+        L += ["", f"{len(res['runs'])} mapped runs, {res['seconds']:.0f} s wall in {res.get('jobs', 1)} process(es) "
+              f"({res['cpu_seconds']:.0f} s CPU of this process and its workers), load average "
+              f"{res['load_avg'][0]:.1f} at the end; code {res['commit']}."]
+    else:
+        L += ["", f"{len(res['runs'])} mapped runs, summarized from an interrupted run's records; code "
+              f"{res['commit']}."]
     return "\n".join(L) + "\n"
 
 
 # -- the benchmark ----------------------------------------------------------------------------------------------
 def _commit() -> str:
+    """The code's commit (``$SCARF_BENCH_COMMIT`` when set, e.g. for an exported tree without .git)."""
+    if os.environ.get("SCARF_BENCH_COMMIT"):
+        return os.environ["SCARF_BENCH_COMMIT"]
     try:
         here = Path(__file__).resolve().parents[2]
         h = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True,
@@ -473,10 +480,11 @@ def write(res: dict, out: Path) -> None:
 def from_runs(path: Path, out: Path) -> dict:
     """Summarize the runs of an interrupted benchmark (``generalization.partial.jsonl``) into ``out``."""
     runs = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
-    seeds = sorted({r["seed"] for r in runs})
+    per_kind = [len({r["seed"] for r in runs if r["kind"] == k}) for k in dict.fromkeys(r["kind"] for r in runs)]
+    seeds = f"{min(per_kind)}-{max(per_kind)}" if min(per_kind) != max(per_kind) else per_kind[0]
     abl_seeds = sorted({r["seed"] for r in runs if r["row"] not in MAIN_ROWS})
     rows = list(dict.fromkeys(r["row"] for r in runs))
-    res = finish({"size": "partial", "frames": max(r["frames"] for r in runs), "seeds": len(seeds),
+    res = finish({"size": "partial", "frames": max(r["frames"] for r in runs), "seeds": seeds,
                   "ablation_seeds": len(abl_seeds), "kinds": list(dict.fromkeys(r["kind"] for r in runs)),
                   "models": list(dict.fromkeys(r["model"] for r in runs)), "rows": rows, "batch_size": BATCH_SIZE,
                   "threshold": THRESHOLD_M, "runs": runs, "seconds": float("nan"), "cpu_seconds": float("nan")})
