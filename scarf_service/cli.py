@@ -45,10 +45,9 @@ def cmd_worker(args: argparse.Namespace) -> int:
         print("scarf worker: SCARF_REDIS_URL is not set. In the embedded mode `scarf serve` runs its own "
               "workers; set SCARF_REDIS_URL to run separate workers.", file=sys.stderr)
         return 2
-    from scarf_service.jobs.worker import run_worker
+    from scarf_service.worker import run_worker
 
-    kinds = set(args.kinds.split(",")) if args.kinds else settings.kinds()
-    return run_worker(settings, kinds)
+    return run_worker(settings, args.kinds or settings.worker_kinds)
 
 
 def cmd_replay(args: argparse.Namespace) -> int:

@@ -14,6 +14,7 @@ from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from scarf_service.errors import ConfigError
+from scarf_service.jobs.kinds import parse_kinds
 
 
 class Settings(BaseSettings):
@@ -54,13 +55,8 @@ class Settings(BaseSettings):
     @field_validator("worker_kinds")
     @classmethod
     def _check_kinds(cls, v: str) -> str:
-        from scarf_service.jobs.kinds import JOB_KINDS  # late: keeps config importable on its own
-
-        kinds = [k.strip() for k in v.split(",") if k.strip()]
-        bad = [k for k in kinds if k != "all" and k not in JOB_KINDS]
-        if bad or not kinds:
-            raise ValueError(f"unknown job kinds {bad}; expected 'all' or a comma list of {list(JOB_KINDS)}")
-        return ",".join(kinds)
+        parse_kinds(v)
+        return ",".join(k.strip() for k in v.split(",") if k.strip())
 
     @field_validator("api_keys")
     @classmethod
@@ -76,10 +72,8 @@ class Settings(BaseSettings):
         return self.redis_url is None
 
     def kinds(self) -> set[str]:
-        from scarf_service.jobs.kinds import JOB_KINDS
-
-        ks = set(self.worker_kinds.split(","))
-        return set(JOB_KINDS) if "all" in ks else ks
+        """The job kinds a worker takes (``worker_kinds`` parsed)."""
+        return parse_kinds(self.worker_kinds)
 
     def tenant_keys(self) -> dict[str, str]:
         """API key -> tenant, from SCARF_API_KEYS and SCARF_API_KEYS_FILE."""

@@ -9,9 +9,9 @@ import time
 from pathlib import Path
 
 from scarf_service.client import keyframe_parts
+from scarf_service.compose import embedded
 from scarf_service.config import load_settings
 from scarf_service.datasets.loader import load_dataset
-from scarf_service.http.app import build_service, instrumented
 from scarf_service.io.ply import read_ply
 from scarf_service.replay import _progress, write_report
 from scarf_service.schemas import KeyframeMeta
@@ -23,11 +23,10 @@ def run_offline(source: str, out: Path, *, config: dict | None = None, with_dept
     out = out.resolve()
     (out / "submaps").mkdir(parents=True, exist_ok=True)
     settings = load_settings(data_dir=out / "data", redis_url=None, api_keys=None, api_keys_file=None)
-    svc = build_service(settings)
-    svc.queue.start(instrumented(svc.runner), svc.runner.on_failure)
     t0 = time.perf_counter()
     tenant = "default"
-    try:
+    with embedded(settings) as app:
+        svc = app.service
         ds = load_dataset(source)
         n = min(len(ds), limit) if limit else len(ds)
         rec = svc.create_map(tenant, f"offline {source}", config or {})
@@ -40,7 +39,7 @@ def run_offline(source: str, out: Path, *, config: dict | None = None, with_dept
             if not quiet:
                 _progress(i + 1, n, "frames ")
         svc.flush(tenant, rec.map_id)
-        svc.queue.join(timeout=3600)  # type: ignore[attr-defined]
+        svc.queue.join(timeout=3600)
         key, _ = svc.fused_map(tenant, rec.map_id)
         (out / "map.ply").write_bytes(svc.repo.storage.get_bytes(key))
         (out / "trajectory.txt").write_text(svc.trajectory_tum(tenant, rec.map_id))
@@ -56,8 +55,6 @@ def run_offline(source: str, out: Path, *, config: dict | None = None, with_dept
         report = write_report(out, status.model_dump(), [s.model_dump() for s in subs],
                               {"source": source, "map_points": len(pts),
                                "map_bytes": (out / "map.ply").stat().st_size, "seconds": time.perf_counter() - t0})
-    finally:
-        svc.queue.stop()
     if not quiet:
         print(f"map: {out / 'map.ply'} ({report['map_points']} points); report: {out / 'report.json'}",
               file=sys.stderr)

@@ -146,18 +146,17 @@ def map_frames(frames: list[FrameRecord], work: Path, config: dict, *, name: str
     confidence as float32 .npy parts when the frame has them), flush, wait for every job, read the submaps
     back (world frame). ``work``: a fresh folder for the data directory. Same job code as ``scarf serve``."""
     from scarf_service.client import keyframe_parts
+    from scarf_service.compose import embedded
     from scarf_service.config import load_settings
-    from scarf_service.http.app import build_service, instrumented
     from scarf_service.io.ply import read_ply
     from scarf_service.schemas import KeyframeMeta
 
     work.mkdir(parents=True, exist_ok=True)
     settings = load_settings(data_dir=work / "data", redis_url=None, api_keys=None, api_keys_file=None)
-    svc = build_service(settings)
-    svc.queue.start(instrumented(svc.runner), svc.runner.on_failure)
     t0 = time.perf_counter()
     index = {f.keyframe_id: k for k, f in enumerate(frames)}
-    try:
+    with embedded(settings) as app:
+        svc = app.service
         rec = svc.create_map(TENANT, name, config)
         for f in frames:
             parts = keyframe_parts(f, jpeg=True, with_depth=False)
@@ -166,7 +165,7 @@ def map_frames(frames: list[FrameRecord], work: Path, config: dict, *, name: str
             conf = _npy(f.confidence) if depth is not None and f.confidence is not None else None
             svc.add_keyframe(TENANT, rec.map_id, f.keyframe_id, meta, parts["image"][1], depth, conf)
         svc.flush(TENANT, rec.map_id)
-        svc.queue.join(timeout=3600)  # type: ignore[attr-defined]
+        svc.queue.join(timeout=3600)
         subs = [s.model_dump() for s in svc.submaps(TENANT, rec.map_id)]
         pts, cols, confs, fids = [], [], [], []
         for s in subs:
@@ -178,8 +177,6 @@ def map_frames(frames: list[FrameRecord], work: Path, config: dict, *, name: str
             confs.append(w)
             fids.append(np.full(len(p), index[s["anchor_keyframe_id"]], np.int64))
         seconds = time.perf_counter() - t0
-    finally:
-        svc.queue.stop()
     done = [s for s in subs if s["state"] == "done"]
     filt = not (config.get("depth_source") == "uploaded" and all(f.confidence is None for f in frames))
     if not pts:

@@ -162,6 +162,7 @@ def _populate_submaps(data_dir: Path, map_id: str, n_points: int) -> int:
     submaps store) and their anchor keyframes into the data directory; returns the number of submaps."""
     from scarf_service.engine.types import Submap
     from scarf_service.geometry.se3 import pose_to_quat_t
+    from scarf_service.jobs.submaps import put_submap
     from scarf_service.storage.local import LocalStorage
     from scarf_service.storage.records import KeyframeRecord, SubmapRecord
     from scarf_service.storage.repository import MapRepository
@@ -185,7 +186,7 @@ def _populate_submaps(data_dir: Path, map_id: str, n_points: int) -> int:
             image_ext="jpg", content_hash=kf, received_at=time.time(), selected=True, reason="bench",
             submap_ids=[sid]))
         pts = rng.uniform(-2, 2, (n, 3)).astype(np.float32)
-        repo.put_submap("default", map_id, Submap(
+        put_submap(repo, "default", map_id, Submap(
             submap_id=sid, keyframe_ids=[kf], anchor_keyframe_id=kf, T_world_anchor=T, points=pts,
             colors=rng.integers(0, 255, (n, 3), dtype=np.uint8), confidence=rng.uniform(0.5, 2, n).astype(np.float32),
             pixel_index=np.full((6, h, w), -1, np.int32), depth=np.zeros((6, h, w), np.float32),

@@ -1,4 +1,4 @@
-"""The FastAPI application: wires settings, storage, the job queue, the map service and the routers."""
+"""The FastAPI application: the routers over the object graph of ``scarf_service.compose``."""
 
 from __future__ import annotations
 
@@ -12,20 +12,14 @@ from pathlib import Path
 from fastapi import FastAPI
 from fastapi.responses import HTMLResponse, RedirectResponse
 
-from scarf_service import __version__, metrics
+from scarf_service import __version__, compose, metrics
 from scarf_service.config import Settings, get_settings
 from scarf_service.errors import ConfigError
 from scarf_service.http import errors
 from scarf_service.http.middleware import RequestContextMiddleware
 from scarf_service.http.routes import events, keyframes, maps, ops, submaps, trajectory
-from scarf_service.jobs import queue as jobs_queue
 from scarf_service.jobs.events import EventBus
-from scarf_service.jobs.queue import EmbeddedQueue, JobHandler, JobQueue
 from scarf_service.jobs.reconcile import reconcile
-from scarf_service.jobs.service import MapService
-from scarf_service.jobs.tasks import JobRunner
-from scarf_service.storage.local import LocalStorage
-from scarf_service.storage.repository import MapRepository
 
 log = logging.getLogger("scarf.http")
 STATIC = Path(__file__).parent / "static"
@@ -37,32 +31,9 @@ submaps and the fused map as binary PLY. Poses are camera-to-world, OpenCV axes,
 `[qx, qy, qz, qw]`. Errors are `application/problem+json` (RFC 9457)."""
 
 
-def build_queue(settings: Settings) -> JobQueue:
-    if settings.embedded:
-        return EmbeddedQueue(workers=settings.embedded_workers, retries=settings.job_retries)
-    from scarf_service.jobs.redis_queue import RedisQueue  # distributed mode: the API only enqueues
-
-    return RedisQueue.from_settings(settings)
-
-
-def build_service(settings: Settings, queue: JobQueue | None = None, bus: EventBus | None = None) -> MapService:
-    """The map service over the data directory (shared by `serve`, `worker` and offline runs)."""
-    repo = MapRepository(LocalStorage(settings.data_dir))
-    queue = queue or build_queue(settings)
-    runner = JobRunner(repo, queue, settings)
-    if bus is not None:
-        runner.listeners.append(bus.publish)
-    return MapService(repo, queue, settings, runner)
-
-
-def instrumented(runner: JobRunner) -> JobHandler:
-    """The runner as a job handler that records job durations (embedded workers, `scarf worker`)."""
-    return jobs_queue.instrumented(runner)
-
-
-def _reconcile(service: MapService) -> None:
+def _reconcile(parts: compose.Components) -> None:
     try:
-        reconcile(service.repo, service.queue)
+        reconcile(parts.repo, parts.queue)
     except Exception:
         log.exception("start-up reconciliation failed")
 
@@ -71,9 +42,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     keys = settings.tenant_keys()
     bus = EventBus(settings.redis_url)
-    service = build_service(settings, bus=bus)
-
-    on_failure = jobs_queue.counted_failures(service.runner.on_failure)
+    parts = compose.build(settings, bus=bus)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -82,23 +51,24 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         gc.collect()
         gc.freeze()
         if settings.embedded and settings.embedded_workers > 0:
-            service.queue.start(instrumented(service.runner), on_failure)
+            compose.start_workers(parts)
         # work implied by stored state but not queued (a crash, a lost queue) is enqueued again; in a thread,
         # so that the API answers at once
-        threading.Thread(target=_reconcile, args=(service,), name="scarf-reconcile", daemon=True).start()
+        threading.Thread(target=_reconcile, args=(parts,), name="scarf-reconcile", daemon=True).start()
         if not settings.embedded:
-            metrics.watch_fleet(service.queue)
+            metrics.watch_fleet(parts.queue)
             bus.start_relay()  # events of every worker and API process reach this process's SSE clients
         log.info("scarf %s serving (mode=%s, data_dir=%s)", __version__,
                  "embedded" if settings.embedded else "distributed", settings.data_dir)
         yield
         bus.stop()
-        service.queue.stop()
+        parts.queue.stop()
 
     app = FastAPI(title="scarf", version=__version__, description=DESCRIPTION, lifespan=lifespan,
                   openapi_url="/openapi.json", docs_url="/docs", redoc_url=None)
     app.state.settings = settings
-    app.state.service = service
+    app.state.service = parts.service
+    app.state.components = parts
     app.state.events = bus
     app.state.tenant_keys = keys
     errors.install(app)

@@ -9,17 +9,26 @@ from __future__ import annotations
 
 import itertools
 import logging
-from typing import TYPE_CHECKING
+from collections.abc import Callable
+from typing import Any
 
 from scarf_service.engine.config import MapConfig
 from scarf_service.engine.loops import loop_link
-from scarf_service.engine.submap_scale import SubmapLink, optimize_submap_scales, overlap_link, window_ids
+from scarf_service.engine.matching.base import Matcher
+from scarf_service.engine.submap_scale import (
+    SubmapLink,
+    WindowKind,
+    optimize_submap_scales,
+    overlap_link,
+    window_ids,
+)
 from scarf_service.engine.types import Submap
-from scarf_service.jobs import backends
-from scarf_service.storage.records import MapState
+from scarf_service.jobs.reads import MapReader, PoseOverrides
+from scarf_service.storage.records import LoopState, MapState
+from scarf_service.storage.repository import MapRepository
 
-if TYPE_CHECKING:
-    from scarf_service.jobs.tasks import JobRunner
+MatcherFactory = Callable[[str], Matcher]  # matcher name -> the process's matcher
+LoopOutcome = tuple[int, LoopState, str | None, str]  # (loop index, new state, link key, reason)
 
 log = logging.getLogger("scarf.map")
 
@@ -39,14 +48,15 @@ def _submap_of(state: MapState, keyframe_id: str) -> tuple[str, int] | None:
     return best
 
 
-def _resolve_loops(runner: JobRunner, tenant: str, map_id: str, state: MapState, subs: dict[str, Submap],
-                   overrides: dict, config: MapConfig) -> list[tuple[int, str, str | None, str]]:
+def _resolve_loops(repo: MapRepository, reader: MapReader, matcher_for: MatcherFactory, tenant: str, map_id: str,
+                   state: MapState, subs: dict[str, Submap], overrides: PoseOverrides,
+                   config: MapConfig) -> list[LoopOutcome]:
     """Turn pending loop-closure pairs into stored loop links. Returns (index, state, link key, reason)."""
-    out = []
+    out: list[LoopOutcome] = []
     pending = [(i, lc) for i, lc in enumerate(state.loop_closures) if lc.state == "pending"]
     if not pending:
         return out
-    matcher = backends.matcher_for(runner.settings, config.matcher)
+    matcher = matcher_for(config.matcher)
     for i, lc in pending:
         fa = _submap_of(state, lc.a)
         fb = _submap_of(state, lc.b)
@@ -56,10 +66,10 @@ def _resolve_loops(runner: JobRunner, tenant: str, map_id: str, state: MapState,
         if sa == sb:
             out.append((i, "rejected", None, f"both frames are in submap {sa}"))
             continue
-        rec_a = runner.repo.get_keyframe(tenant, map_id, lc.a)
-        rec_b = runner.repo.get_keyframe(tenant, map_id, lc.b)
-        fr_a = runner.load_frame(tenant, map_id, rec_a, overrides)
-        fr_b = runner.load_frame(tenant, map_id, rec_b, overrides)
+        rec_a = repo.get_keyframe(tenant, map_id, lc.a)
+        rec_b = repo.get_keyframe(tenant, map_id, lc.b)
+        fr_a = reader.load_frame(tenant, map_id, rec_a, overrides)
+        fr_b = reader.load_frame(tenant, map_id, rec_b, overrides)
         link, why = loop_link(subs[sa], ia, subs[sb], ib, fr_a.image, fr_b.image, fr_a.T_world_cam,
                               fr_b.T_world_cam, matcher, scale_a=state.submaps[sa].scale,
                               scale_b=state.submaps[sb].scale)
@@ -67,29 +77,30 @@ def _resolve_loops(runner: JobRunner, tenant: str, map_id: str, state: MapState,
             out.append((i, "rejected", None, why))
             continue
         key = f"loop-{lc.a}-{lc.b}"
-        runner.repo.put_link(tenant, map_id, key, link.a, link.b, link.p_a, link.p_b, link.info)
+        repo.put_link(tenant, map_id, key, link.a, link.b, link.p_a, link.p_b, link.info)
         out.append((i, "linked", key, why))
     return out
 
 
-def optimize_map(runner: JobRunner, tenant: str, map_id: str, window: str) -> dict:
+def optimize_map(repo: MapRepository, reader: MapReader, matcher_for: MatcherFactory, tenant: str, map_id: str,
+                 window: WindowKind) -> dict[str, Any]:
     """One map job: resolve pending loop closures, then optimize the submap scales of ``window``
-    ("latest3" | "latest10" | "all") with overlap links along each session's chain plus all loop links."""
-    repo = runner.repo
+    ("latest3" | "latest10" | "all") with overlap links along each session's chain plus all loop links.
+    Returns the summary published as the ``map`` event."""
     config = MapConfig(**repo.get_map(tenant, map_id).config)
     with repo.storage.lock(f"{tenant}/{map_id}/optimize"):
         state = repo.get_state(tenant, map_id)
         overrides = repo.get_pose_overrides(tenant, map_id)
         done = [s for s in state.submap_order if state.submaps[s].state == "done"]
-        subs = {s: runner.cache.get(repo, tenant, map_id, s, state.submaps[s].version) for s in done}
-        loops = _resolve_loops(runner, tenant, map_id, state, subs, overrides, config)
+        subs = {s: reader.submap(tenant, map_id, s, state.submaps[s].version) for s in done}
+        loops = _resolve_loops(repo, reader, matcher_for, tenant, map_id, state, subs, overrides, config)
         if loops:
             window = "all"
         links: list[SubmapLink] = []
         chains: dict[str, list[str]] = {}
         for s in done:
             chains.setdefault(state.submaps[s].session, []).append(s)
-        ids = window_ids(done, window) if len(done) >= 2 else list(done)  # type: ignore[arg-type]
+        ids = window_ids(done, window) if len(done) >= 2 else list(done)
         want = set(ids)
         for chain in chains.values():
             for a, b in itertools.pairwise(chain):
@@ -103,7 +114,7 @@ def optimize_map(runner: JobRunner, tenant: str, map_id: str, window: str) -> di
             a, b, p_a, p_b, info = repo.get_link(tenant, map_id, key)
             if a in subs and b in subs:
                 links.append(SubmapLink(a, b, p_a, p_b, kind="loop", info=info))
-        poses = {s: runner._anchor_pose(tenant, map_id, subs[s], overrides) for s in done}
+        poses = {s: reader.anchor_pose(tenant, map_id, subs[s], overrides) for s in done}
         scales = {s: state.submaps[s].scale for s in done}
         res = None
         if config.submap_scale_opt and links:
@@ -113,7 +124,7 @@ def optimize_map(runner: JobRunner, tenant: str, map_id: str, window: str) -> di
             st = repo.get_state(tenant, map_id)
             for i, s_, key, why in loops:
                 if i < len(st.loop_closures):
-                    st.loop_closures[i].state = s_  # type: ignore[assignment]
+                    st.loop_closures[i].state = s_
                     st.loop_closures[i].link_key = key
                     st.loop_closures[i].reason = why
             if res is not None:

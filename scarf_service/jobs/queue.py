@@ -1,7 +1,7 @@
 """Job queues. ``EmbeddedQueue``: in-process worker threads (default, no external service).
 
-The distributed queue (``redis_queue.RedisQueue``) implements the same interface; the job functions
-are the same. Both give the same guarantees to the job code:
+The distributed queue (``redis_queue.RedisQueue``) implements the same interface; both run jobs with
+the same ``executor.JobExecutor``, so they give the same guarantees to the job code:
 
 - at least once: a job may run again after a crash, so every job is idempotent;
 - map-level jobs (kind ``map``) of one map run one at a time, in the order they were enqueued
@@ -12,102 +12,83 @@ are the same. Both give the same guarantees to the job code:
 from __future__ import annotations
 
 import contextlib
-import logging
 import queue
 import threading
 import time
-import uuid
 from abc import ABC, abstractmethod
 from collections import Counter, deque
-from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass, field
-from typing import Any
+from collections.abc import Iterator
 
-from scarf_service.jobs.kinds import JOB_KINDS, MAP
-from scarf_service.logs import job_id_var
+from scarf_service.jobs.executor import JobExecutor, Outcome, backoff_delay, wait_until
+from scarf_service.jobs.job import FailureHandler, Job, JobHandler
+from scarf_service.jobs.kinds import JOB_KINDS, MAP, parse_kinds
 
-log = logging.getLogger("scarf.jobs")
+__all__ = ["EmbeddedQueue", "FailureHandler", "Job", "JobHandler", "JobQueue", "backoff_delay",
+           "counted_failures", "instrumented", "parse_kinds"]
 
-
-@dataclass
-class Job:
-    """A unit of work. ``payload`` is JSON-serializable; jobs are idempotent and run at least once.
-
-    ``seq`` is the per-map sequence number of a map-level job (set by the queue on enqueue).
-    """
-
-    kind: str
-    tenant: str
-    map_id: str
-    payload: dict = field(default_factory=dict)
-    job_id: str = field(default_factory=lambda: uuid.uuid4().hex[:16])
-    attempt: int = 0
-    enqueued_at: float = field(default_factory=time.time)
-    seq: int = 0
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> Job:
-        names = set(cls.__dataclass_fields__)
-        return cls(**{k: v for k, v in d.items() if k in names})
-
-
-JobHandler = Callable[[Job], None]
-FailureHandler = Callable[[Job, BaseException], None]
+MapJobCounts = dict[str, dict[str, int]]  # {"queued": {kind: n}, "running": {kind: n}}
+LANE = "lane"  # the kind of the token that makes a worker drain a map's lane (embedded queue)
+POLL_S = 0.1  # how long an idle embedded worker waits on its queue before checking for stop
+JOIN_POLL_S = 0.02  # how often ``join`` looks whether the queue is idle
 
 
 class JobQueue(ABC):
-    """Enqueue side used by the service; consume side started by workers."""
+    """Enqueue side used by the service; consume side started by workers. Every method is part of the
+    contract (reconciliation, the status endpoint and the metrics rely on each of them)."""
 
     @abstractmethod
-    def enqueue(self, job: Job) -> str: ...
+    def enqueue(self, job: Job, delay: float = 0.0) -> str:
+        """Queue ``job`` (after ``delay`` seconds; map jobs: at the end of their map's lane). Returns its id."""
 
     @abstractmethod
     def pending(self, kind: str | None = None) -> int:
         """Jobs queued but not started (of ``kind`` or all)."""
 
     @abstractmethod
-    def running(self) -> int: ...
+    def running(self) -> int:
+        """Jobs running now."""
 
-    def start(self, handler: JobHandler, on_failure: FailureHandler) -> None:  # noqa: B027 - optional
-        """Start consuming (embedded mode); the distributed queue consumes in `scarf worker`."""
+    @abstractmethod
+    def start(self, handler: JobHandler, on_failure: FailureHandler, *, kinds: set[str] | None = None,
+              threads: int | None = None) -> None:
+        """Consume jobs of ``kinds`` (default: all) with ``threads`` worker threads (default: the backend's)."""
 
-    def stop(self, timeout: float = 10.0) -> None:  # noqa: B027 - optional
+    @abstractmethod
+    def stop(self, timeout: float = 10.0) -> None:
         """Stop consuming, letting running jobs finish."""
 
+    @abstractmethod
+    def join(self, timeout: float = 60.0) -> bool:
+        """Wait until no job is queued or running (tests, offline runs). True when idle."""
+
+    @abstractmethod
     def busy_maps(self) -> set[tuple[str, str]]:
         """(tenant, map_id) pairs with queued or running jobs."""
-        return set()
 
+    @abstractmethod
     def healthy(self) -> bool:
-        return True
+        """Whether the queue can take jobs (distributed: Redis answers)."""
 
+    @abstractmethod
     def outstanding(self, tenant: str, map_id: str) -> list[Job]:
         """Jobs of one map that are queued or running (not yet completed or failed for good)."""
-        return []
 
-    def map_jobs(self, tenant: str, map_id: str) -> dict[str, dict[str, int]]:
+    @abstractmethod
+    def map_jobs(self, tenant: str, map_id: str) -> MapJobCounts:
         """What is queued and running for one map: ``{"queued": {kind: n}, "running": {kind: n}}``."""
-        return {"queued": {}, "running": {}}
 
-    def record_stages(self, timings: dict[str, float]) -> None:  # noqa: B027 - optional
+    @abstractmethod
+    def record_stages(self, timings: dict[str, float]) -> None:
         """Per-stage seconds of one submap, for fleet-wide metrics (distributed: kept in Redis)."""
 
+    @abstractmethod
     def resume(self) -> int:
-        """Re-issue what the queue itself may have lost in a crash (distributed: map-lane drains)."""
-        return 0
+        """Re-issue what the queue itself may have lost in a crash (distributed: map-lane drains). Returns how
+        many."""
 
-    @contextlib.contextmanager
-    def reconcile_lock(self) -> Iterator[None]:
+    @abstractmethod
+    def reconcile_lock(self) -> contextlib.AbstractContextManager[None]:
         """Held while a reconciliation pass runs (several processes may start at once)."""
-        yield
-
-
-def backoff_delay(backoff_s: float, attempt: int, max_s: float = 60.0) -> float:
-    """Seconds before retry ``attempt`` (1-based): ``backoff_s * 2**(attempt-1)``, at most ``max_s``."""
-    return min(max_s, backoff_s * 2 ** max(0, attempt - 1))
 
 
 class EmbeddedQueue(JobQueue):
@@ -133,8 +114,8 @@ class EmbeddedQueue(JobQueue):
         self._map_seq: Counter[tuple[str, str]] = Counter()
         self._threads: list[threading.Thread] = []
         self._stop = threading.Event()
-        self._handler: JobHandler | None = None
-        self._on_failure: FailureHandler | None = None
+        self._executor: JobExecutor | None = None
+        self._reconciling = threading.Lock()
 
     # -- enqueue side ------------------------------------------------------------------------------
     def enqueue(self, job: Job, delay: float = 0.0) -> str:
@@ -147,7 +128,7 @@ class EmbeddedQueue(JobQueue):
                 self._map_seq[key] += 1
                 job.seq = self._map_seq[key]
                 self._lanes.setdefault(key, deque()).append(job)
-                token = Job(kind="lane", tenant=job.tenant, map_id=job.map_id)
+                token = Job(kind=LANE, tenant=job.tenant, map_id=job.map_id)
                 self._q.put((time.monotonic(), self._seq, token))
             else:
                 self._q.put((time.monotonic() + delay, self._seq, job))
@@ -174,7 +155,7 @@ class EmbeddedQueue(JobQueue):
         with self._lock:
             return [j for j in self._jobs.values() if (j.tenant, j.map_id) == (tenant, map_id)]
 
-    def map_jobs(self, tenant: str, map_id: str) -> dict[str, dict[str, int]]:
+    def map_jobs(self, tenant: str, map_id: str) -> MapJobCounts:
         queued: Counter[str] = Counter()
         running: Counter[str] = Counter()
         with self._lock:
@@ -183,11 +164,28 @@ class EmbeddedQueue(JobQueue):
                     (running if j.job_id in self._started else queued)[j.kind] += 1
         return {"queued": dict(queued), "running": dict(running)}
 
+    def healthy(self) -> bool:
+        return True  # in-process: nothing to reach
+
+    def record_stages(self, timings: dict[str, float]) -> None:
+        """Nothing to share: this process's stage histogram is the fleet's (``tasks.observe_stages``)."""
+
+    def resume(self) -> int:
+        return 0  # the queue lives and dies with the process: nothing of it survives a crash
+
+    @contextlib.contextmanager
+    def reconcile_lock(self) -> Iterator[None]:
+        with self._reconciling:
+            yield
+
     # -- consume side ------------------------------------------------------------------------------
-    def start(self, handler: JobHandler, on_failure: FailureHandler) -> None:
-        self._handler, self._on_failure = handler, on_failure
+    def start(self, handler: JobHandler, on_failure: FailureHandler, *, kinds: set[str] | None = None,
+              threads: int | None = None) -> None:
+        if kinds is not None and set(kinds) != set(JOB_KINDS):
+            raise ValueError("the embedded queue runs every job kind")
+        self._executor = JobExecutor(handler, on_failure, self, retries=self.retries, backoff_s=self.backoff_s)
         self._stop.clear()
-        for i in range(self.workers):
+        for i in range(threads or self.workers):
             t = threading.Thread(target=self._loop, name=f"scarf-worker-{i}", daemon=True)
             t.start()
             self._threads.append(t)
@@ -198,10 +196,17 @@ class EmbeddedQueue(JobQueue):
             t.join(timeout)
         self._threads.clear()
 
+    def join(self, timeout: float = 60.0) -> bool:
+        def idle() -> bool:
+            with self._lock:
+                return not self._jobs
+
+        return wait_until(idle, timeout, JOIN_POLL_S)
+
     def _loop(self) -> None:
         while not self._stop.is_set():
             try:
-                due, seq, job = self._q.get(timeout=0.1)
+                due, seq, job = self._q.get(timeout=POLL_S)
             except queue.Empty:
                 continue
             wait = due - time.monotonic()
@@ -209,13 +214,21 @@ class EmbeddedQueue(JobQueue):
                 self._q.put((due, seq, job))
                 time.sleep(min(wait, 0.05))
                 continue
-            if job.kind == "lane":
+            if job.kind == LANE:
                 self._drain((job.tenant, job.map_id))
             else:
-                self._run_one(job)
+                self._run(job)
+
+    def _run(self, job: Job) -> None:
+        """One run of a job; a failed one with retries left comes back after its back-off."""
+        assert self._executor is not None
+        if not self._executor.run_once(job, can_retry=job.attempt < self.retries):
+            job.attempt += 1
+            self._requeue(job, self._executor.retry_delay(job.attempt))
 
     def _drain(self, key: tuple[str, str]) -> None:
         """Run the map's lane jobs in order; a second token for a lane being drained is dropped."""
+        assert self._executor is not None
         with self._lock:
             if key in self._draining:
                 return
@@ -229,11 +242,7 @@ class EmbeddedQueue(JobQueue):
                         self._lanes.pop(key, None)
                         return
                     job = lane[0]
-                for attempt in range(self.retries + 1):
-                    job.attempt = attempt
-                    if self._run_one(job, lane_retry=attempt < self.retries):
-                        break
-                    time.sleep(backoff_delay(self.backoff_s, attempt + 1))
+                self._executor.run_in_place(job)
                 with self._lock:
                     lane.popleft()
         finally:
@@ -241,54 +250,25 @@ class EmbeddedQueue(JobQueue):
                 self._draining.discard(key)
                 if self._lanes.get(key) and not self._stop.is_set():  # jobs left (stopping): a new token
                     self._seq += 1
-                    self._q.put((time.monotonic(), self._seq, Job(kind="lane", tenant=key[0], map_id=key[1])))
+                    self._q.put((time.monotonic(), self._seq, Job(kind=LANE, tenant=key[0], map_id=key[1])))
 
-    def _run_one(self, job: Job, lane_retry: bool | None = None) -> bool:
-        """Run ``job`` once. True when it is finished (done or failed for good)."""
+    # -- RunLog: the executor's bookkeeping ---------------------------------------------------------
+    def started(self, job: Job) -> None:
         with self._lock:
             if job.job_id not in self._started:
                 self._pending[job.kind] -= 1
                 self._started.add(job.job_id)
             self._running_kinds[job.kind] += 1
-        token = job_id_var.set(job.job_id)
-        finished = True
-        try:
-            assert self._handler is not None
-            self._handler(job)
-        except Exception as e:
-            can_retry = lane_retry if lane_retry is not None else job.attempt < self.retries
-            if can_retry:
-                _count_retry(job.kind)
-                finished = False
-                log.warning("job %s (%s) failed, retry %d: %s", job.job_id, job.kind, job.attempt + 1, e)
-                if lane_retry is None:  # lane jobs are retried in place by the drainer
-                    job.attempt += 1
-                    self._requeue(job, backoff_delay(self.backoff_s, job.attempt))
-            else:
-                log.error("job %s (%s) failed for good: %s", job.job_id, job.kind, e, exc_info=True)
-                if self._on_failure:
-                    self._on_failure(job, e)
-        finally:
-            job_id_var.reset(token)
-            with self._lock:
-                self._running_kinds[job.kind] -= 1
-                if finished:
-                    self._jobs.pop(job.job_id, None)
-                    self._started.discard(job.job_id)
-                elif lane_retry is None:  # waiting for its retry: queued again
-                    self._started.discard(job.job_id)
-                    self._pending[job.kind] += 1
-        return finished
 
-    def join(self, timeout: float = 60.0) -> bool:
-        """Wait until nothing is queued or running (tests, offline runs). True when idle."""
-        t_end = time.monotonic() + timeout
-        while time.monotonic() < t_end:
-            with self._lock:
-                if not self._jobs:
-                    return True
-            time.sleep(0.02)
-        return False
+    def ended(self, job: Job, outcome: Outcome, seconds: float, finished: bool) -> None:
+        with self._lock:
+            self._running_kinds[job.kind] -= 1
+            if finished:
+                self._jobs.pop(job.job_id, None)
+                self._started.discard(job.job_id)
+            elif job.kind != MAP:  # waiting for its retry: queued again (lane jobs are retried in place)
+                self._started.discard(job.job_id)
+                self._pending[job.kind] += 1
 
 
 def instrumented(handler: JobHandler) -> JobHandler:
@@ -314,21 +294,3 @@ def counted_failures(on_failure: FailureHandler) -> FailureHandler:
         on_failure(job, exc)
 
     return handle
-
-
-def _count_retry(kind: str) -> None:
-    from scarf_service.metrics import JOB_RETRIES  # late: keeps the queue importable without metrics
-
-    JOB_RETRIES.labels(kind=kind).inc()
-
-
-def parse_kinds(kinds: Any) -> set[str]:
-    """A set of job kinds from ``"all"``, a comma string or an iterable; raises ValueError on unknown kinds."""
-    items = kinds.split(",") if isinstance(kinds, str) else list(kinds)
-    ks = {k.strip() for k in items if k and k.strip()}
-    if "all" in ks:
-        return set(JOB_KINDS)
-    bad = sorted(ks - set(JOB_KINDS))
-    if bad or not ks:
-        raise ValueError(f"unknown job kinds {bad}; expected a comma list of {list(JOB_KINDS)}")
-    return ks

@@ -21,8 +21,8 @@ from collections import Counter
 from scarf_service.engine.config import MapConfig
 from scarf_service.errors import NotFoundError
 from scarf_service.jobs.kinds import DEPTH, MAP, SUBMAP
-from scarf_service.jobs.queue import Job, JobQueue
-from scarf_service.jobs.tasks import depth_key, map_applied_key
+from scarf_service.jobs.payloads import MapPayload, SubmapPayload, new_job, submap_id_of
+from scarf_service.jobs.queue import JobQueue
 from scarf_service.storage.repository import MapRepository
 
 log = logging.getLogger("scarf.reconcile")
@@ -38,20 +38,20 @@ def reconcile_map(repo: MapRepository, queue: JobQueue, tenant: str, map_id: str
     config = MapConfig(**mrec.config)
     state = repo.get_state(tenant, map_id)
     out = queue.outstanding(tenant, map_id)
-    covered = {j.payload.get("submap_id") for j in out if j.kind in (DEPTH, SUBMAP)}
+    covered = {submap_id_of(j) for j in out}
     for sid in state.submap_order:
         rec = state.submaps[sid]
         if rec.state not in ("pending", "processing") or sid in covered:
             continue
-        kind = SUBMAP if repo.storage.exists(depth_key(repo, tenant, map_id, sid)) else DEPTH
-        queue.enqueue(Job(kind=kind, tenant=tenant, map_id=map_id, payload={"submap_id": sid}))
+        kind = SUBMAP if repo.storage.exists(repo.depth_key(tenant, map_id, sid)) else DEPTH
+        queue.enqueue(new_job(kind, tenant, map_id, SubmapPayload(sid)))
         counts[kind] += 1
     n_done = sum(1 for s in state.submaps.values() if s.state == "done")
     if config.submap_scale_opt and n_done >= 2 and not any(j.kind == MAP for j in out):
-        key = map_applied_key(repo, tenant, map_id)
+        key = repo.map_applied_key(tenant, map_id)
         applied = repo.storage.get_json(key) if repo.storage.exists(key) else {}
         if applied.get("map_version") != state.map_version:
-            queue.enqueue(Job(kind=MAP, tenant=tenant, map_id=map_id, payload={"window": "all"}))
+            queue.enqueue(new_job(MAP, tenant, map_id, MapPayload("all")))
             counts[MAP] += 1
     return counts
 

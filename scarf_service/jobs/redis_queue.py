@@ -38,9 +38,10 @@ from dramatiq.errors import BrokerConnectionError
 from dramatiq.middleware import CurrentMessage, Retries, ShutdownNotifications, TimeLimit, TimeLimitExceeded
 
 from scarf_service.config import Settings
+from scarf_service.jobs.executor import MAX_BACKOFF_S, JobExecutor, Outcome, wait_until
+from scarf_service.jobs.job import FailureHandler, Job, JobHandler
 from scarf_service.jobs.kinds import ASSEMBLE, DEPTH, JOB_KINDS, MAP, SUBMAP
-from scarf_service.jobs.queue import FailureHandler, Job, JobHandler, JobQueue, backoff_delay
-from scarf_service.logs import job_id_var
+from scarf_service.jobs.queue import JOIN_POLL_S, JobQueue, MapJobCounts
 
 log = logging.getLogger("scarf.jobs.redis")
 T = TypeVar("T")
@@ -55,16 +56,13 @@ WAITS_MAX = 10_000  # enqueue->start samples kept
 #: so this bounds the enqueue->start latency of an idle worker (and costs a few Redis calls per second per queue).
 POLL_MS = 100
 UNSENT_GRACE_S = 1.0  # an out-entry not marked sent after this long is lost (a crash between two writes)
-
-# KEYS: seq counter, out hash, lane. ARGV: job id, job JSON without its closing brace. The sequence number and
-# the lane position are taken together, so that lane order is seq order whichever process enqueues.
-_PUSH_MAP_JOB = """
-local seq = redis.call('incr', KEYS[1])
-local data = ARGV[2] .. ', "seq": ' .. seq .. '}'
-redis.call('hset', KEYS[2], ARGV[1], data)
-redis.call('rpush', KEYS[3], data)
-return seq
-"""
+#: A drain message runs a map's whole lane, one map job after another: its Dramatiq time limit is this many
+#: job time limits (the jobs themselves are not interrupted; a crashed drainer is found by its heartbeat).
+LANE_TIME_LIMIT_JOBS = 1000
+#: The sorted set of worker heartbeats that Dramatiq's Redis broker keeps under its namespace (its dispatch
+#: script documents it; Dramatiq has no public API to read it). Running jobs of workers that stopped
+#: heartbeating are not counted as running.
+DRAMATIQ_HEARTBEATS = "__heartbeats__"
 
 _MARK_SENT = """
 if redis.call('hexists', KEYS[1], ARGV[1]) == 1 then
@@ -96,20 +94,19 @@ class RedisQueue(JobQueue):
             heartbeat_timeout=int(self.visibility_timeout_s * 1000),
             maintenance_chance=MAINTENANCE_SCALE,  # every fetch looks for dead workers: redelivery is prompt
             middleware=[TimeLimit(time_limit=int(job_timeout_s * 1000)), ShutdownNotifications(),
-                        Retries(max_retries=retries, min_backoff=int(backoff_s * 1000), max_backoff=60_000),
+                        Retries(max_retries=retries, min_backoff=int(backoff_s * 1000),
+                                max_backoff=int(MAX_BACKOFF_S * 1000)),
                         CurrentMessage()],
         )
         self._mark_sent = self.client.register_script(_MARK_SENT)
-        self._push_map_job = self.client.register_script(_PUSH_MAP_JOB)
         self._actors: dict[str, dramatiq.Actor] = {}
         for kind in (DEPTH, SUBMAP, ASSEMBLE):
             self._actors[kind] = dramatiq.actor(self._run_message, actor_name=f"scarf.{kind}", queue_name=kind,
                                                 broker=self.broker, priority=PRIORITY[kind], max_retries=retries)
         self._actors[MAP] = dramatiq.actor(self._drain, actor_name="scarf.map-lane", queue_name=MAP,
                                            broker=self.broker, priority=PRIORITY[MAP], max_retries=retries,
-                                           time_limit=int(max(job_timeout_s, 1.0) * 1000 * 1000))
-        self._handler: JobHandler | None = None
-        self._on_failure: FailureHandler | None = None
+                                           time_limit=int(max(job_timeout_s, 1.0) * 1000 * LANE_TIME_LIMIT_JOBS))
+        self._executor: JobExecutor | None = None
         self._worker: dramatiq.Worker | None = None
         self._host = socket.gethostname()
 
@@ -139,11 +136,8 @@ class RedisQueue(JobQueue):
     # -- enqueue side ------------------------------------------------------------------------------
     def enqueue(self, job: Job, delay: float = 0.0) -> str:
         """Record the job as outstanding, then hand it to Dramatiq (map jobs: to the map's lane)."""
-        mk = _map_key(job.tenant, job.map_id)
         if job.kind == MAP:
-            body = json.dumps({k: v for k, v in job.to_dict().items() if k != "seq"} | {"sent": True})[:-1]
-            job.seq = int(self._retrying(lambda: self._push_map_job(
-                keys=[self._k("seq", mk), self._k("out", MAP), self._k("lane", mk)], args=[job.job_id, body])))
+            job.seq = self._retrying(lambda: self._push_map_job(job))
             self._retrying(lambda: self._actors[MAP].send(job.tenant, job.map_id))
             return job.job_id
         if job.kind not in self._actors:
@@ -156,6 +150,23 @@ class RedisQueue(JobQueue):
         self._retrying(lambda: self._mark_sent(keys=[self._k("out", job.kind)],
                                                args=[job.job_id, json.dumps({**data, "sent": True})]))
         return job.job_id
+
+    def _push_map_job(self, job: Job) -> int:
+        """Take the map's next sequence number and append the job to its lane (and the out hash) in one
+        transaction, so that lane order is seq order whichever process enqueues. Returns the seq."""
+        mk = _map_key(job.tenant, job.map_id)
+        seq_key, out_key, lane_key = self._k("seq", mk), self._k("out", MAP), self._k("lane", mk)
+
+        def push(pipe: redis.client.Pipeline) -> int:
+            seq = int(pipe.get(seq_key) or 0) + 1  # (WATCHed: a concurrent enqueue makes the transaction retry)
+            data = json.dumps({**job.to_dict(), "seq": seq, "sent": True})
+            pipe.multi()
+            pipe.set(seq_key, seq)
+            pipe.hset(out_key, job.job_id, data)
+            pipe.rpush(lane_key, data)
+            return seq
+
+        return int(self.client.transaction(push, seq_key, value_from_callable=True))
 
     def resume(self) -> int:
         """A drain message for every non-empty map lane (one may have been lost in a crash). Returns how many."""
@@ -185,7 +196,7 @@ class RedisQueue(JobQueue):
             for k in JOB_KINDS:
                 pipe.hgetall(self._k("run", k))
             res = pipe.execute()
-            beats = self.client.zrange(f"{self.ns}:q:__heartbeats__", 0, -1, withscores=True)
+            beats = self.client.zrange(f"{self.broker.namespace}:{DRAMATIQ_HEARTBEATS}", 0, -1, withscores=True)
             return res, beats
 
         res, beats = self._retrying(read)
@@ -231,7 +242,7 @@ class RedisQueue(JobQueue):
                 out.append(Job.from_dict(j))
         return out
 
-    def map_jobs(self, tenant: str, map_id: str) -> dict[str, dict[str, int]]:
+    def map_jobs(self, tenant: str, map_id: str) -> MapJobCounts:
         queued: Counter[str] = Counter()
         running: Counter[str] = Counter()
         run = self._running_entries()
@@ -308,16 +319,17 @@ class RedisQueue(JobQueue):
             self.client.delete(*keys[i:i + 500])
 
     # -- consume side ------------------------------------------------------------------------------
-    def start(self, handler: JobHandler, on_failure: FailureHandler, kinds: set[str] | None = None,
-              threads: int = 1) -> None:
+    def start(self, handler: JobHandler, on_failure: FailureHandler, *, kinds: set[str] | None = None,
+              threads: int | None = None) -> None:
         """Consume the queues of ``kinds`` (default: all) in this process with ``threads`` worker threads.
 
         Each queue is prefetched one message at a time, so a worker holds at most one message of each kind
         beyond what it runs (the rest stays in Redis for other workers).
         """
-        self._handler, self._on_failure = handler, on_failure
+        self._executor = JobExecutor(handler, on_failure, self, retries=self.retries, backoff_s=self.backoff_s,
+                                     interrupts=(TimeLimitExceeded,))
         kinds = set(kinds or JOB_KINDS)
-        worker = dramatiq.Worker(self.broker, queues=kinds, worker_threads=threads, worker_timeout=POLL_MS)
+        worker = dramatiq.Worker(self.broker, queues=kinds, worker_threads=threads or 1, worker_timeout=POLL_MS)
         worker.queue_prefetch = 1
         worker.start()
         self._worker = worker
@@ -329,7 +341,12 @@ class RedisQueue(JobQueue):
             self._worker.stop(timeout=int(timeout * 1000))
             self._worker = None
 
-    def _mark_running(self, job: Job) -> None:
+    def join(self, timeout: float = 60.0) -> bool:
+        """Wait until no job of any process is outstanding (queued or running)."""
+        return wait_until(lambda: not any(self._out().values()), timeout, JOIN_POLL_S)
+
+    # -- RunLog: the executor's bookkeeping, in Redis -----------------------------------------------
+    def started(self, job: Job) -> None:
         info = {"tenant": job.tenant, "map_id": job.map_id, "pid": os.getpid(), "host": self._host,
                 "broker_id": self.broker.broker_id, "started_at": time.time(),
                 "payload": job.payload}
@@ -345,17 +362,19 @@ class RedisQueue(JobQueue):
 
         self._retrying(write)
 
-    def _record(self, job: Job, outcome: str, seconds: float | None = None, finished: bool = True) -> None:
-        """Job bookkeeping after a run: stats; when ``finished``, no longer outstanding or running."""
+    def ended(self, job: Job, outcome: Outcome, seconds: float, finished: bool) -> None:
+        """Stats (durations of finished runs only); when ``finished``, no longer outstanding or running."""
         from scarf_service.metrics import JOB_BUCKETS
+
+        timed = seconds if outcome != "retries" else None
 
         def write() -> None:
             pipe = self.client.pipeline(transaction=True)
             pipe.hincrby(self._k("stats"), f"{job.kind}:{outcome}", 1)
-            if seconds is not None:
-                pipe.hincrbyfloat(self._k("stats"), f"{job.kind}:seconds", seconds)
+            if timed is not None:
+                pipe.hincrbyfloat(self._k("stats"), f"{job.kind}:seconds", timed)
                 for b in JOB_BUCKETS:
-                    if seconds <= b:
+                    if timed <= b:
                         pipe.hincrby(self._k("stats"), f"{job.kind}:le:{b:g}", 1)
             pipe.hdel(self._k("run", job.kind), job.job_id)
             if finished:
@@ -364,38 +383,13 @@ class RedisQueue(JobQueue):
 
         self._retrying(write)
 
-    def _run_once(self, job: Job, can_retry: bool) -> bool:
-        """Run the handler once. True when finished (done, or failed for good after ``on_failure``)."""
-        assert self._handler is not None
-        self._mark_running(job)
-        token = job_id_var.set(job.job_id)
-        t0 = time.perf_counter()
-        try:
-            self._handler(job)
-        except (Exception, TimeLimitExceeded) as e:
-            if can_retry:
-                log.warning("job %s (%s) failed, attempt %d: %s", job.job_id, job.kind, job.attempt + 1, e)
-                from scarf_service.metrics import JOB_RETRIES
-
-                JOB_RETRIES.labels(kind=job.kind).inc()
-                self._record(job, "retries", finished=False)
-                return False
-            log.error("job %s (%s) failed for good: %s", job.job_id, job.kind, e, exc_info=True)
-            if self._on_failure is not None:
-                self._on_failure(job, e)
-            self._record(job, "failed", time.perf_counter() - t0)
-            return True
-        finally:
-            job_id_var.reset(token)
-        self._record(job, "done", time.perf_counter() - t0)
-        return True
-
     def _run_message(self, data: dict) -> None:
         """Actor of the depth/submap/assemble queues: one job; Dramatiq retries it when this raises."""
         job = Job.from_dict(data)
         msg = CurrentMessage.get_current_message()
         job.attempt = int(msg.options.get("retries", 0)) if msg is not None else 0
-        if not self._run_once(job, can_retry=job.attempt < self.retries):
+        assert self._executor is not None
+        if not self._executor.run_once(job, can_retry=job.attempt < self.retries):
             raise JobRetryError(f"job {job.job_id} ({job.kind}) failed; retrying")
 
     def _drain(self, tenant: str, map_id: str) -> None:
@@ -443,12 +437,9 @@ class RedisQueue(JobQueue):
             pipe.ltrim(order, -ORDER_LOG_MAX, -1)
             pipe.execute()
 
+        assert self._executor is not None
         self._retrying(lambda: log_event("start"))
-        for attempt in range(self.retries + 1):
-            job.attempt = attempt
-            if self._run_once(job, can_retry=attempt < self.retries):
-                break
-            time.sleep(backoff_delay(self.backoff_s, attempt + 1))
+        self._executor.run_in_place(job)
         self._retrying(lambda: log_event("end"))
 
 

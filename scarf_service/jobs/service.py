@@ -17,10 +17,9 @@ from pydantic import ValidationError
 from scarf_service.config import Settings
 from scarf_service.engine.batching import SubmapBatcher
 from scarf_service.engine.config import MapConfig
-from scarf_service.engine.global_map import GlobalMapAssembler
 from scarf_service.engine.keyframes import KeyframeSelector
 from scarf_service.errors import ConflictError, InvalidInputError, NotFoundError, ScarfError, StorageError
-from scarf_service.geometry.se3 import pose_from_quat_t, pose_to_quat_t
+from scarf_service.geometry.se3 import pose_from_quat_t
 from scarf_service.io.images import (
     UnsupportedFormatError,
     check_pixels,
@@ -29,9 +28,12 @@ from scarf_service.io.images import (
     sniff_format,
 )
 from scarf_service.io.ply import ply_bytes
+from scarf_service.io.trajectory import format_tum
+from scarf_service.jobs.fused import DEFAULT_CONFIDENCE_PERCENTILE, DEFAULT_VOXEL_SIZE, FusedMaps
 from scarf_service.jobs.kinds import DEPTH, MAP, SUBMAP
+from scarf_service.jobs.payloads import MapPayload, SubmapPayload, new_job
 from scarf_service.jobs.queue import Job, JobQueue
-from scarf_service.jobs.tasks import JobRunner, current_pose
+from scarf_service.jobs.reads import MapReader, current_pose
 from scarf_service.schemas import (
     JobCounts,
     KeyframeCounts,
@@ -51,7 +53,7 @@ from scarf_service.storage.records import (
     SessionState,
     SubmapRecord,
 )
-from scarf_service.storage.repository import MapRepository
+from scarf_service.storage.repository import CONFIDENCE_BLOB, DEPTH_BLOB, MapRepository, image_blob
 
 log = logging.getLogger("scarf.service")
 BACKPRESSURE_RETRY_S = 5  # Retry-After of a 503 when the work queue is full
@@ -82,14 +84,14 @@ def _config_error(e: ValidationError) -> InvalidInputError:
 class MapService:
     """Maps for tenants. Thread-safe; several processes may share one storage (locks are flock)."""
 
-    def __init__(self, repo: MapRepository, queue: JobQueue, settings: Settings, runner: JobRunner) -> None:
+    def __init__(self, repo: MapRepository, queue: JobQueue, settings: Settings, reader: MapReader,
+                 fused: FusedMaps) -> None:
         self.repo = repo
         self.queue = queue
         self.settings = settings
-        self.runner = runner
-        self.assembler = GlobalMapAssembler()
+        self.reader = reader
+        self.fused = fused
         self._configs: dict[tuple[str, str], tuple[MapRecord, MapConfig]] = {}
-        runner.assemble_fn = self.fused_map  # the ASSEMBLE job pre-builds the cached fused map
 
     # -- maps -------------------------------------------------------------------------------------
     def create_map(self, tenant: str, name: str | None, config: dict) -> MapRecord:
@@ -141,19 +143,19 @@ class MapService:
         cam = meta.camera
         if (w, h) != (cam.width, cam.height):
             raise InvalidInputError(f"image is {w}x{h} but camera says {cam.width}x{cam.height}")
-        blobs = {f"image.{'png' if fmt == 'png' else 'jpg'}": image}
+        blobs = {image_blob("png" if fmt == "png" else "jpg"): image}
         if depth is not None:
             dw, dh = check_pixels(depth, self.settings.max_image_pixels, "depth")
             if (dw, dh) != (w, h):
                 raise InvalidInputError(f"depth is {dw}x{dh} but image is {w}x{h}")
             decode_depth(depth, meta.depth_scale)  # refuse undecodable depth before storing anything
-            blobs["depth.bin"] = depth
+            blobs[DEPTH_BLOB] = depth
         if confidence is not None:
             cw, ch = check_pixels(confidence, self.settings.max_image_pixels, "confidence")
             if (cw, ch) != (w, h):
                 raise InvalidInputError(f"confidence is {cw}x{ch} but image is {w}x{h}")
             decode_confidence(confidence)
-            blobs["confidence.bin"] = confidence
+            blobs[CONFIDENCE_BLOB] = confidence
         hasher = hashlib.sha256(json.dumps(meta.model_dump(), sort_keys=True).encode())
         for k in sorted(blobs):
             hasher.update(k.encode())
@@ -175,7 +177,7 @@ class MapService:
                 # nothing half-stored: the keyframe's folder goes (meta.json may have been written before a
                 # failing state write), the state was not replaced, no job was enqueued
                 with contextlib.suppress(OSError):
-                    self.repo.storage.delete_prefix(f"{self.repo.map_prefix(tenant, map_id)}/keyframes/{keyframe_id}")
+                    self.repo.delete_keyframe(tenant, map_id, keyframe_id)
                 if isinstance(e, OSError) and not isinstance(e, StorageError):
                     msg = "storage is full (no space left on device)" if e.errno == errno.ENOSPC \
                         else f"cannot store keyframe: {e.strerror}"
@@ -244,9 +246,7 @@ class MapService:
                 raise ConflictError(f"keyframe {keyframe_id!r} already exists with different content")
             self.repo.put_keyframe(tenant, map_id, recent)
         old = self.repo.get_keyframe(tenant, map_id, keyframe_id)
-        blobs = [f"image.{old.image_ext}"] + ["depth.bin"] * old.has_depth + ["confidence.bin"] * old.has_confidence
-        kf_prefix = f"{self.repo.map_prefix(tenant, map_id)}/keyframes/{keyframe_id}"
-        if not all(self.repo.storage.exists(f"{kf_prefix}/{b}") for b in blobs):
+        if not self.repo.keyframe_blobs_exist(tenant, map_id, old):
             return None  # a crash left meta.json without its blobs (and uncounted): store it again
         if old.content_hash != content_hash:
             raise ConflictError(f"keyframe {keyframe_id!r} already exists with different content")
@@ -261,7 +261,7 @@ class MapService:
                                           anchor_keyframe_id=batch[len(batch) // 2], d_max=d_max)
         state.submap_order.append(sid)
         state.sessions[session].submap_ids.append(sid)
-        jobs.append(Job(kind=DEPTH, tenant=tenant, map_id=map_id, payload={"submap_id": sid}))
+        jobs.append(new_job(DEPTH, tenant, map_id, SubmapPayload(sid)))
         return sid
 
     def get_keyframe(self, tenant: str, map_id: str, keyframe_id: str) -> KeyframeRecord:
@@ -290,7 +290,7 @@ class MapService:
         for j in jobs:
             self.queue.enqueue(j)
         if config.submap_scale_opt:
-            self.queue.enqueue(Job(kind=MAP, tenant=tenant, map_id=map_id, payload={"window": "all"}))
+            self.queue.enqueue(new_job(MAP, tenant, map_id, MapPayload("all")))
         return new
 
     # -- trajectory -------------------------------------------------------------------------------
@@ -328,9 +328,7 @@ class MapService:
                         lc.state = "pending"
             self.repo.put_state(tenant, map_id, state)
             version = state.trajectory_version
-        self.queue.enqueue(Job(kind=MAP, tenant=tenant, map_id=map_id,
-                               payload={"window": "all", "trajectory_version": version,
-                                        "loop_closures": [lc.model_dump() for lc in update.loop_closures]}))
+        self.queue.enqueue(new_job(MAP, tenant, map_id, MapPayload("all")))
         return version
 
     def trajectory(self, tenant: str, map_id: str) -> list[tuple[KeyframeRecord, np.ndarray]]:
@@ -343,32 +341,17 @@ class MapService:
         return [(r, current_pose(r, overrides)) for r in recs]
 
     def trajectory_tum(self, tenant: str, map_id: str, selected_only: bool = False) -> str:
-        lines = ["# timestamp tx ty tz qx qy qz qw"]
-        for rec, T in self.trajectory(tenant, map_id):
-            if selected_only and not rec.selected:
-                continue
-            q, t = pose_to_quat_t(T)
-            lines.append(f"{rec.timestamp:.6f} " + " ".join(f"{v:.9g}" for v in (*t, *q)))
-        return "\n".join(lines) + "\n"
+        """The current trajectory as TUM text (``io.trajectory.format_tum``), by timestamp."""
+        rows = [(r, T) for r, T in self.trajectory(tenant, map_id) if r.selected or not selected_only]
+        ts = np.array([r.timestamp for r, _ in rows], np.float64)
+        T = np.stack([T for _, T in rows]) if rows else np.zeros((0, 4, 4))
+        return format_tum(ts, T)
 
     # -- submaps and the fused map ----------------------------------------------------------------
     def submaps(self, tenant: str, map_id: str) -> list[SubmapOut]:
         self.repo.get_map(tenant, map_id)
         st = self.repo.get_state(tenant, map_id)
         return [SubmapOut(**st.submaps[s].model_dump(include=set(SubmapOut.model_fields))) for s in st.submap_order]
-
-    def _world_inputs(self, tenant: str, map_id: str, state: MapState) -> tuple[dict, dict, dict]:
-        overrides = self.repo.get_pose_overrides(tenant, map_id)
-        subs, poses, scales = {}, {}, {}
-        for sid in state.submap_order:
-            rec = state.submaps[sid]
-            if rec.state != "done":
-                continue
-            sm = self.runner.cache.get(self.repo, tenant, map_id, sid, rec.version)
-            subs[sid] = sm
-            poses[sid] = self.runner._anchor_pose(tenant, map_id, sm, overrides)
-            scales[sid] = rec.scale
-        return subs, poses, scales
 
     def submap_ply(self, tenant: str, map_id: str, submap_id: str) -> bytes:
         self.repo.get_map(tenant, map_id)
@@ -378,29 +361,12 @@ class MapService:
             raise NotFoundError(f"submap {submap_id!r} not found")
         if rec.state != "done":
             raise NotFoundError(f"submap {submap_id!r} is {rec.state}, no points yet")
-        sm = self.runner.cache.get(self.repo, tenant, map_id, submap_id, rec.version)
+        sm = self.reader.submap(tenant, map_id, submap_id, rec.version)
         overrides = self.repo.get_pose_overrides(tenant, map_id)
-        pts = sm.world_points(self.runner._anchor_pose(tenant, map_id, sm, overrides), rec.scale)
+        pts = sm.world_points(self.reader.anchor_pose(tenant, map_id, sm, overrides), rec.scale)
         return ply_bytes(pts, sm.colors, sm.confidence)
 
-    def fused_map(self, tenant: str, map_id: str, voxel_size: float | None = 0.02,
-                  confidence_percentile: float = 25.0) -> tuple[str, int]:
+    def fused_map(self, tenant: str, map_id: str, voxel_size: float | None = DEFAULT_VOXEL_SIZE,
+                  confidence_percentile: float = DEFAULT_CONFIDENCE_PERCENTILE) -> tuple[str, int]:
         """Assemble (or reuse) the fused map for the current version. Returns (storage key, map_version)."""
-        self.repo.get_map(tenant, map_id)
-        state = self.repo.get_state(tenant, map_id)
-        tag = f"v{state.map_version}-vox{voxel_size or 0:g}-p{confidence_percentile:g}"
-        key = self.repo.cache_key(tenant, map_id, f"map-{tag}.ply")
-        if self.repo.storage.exists(key):
-            return key, state.map_version
-        with self.repo.storage.lock(f"{tenant}/{map_id}/assemble"):
-            if self.repo.storage.exists(key):
-                return key, state.map_version
-            subs, poses, scales = self._world_inputs(tenant, map_id, state)
-            cloud = self.assembler.assemble(subs, poses, scales, confidence_percentile=confidence_percentile,
-                                            voxel_size=voxel_size)
-            data = ply_bytes(cloud.points, cloud.colors, cloud.confidence)
-            prefix = self.repo.cache_key(tenant, map_id, "")
-            for old in self.repo.storage.list(prefix.rstrip("/")):
-                self.repo.storage.delete_prefix(prefix + old)  # one cached version at a time
-            self.repo.storage.put_bytes(key, data)
-        return key, state.map_version
+        return self.fused.build(tenant, map_id, voxel_size, confidence_percentile)

@@ -7,6 +7,7 @@ from typing import Literal
 from pydantic import BaseModel, Field
 
 SubmapStateName = Literal["pending", "processing", "done", "failed"]
+LoopState = Literal["pending", "linked", "rejected"]
 
 
 class MapRecord(BaseModel):
@@ -97,6 +98,6 @@ class LoopRecord(BaseModel):
     a: str
     b: str
     trajectory_version: int
-    state: Literal["pending", "linked", "rejected"] = "pending"
+    state: LoopState = "pending"
     link_key: str | None = None
     reason: str = ""

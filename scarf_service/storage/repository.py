@@ -1,4 +1,4 @@
-"""Maps, keyframes and submaps on top of a ``Storage`` (layout in ``storage.base``)."""
+"""Maps, keyframes, submaps and job results on top of a ``Storage`` (layout in ``storage.base``)."""
 
 from __future__ import annotations
 
@@ -8,16 +8,28 @@ import threading
 from collections import OrderedDict
 from collections.abc import Iterator
 from contextlib import contextmanager
+from typing import Any
 
 import numpy as np
 
-from scarf_service.engine.types import Submap
 from scarf_service.errors import NotFoundError
 from scarf_service.storage.base import Storage
 from scarf_service.storage.records import KeyframeRecord, MapRecord, MapState
 
 RECENT_KEYFRAMES = 8
 PARSED_CACHE = 256  # maps whose last parsed map.json / written state.json this process keeps
+DEPTH_BLOB = "depth.bin"  # a keyframe's uploaded depth as sent (16-bit PNG or float32 .npy)
+CONFIDENCE_BLOB = "confidence.bin"  # a keyframe's uploaded confidence as sent (8/16-bit PNG or float32 .npy)
+
+
+def image_blob(ext: str) -> str:
+    """The blob name of a keyframe's image (``ext``: png | jpg)."""
+    return f"image.{ext}"
+
+
+def keyframe_blob_names(rec: KeyframeRecord) -> list[str]:
+    """Every blob a complete keyframe has: its image, then depth and confidence when uploaded."""
+    return [image_blob(rec.image_ext)] + [DEPTH_BLOB] * rec.has_depth + [CONFIDENCE_BLOB] * rec.has_confidence
 
 
 def _map_prefix(tenant: str, map_id: str) -> str:
@@ -121,8 +133,17 @@ class MapRepository:
     def keyframe_exists(self, tenant: str, map_id: str, kf: str) -> bool:
         return self.storage.exists(f"{self._kf(tenant, map_id, kf)}/meta.json")
 
+    def keyframe_blobs_exist(self, tenant: str, map_id: str, rec: KeyframeRecord) -> bool:
+        """Whether every blob of the keyframe is stored (a crash may leave meta.json without them)."""
+        return all(self.storage.exists(f"{self._kf(tenant, map_id, rec.keyframe_id)}/{b}")
+                   for b in keyframe_blob_names(rec))
+
+    def delete_keyframe(self, tenant: str, map_id: str, kf: str) -> None:
+        """The keyframe's folder and everything in it (no error when missing)."""
+        self.storage.delete_prefix(self._kf(tenant, map_id, kf))
+
     def put_keyframe_blobs(self, tenant: str, map_id: str, kf: str, blobs: dict[str, bytes]) -> None:
-        """Blobs first (image.png, depth.npy, ...); the meta.json written last marks the keyframe complete."""
+        """Blobs first (``image.png``, ``depth.bin``, ...); the meta.json written last marks the keyframe complete."""
         for name, data in blobs.items():
             self.storage.put_bytes(f"{self._kf(tenant, map_id, kf)}/{name}", data)
 
@@ -168,37 +189,23 @@ class MapRepository:
         self.storage.put_bytes(f"{_map_prefix(tenant, map_id)}/trajectory.npz", buf.getvalue())
 
     # -- submaps ----------------------------------------------------------------------------------
-    def put_submap(self, tenant: str, map_id: str, sm: Submap) -> None:
+    def put_submap(self, tenant: str, map_id: str, submap_id: str, arrays: dict[str, np.ndarray],
+                   meta: dict[str, Any]) -> None:
+        """A built submap as named arrays plus JSON metadata (``submaps/{sid}.npz``; the job layer's
+        ``jobs.submaps`` converts it from and to the engine's ``Submap``)."""
         buf = io.BytesIO()
-        np.savez(
-            buf,
-            points=sm.points.astype(np.float32), colors=sm.colors.astype(np.uint8),
-            confidence=sm.confidence.astype(np.float16), pixel_index=sm.pixel_index.astype(np.int32),
-            depth=sm.depth.astype(np.float16), depth_confidence=sm.depth_confidence.astype(np.float16),
-            K=sm.K, T_world_cam=sm.T_world_cam, T_world_anchor=sm.T_world_anchor, frame_scales=sm.frame_scales,
-            meta=np.frombuffer(json.dumps({
-                "submap_id": sm.submap_id, "keyframe_ids": sm.keyframe_ids,
-                "anchor_keyframe_id": sm.anchor_keyframe_id, "scale": sm.scale, "session": sm.session,
-                "timings": sm.timings, "diagnostics": sm.diagnostics}, default=float).encode(), np.uint8),
-        )
-        self.storage.put_bytes(f"{_map_prefix(tenant, map_id)}/submaps/{sm.submap_id}.npz", buf.getvalue())
+        np.savez(buf, **arrays, meta=np.frombuffer(json.dumps(meta, default=float).encode(), np.uint8))
+        self.storage.put_bytes(f"{_map_prefix(tenant, map_id)}/submaps/{submap_id}.npz", buf.getvalue())
 
-    def get_submap(self, tenant: str, map_id: str, submap_id: str) -> Submap:
+    def get_submap(self, tenant: str, map_id: str, submap_id: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """The arrays and metadata ``put_submap`` stored."""
         try:
             raw = self.storage.get_bytes(f"{_map_prefix(tenant, map_id)}/submaps/{submap_id}.npz")
         except FileNotFoundError:
             raise NotFoundError(f"submap {submap_id!r} has no data yet") from None
         z = np.load(io.BytesIO(raw))
         meta = json.loads(z["meta"].tobytes())
-        return Submap(
-            submap_id=meta["submap_id"], keyframe_ids=meta["keyframe_ids"],
-            anchor_keyframe_id=meta["anchor_keyframe_id"], T_world_anchor=z["T_world_anchor"],
-            points=z["points"], colors=z["colors"], confidence=z["confidence"].astype(np.float32),
-            pixel_index=z["pixel_index"], depth=z["depth"].astype(np.float32),
-            depth_confidence=z["depth_confidence"].astype(np.float32), K=z["K"], T_world_cam=z["T_world_cam"],
-            frame_scales=z["frame_scales"], scale=float(meta["scale"]), session=meta["session"],
-            timings=meta["timings"], diagnostics=meta["diagnostics"],
-        )
+        return {k: z[k] for k in z.files if k != "meta"}, meta
 
     # -- loop links -------------------------------------------------------------------------------
     def put_link(self, tenant: str, map_id: str, name: str, a: str, b: str, p_a: np.ndarray, p_b: np.ndarray,
@@ -214,6 +221,22 @@ class MapRepository:
         meta = json.loads(z["meta"].tobytes())
         return meta["a"], meta["b"], z["p_a"], z["p_b"], meta["info"]
 
+    # -- job results ------------------------------------------------------------------------------
+    def depth_key(self, tenant: str, map_id: str, submap_id: str) -> str:
+        """Where a DEPTH job leaves its prediction for the SUBMAP job (deleted once the submap is done)."""
+        return f"{_map_prefix(tenant, map_id)}/depth/{submap_id}.npz"
+
+    def map_applied_key(self, tenant: str, map_id: str) -> str:
+        """The map version the last map-level job left (read by the reconciliation pass)."""
+        return f"{_map_prefix(tenant, map_id)}/jobs/map-applied.json"
+
     # -- fused-map cache --------------------------------------------------------------------------
     def cache_key(self, tenant: str, map_id: str, name: str) -> str:
         return f"{_map_prefix(tenant, map_id)}/cache/{name}"
+
+    def replace_cache(self, tenant: str, map_id: str, key: str, data: bytes) -> None:
+        """Store ``data`` at ``key`` (a ``cache_key``) as the map's only cached file (one version at a time)."""
+        prefix = self.cache_key(tenant, map_id, "")
+        for old in self.storage.list(prefix.rstrip("/")):
+            self.storage.delete_prefix(prefix + old)
+        self.storage.put_bytes(key, data)

@@ -155,9 +155,10 @@ def test_backpressure_503_then_accepts(live_server_factory) -> None:  # type: ig
         assert int(r.headers["retry-after"]) > 0
     assert_problem(c.get(f"/v1/maps/{m}/keyframes/kf-2"), 404)  # refused = not stored
     assert upload(c, m, "kf-1", meta(1), jpeg()).status_code == 200  # accepted ones stay answerable
-    svc = srv.app.state.service  # now let one real worker take the queued job: the queue drains
+    app = srv.app.state.components  # now let one real worker take the queued job: the queue drains
+    svc = app.service
     svc.queue.workers = 1
-    svc.queue.start(svc.runner, svc.runner.on_failure)
+    svc.queue.start(app.runner, app.runner.on_failure)
     try:
         assert svc.queue.join(120)
         assert upload(c, m, "kf-2", meta(2), jpeg()).status_code == 201

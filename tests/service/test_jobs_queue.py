@@ -12,12 +12,13 @@ from collections.abc import Iterator
 import pytest
 
 from scarf_service.client import ScarfClient
+from scarf_service.compose import build, build_service, start_workers
 from scarf_service.config import load_settings
 from scarf_service.datasets.loader import load_dataset
-from scarf_service.http.app import build_service, instrumented
 from scarf_service.jobs.kinds import DEPTH, MAP, SUBMAP
 from scarf_service.jobs.queue import EmbeddedQueue, Job, JobQueue
 from scarf_service.jobs.reconcile import reconcile
+from scarf_service.jobs.redis_queue import RedisQueue
 from scarf_service.schemas import KeyframeMeta
 from tests.service.test_distributed_support import SMALL, SOURCE, Cluster, assert_lane_order
 
@@ -59,9 +60,7 @@ def _wait(pred, timeout: float = 30.0) -> None:  # type: ignore[no-untyped-def]
 
 
 @pytest.fixture
-def redis_queue(tmp_path) -> Iterator[JobQueue]:  # type: ignore[no-untyped-def]
-    from scarf_service.jobs.redis_queue import RedisQueue
-
+def redis_queue(tmp_path) -> Iterator[RedisQueue]:  # type: ignore[no-untyped-def]
     c = Cluster(tmp_path)
     q = RedisQueue(c.redis_url, visibility_timeout_s=3, retries=2, backoff_s=0.1)
     try:
@@ -103,13 +102,13 @@ def test_embedded_queue_orders_map_jobs_and_retries() -> None:
 
 
 @pytest.mark.redis
-def test_redis_queue_orders_map_jobs_and_retries(redis_queue) -> None:  # type: ignore[no-untyped-def]
+def test_redis_queue_orders_map_jobs_and_retries(redis_queue: RedisQueue) -> None:
     q = redis_queue
-    _order_and_retries(q, lambda rec: q.start(rec, rec.on_failure, threads=4), growing_backoff=False)  # type: ignore[call-arg]
-    stats = q.stats()  # type: ignore[attr-defined]
+    _order_and_retries(q, lambda rec: q.start(rec, rec.on_failure, threads=4), growing_backoff=False)
+    stats = q.stats()
     assert stats["submap:retries"] == 2 and stats["submap:failed"] == 1
     assert stats["map:done"] == 16 and stats["depth:done"] == 16
-    assert len(q.waits()) == 33  # type: ignore[attr-defined]
+    assert len(q.waits()) == 33
 
 
 def test_failing_submap_is_marked_failed_with_the_error(live_server_factory) -> None:  # type: ignore[no-untyped-def]
@@ -128,6 +127,7 @@ def test_failing_submap_is_marked_failed_with_the_error(live_server_factory) -> 
     client.close()
 
 
+@pytest.mark.slow  # two services map a sequence
 def test_reconciliation_enqueues_unfinished_work(tmp_path) -> None:  # type: ignore[no-untyped-def]
     """Keyframes stored and batched, but the process died before any job ran: a new process's
     reconciliation enqueues a DEPTH job per unfinished submap (and nothing twice), and the map completes."""
@@ -144,13 +144,14 @@ def test_reconciliation_enqueues_unfinished_work(tmp_path) -> None:  # type: ign
     first.flush("default", map_id)
     n_submaps = len(first.submaps("default", map_id))
 
-    second = build_service(settings)
+    second_app = build(settings)
+    second = second_app.service
     counts = reconcile(second.repo, second.queue)
     assert counts[DEPTH] == n_submaps >= 2
     assert reconcile(second.repo, second.queue)[DEPTH] == 0  # already queued: not again
-    second.queue.start(instrumented(second.runner), second.runner.on_failure)
+    start_workers(second_app, counted=False)
     try:
-        assert second.queue.join(timeout=120)  # type: ignore[attr-defined]
+        assert second.queue.join(timeout=120)
     finally:
         second.queue.stop()
     st = second.status("default", map_id)

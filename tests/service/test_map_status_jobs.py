@@ -6,14 +6,15 @@ import json
 from pathlib import Path
 
 from scarf_service.client import keyframe_parts
+from scarf_service.compose import build, start_workers
 from scarf_service.config import load_settings
 from scarf_service.datasets.loader import load_dataset
-from scarf_service.http.app import build_service, instrumented
 from scarf_service.schemas import KeyframeMeta
 
 
 def test_status_lists_queued_jobs_then_goes_idle(tmp_path: Path) -> None:
-    svc = build_service(load_settings(data_dir=tmp_path, redis_url=None, api_keys=None, api_keys_file=None))
+    app = build(load_settings(data_dir=tmp_path, redis_url=None, api_keys=None, api_keys_file=None))
+    svc = app.service
     ds = load_dataset("synthetic:room?frames=6&seed=5")
     m = svc.create_map("default", "jobs", {"keyframe_selection": "all", "batch_size": 3,
                                            "processing_resolution": 168})
@@ -26,9 +27,9 @@ def test_status_lists_queued_jobs_then_goes_idle(tmp_path: Path) -> None:
     assert st.jobs.queued == {"depth": 1} and st.jobs.running == {} and not st.idle
     other = svc.create_map("default", "other", {})
     assert svc.status("default", other.map_id).jobs.queued == {}  # per map
-    svc.queue.start(instrumented(svc.runner), svc.runner.on_failure)
+    start_workers(app, counted=False)
     try:
-        assert svc.queue.join(timeout=120)  # type: ignore[attr-defined]
+        assert svc.queue.join(timeout=120)
         st = svc.status("default", m.map_id)
         assert st.idle and st.jobs.queued == {} and st.jobs.running == {} and st.submaps.done == 1
     finally:

@@ -11,14 +11,16 @@ import numpy as np
 import pytest
 
 from scarf_service.client import keyframe_parts
+from scarf_service.compose import embedded
 from scarf_service.config import load_settings
 from scarf_service.datasets.loader import load_dataset
 from scarf_service.errors import InvalidInputError
 from scarf_service.geometry.se3 import make_pose, pose_to_quat_t
-from scarf_service.http.app import build_service, instrumented
 from scarf_service.io.ply import read_ply
 from scarf_service.jobs.service import MapService
 from scarf_service.schemas import KeyframeMeta, LoopClosure, TrajectoryPose, TrajectoryUpdate
+
+pytestmark = pytest.mark.slow  # minutes: three 60-frame maps through the service
 
 # Synthetic GFM depth has independent per-frame scale errors and the poses' baselines are exact, so the
 # metric translations fix each frame's absolute scale; the anchored default (for real sensor depth, where
@@ -31,10 +33,9 @@ LOOPS = [(0, 58), (1, 59)]
 
 @pytest.fixture
 def service(tmp_path: Path) -> Iterator[MapService]:
-    svc = build_service(load_settings(data_dir=tmp_path / "data", redis_url=None, api_keys=None, api_keys_file=None))
-    svc.queue.start(instrumented(svc.runner), svc.runner.on_failure)
-    yield svc
-    svc.queue.stop()
+    with embedded(load_settings(data_dir=tmp_path / "data", redis_url=None, api_keys=None,
+                                api_keys_file=None)) as app:
+        yield app.service
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +57,7 @@ def _pose(kf: str, T: np.ndarray) -> TrajectoryPose:
 
 
 def _map_error(svc: MapService, map_id: str, world) -> float:  # type: ignore[no-untyped-def]
-    assert svc.queue.join(timeout=600)  # type: ignore[attr-defined]
+    assert svc.queue.join(timeout=600)
     key, _ = svc.fused_map("default", map_id, voxel_size=0.02)
     pts, _, _ = read_ply(svc.repo.storage.get_bytes(key))
     assert len(pts) > 1000
@@ -138,7 +139,7 @@ def test_repeated_and_out_of_order_updates_are_safe(service: MapService, dataset
     bad = TrajectoryUpdate(poses=[_pose(kfs[0], frames[0].T_world_cam), _pose("nope", frames[0].T_world_cam)])
     with pytest.raises(InvalidInputError, match="nope"):
         service.update_trajectory("default", map_id, bad)  # all or nothing
-    assert service.queue.join(timeout=300)  # type: ignore[attr-defined]
+    assert service.queue.join(timeout=300)
     traj = dict((r.keyframe_id, T) for r, T in service.trajectory("default", map_id))
     for k, f in zip(kfs, frames, strict=True):
         np.testing.assert_allclose(traj[k], shift @ f.T_world_cam_gt, atol=1e-6)

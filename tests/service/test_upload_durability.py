@@ -9,10 +9,10 @@ from pathlib import Path
 import pytest
 
 from scarf_service.client import keyframe_parts
+from scarf_service.compose import build_service
 from scarf_service.config import load_settings
 from scarf_service.datasets.loader import load_dataset
 from scarf_service.errors import ConflictError
-from scarf_service.http.app import build_service
 from scarf_service.schemas import KeyframeMeta
 
 

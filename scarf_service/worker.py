@@ -15,15 +15,12 @@ import sys
 import threading
 import time
 
+from scarf_service.compose import build_workers
 from scarf_service.config import Settings
 from scarf_service.jobs.events import EventBus
-from scarf_service.jobs.queue import counted_failures, instrumented, parse_kinds
+from scarf_service.jobs.kinds import parse_kinds
 from scarf_service.jobs.reconcile import reconcile
 from scarf_service.jobs.redis_queue import RedisQueue
-from scarf_service.jobs.service import MapService
-from scarf_service.jobs.tasks import JobRunner
-from scarf_service.storage.local import LocalStorage
-from scarf_service.storage.repository import MapRepository
 
 log = logging.getLogger("scarf.worker")
 CONNECT_WAIT_S = 60.0  # how long a starting worker waits for Redis
@@ -43,10 +40,8 @@ def run_worker(settings: Settings, kinds: set[str] | str | None = None, threads:
             print(f"scarf worker: Redis at {settings.redis_url} is unreachable", file=sys.stderr)
             return 1
         time.sleep(0.5)
-    repo = MapRepository(LocalStorage(settings.data_dir))
-    runner = JobRunner(repo, queue, settings)
-    runner.listeners.append(EventBus(settings.redis_url).publish)  # live events reach the API's SSE clients
-    MapService(repo, queue, settings, runner)  # attaches the fused-map assembler to the runner
+    # live events reach the API's SSE clients through the Redis channel
+    parts = build_workers(settings, queue=queue, bus=EventBus(settings.redis_url))
     stop = threading.Event()
 
     def on_signal(signum: int, frame: object) -> None:
@@ -55,8 +50,8 @@ def run_worker(settings: Settings, kinds: set[str] | str | None = None, threads:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    reconcile(repo, queue)
-    queue.start(instrumented(runner), counted_failures(runner.on_failure), kinds=wanted, threads=threads)
+    reconcile(parts.repo, queue)
+    queue.start(parts.handler(), parts.on_failure(), kinds=wanted, threads=threads)
     log.info("scarf worker ready (pid %d, kinds %s, data_dir %s)", os.getpid(), ",".join(sorted(wanted)),
              settings.data_dir)
     while not stop.wait(1.0):
