@@ -23,6 +23,8 @@ from scarf_service.engine.resize import resize_intrinsics
 from scarf_service.errors import BackendUnavailableError, ConfigError
 from scarf_service.geometry.se3 import quat_to_rotmat
 
+pytestmark = pytest.mark.slow  # the DA3 model (random weights) on CPU
+
 W, H = 168, 126
 K1 = np.array([[150.0, 0, 83.5], [0, 150.0, 62.5], [0, 0, 1]])
 

@@ -10,6 +10,8 @@ from scarf_service.engine.depth.base import DepthModel
 from scarf_service.engine.depth.mvs import MVSDepth, select_neighbours
 from scarf_service.errors import ConfigError, InvalidInputError
 
+pytestmark = pytest.mark.slow  # the MVS model on an analytic scene
+
 W, H = 224, 168
 K1 = np.array([[180.0, 0, (W - 1) / 2], [0, 180.0, (H - 1) / 2], [0, 0, 1]])
 

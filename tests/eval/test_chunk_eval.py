@@ -11,6 +11,8 @@ from scarf_service.eval.chunks import align_trajectory, evaluate_chunks, evaluat
 from scarf_service.eval.recon import backproject_frames, recon_metrics
 from scarf_service.sim.drift import axis_angle_rotmat
 
+pytestmark = pytest.mark.slow  # chunk alignment and ICP on a corridor scan
+
 
 def _line(length: float, step: float = 0.1) -> np.ndarray:
     n = round(length / step) + 1

@@ -17,6 +17,7 @@ from scarf_service.io.trajectory import write_tum
 from scarf_service.sim.drift import axis_angle_rotmat
 
 
+@pytest.mark.slow  # `scarf eval` in a subprocess
 def test_scarf_eval_undoes_a_known_sim3(tmp_path: Path) -> None:
     src = "synthetic:room?frames=30&width=64&height=48"
     ds = load_dataset(src)

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 from PIL import Image
 
 from scarf_service.bench.service import bench_service, markdown
+
+pytestmark = pytest.mark.slow  # the API benchmark smoke test
 
 
 def test_service_benchmark_small(tmp_path: Path) -> None:

@@ -117,6 +117,7 @@ def fast_keepalive(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(sse_route, "KEEPALIVE_S", 0.5)
 
 
+@pytest.mark.slow  # a mapping run with live events
 def test_mapping_run_over_http(live_server) -> None:  # type: ignore[no-untyped-def]
     ds = load_dataset("synthetic:room?frames=30&seed=1")
     c = httpx.Client(base_url=live_server.url, timeout=60)

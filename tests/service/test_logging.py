@@ -11,11 +11,13 @@ import time
 from pathlib import Path
 
 import httpx
+import pytest
 
 from scarf_service.logs import JsonFormatter, TextFormatter, request_id_var, setup_logging
 from tests.conftest import free_port
 
 
+@pytest.mark.slow  # a mapping run in a server subprocess
 def test_json_lines_carry_request_ids(tmp_path: Path) -> None:
     port = free_port()
     env = {**os.environ, "SCARF_LOG_FORMAT": "json", "SCARF_DATA_DIR": str(tmp_path), "SCARF_PORT": str(port)}

@@ -18,6 +18,7 @@ SIDEBAR_PX = 280  # the viewer's side panel; the canvas is to its right
 BACKGROUND = np.array([17, 17, 17])  # #111
 
 
+@pytest.mark.slow  # a headless browser renders the map
 @pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (scripts/setup --dev installs it)")
 def test_viewer_draws_the_map(live_server, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     ds = load_dataset("synthetic:room?frames=16&seed=2")

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import open3d as o3d
+import pytest
 
 from scarf_service.client import ScarfClient
 from scarf_service.datasets.loader import load_dataset
 from scarf_service.io.trajectory import parse_tum
 
 
+@pytest.mark.slow  # a whole sequence mapped over HTTP
 def test_map_a_sequence_through_http(live_server, tmp_path) -> None:  # type: ignore[no-untyped-def]
     ds = load_dataset("synthetic:room?frames=30&seed=1")
     client = ScarfClient(live_server.url)
