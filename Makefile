@@ -12,6 +12,7 @@ setup:
 
 lint:
 	.venv/bin/ruff check scarf_service tests
+	.venv/bin/mypy
 
 openapi:         ## regenerate api/openapi.json from the app
 	.venv/bin/scarf openapi --out api/openapi.json

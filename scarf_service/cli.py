@@ -7,14 +7,18 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from scarf_service import __version__
 
+if TYPE_CHECKING:
+    from scarf_service.config import Settings
 
-def _settings(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+
+def _settings(args: argparse.Namespace) -> Settings:
     from scarf_service.config import load_settings
 
-    over = {}
+    over: dict[str, object] = {}
     for name in ("host", "port", "data_dir"):
         v = getattr(args, name, None)
         if v is not None:

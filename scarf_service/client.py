@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
@@ -57,27 +58,35 @@ class ScarfClient:
             raise ApiError(r)
         return r
 
-    def create_map(self, name: str | None = None, config: dict | None = None) -> dict:
-        return self._ok(self.http.post("/v1/maps", json={"name": name, "config": config or {}})).json()
+    def _json(self, r: httpx.Response) -> Any:
+        """The JSON body of a successful response (ApiError otherwise)."""
+        return self._ok(r).json()
 
-    def map_status(self, map_id: str) -> dict:
-        return self._ok(self.http.get(f"/v1/maps/{map_id}")).json()
+    def create_map(self, name: str | None = None, config: dict[str, Any] | None = None) -> dict[str, Any]:
+        out: dict[str, Any] = self._json(self.http.post("/v1/maps", json={"name": name, "config": config or {}}))
+        return out
 
-    def upload(self, map_id: str, frame: FrameRecord, **kw: object) -> dict:
-        parts = keyframe_parts(frame, **kw)  # type: ignore[arg-type]
+    def map_status(self, map_id: str) -> dict[str, Any]:
+        out: dict[str, Any] = self._json(self.http.get(f"/v1/maps/{map_id}"))
+        return out
+
+    def upload(self, map_id: str, frame: FrameRecord, **kw: Any) -> dict[str, Any]:
+        parts = keyframe_parts(frame, **kw)
         for attempt in range(20):
             r = self.http.put(f"/v1/maps/{map_id}/keyframes/{frame.keyframe_id}", files=parts)
             if r.status_code == 503:  # backpressure: wait as told, never drop a keyframe
                 time.sleep(float(r.headers.get("Retry-After", "1")) * (1 if attempt < 5 else 2))
                 continue
-            return self._ok(r).json()
+            out: dict[str, Any] = self._json(r)
+            return out
         raise ApiError(r)
 
-    def flush(self, map_id: str) -> dict:
-        return self._ok(self.http.post(f"/v1/maps/{map_id}/flush")).json()
+    def flush(self, map_id: str) -> dict[str, Any]:
+        out: dict[str, Any] = self._json(self.http.post(f"/v1/maps/{map_id}/flush"))
+        return out
 
     def wait_idle(self, map_id: str, timeout: float = 600.0, poll: float = 0.5,
-                  progress: Callable[[dict], None] | None = None) -> dict:
+                  progress: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
         t_end = time.monotonic() + timeout
         while True:
             st = self.map_status(map_id)
@@ -97,12 +106,14 @@ class ScarfClient:
     def trajectory_tum(self, map_id: str) -> str:
         return self._ok(self.http.get(f"/v1/maps/{map_id}/trajectory", headers={"Accept": "text/plain"})).text
 
-    def submaps(self, map_id: str) -> list[dict]:
-        return self._ok(self.http.get(f"/v1/maps/{map_id}/submaps")).json()
+    def submaps(self, map_id: str) -> list[dict[str, Any]]:
+        out: list[dict[str, Any]] = self._json(self.http.get(f"/v1/maps/{map_id}/submaps"))
+        return out
 
-    def put_trajectory(self, map_id: str, poses: dict[str, np.ndarray], loops: list[tuple[str, str]] = ()) -> int:
-        body = {"poses": [], "loop_closures": [{"a": a, "b": b} for a, b in loops]}
+    def put_trajectory(self, map_id: str, poses: dict[str, np.ndarray],
+                       loops: Sequence[tuple[str, str]] = ()) -> int:
+        body: dict[str, list[dict[str, Any]]] = {"poses": [], "loop_closures": [{"a": a, "b": b} for a, b in loops]}
         for kf, T in poses.items():
             q, t = pose_to_quat_t(T)
             body["poses"].append({"keyframe_id": kf, "position": t.tolist(), "orientation_xyzw": q.tolist()})
-        return self._ok(self.http.put(f"/v1/maps/{map_id}/trajectory", json=body)).json()["trajectory_version"]
+        return int(self._json(self.http.put(f"/v1/maps/{map_id}/trajectory", json=body))["trajectory_version"])

@@ -8,12 +8,12 @@ from __future__ import annotations
 import ipaddress
 from functools import lru_cache
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from scarf_service.errors import ConfigError
+from scarf_service.errors import ConfigError, Loc, validation_message
 from scarf_service.jobs.kinds import parse_kinds
 
 
@@ -113,16 +113,15 @@ def parse_api_keys(text: str, source: str = "SCARF_API_KEYS") -> dict[str, str]:
     return out
 
 
-def load_settings(**overrides: object) -> Settings:
+def load_settings(**overrides: Any) -> Settings:
     """Read settings from the environment; a bad value raises ConfigError naming the variable."""
     try:
-        return Settings(**overrides)  # type: ignore[arg-type]
+        return Settings(**overrides)
     except ValidationError as e:
-        msgs = []
-        for err in e.errors():
-            field = str(err["loc"][0]) if err["loc"] else "?"
-            msgs.append(f"SCARF_{field.upper()}: {err['msg']}")
-        raise ConfigError("invalid configuration: " + "; ".join(msgs)) from None
+        def env_var(loc: Loc) -> str:
+            return f"SCARF_{str(loc[0]).upper() if loc else '?'}"
+
+        raise ConfigError("invalid configuration: " + validation_message(e.errors(), env_var)) from None
 
 
 @lru_cache(maxsize=1)

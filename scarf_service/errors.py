@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from typing import Any
+
 
 class ScarfError(Exception):
     """Base class of every error scarf raises on purpose."""
@@ -37,3 +40,22 @@ class ConflictError(ScarfError):
 
 class StorageError(ScarfError, OSError):
     """Storage failed (out of space, unreadable)."""
+
+
+Loc = Sequence[int | str]  # where a pydantic error is: field names and list indices
+
+
+def dotted(loc: Loc, prefix: str = "") -> str:
+    """``("poses", 0, "position")`` -> ``"poses.0.position"`` (after ``prefix.`` when given)."""
+    path = ".".join(str(x) for x in loc)
+    return f"{prefix}.{path}" if prefix and path else prefix or path
+
+
+def validation_message(errors: Iterable[Mapping[str, Any]], where: Callable[[Loc], str] = dotted,
+                       limit: int | None = None) -> str:
+    """pydantic validation errors as one line, ``"{where(loc)}: {msg}; ..."`` (the first ``limit`` of them)."""
+    parts = []
+    for err in list(errors)[:limit]:
+        loc = where(tuple(err.get("loc", ())))
+        parts.append(f"{loc}: {err.get('msg')}" if loc else str(err.get("msg")))
+    return "; ".join(parts)

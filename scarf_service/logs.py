@@ -67,7 +67,7 @@ def setup_logging(fmt: str = "text", level: str = "INFO") -> None:
         if getattr(h, "_scarf", False):
             root.removeHandler(h)
     h = logging.StreamHandler(sys.stderr)
-    h._scarf = True  # type: ignore[attr-defined]
+    setattr(h, "_scarf", True)  # noqa: B010 - marks our handler (found again by the getattr above)
     h.setFormatter(JsonFormatter() if fmt == "json" else TextFormatter())
     h.addFilter(_ContextFilter())
     root.addHandler(h)

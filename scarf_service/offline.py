@@ -7,6 +7,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from scarf_service.client import keyframe_parts
 from scarf_service.compose import embedded
@@ -17,8 +18,8 @@ from scarf_service.replay import _progress, write_report
 from scarf_service.schemas import KeyframeMeta
 
 
-def run_offline(source: str, out: Path, *, config: dict | None = None, with_depth: bool = True,
-                limit: int | None = None, quiet: bool = False) -> dict:
+def run_offline(source: str, out: Path, *, config: dict[str, Any] | None = None, with_depth: bool = True,
+                limit: int | None = None, quiet: bool = False) -> dict[str, Any]:
     """Map ``source`` into ``out``: map.ply, trajectory.txt, submaps/*.ply, report.json."""
     out = out.resolve()
     (out / "submaps").mkdir(parents=True, exist_ok=True)

@@ -9,7 +9,9 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Sized
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -31,7 +33,8 @@ def _progress(done: int, total: int, label: str) -> None:
         sys.stderr.write(f"{label} {done}/{total}\n")
 
 
-def write_report(out: Path, status: dict, submaps: list[dict], extra: dict) -> dict:
+def write_report(out: Path, status: dict[str, Any], submaps: list[dict[str, Any]],
+                 extra: dict[str, Any]) -> dict[str, Any]:
     """report.json and a short report.md: counts, per-stage timings, scales."""
     stages: dict[str, list[float]] = {}
     for s in submaps:
@@ -61,7 +64,7 @@ def write_report(out: Path, status: dict, submaps: list[dict], extra: dict) -> d
     return report
 
 
-def quality_vs_ground_truth(ds: object, points: np.ndarray, n_frames: int) -> dict:
+def quality_vs_ground_truth(ds: Sized, points: np.ndarray, n_frames: int) -> dict[str, Any]:
     """Precision / recall / error (3 cm, the paper's protocol) against the dataset's true surface, when it
     has one (synthetic worlds); {} otherwise."""
     gt = getattr(ds, "gt_surface", lambda: None)()
@@ -71,13 +74,13 @@ def quality_vs_ground_truth(ds: object, points: np.ndarray, n_frames: int) -> di
 
     res = recon_metrics(points, gt, threshold=0.03)
     return {"quality": {k: v for k, v in res.to_dict().items() if isinstance(v, float | int)},
-            "quality_note": f"fused map vs the true surface seen by all {len(ds)} frames "  # type: ignore[arg-type]
+            "quality_note": f"fused map vs the true surface seen by all {len(ds)} frames "
                             f"({n_frames} uploaded), threshold 3 cm"}
 
 
 def replay(source: str, *, url: str, api_key: str | None, out: str | Path, name: str | None = None,
-           config: dict | None = None, with_depth: bool = True, limit: int | None = None,
-           quiet: bool = False) -> dict:
+           config: dict[str, Any] | None = None, with_depth: bool = True, limit: int | None = None,
+           quiet: bool = False) -> dict[str, Any]:
     """Upload every frame of ``source``, flush, wait until idle, download map.ply + trajectory.txt."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -94,7 +97,7 @@ def replay(source: str, *, url: str, api_key: str | None, out: str | Path, name:
                 _progress(i + 1, n, "upload ")
         client.flush(map_id)
 
-        def prog(st: dict) -> None:
+        def prog(st: dict[str, Any]) -> None:
             if not quiet:
                 s = st["submaps"]
                 _progress(s["done"] + s["failed"], max(s["total"], 1), "mapping")
@@ -123,10 +126,10 @@ def replay(source: str, *, url: str, api_key: str | None, out: str | Path, name:
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+        return int(s.getsockname()[1])
 
 
-def demo(source: str, *, out: Path, port: int = 0, config: dict | None = None, keep_serving: bool = False,
+def demo(source: str, *, out: Path, port: int = 0, config: dict[str, Any] | None = None, keep_serving: bool = False,
          with_depth: bool = True, limit: int | None = None) -> int:
     """Start an embedded server on loopback, replay ``source`` through HTTP, write outputs, print paths."""
     import uvicorn

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 import re
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -120,11 +120,45 @@ class KeyframeOut(BaseModel):
     submap_id: str | None = None
 
 
+class KeyframeCamera(BaseModel):
+    """A stored keyframe's camera as uploaded (pixels; ``distortion`` in the model's own order)."""
+
+    model: str
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    distortion: list[float] = Field(default_factory=list)
+
+
+class KeyframeDetail(BaseModel):
+    """``GET keyframe``: a stored keyframe's metadata and selection. ``position`` metres and
+    ``orientation_xyzw`` camera-to-world as uploaded (the current pose is in the trajectory)."""
+
+    keyframe_id: str
+    timestamp: float
+    session: str = "default"
+    camera: KeyframeCamera
+    position: list[float]
+    orientation_xyzw: list[float]
+    depth_scale: float = 1000.0
+    image_ext: str
+    has_depth: bool = False
+    has_confidence: bool = False
+    content_hash: str
+    received_at: float
+    selected: bool = False
+    reason: str = ""
+    submap_ids: list[str] = Field(default_factory=list)
+
+
 class MapCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     name: str | None = Field(None, max_length=256)
-    config: dict = Field(default_factory=dict, description="engine configuration (see MapConfig)")
+    config: dict[str, Any] = Field(default_factory=dict, description="engine configuration (see MapConfig)")
 
 
 class KeyframeCounts(BaseModel):
@@ -150,7 +184,7 @@ class JobCounts(BaseModel):
 class MapStatus(BaseModel):
     map_id: str
     name: str | None
-    config: dict
+    config: dict[str, Any]
     created_at: float
     keyframes: KeyframeCounts
     submaps: SubmapCounts

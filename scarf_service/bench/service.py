@@ -269,7 +269,7 @@ def _cpu_seconds(pid: int) -> float | None:
 
 # -- setup shortcuts for the trajectory and download figures ------------------------------------------------
 def _populate_keyframes(data_dir: Path, tenant: str, map_id: str, n: int) -> list[tuple[str, float]]:
-    """Write ``n`` keyframe records straight into the data directory (what an upload stores, minus the image):
+    """Store ``n`` keyframe records through the repository (what an upload stores, minus the image):
     uploading 10 000 keyframes through HTTP first would take minutes and is measured above anyway."""
     from concurrent.futures import ThreadPoolExecutor
 
@@ -313,18 +313,21 @@ def _trajectory_update(url: str, data_dir: Path, n: int, repeats: int = 5) -> di
 
 def _map_download(url: str, data_dir: Path, n_points: int, repeats: int = 5) -> dict:
     from scarf_service.io.ply import ply_bytes
+    from scarf_service.storage.local import LocalStorage
+    from scarf_service.storage.repository import MapRepository
 
+    repo = MapRepository(LocalStorage(data_dir))
     c = httpx.Client(base_url=url, timeout=120)
     m = c.post("/v1/maps", json={"name": "download-bench"}).json()["map_id"]
     query = {"voxel_size": 0.02, "confidence_percentile": 25}
     assert c.get(f"/v1/maps/{m}/map.ply", params=query).status_code == 200  # the (empty) map is assembled, cached
-    cache = data_dir / "tenants" / "default" / "maps" / m / "cache"
-    cached = sorted(cache.glob("*.ply"))
+    cached = [n for n in repo.cached_files("default", m) if n.endswith(".ply")]
     assert len(cached) == 1, cached
     rng = np.random.default_rng(0)
     pts = rng.uniform(-5, 5, (n_points, 3)).astype(np.float32)
     data = ply_bytes(pts, rng.integers(0, 255, (n_points, 3), dtype=np.uint8), rng.random(n_points, dtype=np.float32))
-    cached[0].write_bytes(data)  # the cached fused map of this version is now an n-point map
+    # the cached fused map of this version is now an n-point map
+    repo.storage.put_bytes(repo.cache_key("default", m, cached[0]), data)
     times = []
     for _ in range(repeats):
         t = time.perf_counter()

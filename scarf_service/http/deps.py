@@ -21,15 +21,18 @@ _bearer = HTTPBearer(auto_error=False, description="API key: `Authorization: Bea
 
 
 async def get_settings(request: Request) -> Settings:
-    return request.app.state.settings
+    settings: Settings = request.app.state.settings
+    return settings
 
 
 async def get_service(request: Request) -> MapService:
-    return request.app.state.service
+    service: MapService = request.app.state.service
+    return service
 
 
 async def get_events(request: Request) -> EventBus:
-    return request.app.state.events
+    events: EventBus = request.app.state.events
+    return events
 
 
 async def get_tenant(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> str:

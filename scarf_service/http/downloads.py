@@ -64,9 +64,9 @@ def _plan(request: Request, size: int, etag: str) -> tuple[int, int, int, dict[s
     if rng is False:
         return problem(416, f"range {request.headers.get('range')!r} is outside the {size} bytes", request,
                        {"Content-Range": f"bytes */{size}", **headers})
-    if rng is None:
+    if rng is None or rng is True:  # (parse_range never answers True)
         return 200, 0, size - 1, headers
-    first, last = rng  # type: ignore[misc]
+    first, last = rng
     headers["Content-Range"] = f"bytes {first}-{last}/{size}"
     return 206, first, last, headers
 

@@ -13,9 +13,12 @@ from scarf_service.errors import (
     BackendUnavailableError,
     ConflictError,
     InvalidInputError,
+    Loc,
     NotFoundError,
     ScarfError,
     StorageError,
+    dotted,
+    validation_message,
 )
 from scarf_service.http.multipart import PartTooLargeError, UnsupportedMediaError
 from scarf_service.io.images import ImageTooLargeError, UnsupportedFormatError
@@ -67,11 +70,10 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
-        parts = []
-        for err in exc.errors():
-            loc = ".".join(str(x) for x in err.get("loc", ()) if x not in ("body",))
-            parts.append(f"{loc}: {err.get('msg')}" if loc else str(err.get("msg")))
-        return problem(422, "; ".join(parts), request)
+        def where(loc: Loc) -> str:
+            return dotted([x for x in loc if x != "body"])
+
+        return problem(422, validation_message(exc.errors(), where), request)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:

@@ -132,18 +132,18 @@ class _Parser:
                 raise InvalidInputError("malformed multipart part header")
             headers[name.strip().decode("latin-1").lower()] = value.strip()
         disp, opts = parse_options_header(headers.get("content-disposition", b""))
-        name = opts.get(b"name", b"").decode("utf-8", "replace")
-        if disp != b"form-data" or not name:
+        part_name = opts.get(b"name", b"").decode("utf-8", "replace")
+        if disp != b"form-data" or not part_name:
             raise InvalidInputError("a multipart part has no form-data name")
-        if name not in self.allowed:
-            raise InvalidInputError(f"unexpected part {name!r}; allowed: {sorted(self.allowed)}")
-        if name in self.parts:
-            raise InvalidInputError(f"part {name!r} given twice")
+        if part_name not in self.allowed:
+            raise InvalidInputError(f"unexpected part {part_name!r}; allowed: {sorted(self.allowed)}")
+        if part_name in self.parts:
+            raise InvalidInputError(f"part {part_name!r} given twice")
         fn = opts.get(b"filename")
         ct = headers.get("content-type")
-        part = Part(name=name, filename=fn.decode("utf-8", "replace") if fn else None,
+        part = Part(name=part_name, filename=fn.decode("utf-8", "replace") if fn else None,
                     content_type=ct.decode("latin-1") if ct else None)
-        self.parts[name] = part
+        self.parts[part_name] = part
         self.part = part
         self._inspect(part)
 

@@ -72,7 +72,7 @@ def write_ply_stream(stream: BinaryIO, points: np.ndarray, colors: np.ndarray | 
     rec = _records(points, colors, confidence)
     head = ply_header(len(rec))
     stream.write(head)
-    stream.write(memoryview(rec).cast("B"))
+    stream.write(rec.data.cast("B"))
     return len(head) + rec.nbytes
 
 
@@ -98,7 +98,7 @@ def write_ply(path: str | os.PathLike[str], points: np.ndarray, colors: np.ndarr
         with os.fdopen(fd, "wb") as f:
             fd = -1
             f.write(ply_header(len(rec)))
-            f.write(memoryview(rec).cast("B"))
+            f.write(rec.data.cast("B"))
             f.flush()
             os.fsync(f.fileno())
         os.chmod(tmp, 0o644)  # mkstemp creates 0600; a map file is meant to be shared

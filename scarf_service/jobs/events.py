@@ -14,16 +14,18 @@ import logging
 import threading
 import time
 from collections import defaultdict
+from typing import Any
 
 log = logging.getLogger("scarf.events")
 CHANNEL = "scarf:events"
+EventQueue = asyncio.Queue[dict[str, Any]]  # one SSE subscriber's messages
 
 
 class EventBus:
     """Publish/subscribe keyed by (tenant, map_id). Thread-safe publish, asyncio subscribers."""
 
     def __init__(self, redis_url: str | None = None) -> None:
-        self._subs: dict[tuple[str, str], set[tuple[asyncio.AbstractEventLoop, asyncio.Queue]]] = defaultdict(set)
+        self._subs: dict[tuple[str, str], set[tuple[asyncio.AbstractEventLoop, EventQueue]]] = defaultdict(set)
         self._lock = threading.Lock()
         self._ids = itertools.count(1)
         self._redis = None
@@ -34,7 +36,7 @@ class EventBus:
 
             self._redis = redis.Redis.from_url(redis_url, socket_connect_timeout=2, socket_timeout=5)
 
-    def publish(self, event: dict) -> None:
+    def publish(self, event: dict[str, Any]) -> None:
         """``event`` = {tenant, map_id, event, data}. Never raises: a lost event must not fail a job."""
         if self._redis is None:
             self._dispatch(event)
@@ -44,7 +46,7 @@ class EventBus:
         except Exception as e:
             log.warning("event not published (%s): %s", event.get("event"), e)
 
-    def _dispatch(self, event: dict) -> None:
+    def _dispatch(self, event: dict[str, Any]) -> None:
         key = (event["tenant"], event["map_id"])
         msg = {"id": next(self._ids), "event": event["event"],
                "data": {**event["data"], "map_id": key[1], "ts": time.time()}}
@@ -62,10 +64,12 @@ class EventBus:
         if self._redis is None or self._relay is not None:
             return
 
+        client = self._redis
+
         def run() -> None:
             while not self._stop.is_set():
                 try:
-                    ps = self._redis.pubsub(ignore_subscribe_messages=True)  # type: ignore[union-attr]
+                    ps = client.pubsub(ignore_subscribe_messages=True)
                     ps.subscribe(CHANNEL)
                     while not self._stop.is_set():
                         msg = ps.get_message(timeout=1.0)
@@ -82,16 +86,16 @@ class EventBus:
         self._stop.set()
 
     @staticmethod
-    def _put(q: asyncio.Queue, msg: dict) -> None:
+    def _put(q: EventQueue, msg: dict[str, Any]) -> None:
         if q.qsize() < 1000:  # a slow client loses events rather than growing memory
             q.put_nowait(msg)
 
-    def subscribe(self, tenant: str, map_id: str) -> asyncio.Queue:
-        q: asyncio.Queue = asyncio.Queue()
+    def subscribe(self, tenant: str, map_id: str) -> EventQueue:
+        q: EventQueue = asyncio.Queue()
         with self._lock:
             self._subs[(tenant, map_id)].add((asyncio.get_running_loop(), q))
         return q
 
-    def unsubscribe(self, tenant: str, map_id: str, q: asyncio.Queue) -> None:
+    def unsubscribe(self, tenant: str, map_id: str, q: EventQueue) -> None:
         with self._lock:
             self._subs[(tenant, map_id)] = {s for s in self._subs[(tenant, map_id)] if s[1] is not q}

@@ -22,7 +22,7 @@ Outcome = Literal["done", "retries", "failed"]  # what one run of a job came to 
 
 def backoff_delay(backoff_s: float, attempt: int, max_s: float = MAX_BACKOFF_S) -> float:
     """Seconds before retry ``attempt`` (1-based): ``backoff_s * 2**(attempt-1)``, at most ``max_s``."""
-    return min(max_s, backoff_s * 2 ** max(0, attempt - 1))
+    return min(max_s, backoff_s * 2.0 ** max(0, attempt - 1))
 
 
 def wait_until(pred: Callable[[], bool], timeout: float, interval: float = 0.02) -> bool:

@@ -122,10 +122,10 @@ def optimize_map(repo: MapRepository, reader: MapReader, matcher_for: MatcherFac
                                          link_sigma=config.submap_link_sigma)
         with repo.map_lock(tenant, map_id):
             st = repo.get_state(tenant, map_id)
-            for i, s_, key, why in loops:
+            for i, s_, link_key, why in loops:
                 if i < len(st.loop_closures):
                     st.loop_closures[i].state = s_
-                    st.loop_closures[i].link_key = key
+                    st.loop_closures[i].link_key = link_key
                     st.loop_closures[i].reason = why
             if res is not None:
                 for s, v in res.scales.items():

@@ -21,6 +21,7 @@ lock expires after ``visibility_timeout_s`` and its redelivered drain message pi
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import logging
 import os
@@ -29,7 +30,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
-from typing import Any, TypeVar
+from typing import Any
 
 import dramatiq
 import redis
@@ -44,7 +45,6 @@ from scarf_service.jobs.kinds import ASSEMBLE, DEPTH, JOB_KINDS, MAP, SUBMAP
 from scarf_service.jobs.queue import JOIN_POLL_S, JobQueue, MapJobCounts
 
 log = logging.getLogger("scarf.jobs.redis")
-T = TypeVar("T")
 
 #: Dramatiq priorities (lower runs first among messages a worker holds): finish what is under way first.
 PRIORITY = {MAP: 0, SUBMAP: 10, DEPTH: 20, ASSEMBLE: 30}
@@ -99,13 +99,13 @@ class RedisQueue(JobQueue):
                         CurrentMessage()],
         )
         self._mark_sent = self.client.register_script(_MARK_SENT)
-        self._actors: dict[str, dramatiq.Actor] = {}
+        self._actors: dict[str, dramatiq.Actor[..., None]] = {}
         for kind in (DEPTH, SUBMAP, ASSEMBLE):
-            self._actors[kind] = dramatiq.actor(self._run_message, actor_name=f"scarf.{kind}", queue_name=kind,
-                                                broker=self.broker, priority=PRIORITY[kind], max_retries=retries)
-        self._actors[MAP] = dramatiq.actor(self._drain, actor_name="scarf.map-lane", queue_name=MAP,
-                                           broker=self.broker, priority=PRIORITY[MAP], max_retries=retries,
-                                           time_limit=int(max(job_timeout_s, 1.0) * 1000 * LANE_TIME_LIMIT_JOBS))
+            self._actors[kind] = dramatiq.actor(actor_name=f"scarf.{kind}", queue_name=kind, broker=self.broker,
+                                                priority=PRIORITY[kind], max_retries=retries)(self._run_message)
+        self._actors[MAP] = dramatiq.actor(
+            actor_name="scarf.map-lane", queue_name=MAP, broker=self.broker, priority=PRIORITY[MAP],
+            max_retries=retries, time_limit=int(max(job_timeout_s, 1.0) * 1000 * LANE_TIME_LIMIT_JOBS))(self._drain)
         self._executor: JobExecutor | None = None
         self._worker: dramatiq.Worker | None = None
         self._host = socket.gethostname()
@@ -119,8 +119,9 @@ class RedisQueue(JobQueue):
     def _k(self, *parts: str) -> str:
         return ":".join((self.ns, *parts))
 
-    def _retrying(self, fn: Callable[[], T]) -> T:
-        """Run ``fn``; while Redis is unreachable (restarting) retry with back-off for ``REDIS_RETRY_S``."""
+    def _retrying(self, fn: Callable[[], Any]) -> Any:
+        """Run ``fn``; while Redis is unreachable (restarting) retry with back-off for ``REDIS_RETRY_S``.
+        (Redis replies are ``Any``: redis-py types its sync and async clients' replies as one union.)"""
         t_end = time.monotonic() + REDIS_RETRY_S
         delay = 0.1
         while True:
@@ -157,28 +158,32 @@ class RedisQueue(JobQueue):
         mk = _map_key(job.tenant, job.map_id)
         seq_key, out_key, lane_key = self._k("seq", mk), self._k("out", MAP), self._k("lane", mk)
 
-        def push(pipe: redis.client.Pipeline) -> int:
-            seq = int(pipe.get(seq_key) or 0) + 1  # (WATCHed: a concurrent enqueue makes the transaction retry)
+        taken: list[int] = []  # the seq of the attempt that committed (the last one)
+
+        def push(pipe: redis.client.Pipeline) -> None:
+            current: Any = pipe.get(seq_key)  # (WATCHed: a concurrent enqueue makes the transaction run again)
+            seq = int(current or 0) + 1
             data = json.dumps({**job.to_dict(), "seq": seq, "sent": True})
             pipe.multi()
             pipe.set(seq_key, seq)
             pipe.hset(out_key, job.job_id, data)
             pipe.rpush(lane_key, data)
-            return seq
+            taken.append(seq)
 
-        return int(self.client.transaction(push, seq_key, value_from_callable=True))
+        self.client.transaction(push, seq_key)
+        return taken[-1]
 
     def resume(self) -> int:
         """A drain message for every non-empty map lane (one may have been lost in a crash). Returns how many."""
         n = 0
         for key in self._retrying(lambda: list(self.client.scan_iter(match=self._k("lane", "*"), count=500))):
             tenant, map_id = key.decode()[len(self._k("lane", "")):].split("/", 1)
-            if self._retrying(lambda key=key: self.client.llen(key)):
-                self._retrying(lambda t=tenant, m=map_id: self._actors[MAP].send(t, m))
+            if self._retrying(functools.partial(self.client.llen, key)):
+                self._retrying(functools.partial(self._actors[MAP].send, tenant, map_id))
                 n += 1
         return n
 
-    def _out(self) -> dict[str, list[dict]]:
+    def _out(self) -> dict[str, list[dict[str, Any]]]:
         """Outstanding jobs by kind (decoded)."""
         def read() -> list[dict[bytes, bytes]]:
             pipe = self.client.pipeline(transaction=False)
@@ -189,20 +194,20 @@ class RedisQueue(JobQueue):
         res = self._retrying(read)
         return {k: [json.loads(v) for v in h.values()] for k, h in zip(JOB_KINDS, res, strict=True)}
 
-    def _running_entries(self) -> dict[str, dict[str, dict]]:
+    def _running_entries(self) -> dict[str, dict[str, dict[str, Any]]]:
         """kind -> job_id -> runner info, only for workers that still heartbeat."""
         def read() -> tuple[list[dict[bytes, bytes]], list[tuple[bytes, float]]]:
             pipe = self.client.pipeline(transaction=False)
             for k in JOB_KINDS:
                 pipe.hgetall(self._k("run", k))
             res = pipe.execute()
-            beats = self.client.zrange(f"{self.broker.namespace}:{DRAMATIQ_HEARTBEATS}", 0, -1, withscores=True)
+            beats: Any = self.client.zrange(f"{self.broker.namespace}:{DRAMATIQ_HEARTBEATS}", 0, -1, withscores=True)
             return res, beats
 
         res, beats = self._retrying(read)
         now_ms = time.time() * 1000
         alive = {b.decode() for b, score in beats if score > now_ms - self.visibility_timeout_s * 1000}
-        out: dict[str, dict[str, dict]] = {}
+        out: dict[str, dict[str, dict[str, Any]]] = {}
         for k, h in zip(JOB_KINDS, res, strict=True):
             entries = {jid.decode(): json.loads(v) for jid, v in h.items()}
             out[k] = {jid: e for jid, e in entries.items() if e.get("broker_id") in alive}
@@ -237,7 +242,7 @@ class RedisQueue(JobQueue):
                 if (j["tenant"], j["map_id"]) != (tenant, map_id):
                     continue
                 if not j.get("sent", True) and now - j.get("enqueued_at", now) > UNSENT_GRACE_S:
-                    self._retrying(lambda j=j: self.client.hdel(self._k("out", j["kind"]), j["job_id"]))
+                    self._retrying(functools.partial(self.client.hdel, self._k("out", j["kind"]), j["job_id"]))
                     continue
                 out.append(Job.from_dict(j))
         return out
@@ -252,7 +257,7 @@ class RedisQueue(JobQueue):
                     (running if j["job_id"] in run[kind] else queued)[kind] += 1
         return {"queued": dict(queued), "running": dict(running)}
 
-    def running_jobs(self) -> list[dict]:
+    def running_jobs(self) -> list[dict[str, Any]]:
         """Every job running now, with who runs it: kind, job_id, tenant, map_id, pid, host, started_at."""
         return [{"kind": k, "job_id": jid, **e} for k, v in self._running_entries().items() for jid, e in v.items()]
 
@@ -383,7 +388,7 @@ class RedisQueue(JobQueue):
 
         self._retrying(write)
 
-    def _run_message(self, data: dict) -> None:
+    def _run_message(self, data: dict[str, Any]) -> None:
         """Actor of the depth/submap/assemble queues: one job; Dramatiq retries it when this raises."""
         job = Job.from_dict(data)
         msg = CurrentMessage.get_current_message()
@@ -398,7 +403,7 @@ class RedisQueue(JobQueue):
         lane, lock_key = self._k("lane", mk), self._k("lanelock", mk)
         while True:
             lock = self.client.lock(lock_key, timeout=self.visibility_timeout_s, thread_local=False)
-            if not self._retrying(lambda lock=lock: lock.acquire(blocking=False)):
+            if not self._retrying(functools.partial(lock.acquire, blocking=False)):
                 self._wake_later(tenant, map_id)
                 return
             keep = _KeepAlive(lock, self.visibility_timeout_s / 3)
@@ -409,7 +414,7 @@ class RedisQueue(JobQueue):
                         break
                     job = Job.from_dict(json.loads(raw))
                     self._run_lane_job(job)
-                    self._retrying(lambda raw=raw: self.client.lrem(lane, 1, raw))
+                    self._retrying(functools.partial(self.client.lrem, lane, 1, raw))
             finally:
                 keep.stop()
                 with contextlib.suppress(redis.RedisError):

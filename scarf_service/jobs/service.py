@@ -10,6 +10,7 @@ import logging
 import time
 import uuid
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from pydantic import ValidationError
@@ -18,7 +19,15 @@ from scarf_service.config import Settings
 from scarf_service.engine.batching import SubmapBatcher
 from scarf_service.engine.config import MapConfig
 from scarf_service.engine.keyframes import KeyframeSelector
-from scarf_service.errors import ConflictError, InvalidInputError, NotFoundError, ScarfError, StorageError
+from scarf_service.errors import (
+    ConflictError,
+    InvalidInputError,
+    NotFoundError,
+    ScarfError,
+    StorageError,
+    dotted,
+    validation_message,
+)
 from scarf_service.geometry.se3 import pose_from_quat_t
 from scarf_service.io.images import (
     UnsupportedFormatError,
@@ -46,6 +55,7 @@ from scarf_service.schemas import (
     check_id,
 )
 from scarf_service.storage.records import (
+    CameraRecord,
     KeyframeRecord,
     LoopRecord,
     MapRecord,
@@ -74,11 +84,7 @@ class UploadResult:
 
 
 def _config_error(e: ValidationError) -> InvalidInputError:
-    parts = []
-    for err in e.errors():
-        loc = ".".join(str(x) for x in err["loc"]) or "config"
-        parts.append(f"config.{loc}: {err['msg']}")
-    return InvalidInputError("; ".join(parts))
+    return InvalidInputError(validation_message(e.errors(), lambda loc: dotted(loc or ("config",), "config")))
 
 
 class MapService:
@@ -94,7 +100,7 @@ class MapService:
         self._configs: dict[tuple[str, str], tuple[MapRecord, MapConfig]] = {}
 
     # -- maps -------------------------------------------------------------------------------------
-    def create_map(self, tenant: str, name: str | None, config: dict) -> MapRecord:
+    def create_map(self, tenant: str, name: str | None, config: dict[str, Any]) -> MapRecord:
         try:
             cfg = MapConfig(**config)
         except ValidationError as e:
@@ -206,7 +212,7 @@ class MapService:
         that order). Returns the result and the jobs to enqueue."""
         rec = KeyframeRecord(
             keyframe_id=keyframe_id, timestamp=meta.timestamp, session=meta.session,
-            camera=meta.camera.model_dump(), position=meta.pose.position,
+            camera=CameraRecord(**meta.camera.model_dump()), position=meta.pose.position,
             orientation_xyzw=meta.pose.orientation_xyzw, depth_scale=meta.depth_scale,
             image_ext="png" if fmt == "png" else "jpg", has_depth=has_depth,
             has_confidence=has_confidence, content_hash=content_hash, received_at=time.time(),
@@ -319,13 +325,14 @@ class MapService:
             state.map_version += 1
             state.trajectory_hashes = [*state.trajectory_hashes, f"{digest}:{state.trajectory_version}"][-256:]
             known = {(lc.a, lc.b) for lc in state.loop_closures}
-            for lc in update.loop_closures:
-                if (lc.a, lc.b) not in known and (lc.b, lc.a) not in known:
-                    state.loop_closures.append(LoopRecord(a=lc.a, b=lc.b, trajectory_version=state.trajectory_version))
+            for pair in update.loop_closures:
+                if (pair.a, pair.b) not in known and (pair.b, pair.a) not in known:
+                    state.loop_closures.append(LoopRecord(a=pair.a, b=pair.b,
+                                                          trajectory_version=state.trajectory_version))
             if update.poses:  # poses moved: loop links are re-verified with the new poses
-                for lc in state.loop_closures:
-                    if lc.state == "rejected":
-                        lc.state = "pending"
+                for rec in state.loop_closures:
+                    if rec.state == "rejected":
+                        rec.state = "pending"
             self.repo.put_state(tenant, map_id, state)
             version = state.trajectory_version
         self.queue.enqueue(new_job(MAP, tenant, map_id, MapPayload("all")))

@@ -12,14 +12,15 @@ from scarf_service.storage.repository import MapRepository
 
 def submap_arrays(sm: Submap) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """``sm`` as (arrays, metadata): points float32, colors uint8, confidences and depth float16."""
-    arrays = {
+    arrays: dict[str, np.ndarray] = {
         "points": sm.points.astype(np.float32), "colors": sm.colors.astype(np.uint8),
         "confidence": sm.confidence.astype(np.float16), "pixel_index": sm.pixel_index.astype(np.int32),
         "depth": sm.depth.astype(np.float16), "depth_confidence": sm.depth_confidence.astype(np.float16),
         "K": sm.K, "T_world_cam": sm.T_world_cam, "T_world_anchor": sm.T_world_anchor,
         "frame_scales": sm.frame_scales}
-    meta = {"submap_id": sm.submap_id, "keyframe_ids": sm.keyframe_ids, "anchor_keyframe_id": sm.anchor_keyframe_id,
-            "scale": sm.scale, "session": sm.session, "timings": sm.timings, "diagnostics": sm.diagnostics}
+    meta: dict[str, Any] = {
+        "submap_id": sm.submap_id, "keyframe_ids": sm.keyframe_ids, "anchor_keyframe_id": sm.anchor_keyframe_id,
+        "scale": sm.scale, "session": sm.session, "timings": sm.timings, "diagnostics": sm.diagnostics}
     return arrays, meta
 
 

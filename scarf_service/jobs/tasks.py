@@ -50,8 +50,9 @@ def encode_prediction(pred: DepthPrediction, source: str, keyframe_ids: list[str
                       timings: dict[str, float]) -> bytes:
     """A depth prediction as npz bytes: depth/confidence (N, h, w) float32, K (N, 3, 3), sky, metadata."""
     buf = io.BytesIO()
-    arrays = {"depth": np.asarray(pred.depth, np.float32), "confidence": np.asarray(pred.confidence, np.float32),
-              "K": np.asarray(pred.K, np.float64)}
+    arrays: dict[str, Any] = {"depth": np.asarray(pred.depth, np.float32),
+                              "confidence": np.asarray(pred.confidence, np.float32),
+                              "K": np.asarray(pred.K, np.float64)}
     if pred.sky is not None:
         arrays["sky"] = np.asarray(pred.sky, bool)
     meta = {"source": source, "keyframe_ids": keyframe_ids, "timings": timings, "diagnostics": pred.diagnostics}

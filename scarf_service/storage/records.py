@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
@@ -14,7 +14,7 @@ class MapRecord(BaseModel):
     map_id: str
     tenant: str
     name: str | None = None
-    config: dict = Field(default_factory=dict)
+    config: dict[str, Any] = Field(default_factory=dict)
     created_at: float
 
 
@@ -60,14 +60,14 @@ class SubmapRecord(BaseModel):
     version: int = 0
     d_max: float | None = None
     timings: dict[str, float] = Field(default_factory=dict)
-    diagnostics: dict = Field(default_factory=dict)
+    diagnostics: dict[str, Any] = Field(default_factory=dict)
     error: str | None = None
     attempts: int = 0
 
 
 class SessionState(BaseModel):
-    selector: dict = Field(default_factory=dict)
-    batcher: dict = Field(default_factory=dict)
+    selector: dict[str, Any] = Field(default_factory=dict)
+    batcher: dict[str, Any] = Field(default_factory=dict)
     submap_ids: list[str] = Field(default_factory=list)
     flushed: bool = False
 

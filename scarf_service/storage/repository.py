@@ -47,7 +47,7 @@ class MapRepository:
         self._states: OrderedDict[tuple[str, str], tuple[bytes, MapState]] = OrderedDict()
         self._cache_guard = threading.Lock()
 
-    def _remember(self, cache: OrderedDict, key: tuple[str, str], value: tuple) -> None:
+    def _remember(self, cache: OrderedDict[tuple[str, str], Any], key: tuple[str, str], value: Any) -> None:
         with self._cache_guard:
             cache[key] = value
             cache.move_to_end(key)
@@ -194,7 +194,8 @@ class MapRepository:
         """A built submap as named arrays plus JSON metadata (``submaps/{sid}.npz``; the job layer's
         ``jobs.submaps`` converts it from and to the engine's ``Submap``)."""
         buf = io.BytesIO()
-        np.savez(buf, **arrays, meta=np.frombuffer(json.dumps(meta, default=float).encode(), np.uint8))
+        npz: dict[str, Any] = {**arrays, "meta": np.frombuffer(json.dumps(meta, default=float).encode(), np.uint8)}
+        np.savez(buf, **npz)
         self.storage.put_bytes(f"{_map_prefix(tenant, map_id)}/submaps/{submap_id}.npz", buf.getvalue())
 
     def get_submap(self, tenant: str, map_id: str, submap_id: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -209,14 +210,14 @@ class MapRepository:
 
     # -- loop links -------------------------------------------------------------------------------
     def put_link(self, tenant: str, map_id: str, name: str, a: str, b: str, p_a: np.ndarray, p_b: np.ndarray,
-                 info: dict) -> None:
+                 info: dict[str, Any]) -> None:
         """A loop link: (M, 3) float32 anchor-frame points in submaps ``a`` and ``b``."""
         buf = io.BytesIO()
         np.savez(buf, p_a=p_a.astype(np.float32), p_b=p_b.astype(np.float32),
                  meta=np.frombuffer(json.dumps({"a": a, "b": b, "info": info}, default=str).encode(), np.uint8))
         self.storage.put_bytes(f"{_map_prefix(tenant, map_id)}/links/{name}.npz", buf.getvalue())
 
-    def get_link(self, tenant: str, map_id: str, name: str) -> tuple[str, str, np.ndarray, np.ndarray, dict]:
+    def get_link(self, tenant: str, map_id: str, name: str) -> tuple[str, str, np.ndarray, np.ndarray, dict[str, Any]]:
         z = np.load(io.BytesIO(self.storage.get_bytes(f"{_map_prefix(tenant, map_id)}/links/{name}.npz")))
         meta = json.loads(z["meta"].tobytes())
         return meta["a"], meta["b"], z["p_a"], z["p_b"], meta["info"]
@@ -234,9 +235,12 @@ class MapRepository:
     def cache_key(self, tenant: str, map_id: str, name: str) -> str:
         return f"{_map_prefix(tenant, map_id)}/cache/{name}"
 
+    def cached_files(self, tenant: str, map_id: str) -> list[str]:
+        """Names of the map's cached files (``cache_key(tenant, map_id, name)`` is each one's key)."""
+        return self.storage.list(self.cache_key(tenant, map_id, "").rstrip("/"))
+
     def replace_cache(self, tenant: str, map_id: str, key: str, data: bytes) -> None:
         """Store ``data`` at ``key`` (a ``cache_key``) as the map's only cached file (one version at a time)."""
-        prefix = self.cache_key(tenant, map_id, "")
-        for old in self.storage.list(prefix.rstrip("/")):
-            self.storage.delete_prefix(prefix + old)
+        for old in self.cached_files(tenant, map_id):
+            self.storage.delete_prefix(self.cache_key(tenant, map_id, old))
         self.storage.put_bytes(key, data)

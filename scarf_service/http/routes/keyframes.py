@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 
 from fastapi import APIRouter, Depends, Request
 from fastapi.concurrency import run_in_threadpool
@@ -10,7 +11,7 @@ from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 
 from scarf_service.config import Settings
-from scarf_service.errors import InvalidInputError
+from scarf_service.errors import InvalidInputError, dotted, validation_message
 from scarf_service.http.deps import get_service, get_settings, get_tenant, map_id_param
 from scarf_service.http.multipart import Part, UnsupportedMediaError, parse_multipart
 from scarf_service.io.images import (
@@ -22,8 +23,7 @@ from scarf_service.io.images import (
 )
 from scarf_service.jobs.service import MapService
 from scarf_service.metrics import UPLOADS
-from scarf_service.schemas import KeyframeMeta, KeyframeOut, check_id
-from scarf_service.storage.records import KeyframeRecord
+from scarf_service.schemas import KeyframeDetail, KeyframeMeta, KeyframeOut, check_id
 
 router = APIRouter(prefix="/v1/maps/{map_id}/keyframes", tags=["keyframes"])
 
@@ -60,7 +60,7 @@ PART_TYPES: dict[str, set[str | None]] = {
 PART_FORMATS = {"image": ("png", "jpeg"), "depth": ("png", "npy"), "confidence": ("png", "npy")}
 
 
-def part_checker(max_pixels: int):  # type: ignore[no-untyped-def]
+def part_checker(max_pixels: int) -> Callable[[Part], bool]:
     """A multipart hook that refuses a part of the wrong content type (415) or file format (415), and an
     image, depth or confidence map over the pixel limits (413) from its header, while the part streams in."""
 
@@ -114,8 +114,7 @@ async def put_keyframe(request: Request, keyframe_id: str, map_id: str = Depends
     except json.JSONDecodeError as e:
         raise InvalidInputError(f"meta is not valid JSON: {e}") from None
     except ValidationError as e:
-        msg = "; ".join(f"meta.{'.'.join(str(x) for x in err['loc'])}: {err['msg']}" for err in e.errors())
-        raise InvalidInputError(msg) from None
+        raise InvalidInputError(validation_message(e.errors(), lambda loc: dotted(loc, "meta"))) from None
     opt = {k: bytes(parts[k].data) if k in parts else None for k in ("depth", "confidence")}
     res = await run_in_threadpool(svc.add_keyframe, tenant, map_id, keyframe_id, meta, bytes(parts["image"].data),
                                   opt["depth"], opt["confidence"])
@@ -127,7 +126,8 @@ async def put_keyframe(request: Request, keyframe_id: str, map_id: str = Depends
                         headers={"Location": f"/v1/maps/{map_id}/keyframes/{keyframe_id}"})
 
 
-@router.get("/{keyframe_id}", response_model=KeyframeRecord, summary="A keyframe's metadata and selection")
+@router.get("/{keyframe_id}", response_model=KeyframeDetail, summary="A keyframe's metadata and selection")
 async def get_keyframe(keyframe_id: str, map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
-                       svc: MapService = Depends(get_service)) -> KeyframeRecord:
-    return await run_in_threadpool(svc.get_keyframe, tenant, map_id, keyframe_id)
+                       svc: MapService = Depends(get_service)) -> KeyframeDetail:
+    rec = await run_in_threadpool(svc.get_keyframe, tenant, map_id, keyframe_id)
+    return KeyframeDetail.model_validate(rec.model_dump())

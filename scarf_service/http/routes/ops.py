@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
@@ -14,7 +16,7 @@ router = APIRouter(tags=["ops"])
 
 
 @router.get("/healthz", summary="Liveness")
-async def healthz() -> dict:
+async def healthz() -> dict[str, Any]:
     return {"status": "ok", "version": __version__}
 
 

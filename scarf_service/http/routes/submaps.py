@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import Response
@@ -14,7 +16,8 @@ from scarf_service.schemas import SubmapOut
 
 router = APIRouter(prefix="/v1/maps/{map_id}", tags=["submaps"])
 PLY = "application/octet-stream"
-_PLY_DOC = {200: {"content": {PLY: {}}, "description": "binary little-endian PLY: x y z float32, red green "
+_PLY_DOC: dict[int | str, dict[str, Any]] = {
+            200: {"content": {PLY: {}}, "description": "binary little-endian PLY: x y z float32, red green "
                                                        "blue uchar, confidence float32"},
             304: {"description": "not modified (ETag)"}, 206: {"description": "partial content (Range)"},
             404: {"description": "no such map or submap, or the submap has no points yet"},

@@ -10,7 +10,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from pydantic import ValidationError
 
-from scarf_service.errors import InvalidInputError
+from scarf_service.errors import InvalidInputError, validation_message
 from scarf_service.geometry.se3 import pose_to_quat_t
 from scarf_service.http.deps import get_service, get_tenant, map_id_param
 from scarf_service.http.multipart import PartTooLargeError, UnsupportedMediaError
@@ -69,8 +69,7 @@ async def put_trajectory(request: Request, map_id: str = Depends(map_id_param), 
         except json.JSONDecodeError as e:
             raise InvalidInputError(f"body is not valid JSON: {e}") from None
         except ValidationError as e:
-            raise InvalidInputError("; ".join(f"{'.'.join(str(x) for x in err['loc'])}: {err['msg']}"
-                                              for err in e.errors()[:20])) from None
+            raise InvalidInputError(validation_message(e.errors(), limit=20)) from None
     elif ctype == "text/plain":
         update = await run_in_threadpool(tum_to_update, bytes(body).decode("utf-8", "replace"), svc, tenant, map_id)
     else:
