@@ -11,6 +11,7 @@ from fastapi.responses import Response
 from scarf_service.errors import NotFoundError
 from scarf_service.http.deps import get_service, get_tenant, map_id_param
 from scarf_service.http.downloads import bytes_download, etag_matches, file_download
+from scarf_service.jobs.fused import DEFAULT_CONFIDENCE_PERCENTILE, DEFAULT_VOXEL_SIZE
 from scarf_service.jobs.service import MapService
 from scarf_service.schemas import SubmapOut
 
@@ -49,8 +50,9 @@ async def submap_points(request: Request, submap_id: str, map_id: str = Depends(
 @router.get("/map.ply", responses=_PLY_DOC, response_class=Response, summary="The fused global map")
 async def map_ply(request: Request, map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
                   svc: MapService = Depends(get_service),
-                  voxel_size: float = Query(0.02, ge=0, le=10, description="voxel size in metres (0 = none)"),
-                  confidence_percentile: float = Query(25, ge=0, lt=100)) -> Response:
+                  voxel_size: float = Query(DEFAULT_VOXEL_SIZE, ge=0, le=10,
+                                            description="voxel size in metres (0 = none)"),
+                  confidence_percentile: float = Query(DEFAULT_CONFIDENCE_PERCENTILE, ge=0, lt=100)) -> Response:
     for attempt in range(3):
         key, version = await run_in_threadpool(svc.fused_map, tenant, map_id, voxel_size or None,
                                                confidence_percentile)
