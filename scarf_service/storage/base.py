@@ -6,8 +6,12 @@ Layout (per tenant and map; documented in the README):
     tenants/{tenant}/maps/{map_id}/state.json               mapping state (selection, batching, submaps, versions)
     tenants/{tenant}/maps/{map_id}/keyframes/{kf}/meta.json keyframe metadata and selection decision
     tenants/{tenant}/maps/{map_id}/keyframes/{kf}/image.*   the uploaded image bytes (png / jpg)
-    tenants/{tenant}/maps/{map_id}/keyframes/{kf}/depth.npy / confidence.npy   optional, float32
-    tenants/{tenant}/maps/{map_id}/submaps/{sid}.npz        a built submap (engine.types.Submap)
+    tenants/{tenant}/maps/{map_id}/keyframes/{kf}/depth.bin / confidence.bin   optional, as uploaded (PNG or .npy)
+    tenants/{tenant}/maps/{map_id}/depth/{sid}.npz          a DEPTH job's prediction, until the SUBMAP job used it
+    tenants/{tenant}/maps/{map_id}/submaps/{sid}.npz        a built submap (named arrays + JSON metadata)
+    tenants/{tenant}/maps/{map_id}/links/loop-{a}-{b}.npz   a verified loop link's correspondences
+    tenants/{tenant}/maps/{map_id}/trajectory.npz           applied trajectory updates (ids, 4x4 poses)
+    tenants/{tenant}/maps/{map_id}/jobs/map-applied.json    the map version the last map job left
     tenants/{tenant}/maps/{map_id}/cache/map-{key}.ply      fused-map cache per version and parameters
 """
 
