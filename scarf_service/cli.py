@@ -7,14 +7,18 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from scarf_service import __version__
 
+if TYPE_CHECKING:
+    from scarf_service.config import Settings
 
-def _settings(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+
+def _settings(args: argparse.Namespace) -> Settings:
     from scarf_service.config import load_settings
 
-    over = {}
+    over: dict[str, object] = {}
     for name in ("host", "port", "data_dir"):
         v = getattr(args, name, None)
         if v is not None:
@@ -45,10 +49,9 @@ def cmd_worker(args: argparse.Namespace) -> int:
         print("scarf worker: SCARF_REDIS_URL is not set. In the embedded mode `scarf serve` runs its own "
               "workers; set SCARF_REDIS_URL to run separate workers.", file=sys.stderr)
         return 2
-    from scarf_service.jobs.worker import run_worker
+    from scarf_service.worker import run_worker
 
-    kinds = set(args.kinds.split(",")) if args.kinds else settings.kinds()
-    return run_worker(settings, kinds)
+    return run_worker(settings, args.kinds or settings.worker_kinds)
 
 
 def cmd_replay(args: argparse.Namespace) -> int:

@@ -8,12 +8,13 @@ from __future__ import annotations
 import ipaddress
 from functools import lru_cache
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from scarf_service.errors import ConfigError
+from scarf_service.errors import ConfigError, Loc, validation_message
+from scarf_service.jobs.kinds import parse_kinds
 
 
 class Settings(BaseSettings):
@@ -54,13 +55,8 @@ class Settings(BaseSettings):
     @field_validator("worker_kinds")
     @classmethod
     def _check_kinds(cls, v: str) -> str:
-        from scarf_service.jobs.kinds import JOB_KINDS  # late: keeps config importable on its own
-
-        kinds = [k.strip() for k in v.split(",") if k.strip()]
-        bad = [k for k in kinds if k != "all" and k not in JOB_KINDS]
-        if bad or not kinds:
-            raise ValueError(f"unknown job kinds {bad}; expected 'all' or a comma list of {list(JOB_KINDS)}")
-        return ",".join(kinds)
+        parse_kinds(v)
+        return ",".join(k.strip() for k in v.split(",") if k.strip())
 
     @field_validator("api_keys")
     @classmethod
@@ -76,10 +72,8 @@ class Settings(BaseSettings):
         return self.redis_url is None
 
     def kinds(self) -> set[str]:
-        from scarf_service.jobs.kinds import JOB_KINDS
-
-        ks = set(self.worker_kinds.split(","))
-        return set(JOB_KINDS) if "all" in ks else ks
+        """The job kinds a worker takes (``worker_kinds`` parsed)."""
+        return parse_kinds(self.worker_kinds)
 
     def tenant_keys(self) -> dict[str, str]:
         """API key -> tenant, from SCARF_API_KEYS and SCARF_API_KEYS_FILE."""
@@ -119,16 +113,15 @@ def parse_api_keys(text: str, source: str = "SCARF_API_KEYS") -> dict[str, str]:
     return out
 
 
-def load_settings(**overrides: object) -> Settings:
+def load_settings(**overrides: Any) -> Settings:
     """Read settings from the environment; a bad value raises ConfigError naming the variable."""
     try:
-        return Settings(**overrides)  # type: ignore[arg-type]
+        return Settings(**overrides)
     except ValidationError as e:
-        msgs = []
-        for err in e.errors():
-            field = str(err["loc"][0]) if err["loc"] else "?"
-            msgs.append(f"SCARF_{field.upper()}: {err['msg']}")
-        raise ConfigError("invalid configuration: " + "; ".join(msgs)) from None
+        def env_var(loc: Loc) -> str:
+            return f"SCARF_{str(loc[0]).upper() if loc else '?'}"
+
+        raise ConfigError("invalid configuration: " + validation_message(e.errors(), env_var)) from None
 
 
 @lru_cache(maxsize=1)

@@ -135,8 +135,8 @@ def _config(resolution: int, switches: dict[str, bool]) -> dict:
 def _service_outputs(work: Path, fused: bool) -> tuple[list[dict], np.ndarray | None, float]:
     """Reopen the data directory ``map_frames`` left in ``work``: (the stored submap records with their
     diagnostics, the fused global map points (P, 3) or None, seconds the fused map took)."""
+    from scarf_service.compose import build_service
     from scarf_service.config import load_settings
-    from scarf_service.http.app import build_service
     from scarf_service.io.ply import read_ply
 
     settings = load_settings(data_dir=work / "data", redis_url=None, api_keys=None, api_keys_file=None)

@@ -2,18 +2,19 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
 SubmapStateName = Literal["pending", "processing", "done", "failed"]
+LoopState = Literal["pending", "linked", "rejected"]
 
 
 class MapRecord(BaseModel):
     map_id: str
     tenant: str
     name: str | None = None
-    config: dict = Field(default_factory=dict)
+    config: dict[str, Any] = Field(default_factory=dict)
     created_at: float
 
 
@@ -59,14 +60,16 @@ class SubmapRecord(BaseModel):
     version: int = 0
     d_max: float | None = None
     timings: dict[str, float] = Field(default_factory=dict)
-    diagnostics: dict = Field(default_factory=dict)
+    diagnostics: dict[str, Any] = Field(default_factory=dict)
     error: str | None = None
     attempts: int = 0
+    #: a done submap queued to be built again after a trajectory update; it stays in the map meanwhile
+    rebuilding: bool = False
 
 
 class SessionState(BaseModel):
-    selector: dict = Field(default_factory=dict)
-    batcher: dict = Field(default_factory=dict)
+    selector: dict[str, Any] = Field(default_factory=dict)
+    batcher: dict[str, Any] = Field(default_factory=dict)
     submap_ids: list[str] = Field(default_factory=list)
     flushed: bool = False
 
@@ -97,6 +100,6 @@ class LoopRecord(BaseModel):
     a: str
     b: str
     trajectory_version: int
-    state: Literal["pending", "linked", "rejected"] = "pending"
+    state: LoopState = "pending"
     link_key: str | None = None
     reason: str = ""
