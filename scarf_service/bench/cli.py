@@ -45,10 +45,11 @@ GENERALIZATION_HELP = """Held-out generalization benchmark (issue 12): scenes fr
 from sim.depth_errors, mapped through the service (bench.quality.map_frames); the union of submaps (no extra
 filter) and the fused map scored at 3 cm against the exact surface; mean and worst seed. --size default: 5 kinds
 x 4 models x 10 seeds x 21 frames, rows full + direct on every seed, the three ablation rows on seeds 0-1 (520
-mapped runs) in two processes (--jobs 2): sized for about 12-15 minutes on the 2-core box alone (an estimate
-from CPU time; on the shared box, load 11-14, 200 runs took 36 minutes: see docs/benchmarks.md). Rendered worlds
-are cached (~/.cache/scarf/worlds, keyed by the renderer's source); the first run renders them. --size small:
-2 kinds x 2 models x 1 seed x 11 frames (under a minute alone; the test suite runs it)."""
+mapped runs) in two processes (--jobs 2). Measured CPU: about 8 s per mapped 21-frame run, so the default takes
+about 30-35 minutes on the 2-core box alone (more when shared: 200 runs took 36 minutes at load 11-14); for a
+run of about 12 minutes use --seeds 5 --ablation-seeds 0 (200 runs: the seeds of the published baseline).
+Rendered worlds are cached (~/.cache/scarf/worlds, keyed by the renderer's source); the first run renders them.
+--size small: 2 kinds x 2 models x 1 seed x 11 frames (under a minute alone; the test suite runs it)."""
 
 
 def add_generalization_arguments(p: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
