@@ -167,7 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("suite", choices=["runtime", "quality", "service", "throughput", "generalization"])
     s.add_argument("--size", choices=["small", "default"], default="default")
     s.add_argument("--out", default="docs/bench", help="folder for markdown tables and plots")
-    from scarf_service.bench.cli import GENERALIZATION_HELP, add_generalization_arguments
+    from scarf_service.bench.generalization_args import GENERALIZATION_HELP, add_generalization_arguments
 
     add_generalization_arguments(s.add_argument_group("generalization", GENERALIZATION_HELP))
     s.set_defaults(func=cmd_bench)

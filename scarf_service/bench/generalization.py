@@ -1,6 +1,6 @@
 """``scarf bench generalization`` (issue 12): held-out scenes and depth-error models the engine was not tuned on.
 
-For each scene kind (``sim.worlds``: closeup, room, rotation, flat, open; own ray caster) × depth-error model
+For each scene kind (``bench.worlds``: closeup, room, rotation, flat, open; own ray caster) × depth-error model
 (``sim.depth_errors``: gfm_tilt, uninformative, affine_warp, heavy_tail) × seed, the frames (true poses,
 corrupted depth and confidence drawn per batch of 6, a shared frame keeps its first batch's depth) are mapped
 through the service's own job code (``bench.quality.map_frames``: ``MapService.add_keyframe``, embedded queue)
@@ -39,13 +39,13 @@ from typing import Any
 
 import numpy as np
 
-from scarf_service.bench.cli import GENERALIZATION_HELP, add_generalization_arguments
+from scarf_service.bench import worlds
+from scarf_service.bench.generalization_args import GENERALIZATION_HELP, add_generalization_arguments
 from scarf_service.bench.quality import ABLATION_ROWS, TENANT, map_frames
+from scarf_service.bench.worlds import KINDS, WorldSequence, make_world
 from scarf_service.datasets.base import FrameRecord
 from scarf_service.eval.recon import recon_metrics, voxel_downsample
-from scarf_service.sim import worlds
 from scarf_service.sim.depth_errors import MODELS, corrupt_batches
-from scarf_service.sim.worlds import KINDS, WorldSequence, make_world
 
 THRESHOLD_M = 0.03
 BATCH_SIZE = 6

@@ -136,7 +136,7 @@ def uninformative(depth_gt: np.ndarray, rng: np.random.Generator | int) -> tuple
     D = np.asarray(depth_gt, np.float64)
     n = D.shape[0]
     s = np.exp(g.normal(0.0, 0.05, n))
-    share = g.uniform(0.02, 0.03, n)
+    share = np.asarray(g.uniform(0.02, 0.03, n))
     out = g.uniform(0.0, 1.0, D.shape) < share[:, None, None]
     gross = np.exp(g.choice([-1.0, 1.0], D.shape) * g.uniform(0.15, 0.7, D.shape))
     d = s[:, None, None] * D * (1.0 + 0.01 * g.normal(0.0, 1.0, D.shape)) * np.where(out, gross, 1.0)
@@ -155,10 +155,10 @@ def affine_warp(depth_gt: np.ndarray, rng: np.random.Generator | int) -> tuple[n
     n, h, w = D.shape
     s = np.exp(g.normal(0.0, 0.04, n))
     med = float(np.median(D[D > 0])) if np.any(D > 0) else 1.0
-    beta = g.normal(0.0, 0.02, n) * med
-    rms = g.uniform(0.01, 0.02, n)
+    beta = np.asarray(g.normal(0.0, 0.02, n)) * med
+    rms = np.asarray(g.uniform(0.01, 0.02, n))
     W = smooth_field(n, h, w, g, rms)
-    hole_share = g.uniform(0.05, 0.15, n)
+    hole_share = np.asarray(g.uniform(0.05, 0.15, n))
     holes = blob_mask(n, h, w, g, hole_share)
     d = s[:, None, None] * D * (1.0 + W) * (1.0 + 0.003 * g.normal(0.0, 1.0, D.shape)) + beta[:, None, None]
     with np.errstate(all="ignore"):

@@ -89,6 +89,8 @@ def test_drifted_map_is_corrected_by_a_trajectory_update(service: MapService, da
     assert err_drifted > 1.5 * err_truth  # the drift really hurts the map ...
     assert err_fixed <= 1.10 * err_truth  # ... and the update brings it within 10 % of mapping with true poses
     state = service.repo.get_state("default", drifted)
+    # every submap's frames moved relative to each other (drift): each was built again with the corrected poses
+    assert all(s.version >= 2 and not s.rebuilding and s.state == "done" for s in state.submaps.values())
     assert [lc.state for lc in state.loop_closures] == ["linked", "linked"], [lc.reason for lc in state.loop_closures]
     # the submaps now follow the corrected anchor poses: the TUM trajectory is the ground truth
     traj = dict((r.keyframe_id, T) for r, T in service.trajectory("default", drifted))

@@ -1,12 +1,11 @@
-"""The held-out worlds' own ray caster (``sim.worlds``): exact depth, determinism, documented ranges."""
+"""The held-out worlds' own ray caster (``bench.worlds``): exact depth, determinism, documented ranges."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from scarf_service.geometry.camera import Camera
-from scarf_service.sim.worlds import (
+from scarf_service.bench.worlds import (
     KINDS,
     Prim,
     Scene,
@@ -17,6 +16,7 @@ from scarf_service.sim.worlds import (
     render,
     texture_strength_for,
 )
+from scarf_service.geometry.camera import Camera
 
 CAM = Camera("pinhole", 41, 31, 30.0, 30.0, 20.0, 15.0)
 

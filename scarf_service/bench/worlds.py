@@ -250,11 +250,11 @@ def render(scene: Scene, camera: Camera, T_world_cam: np.ndarray, *, blur: float
     d = _rays(K, W, H, R)
     t, pid, face = cast(scene.prims, o, d)
     depth = np.where(np.isfinite(t) & (t <= scene.max_range), t, 0.0).reshape(H, W).astype(np.float32)
-    img = _shade(scene, o, d, t, pid, face).reshape(H, W, 3).astype(np.float32) * 255.0
+    img: np.ndarray = _shade(scene, o, d, t, pid, face).reshape(H, W, 3).astype(np.float32) * 255.0
     if blur > 0:  # optics: a slight blur against the aliasing of fine texture
-        img = cv2.GaussianBlur(img, (0, 0), blur)
+        img = np.asarray(cv2.GaussianBlur(img, (0, 0), blur), np.float32)
     if rng is not None and image_noise > 0:
-        img = img + rng.normal(0.0, image_noise, img.shape).astype(np.float32)
+        img = np.asarray(img + rng.normal(0.0, image_noise, img.shape), np.float32)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8), depth
 
 
