@@ -33,6 +33,9 @@ class MapConfig(BaseModel):
                                 "confidence marks depth that disagrees across views (nothing for an uninformative "
                                 "confidence); 'percentile' cuts confidence_percentile of every submap (the paper)")
     confidence_percentile: float = Field(25.0, ge=0, lt=100, description="the cut of confidence_filter 'percentile'")
+    speckle_filter: bool = Field(
+        True, description="drop isolated depth values (a pixel that none of its neighbours agrees with within 5 %): "
+                          "scattered gross errors that the confidence may not flag")
     scene_range_factor: float = Field(
         3.0, ge=0, le=100, description="where the range filter would remove most of a batch's depth (an open scene), "
                                        "it is widened to this multiple of the batch's median depth (at most "

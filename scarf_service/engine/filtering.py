@@ -130,17 +130,51 @@ def adaptive_confidence_threshold(confidence: np.ndarray, transfers: list[DepthT
     return thr, report
 
 
+SPECKLE_LOG_TOL = 0.05
+"""Neighbouring depths agree when their log ratio is within this (5 %: far above noise and the per-pixel change
+of a surface seen at 80 degrees incidence at processing resolution, far below a gross error)."""
+SPECKLE_MIN_AGREE = 2
+"""A pixel with at least 4 valid 8-neighbours is an isolated speckle when fewer than this many agree with it."""
+
+
+def speckles(depth: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Isolated depth values ``(N, h, w)`` bool: valid pixels with at least 4 valid 8-neighbours of which fewer
+    than ``SPECKLE_MIN_AGREE`` are within ``SPECKLE_LOG_TOL`` (log ratio) of them. Scattered gross errors of a
+    depth source (which its confidence may not flag) are such pixels; a surface, even at a depth edge, is not.
+    Each speckle would become a voxel of its own in the map. Vectorized over the 8 neighbour shifts."""
+    n, h, w = depth.shape
+    logd = np.zeros((n, h + 2, w + 2), np.float32)
+    ok = np.zeros((n, h + 2, w + 2), bool)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        logd[:, 1:-1, 1:-1] = np.where(valid, np.log(np.where(valid, depth, 1.0)), 0.0)
+    ok[:, 1:-1, 1:-1] = valid
+    centre = logd[:, 1:-1, 1:-1]
+    n_valid = np.zeros((n, h, w), np.int8)
+    n_agree = np.zeros((n, h, w), np.int8)
+    for dv in (-1, 0, 1):
+        for du in (-1, 0, 1):
+            if dv == 0 and du == 0:
+                continue
+            nb_ok = ok[:, 1 + dv:h + 1 + dv, 1 + du:w + 1 + du]
+            nb = logd[:, 1 + dv:h + 1 + dv, 1 + du:w + 1 + du]
+            n_valid += nb_ok
+            n_agree += nb_ok & (np.abs(nb - centre) <= SPECKLE_LOG_TOL)
+    return valid & (n_valid >= 4) & (n_agree < SPECKLE_MIN_AGREE)
+
+
 def filter_depth(depth: np.ndarray, confidence: np.ndarray, *,
                  percentile: float | None = DEFAULT_CONFIDENCE_PERCENTILE, d_max: float | None = None,
                  sky: np.ndarray | None = None, K: np.ndarray | None = None,
-                 T_world_cam: np.ndarray | None = None, report: dict | None = None) -> np.ndarray:
+                 T_world_cam: np.ndarray | None = None, report: dict | None = None,
+                 drop_speckles: bool = False) -> np.ndarray:
     """Pixels to keep ``(N, h, w)`` bool.
 
     Drops: confidence at or below the submap's threshold, depth <= 0, depth > ``d_max`` (metres, when
     given), ``sky`` (``(N, h, w)`` bool, True = sky), and non-finite depth or confidence. The threshold:
     ``percentile`` (0-100) of the positive confidences (see ``confidence_threshold``), or with
     ``percentile=None`` the adaptive threshold (``adaptive_confidence_threshold``, needs ``K`` ``(N, 3, 3)`` and
-    ``T_world_cam`` ``(N, 4, 4)``), chosen on the pixels that pass every other test. ``report``, when given, is
+    ``T_world_cam`` ``(N, 4, 4)``), chosen on the pixels that pass every other test. ``drop_speckles``: also drop
+    isolated depth values (``speckles``). ``report``, when given, is
     filled with what was cut: the threshold, the share of pixels it removed, the adaptive filter's evidence.
     """
     depth = np.asarray(depth)
@@ -160,6 +194,11 @@ def filter_depth(depth: np.ndarray, confidence: np.ndarray, *,
         if sky.shape != depth.shape:
             raise InvalidInputError(f"sky mask shape {sky.shape} does not match depth shape {depth.shape}")
         base &= ~sky.astype(bool, copy=False)
+    n_speckles = 0
+    if drop_speckles:
+        sp = speckles(depth, base)
+        n_speckles = int(sp.sum())
+        base &= ~sp
     info: dict
     if percentile is None:
         if K is None or T_world_cam is None:
@@ -174,7 +213,7 @@ def filter_depth(depth: np.ndarray, confidence: np.ndarray, *,
         valid = base & (confidence > thr)
     if report is not None:
         n_base = int(base.sum())
-        report.update(info, threshold=float(thr), kept=int(valid.sum()),
+        report.update(info, threshold=float(thr), kept=int(valid.sum()), speckles=n_speckles,
                       cut_share=float(1.0 - valid.sum() / n_base) if n_base else 0.0)
     return valid
 

@@ -237,7 +237,7 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
         pct = None if config.confidence_filter == "adaptive" else config.confidence_percentile
         valid = filter_depth(depth, prediction.confidence, percentile=pct,
                              d_max=d_max, sky=prediction.sky, K=K, T_world_cam=batch.T_world_cam,
-                             report=filter_report)
+                             report=filter_report, drop_speckles=config.speckle_filter)
     diagnostics: dict = {"depth": prediction.diagnostics, "d_max": d_max, "filter": filter_report}
     n = len(frames)
     scales = np.ones(n)

@@ -127,3 +127,23 @@ def test_adaptive_filter_cuts_noisy_depth_that_the_confidence_ranks(views: tuple
     valid = filter_depth(d, conf, percentile=None, K=K, T_world_cam=T, report=report)
     noisy = (sigma > 0.01) & (depth > 0)
     assert valid[noisy].mean() < 0.2 and valid[~noisy & (depth > 0)].mean() > 0.95, report
+
+
+def test_speckles_are_isolated_gross_errors_not_surfaces_or_edges(views: tuple) -> None:
+    """Scattered gross errors (the confidence says nothing about them) are found; a room's surfaces and depth
+    edges are not speckles."""
+    from scarf_service.engine.filtering import speckles
+
+    _, depth, K, T = views
+    rng = np.random.default_rng(6)
+    out = (rng.random(depth.shape) < 0.03) & (depth > 0)
+    d = np.where(out, depth * np.exp(rng.choice([-1.0, 1.0], depth.shape) * rng.uniform(0.15, 0.7, depth.shape)),
+                 depth).astype(np.float32)
+    sp = speckles(d, d > 0)
+    assert sp[out].mean() > 0.9
+    assert sp[~out & (depth > 0)].mean() < 0.005
+    assert not speckles(depth, depth > 0).any()  # exact depth of the room, edges and all: none
+    conf = np.where(d > 0, 1.0, 0.0).astype(np.float32)
+    report: dict = {}
+    kept = filter_depth(d, conf, percentile=None, K=K, T_world_cam=T, report=report, drop_speckles=True)
+    assert kept[out].mean() < 0.1 and report["speckles"] == int(sp.sum())
