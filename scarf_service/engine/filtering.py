@@ -25,14 +25,14 @@ DEFAULT_CONFIDENCE_PERCENTILE = 25.0
 #: the slices between consecutive cuts are tested one after another from the lowest.
 ADAPTIVE_CUTS: tuple[float, ...] = (0.5, 1.0, 2.0, 3.0, 5.0, 7.5, 10.0, 15.0, 20.0, 25.0, 30.0, 40.0, 50.0)
 #: A slice is cut when its inconsistency rate is at least this many times the rate of the upper half ...
-ADAPTIVE_RATE_RATIO = 2.0
-#: ... and at least this much above it (absolute share of pixels).
-ADAPTIVE_RATE_MARGIN = 0.05
+ADAPTIVE_RATE_RATIO = 1.5
+#: ... and above it by at least this many binomial standard errors of the slice (a difference, not chance) ...
+ADAPTIVE_RATE_SIGMAS = 3.0
 #: ... or when its median deviation from the other views is at least this many times the upper half's (a
 #: confidence that ranks noise levels: heteroscedastic depth, matching cost).
 ADAPTIVE_NOISE_RATIO = 1.3
-#: Fewest transferred pixels a slice needs for its rate to count (a smaller slice joins the next one).
-ADAPTIVE_MIN_SAMPLES = 200
+#: Fewest transferred pixels a slice needs to be judged (a smaller slice joins the next one).
+ADAPTIVE_MIN_SAMPLES = 100
 
 
 def _check_stack(name: str, a: np.ndarray) -> None:
@@ -79,9 +79,9 @@ def adaptive_confidence_threshold(confidence: np.ndarray, transfers: list[DepthT
     transferred pixel with its deviation ``|rho - median|`` from the other view and tagged inconsistent beyond
     ``consistency_tolerance``. The positive confidences are cut into slices at ``ADAPTIVE_CUTS`` percentiles;
     going up from the lowest, a slice is dropped while it is clearly worse than the pixels above the median
-    confidence: an inconsistency rate at least ``ADAPTIVE_RATE_RATIO`` times and ``ADAPTIVE_RATE_MARGIN`` above
-    theirs (gross errors), or a median deviation at least ``ADAPTIVE_NOISE_RATIO`` times theirs (noisier
-    depth). The first slice that is not worse stops the cut. So an uninformative confidence (constant, or
+    confidence: an inconsistency rate at least ``ADAPTIVE_RATE_RATIO`` times theirs and ``ADAPTIVE_RATE_SIGMAS``
+    binomial standard errors above it (gross errors), or a median deviation at least ``ADAPTIVE_NOISE_RATIO``
+    times theirs (noisier depth). The first slice that is not worse stops the cut. So an uninformative confidence (constant, or
     unrelated to the error) cuts nothing, a confidence that flags a few bad pixels cuts those few, and an
     informative one cuts as deep as it separates (at most the median). Returns (threshold: keep
     ``confidence > threshold``, report dict).
@@ -118,7 +118,8 @@ def adaptive_confidence_threshold(confidence: np.ndarray, transfers: list[DepthT
         dev = float(np.median(ds[start:end]))
         slices.append({"percentile": q, "threshold": float(hi), "inconsistent": rate, "deviation": dev,
                        "samples": int(end - start)})
-        gross = rate >= ADAPTIVE_RATE_RATIO * base and rate >= base + ADAPTIVE_RATE_MARGIN
+        se = np.sqrt(max(base * (1.0 - base), 1e-4) / (end - start))
+        gross = rate >= ADAPTIVE_RATE_RATIO * base and rate - base >= ADAPTIVE_RATE_SIGMAS * se
         noisier = dev >= ADAPTIVE_NOISE_RATIO * base_dev
         if not (gross or noisier):
             break
