@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from scarf_service.errors import InvalidInputError
+from scarf_service.geometry.projection import unproject_pixels
 
 MIN_Z = 1e-3
 """Transferred points nearer than this (m) to the target camera plane are ignored."""
@@ -97,8 +98,8 @@ def transfer_depth(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_
     flat = np.flatnonzero(grid & valid[i])
     v, u = np.divmod(flat, w)
     z = depth[i].reshape(-1)[flat].astype(np.float64)
-    Ki, Kj = K[i], K[j]
-    X = np.stack([(u - Ki[0, 2]) / Ki[0, 0] * z, (v - Ki[1, 2]) / Ki[1, 1] * z, z])  # (3, M) camera i
+    Kj = K[j]
+    X = unproject_pixels(np.stack([u, v], axis=1), z, K[i]).T  # (3, M) camera i
     R_ji = T[j, :3, :3].T @ T[i, :3, :3]
     t_ji = T[j, :3, :3].T @ (T[i, :3, 3] - T[j, :3, 3])
     P = R_ji @ X + t_ji[:, None]

@@ -81,9 +81,9 @@ def adaptive_confidence_threshold(confidence: np.ndarray, transfers: list[DepthT
     going up from the lowest, a slice is dropped while it is clearly worse than the pixels above the median
     confidence: an inconsistency rate at least ``ADAPTIVE_RATE_RATIO`` times theirs and ``ADAPTIVE_RATE_SIGMAS``
     binomial standard errors above it (gross errors), or a median deviation at least ``ADAPTIVE_NOISE_RATIO``
-    times theirs (noisier depth). The first slice that is not worse stops the cut. So an uninformative confidence (constant, or
-    unrelated to the error) cuts nothing, a confidence that flags a few bad pixels cuts those few, and an
-    informative one cuts as deep as it separates (at most the median). Returns (threshold: keep
+    times theirs (noisier depth). The first slice that is not worse stops the cut. So an uninformative
+    confidence (constant, or unrelated to the error) cuts nothing, a confidence that flags a few bad pixels cuts
+    those few, and an informative one cuts as deep as it separates (at most the median). Returns (threshold: keep
     ``confidence > threshold``, report dict).
     """
     c = np.asarray(confidence)

@@ -216,10 +216,11 @@ def _frame_match_counts(pairs: Sequence[PairMatches], n: int) -> dict[str, list[
     return out
 
 
-def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, depth_model: DepthModel,
+def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, depth_model: DepthModel | None,
                  matcher: Matcher | None, *, d_max: float | None = None,
                  prediction: DepthPrediction | None = None) -> Submap:
-    """Method steps 3-7 for one batch. ``prediction`` skips depth inference (it ran as its own job).
+    """Method steps 3-7 for one batch. ``prediction`` skips depth inference (it ran as its own job, or it is
+    a submap's stored depth); without one, ``depth_model`` is required.
 
     Returns a Submap whose points are in the anchor (middle) keyframe's camera frame.
     """
@@ -227,6 +228,8 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
     with timer.stage("prepare"):
         batch = prepare_batch(frames, config.processing_resolution)
     if prediction is None:
+        if depth_model is None:
+            raise InvalidInputError("build_submap needs a depth model or a depth prediction")
         with timer.stage("depth"):
             prediction = predict_depth(batch, depth_model, config.use_pose_input)
     depth = np.asarray(prediction.depth, np.float32)

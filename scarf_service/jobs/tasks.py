@@ -304,8 +304,7 @@ class JobRunner:
         else:
             pred, source, _, depth_timings = stored
             # with a prediction build_submap runs no depth model: none is passed
-            no_model: Any = None
-            sm = build_submap(srec.submap_id, frames, config, no_model, matcher, d_max=srec.d_max, prediction=pred)
+            sm = build_submap(srec.submap_id, frames, config, None, matcher, d_max=srec.d_max, prediction=pred)
             sm.timings.update(depth_timings)
         sm.diagnostics["depth_source"] = source
         return sm

@@ -90,7 +90,7 @@ def test_rebuild_after_a_trajectory_update_uses_the_corrected_poses(frames: list
     pred = stored_prediction(sm)
     np.testing.assert_allclose(pred.depth[sm.depth > 0] * np.repeat(sm.frame_scales, (sm.depth > 0).sum(axis=(1, 2))),
                                sm.depth[sm.depth > 0], rtol=1e-5)
-    again = build_submap("sm0", frames, cfg, None, SiftMatcher(), prediction=pred)  # type: ignore[arg-type]
+    again = build_submap("sm0", frames, cfg, None, SiftMatcher(), prediction=pred)
     fresh = build_submap("sm0", frames, cfg, UploadedDepth(), SiftMatcher())
     err_drift = np.mean(scene.distance_to_surface(sm.world_points()))
     err_again = np.mean(scene.distance_to_surface(again.world_points()))
