@@ -38,8 +38,8 @@ class MapConfig(BaseModel):
                           "scattered gross errors that the confidence may not flag")
     scene_range_factor: float = Field(
         3.0, ge=0, le=100, description="where the range filter would remove most of a batch's depth (an open scene), "
-                                       "it is widened to this multiple of the batch's median depth (at most "
-                                       "d_max_cap)")
+                                       "scale estimation uses depth up to this multiple of the batch's median "
+                                       "depth (at most d_max_cap); the map keeps the range filter")
     dense_correspondences: bool = Field(
         True, description="frame-scale optimization also uses correspondences from the depth itself (each frame's "
                           "depth transferred into its pair frames): frames on weak texture get a scale too")

@@ -114,9 +114,10 @@ def predict_depth(batch: PreparedBatch, model: DepthModel, use_pose_input: bool 
 
 
 def scene_range_limit(d_max: float | None, depth: np.ndarray, config: MapConfig) -> float | None:
-    """The range filter (m) for one batch: the selector's ``d_max`` (alpha times the keyframe spacing), unless it
-    would remove most of what the batch sees: then ``config.scene_range_factor`` times the batch's median depth,
-    at most ``config.d_max_cap``.
+    """The range (m) within which a batch's depth is used for scale estimation: the selector's ``d_max`` (alpha
+    times the keyframe spacing), unless it would remove most of what the batch sees: then
+    ``config.scene_range_factor`` times the batch's median depth, at most ``config.d_max_cap``. (The map's points
+    keep the selector's ``d_max``.)
 
     The spacing rule alone removes an open scene (buildings at 5-40 m seen from keyframes 0.3 m apart: d_max
     ~7 m) whole, matches included, so frame opt never runs. Indoors it stays as it is: widened there, the far
@@ -234,19 +235,25 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
             prediction = predict_depth(batch, depth_model, config.use_pose_input)
     depth = np.asarray(prediction.depth, np.float32)
     K = np.asarray(prediction.K, np.float64)
-    d_max = scene_range_limit(d_max, depth, config)
+    # the scale estimation may see farther than the map keeps: in an open scene the selector's range filter
+    # (alpha x keyframe spacing) removes every match, while the far points' absolute depth errors (several % of
+    # 20-40 m) do not belong in the map (measured on the held-out street: widening the map's range as well
+    # raised the mean error from 13.6 to 36 cm)
+    d_match = scene_range_limit(d_max, depth, config)
     with timer.stage("filter"):
         filter_report: dict = {}
         pct = None if config.confidence_filter == "adaptive" else config.confidence_percentile
-        valid = filter_depth(depth, prediction.confidence, percentile=pct,
-                             d_max=d_max, sky=prediction.sky, K=K, T_world_cam=batch.T_world_cam,
-                             report=filter_report, drop_speckles=config.speckle_filter)
-    diagnostics: dict = {"depth": prediction.diagnostics, "d_max": d_max, "filter": filter_report}
+        valid_match = filter_depth(depth, prediction.confidence, percentile=pct,
+                                   d_max=d_match, sky=prediction.sky, K=K, T_world_cam=batch.T_world_cam,
+                                   report=filter_report, drop_speckles=config.speckle_filter)
+        valid = valid_match if d_max is None or d_match == d_max else valid_match & (depth <= d_max)
+    diagnostics: dict = {"depth": prediction.diagnostics, "d_max": d_max, "d_max_scale": d_match,
+                         "filter": filter_report}
     n = len(frames)
     scales = np.ones(n)
     if config.frame_scale_opt and (matcher is not None or config.dense_correspondences):
         with timer.stage("matching"):
-            pair_matches, mstats = match_batch(batch, depth, valid, matcher, config)
+            pair_matches, mstats = match_batch(batch, depth, valid_match, matcher, config)
         diagnostics["matching"] = mstats
         with timer.stage("frame_opt"):
             # The depth backends all deliver metric depth (uploaded sensor depth, MVS on the SLAM poses, DA3
@@ -258,7 +265,7 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
 
             def solve(pm: list[PairMatches]) -> FrameScaleResult:
                 return optimize_frame_scales(
-                    depth, valid, K, batch.T_world_cam, pm, huber_k=config.huber_k,
+                    depth, valid_match, K, batch.T_world_cam, pm, huber_k=config.huber_k,
                     anchor=n // 2 if anchor_on and config.frame_scale_anchor_mode == "middle" else None,
                     mean_anchor=anchor_on and config.frame_scale_anchor_mode == "mean")
 
@@ -274,7 +281,7 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
                 previous = res.scales
                 rescaled = depth * previous[:, None, None].astype(np.float32)
                 dense_pairs = [(p.i, p.j) for p in pair_matches if p.kind == "dense"]
-                pair_matches = sparse + dense_pair_matches(batch, rescaled, valid, config, dense_pairs)
+                pair_matches = sparse + dense_pair_matches(batch, rescaled, valid_match, config, dense_pairs)
                 res = solve(pair_matches)
                 if np.max(np.abs(np.log(res.scales / previous))) < DENSE_SETTLED_LOG:
                     break
