@@ -28,7 +28,7 @@ from scarf_service.engine.resize import (
 )
 from scarf_service.engine.types import Frame, Submap
 from scarf_service.errors import InvalidInputError
-from scarf_service.geometry.se3 import invert_pose, transform_points, validate_pose
+from scarf_service.geometry.se3 import invert_pose, relative_pose, rotation_angle, transform_points, validate_pose
 
 OPEN_SCENE_SHARE = 0.5
 """A batch is an open scene when the selector's range filter would remove more than this share of its depth."""
@@ -347,14 +347,13 @@ def relative_pose_change(T_before: np.ndarray, T_now: np.ndarray, anchor: int) -
     """How much a batch's poses moved relative to its anchor frame: ``T_before``, ``T_now`` ``(N, 4, 4)``
     camera-to-world -> (largest change of a frame's position in the anchor frame (m), largest change of its
     rotation relative to the anchor (degrees)). A rigid move of the whole batch gives (0, 0)."""
-    def rel(T: np.ndarray) -> np.ndarray:
-        return np.einsum("ij,njk->nik", invert_pose(T[anchor]), T)
-
-    a, b = rel(np.asarray(T_before, np.float64)), rel(np.asarray(T_now, np.float64))
+    T_before = np.asarray(T_before, np.float64)
+    T_now = np.asarray(T_now, np.float64)
+    a = relative_pose(T_before[anchor], T_before)  # (N, 4, 4) T_anchor_cam before
+    b = relative_pose(T_now[anchor], T_now)
     dt = float(np.max(np.linalg.norm(a[:, :3, 3] - b[:, :3, 3], axis=1)))
-    R = np.einsum("nji,njk->nik", a[:, :3, :3], b[:, :3, :3])
-    cos = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
-    return dt, float(np.degrees(np.max(np.arccos(cos))))
+    dr = rotation_angle(np.swapaxes(a[:, :3, :3], -1, -2) @ b[:, :3, :3])
+    return dt, float(np.degrees(np.max(dr)))
 
 
 def needs_rebuild(sm: Submap, T_now: np.ndarray, config: MapConfig) -> bool:
