@@ -51,13 +51,14 @@ def build_repository(settings: Settings) -> MapRepository:
     return MapRepository(LocalStorage(settings.data_dir))
 
 
-def build_queue(settings: Settings) -> JobQueue:
-    """The embedded queue, or the Redis queue in distributed mode (``redis_url`` set)."""
+def build_queue(settings: Settings, *, api: bool = False) -> JobQueue:
+    """The embedded queue, or the Redis queue in distributed mode (``redis_url`` set). ``api``: for an API
+    process, whose calls fail fast (503) while Redis is unreachable instead of waiting for it."""
     if settings.embedded:
         return EmbeddedQueue(workers=settings.embedded_workers, retries=settings.job_retries)
-    from scarf_service.jobs.redis_queue import RedisQueue  # late: embedded mode needs no Redis client
+    from scarf_service.jobs.redis_queue import API_REDIS_RETRY_S, REDIS_RETRY_S, RedisQueue  # late: see above
 
-    return RedisQueue.from_settings(settings)
+    return RedisQueue.from_settings(settings, retry_s=API_REDIS_RETRY_S if api else REDIS_RETRY_S)
 
 
 def build_workers(settings: Settings, queue: JobQueue | None = None, bus: EventBus | None = None,
@@ -72,9 +73,11 @@ def build_workers(settings: Settings, queue: JobQueue | None = None, bus: EventB
     return Workers(settings, repo, queue, runner)
 
 
-def build(settings: Settings, queue: JobQueue | None = None, bus: EventBus | None = None) -> Components:
-    """The whole object graph; the service and the runner share one read model (and its submap cache)."""
-    w = build_workers(settings, queue, bus)
+def build(settings: Settings, queue: JobQueue | None = None, bus: EventBus | None = None, *,
+          api: bool = False) -> Components:
+    """The whole object graph; the service and the runner share one read model (and its submap cache).
+    ``api``: for an API process (see ``build_queue``)."""
+    w = build_workers(settings, queue or build_queue(settings, api=api), bus)
     service = MapService(w.repo, w.queue, settings, w.runner.reader, w.runner.fused)
     return Components(settings, w.repo, w.queue, w.runner, service)
 

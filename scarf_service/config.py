@@ -26,7 +26,7 @@ class Settings(BaseSettings):
     host: str = Field("127.0.0.1", description="bind address of `scarf serve`")
     port: int = Field(8000, ge=1, le=65535, description="port of `scarf serve`")
     redis_url: str | None = Field(None, description="Redis URL; unset = embedded mode (in-process workers)")
-    api_keys: str | None = Field(None, description='"tenant:key,tenant:key"; unset = open on loopback only')
+    api_keys: str | None = Field(None, repr=False, description='"tenant:key,tenant:key"; unset = open on loopback only')
     api_keys_file: Path | None = Field(None, description="file with one `tenant:key` a line")
     embedded_workers: int = Field(1, ge=0, le=64, description="worker threads in embedded mode")
     worker_kinds: str = Field("all", description="job kinds a worker takes: all, or a comma list")
@@ -42,6 +42,15 @@ class Settings(BaseSettings):
     job_timeout_s: float = Field(600.0, gt=0, description="a job running longer is considered lost")
     visibility_timeout_s: float = Field(60.0, gt=0, description="redelivery delay for unacknowledged jobs")
     job_retries: int = Field(3, ge=0, le=20, description="retries of a failing job before it is failed")
+    reconcile_interval_s: float = Field(30.0, ge=0, description="seconds between reconciliation passes (lost "
+                                        "jobs re-enqueued, transient failures retried); 0 = at start-up only")
+    min_free_bytes: int = Field(128 * 1024 * 1024, ge=0, description="free storage kept for processing: below "
+                                "it uploads get 507, readiness fails and transiently failed submaps wait")
+    tenant_max_maps: int = Field(1000, ge=0, description="maps per tenant (429 beyond); 0 = no limit")
+    tenant_max_keyframes: int = Field(0, ge=0, description="keyframes per tenant (429 beyond); 0 = no limit")
+    tenant_max_bytes: int = Field(0, ge=0, description="stored bytes per tenant (507 beyond); 0 = no limit")
+    worker_stale_s: float = Field(60.0, gt=0, description="distributed mode: readiness needs a worker heartbeat "
+                                  "younger than this")
 
     @field_validator("redis_url")
     @classmethod
@@ -86,7 +95,12 @@ class Settings(BaseSettings):
             except OSError as e:
                 raise ConfigError(f"SCARF_API_KEYS_FILE: cannot read {self.api_keys_file}: {e}") from e
             lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.startswith("#")]
-            keys.update(parse_api_keys(",".join(lines), source="SCARF_API_KEYS_FILE"))
+            from_file = parse_api_keys(",".join(lines), source="SCARF_API_KEYS_FILE")
+            clash = sorted({keys[k] for k in from_file if k in keys and keys[k] != from_file[k]})
+            if clash:
+                raise ConfigError(f"SCARF_API_KEYS_FILE gives a key of tenant(s) {clash} in SCARF_API_KEYS to "
+                                  "another tenant; every key must name one tenant")
+            keys.update(from_file)
         return keys
 
     def is_loopback(self) -> bool:
@@ -100,16 +114,22 @@ class Settings(BaseSettings):
 
 
 def parse_api_keys(text: str, source: str = "SCARF_API_KEYS") -> dict[str, str]:
-    """``"tenant:key,tenant:key"`` -> {key: tenant}. Raises ValueError naming ``source``."""
+    """``"tenant:key,tenant:key"`` -> {key: tenant}. Raises ValueError naming ``source`` and the entry's position,
+    never its text (an entry without its colon may be a bare key). One key given to two tenants is refused."""
     out: dict[str, str] = {}
-    for item in text.split(","):
+    for pos, item in enumerate(text.split(","), start=1):
         item = item.strip()
         if not item:
             continue
         tenant, sep, key = item.partition(":")
-        if not sep or not tenant.strip() or not key.strip():
-            raise ValueError(f"{source}: entries must be tenant:key, got {item.split(':')[0]!r}:…")
-        out[key.strip()] = tenant.strip()
+        tenant, key = tenant.strip(), key.strip()
+        if not sep or not tenant or not key:
+            raise ValueError(f"{source}: entry {pos} is not of the form tenant:key (its text is not shown: it may "
+                             "hold a secret)")
+        if key in out and out[key] != tenant:
+            raise ValueError(f"{source}: entry {pos} gives tenant {tenant!r} a key that tenant {out[key]!r} already "
+                             "has; every key must name one tenant")
+        out[key] = tenant
     return out
 
 

@@ -15,6 +15,15 @@ from scarf_service.geometry.camera import CAMERA_MODELS, Camera
 from scarf_service.geometry.se3 import QUAT_UNIT_TOL
 
 ID_PATTERN = r"^[A-Za-z0-9._-]{1,128}$"
+#: The plausible field of view of an uploaded camera, degrees, on each axis (``2 atan(size / 2f)``): a focal length
+#: outside it (e.g. fx = 1e-300, or millimetres sent as pixels) is refused.
+MIN_FOV_DEG = 1.0
+MAX_FOV_DEG = 170.0
+#: The principal point may lie at most this many image sizes outside the image (crops shift it a little).
+PRINCIPAL_POINT_MARGIN = 0.5
+#: The latest accepted keyframe timestamp, seconds (2100-01-01 UTC as Unix time): SLAM clocks count from boot
+#: or from the Unix epoch; anything later is a unit error (milli- or nanoseconds sent as seconds).
+MAX_TIMESTAMP_S = 4_102_444_800.0
 ID_RE = re.compile(ID_PATTERN)
 
 
@@ -47,6 +56,18 @@ class CameraIn(BaseModel):
     def _check(self) -> CameraIn:
         for k in ("fx", "fy", "cx", "cy"):
             _finite(getattr(self, k), f"camera.{k}")
+        for f, size, axis in ((self.fx, self.width, "fx"), (self.fy, self.height, "fy")):
+            fov = math.degrees(2.0 * math.atan(size / (2.0 * f)))
+            if not MIN_FOV_DEG <= fov <= MAX_FOV_DEG:
+                lo = size / (2.0 * math.tan(math.radians(MAX_FOV_DEG) / 2))
+                hi = size / (2.0 * math.tan(math.radians(MIN_FOV_DEG) / 2))
+                raise ValueError(f"camera.{axis} = {f:.6g} px gives a field of view of {fov:.3g} deg for {size} px; "
+                                 f"accepted: {MIN_FOV_DEG:g}-{MAX_FOV_DEG:g} deg ({axis} {lo:.4g}-{hi:.4g} px)")
+        m = PRINCIPAL_POINT_MARGIN
+        for c, size, axis in ((self.cx, self.width, "cx"), (self.cy, self.height, "cy")):
+            if not -m * size <= c <= (1 + m) * size:
+                raise ValueError(f"camera.{axis} = {c:.6g} px is far outside the {size} px image "
+                                 f"(accepted: {-m * size:g} to {(1 + m) * size:g})")
         Camera(**self.model_dump())  # model-specific checks (distortion length)
         return self
 
@@ -96,7 +117,9 @@ class KeyframeMeta(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    timestamp: float = Field(..., description="seconds")
+    timestamp: float = Field(..., ge=0, le=MAX_TIMESTAMP_S,
+                             description="seconds (from boot or the Unix epoch; at most 4102444800, year 2100)",
+                             examples=[1718000000.25])
     session: str = Field("default", description="SLAM session (sessions of one map build their own chains)")
     camera: CameraIn
     pose: PoseIn
@@ -193,6 +216,9 @@ class MapStatus(BaseModel):
     idle: bool
     jobs: JobCounts = Field(default_factory=JobCounts, description="what is queued and running for this map")
     last_error: str | None = None
+    stalled_submaps: list[str] = Field(
+        default_factory=list, description="submaps pending or processing with no job queued or running for them "
+                                          "(a lost queue); the next reconciliation pass re-enqueues them")
 
 
 class SubmapOut(BaseModel):
@@ -206,6 +232,9 @@ class SubmapOut(BaseModel):
     version: int
     timings: dict[str, float]
     error: str | None = None
+    failure: Literal["transient", "permanent"] | None = Field(
+        None, description="why a failed submap failed: transient (full disk, I/O; retried automatically once the "
+                          "cause is gone) or permanent (retried only by POST .../retry)")
     diagnostics: dict[str, Any] = Field(
         default_factory=dict,
         description="what the engine did to this submap: depth source, per-frame scales and whether each was "

@@ -19,7 +19,7 @@ from scarf_service.compose import build_workers
 from scarf_service.config import Settings
 from scarf_service.jobs.events import EventBus
 from scarf_service.jobs.kinds import parse_kinds
-from scarf_service.jobs.reconcile import reconcile
+from scarf_service.jobs.reconcile import Reconciler
 from scarf_service.jobs.redis_queue import RedisQueue
 
 log = logging.getLogger("scarf.worker")
@@ -50,11 +50,14 @@ def run_worker(settings: Settings, kinds: set[str] | str | None = None, threads:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    reconcile(parts.repo, queue)
+    reconciler = Reconciler(parts.repo, queue, settings.reconcile_interval_s, min_free_bytes=settings.min_free_bytes)
+    reconciler.run_pass()  # before consuming: what a crash lost is queued again first
     queue.start(parts.handler(), parts.on_failure(), kinds=wanted, threads=threads)
+    reconciler.start_periodic()
     log.info("scarf worker ready (pid %d, kinds %s, data_dir %s)", os.getpid(), ",".join(sorted(wanted)),
              settings.data_dir)
     while not stop.wait(1.0):
         pass
+    reconciler.stop()
     queue.stop(timeout=settings.job_timeout_s)
     return 0

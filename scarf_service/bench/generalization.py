@@ -141,7 +141,7 @@ def _service_outputs(work: Path, fused: bool) -> tuple[list[dict], np.ndarray | 
 
     settings = load_settings(data_dir=work / "data", redis_url=None, api_keys=None, api_keys_file=None)
     svc = build_service(settings)
-    maps = svc.list_maps(TENANT)
+    maps, _ = svc.list_maps(TENANT)
     if not maps:
         return [], None, 0.0
     map_id = maps[0].map_id

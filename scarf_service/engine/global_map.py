@@ -19,6 +19,7 @@ from scarf_service.errors import InvalidInputError
 
 #: Voxel index extent beyond which the packed int64 voxel key could overflow.
 _MAX_PACKED = 2**62
+MAX_WORLD_COORD_M = 1.0e6  # metres: map points beyond this from the world origin are dropped (a corrupt submap)
 
 
 class HasPoints(Protocol):
@@ -240,6 +241,7 @@ class _CacheEntry:
     points: np.ndarray  # (P, 3) float32 world
     lo: np.ndarray  # (3,) float64 bounds of points
     hi: np.ndarray
+    keep: np.ndarray | None = None  # (P,) bool: the submap's points kept (finite, inside the world bound); None all
 
 
 @dataclass
@@ -248,6 +250,27 @@ class AssemblyStats:
 
     transformed: list[str] = field(default_factory=list)
     reused: list[str] = field(default_factory=list)
+    dropped: dict[str, int] = field(default_factory=dict)  # submap id -> points left out (non-finite, out of bounds)
+
+
+def _world_entry(key: tuple, source: np.ndarray, p: np.ndarray, T: np.ndarray, scale: float) -> _CacheEntry:
+    """One submap's points (P, 3) in the world frame, without the non-finite ones and those beyond
+    ``MAX_WORLD_COORD_M`` (a stored submap with absurd intrinsics, pose or scale must not break the map)."""
+    if not (np.isfinite(T).all() and np.isfinite(scale) and scale > 0):
+        wp = np.zeros((0, 3), np.float32)
+        keep: np.ndarray | None = np.zeros(len(p), bool)
+    else:
+        with np.errstate(over="ignore", invalid="ignore"):
+            wp = transform_cloud(p, T, scale)
+            ok = np.asarray(np.isfinite(wp).all(axis=1) & (np.abs(wp) <= MAX_WORLD_COORD_M).all(axis=1), bool)
+        keep = None if bool(ok.all()) else ok
+        if keep is not None:
+            wp = wp[keep]
+    if len(wp):
+        lo, hi = wp.min(axis=0).astype(np.float64), wp.max(axis=0).astype(np.float64)
+    else:
+        lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    return _CacheEntry(key, source, wp, lo, hi, keep)
 
 
 class GlobalMapAssembler:
@@ -284,16 +307,14 @@ class GlobalMapAssembler:
             key = (T.tobytes(), float(scales[sid]), p.shape)
             entry = self._cache.get(sid)
             if entry is None or entry.key != key or entry.source is not sm.points:
-                wp = transform_cloud(p, T, float(scales[sid]))
-                if len(wp):
-                    lo, hi = wp.min(axis=0).astype(np.float64), wp.max(axis=0).astype(np.float64)
-                else:
-                    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
-                entry = _CacheEntry(key, sm.points, wp, lo, hi)
+                entry = _world_entry(key, sm.points, p, T, float(scales[sid]))
                 self._cache[sid] = entry
                 stats.transformed.append(sid)
             else:
                 stats.reused.append(sid)
+            if entry.keep is not None:
+                stats.dropped[sid] = int(len(entry.keep) - len(entry.points))
+                c, f = c[entry.keep], f[entry.keep]
             pts.append(entry.points)
             los.append(entry.lo)
             his.append(entry.hi)

@@ -117,7 +117,8 @@ class KeyframeSelector:
         dt = t - self._last_timestamp
         if dt < 0:
             return self._decision(False, f"refused: timestamp {t:.3f} s is earlier than the last "
-                                         f"keyframe's {self._last_timestamp:.3f} s")
+                                         f"keyframe's {self._last_timestamp:.3f} s (a session's clock only runs "
+                                         "forward: to restart it, upload under a new session name)")
         translation = float(np.linalg.norm(T[:3, 3] - self._last_pose[:3, 3]))
         angle = view_angle_deg(self._last_pose, T)
         if cfg.keyframe_selection == "all":

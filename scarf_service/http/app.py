@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import gc
 import logging
-import threading
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -19,7 +18,7 @@ from scarf_service.http import errors
 from scarf_service.http.middleware import RequestContextMiddleware
 from scarf_service.http.routes import events, keyframes, maps, ops, submaps, trajectory
 from scarf_service.jobs.events import EventBus
-from scarf_service.jobs.reconcile import reconcile
+from scarf_service.jobs.reconcile import Reconciler
 
 log = logging.getLogger("scarf.http")
 STATIC = Path(__file__).parent / "static"
@@ -31,18 +30,13 @@ submaps and the fused map as binary PLY. Poses are camera-to-world, OpenCV axes,
 `[qx, qy, qz, qw]`. Errors are `application/problem+json` (RFC 9457)."""
 
 
-def _reconcile(parts: compose.Components) -> None:
-    try:
-        reconcile(parts.repo, parts.queue)
-    except Exception:
-        log.exception("start-up reconciliation failed")
-
-
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     keys = settings.tenant_keys()
     bus = EventBus(settings.redis_url)
-    parts = compose.build(settings, bus=bus)
+    parts = compose.build(settings, bus=bus, api=True)
+    reconciler = Reconciler(parts.repo, parts.queue, settings.reconcile_interval_s,
+                            min_free_bytes=settings.min_free_bytes)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -52,15 +46,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         gc.freeze()
         if settings.embedded and settings.embedded_workers > 0:
             compose.start_workers(parts)
-        # work implied by stored state but not queued (a crash, a lost queue) is enqueued again; in a thread,
-        # so that the API answers at once
-        threading.Thread(target=_reconcile, args=(parts,), name="scarf-reconcile", daemon=True).start()
+        # work implied by stored state but not queued (a crash, a lost queue) is enqueued again, at start-up and
+        # then periodically; in a thread, so that the API answers at once
+        reconciler.start()
         if not settings.embedded:
             metrics.watch_fleet(parts.queue)
             bus.start_relay()  # events of every worker and API process reach this process's SSE clients
         log.info("scarf %s serving (mode=%s, data_dir=%s)", __version__,
                  "embedded" if settings.embedded else "distributed", settings.data_dir)
         yield
+        reconciler.stop()
         bus.stop()
         parts.queue.stop()
 
@@ -69,6 +64,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.service = parts.service
     app.state.components = parts
+    app.state.reconciler = reconciler
     app.state.events = bus
     app.state.tenant_keys = keys
     errors.install(app)

@@ -22,15 +22,16 @@ from scarf_service.errors import (
 )
 from scarf_service.http.multipart import PartTooLargeError, UnsupportedMediaError
 from scarf_service.io.images import ImageTooLargeError, UnsupportedFormatError
-from scarf_service.jobs.service import BackpressureError
+from scarf_service.jobs.quotas import QuotaExceededError
+from scarf_service.jobs.service import BackpressureError, PreconditionFailedError
 
 log = logging.getLogger("scarf.http")
 PROBLEM = "application/problem+json"
 
 _TITLES = {400: "Bad Request", 401: "Unauthorized", 404: "Not Found", 405: "Method Not Allowed",
-           409: "Conflict", 413: "Content Too Large", 415: "Unsupported Media Type",
-           422: "Unprocessable Content", 503: "Service Unavailable", 507: "Insufficient Storage",
-           500: "Internal Server Error"}
+           409: "Conflict", 412: "Precondition Failed", 413: "Content Too Large", 415: "Unsupported Media Type",
+           422: "Unprocessable Content", 429: "Too Many Requests", 503: "Service Unavailable",
+           507: "Insufficient Storage", 500: "Internal Server Error"}
 
 
 def problem(status: int, detail: str | None, request: Request | None = None,
@@ -50,6 +51,10 @@ def status_for(exc: Exception) -> int:
         return 404
     if isinstance(exc, ConflictError):
         return 409
+    if isinstance(exc, PreconditionFailedError):
+        return 412
+    if isinstance(exc, QuotaExceededError):
+        return 429
     if isinstance(exc, InvalidInputError):
         return 422
     if isinstance(exc, BackpressureError):
@@ -65,7 +70,8 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(ScarfError)
     async def _scarf(request: Request, exc: ScarfError) -> JSONResponse:
         status = status_for(exc)
-        headers = {"Retry-After": str(exc.retry_after)} if isinstance(exc, BackpressureError) else None
+        retry_after = getattr(exc, "retry_after", None)  # back-pressure, an unreachable queue
+        headers = {"Retry-After": str(retry_after)} if retry_after is not None and status == 503 else None
         return problem(status, str(exc), request, headers)
 
     @app.exception_handler(RequestValidationError)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import struct
+import zlib
 
 import numpy as np
 from PIL import Image
@@ -104,6 +105,82 @@ def image_size(data: bytes) -> tuple[int, int]:
         raise InvalidInputError(f"cannot read JPEG header: {e}") from None
 
 
+def verify_png(data: bytes, what: str = "image") -> None:
+    """Structural check of a whole PNG: every chunk complete with a matching CRC-32, IHDR first, at least one
+    IDAT, IEND last. Catches truncation and transport corruption without decoding (microseconds, not the
+    milliseconds of a decode). Raises InvalidInputError naming ``what``."""
+    n = len(data)
+    i = len(PNG_MAGIC)
+    first = True
+    seen_idat = False
+    while True:
+        if i + 12 > n:
+            raise InvalidInputError(f"{what}: truncated PNG (no IEND chunk)")
+        length = int.from_bytes(data[i:i + 4], "big")
+        ctype = data[i + 4:i + 8]
+        end = i + 12 + length
+        if length > 0x7FFFFFFF or end > n:
+            raise InvalidInputError(f"{what}: truncated PNG (chunk {ctype!r} runs past the end)")
+        crc = int.from_bytes(data[end - 4:end], "big")
+        if zlib.crc32(data[i + 4:end - 4]) != crc:
+            raise InvalidInputError(f"{what}: corrupt PNG (CRC mismatch in chunk {ctype!r})")
+        if first and ctype != b"IHDR":
+            raise InvalidInputError(f"{what}: corrupt PNG (first chunk is not IHDR)")
+        first = False
+        seen_idat |= ctype == b"IDAT"
+        i = end
+        if ctype == b"IEND":
+            break
+    if not seen_idat:
+        raise InvalidInputError(f"{what}: PNG without image data (no IDAT chunk)")
+
+
+def verify_jpeg(data: bytes, what: str = "image") -> None:
+    """Structural check of a whole JPEG: the marker segments up to the first start-of-scan are complete, a
+    frame header precedes it, scan data follows, and the file ends with the end-of-image marker (trailing
+    zero padding allowed). Catches truncation without decoding. Raises InvalidInputError naming ``what``."""
+    n = len(data)
+    i = 2
+    sof = False
+    while True:
+        if i + 4 > n:
+            raise InvalidInputError(f"{what}: truncated JPEG (ends before the image data)")
+        if data[i] != 0xFF:
+            raise InvalidInputError(f"{what}: corrupt JPEG (bad marker)")
+        marker = data[i + 1]
+        if marker == 0xFF:
+            i += 1
+            continue
+        if marker in (0x01, *range(0xD0, 0xD8)):
+            i += 2
+            continue
+        if marker == 0xD9:
+            raise InvalidInputError(f"{what}: corrupt JPEG (end of image before any scan)")
+        seg = int.from_bytes(data[i + 2:i + 4], "big")
+        if seg < 2 or i + 2 + seg > n:
+            raise InvalidInputError(f"{what}: truncated JPEG (segment runs past the end)")
+        sof |= marker in _JPEG_SOF
+        i += 2 + seg
+        if marker == 0xDA:
+            break
+    if not sof:
+        raise InvalidInputError(f"{what}: corrupt JPEG (no frame header before the scan)")
+    tail = data.rstrip(b"\x00")
+    if len(tail) < i + 2 or not tail.endswith(b"\xff\xd9"):
+        raise InvalidInputError(f"{what}: truncated JPEG (no end-of-image marker)")
+
+
+def verify_file(data: bytes, what: str) -> str:
+    """Sniff the format and check a PNG or JPEG structurally (``verify_png`` / ``verify_jpeg``; a .npy is checked
+    when decoded). Returns the format."""
+    fmt = sniff_format(data)
+    if fmt == "png":
+        verify_png(data, what)
+    elif fmt == "jpeg":
+        verify_jpeg(data, what)
+    return fmt
+
+
 def _npy_header(data: bytes) -> tuple[tuple[int, ...], bool, np.dtype]:
     try:
         f = io.BytesIO(data)
@@ -157,6 +234,7 @@ def decode_depth(data: bytes, depth_scale: float = 1000.0) -> np.ndarray:
             raise InvalidInputError(f"depth .npy must be 2-D float, got {arr.dtype} {arr.shape}")
         d = arr.astype(np.float32)
     elif fmt == "png":
+        verify_png(data, "depth")
         try:
             with Image.open(io.BytesIO(data)) as im:
                 raw = np.asarray(im)
@@ -178,13 +256,20 @@ def decode_confidence(data: bytes) -> np.ndarray:
     """float32 .npy or 8/16-bit PNG -> (H, W) float32 (PNG values scaled to [0, 1])."""
     fmt = sniff_format(data)
     if fmt == "npy":
-        arr = np.load(io.BytesIO(data), allow_pickle=False)
+        try:
+            arr = np.load(io.BytesIO(data), allow_pickle=False)
+        except Exception as e:  # truncated or malformed: numpy raises ValueError, EOFError, OSError
+            raise InvalidInputError(f"cannot read confidence .npy: {e}") from None
         if arr.ndim != 2 or arr.dtype.kind not in "fiu":
             raise InvalidInputError(f"confidence .npy must be 2-D numeric, got {arr.dtype} {arr.shape}")
         c = arr.astype(np.float32)
     elif fmt == "png":
-        with Image.open(io.BytesIO(data)) as im:
-            raw = np.asarray(im)
+        verify_png(data, "confidence")
+        try:
+            with Image.open(io.BytesIO(data)) as im:
+                raw = np.asarray(im)
+        except Exception as e:
+            raise InvalidInputError(f"cannot decode confidence PNG: {e}") from None
         if raw.ndim != 2:
             raise InvalidInputError("confidence PNG must be single-channel")
         c = raw.astype(np.float32) / (65535.0 if raw.dtype == np.uint16 else 255.0)

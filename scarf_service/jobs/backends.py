@@ -38,3 +38,20 @@ def depth_model_for(settings: Settings, requested: str, has_uploaded_depth: bool
 def matcher_for(settings: Settings, name: str) -> Matcher:
     return create_matcher(name, lightglue_weights=settings.lightglue_weights,
                           device="cpu" if settings.device == "auto" else settings.device)
+
+
+def weights_problems(settings: Settings) -> dict[str, str]:
+    """Configured model weights that cannot be used: {setting: "error: why"} (empty when every configured
+    directory holds its files; an unset one is not a problem: that backend is just unavailable)."""
+    from scarf_service.engine.depth.da3 import CONFIG_FILE, WEIGHTS_FILE  # late: torch
+    from scarf_service.engine.matching.lightglue import DISK_FILE, LIGHTGLUE_FILE
+
+    out: dict[str, str] = {}
+    for name, path, files in (("da3_weights", settings.da3_weights, (CONFIG_FILE, WEIGHTS_FILE)),
+                              ("lightglue_weights", settings.lightglue_weights, (DISK_FILE, LIGHTGLUE_FILE))):
+        if path is None:
+            continue
+        missing = [f for f in files if not (path / f).is_file()]
+        if missing:
+            out[name] = f"error: SCARF_{name.upper()}={path} lacks {', '.join(missing)}"
+    return out

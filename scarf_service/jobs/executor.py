@@ -64,7 +64,12 @@ class JobExecutor:
         self._caught: tuple[type[BaseException], ...] = (Exception, *interrupts)  # interrupts: e.g. a time limit
 
     def run_once(self, job: Job, can_retry: bool) -> bool:
-        """Run ``job`` once. True when it is finished (done, or failed for good after ``on_failure``)."""
+        """Run ``job`` once. True when it is finished (done, or failed for good after ``on_failure``).
+
+        False when it is to run again: it failed with retries left, or it failed for good but recording that
+        failed too (``on_failure`` raised, e.g. a full disk): the job then stays outstanding and runs again
+        after a back-off, so a failure is never lost and a job that works once the cause is gone completes.
+        Never raises for an exception of the job or of ``on_failure``."""
         self.runlog.started(job)
         token = job_id_var.set(job.job_id)
         t0 = time.perf_counter()
@@ -79,7 +84,12 @@ class JobExecutor:
             else:
                 outcome = "failed"
                 log.error("job %s (%s) failed for good: %s", job.job_id, job.kind, e, exc_info=True)
-                self.on_failure(job, e)
+                try:
+                    self.on_failure(job, e)
+                except Exception as record_error:
+                    outcome = "retries"
+                    log.error("job %s (%s): recording its failure failed (%s); it runs again later",
+                              job.job_id, job.kind, record_error)
         finally:
             job_id_var.reset(token)
             self.runlog.ended(job, outcome, time.perf_counter() - t0, outcome != "retries")
@@ -92,8 +102,10 @@ class JobExecutor:
     def run_in_place(self, job: Job) -> None:
         """Run ``job`` until it is finished, retrying in place with back-off (map-lane jobs: the jobs behind
         it in its lane wait)."""
-        for attempt in range(self.retries + 1):
+        attempt = 0
+        while True:  # beyond the retries only while recording the failure fails (``run_once``)
             job.attempt = attempt
             if self.run_once(job, can_retry=attempt < self.retries):
                 return
-            time.sleep(self.retry_delay(attempt + 1))
+            attempt += 1
+            time.sleep(self.retry_delay(attempt))

@@ -12,6 +12,7 @@ the same ``executor.JobExecutor``, so they give the same guarantees to the job c
 from __future__ import annotations
 
 import contextlib
+import logging
 import queue
 import threading
 import time
@@ -26,6 +27,7 @@ from scarf_service.jobs.kinds import JOB_KINDS, MAP, parse_kinds
 __all__ = ["EmbeddedQueue", "FailureHandler", "Job", "JobHandler", "JobQueue", "backoff_delay",
            "counted_failures", "instrumented", "parse_kinds"]
 
+log = logging.getLogger("scarf.jobs")
 MapJobCounts = dict[str, dict[str, int]]  # {"queued": {kind: n}, "running": {kind: n}}
 LANE = "lane"  # the kind of the token that makes a worker drain a map's lane (embedded queue)
 POLL_S = 0.1  # how long an idle embedded worker waits on its queue before checking for stop
@@ -68,6 +70,10 @@ class JobQueue(ABC):
     @abstractmethod
     def healthy(self) -> bool:
         """Whether the queue can take jobs (distributed: Redis answers)."""
+
+    @abstractmethod
+    def live_workers(self) -> int:
+        """Worker threads (embedded) or worker processes (distributed: heartbeating) consuming now."""
 
     @abstractmethod
     def outstanding(self, tenant: str, map_id: str) -> list[Job]:
@@ -167,6 +173,9 @@ class EmbeddedQueue(JobQueue):
     def healthy(self) -> bool:
         return True  # in-process: nothing to reach
 
+    def live_workers(self) -> int:
+        return sum(t.is_alive() for t in self._threads)
+
     def record_stages(self, timings: dict[str, float]) -> None:
         """Nothing to share: this process's stage histogram is the fleet's (``tasks.observe_stages``)."""
 
@@ -204,20 +213,29 @@ class EmbeddedQueue(JobQueue):
         return wait_until(idle, timeout, JOIN_POLL_S)
 
     def _loop(self) -> None:
+        """A worker thread: it survives anything a job, its bookkeeping or its failure handler raises."""
         while not self._stop.is_set():
             try:
-                due, seq, job = self._q.get(timeout=POLL_S)
-            except queue.Empty:
-                continue
-            wait = due - time.monotonic()
-            if wait > 0:  # delayed retry not due yet: put it back
-                self._q.put((due, seq, job))
-                time.sleep(min(wait, 0.05))
-                continue
-            if job.kind == LANE:
-                self._drain((job.tenant, job.map_id))
-            else:
-                self._run(job)
+                self._step()
+            except Exception:
+                log.exception("embedded worker: unexpected error (the worker goes on)")
+                time.sleep(POLL_S)
+
+    def _step(self) -> None:
+        """Take one due item off the queue and run it (a job, or a map lane to drain)."""
+        try:
+            due, seq, job = self._q.get(timeout=POLL_S)
+        except queue.Empty:
+            return
+        wait = due - time.monotonic()
+        if wait > 0:  # delayed retry not due yet: put it back
+            self._q.put((due, seq, job))
+            time.sleep(min(wait, 0.05))
+            return
+        if job.kind == LANE:
+            self._drain((job.tenant, job.map_id))
+        else:
+            self._run(job)
 
     def _run(self, job: Job) -> None:
         """One run of a job; a failed one with retries left comes back after its back-off."""

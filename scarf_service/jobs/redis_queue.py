@@ -39,6 +39,7 @@ from dramatiq.errors import BrokerConnectionError
 from dramatiq.middleware import CurrentMessage, Retries, ShutdownNotifications, TimeLimit, TimeLimitExceeded
 
 from scarf_service.config import Settings
+from scarf_service.errors import BackendUnavailableError
 from scarf_service.jobs.executor import MAX_BACKOFF_S, JobExecutor, Outcome, wait_until
 from scarf_service.jobs.job import FailureHandler, Job, JobHandler
 from scarf_service.jobs.kinds import ASSEMBLE, DEPTH, JOB_KINDS, MAP, SUBMAP
@@ -50,6 +51,9 @@ log = logging.getLogger("scarf.jobs.redis")
 PRIORITY = {MAP: 0, SUBMAP: 10, DEPTH: 20, ASSEMBLE: 30}
 #: How long a Redis call is retried while the server is unreachable (a restart) before it fails.
 REDIS_RETRY_S = 60.0
+#: ... in an API process, which answers 503 (``QueueUnavailableError``) rather than hold a request that long.
+API_REDIS_RETRY_S = 1.0
+QUEUE_RETRY_AFTER_S = 5  # Retry-After of that 503
 ORDER_LOG_MAX = 10_000  # entries kept in a map's order log
 WAITS_MAX = 10_000  # enqueue->start samples kept
 #: Longest sleep (ms) of an idle consumer between polls of its queue: the Redis broker polls rather than blocks,
@@ -80,8 +84,10 @@ class RedisQueue(JobQueue):
     """Jobs in Redis through Dramatiq. The API enqueues; ``scarf worker`` processes call ``start``."""
 
     def __init__(self, url: str, visibility_timeout_s: float = 60.0, retries: int = 3, *,
-                 namespace: str = "scarf", job_timeout_s: float = 600.0, backoff_s: float = 0.5) -> None:
+                 namespace: str = "scarf", job_timeout_s: float = 600.0, backoff_s: float = 0.5,
+                 retry_s: float = REDIS_RETRY_S) -> None:
         self.url = url
+        self.retry_s = retry_s
         self.ns = namespace
         self.visibility_timeout_s = float(visibility_timeout_s)
         self.retries = retries
@@ -111,25 +117,29 @@ class RedisQueue(JobQueue):
         self._host = socket.gethostname()
 
     @classmethod
-    def from_settings(cls, settings: Settings, namespace: str = "scarf") -> RedisQueue:
+    def from_settings(cls, settings: Settings, namespace: str = "scarf", retry_s: float = REDIS_RETRY_S
+                      ) -> RedisQueue:
+        """``retry_s``: how long a call waits for an unreachable Redis (``API_REDIS_RETRY_S`` in API processes)."""
         return cls(settings.redis_url or "", visibility_timeout_s=settings.visibility_timeout_s,
-                   retries=settings.job_retries, namespace=namespace, job_timeout_s=settings.job_timeout_s)
+                   retries=settings.job_retries, namespace=namespace, job_timeout_s=settings.job_timeout_s,
+                   retry_s=retry_s)
 
     # -- keys and resilience -----------------------------------------------------------------------
     def _k(self, *parts: str) -> str:
         return ":".join((self.ns, *parts))
 
     def _retrying(self, fn: Callable[[], Any]) -> Any:
-        """Run ``fn``; while Redis is unreachable (restarting) retry with back-off for ``REDIS_RETRY_S``.
+        """Run ``fn``; while Redis is unreachable (restarting) retry with back-off for ``retry_s``, then raise
+        ``QueueUnavailableError``.
         (Redis replies are ``Any``: redis-py types its sync and async clients' replies as one union.)"""
-        t_end = time.monotonic() + REDIS_RETRY_S
+        t_end = time.monotonic() + self.retry_s
         delay = 0.1
         while True:
             try:
                 return fn()
             except (redis.ConnectionError, redis.TimeoutError, BrokerConnectionError) as e:
-                if time.monotonic() > t_end:
-                    raise
+                if time.monotonic() + delay > t_end:
+                    raise QueueUnavailableError(f"the job queue (Redis) is unreachable: {e}") from e
                 log.warning("redis unreachable (%s); retrying in %.1fs", e, delay)
                 time.sleep(delay)
                 delay = min(2.0, delay * 2)
@@ -260,6 +270,14 @@ class RedisQueue(JobQueue):
     def running_jobs(self) -> list[dict[str, Any]]:
         """Every job running now, with who runs it: kind, job_id, tenant, map_id, pid, host, started_at."""
         return [{"kind": k, "job_id": jid, **e} for k, v in self._running_entries().items() for jid, e in v.items()]
+
+    def live_workers(self, stale_s: float | None = None) -> int:
+        """Worker processes whose consumer heartbeat is younger than ``stale_s`` (default: the visibility
+        timeout)."""
+        window_ms = (self.visibility_timeout_s if stale_s is None else stale_s) * 1000
+        beats: Any = self._retrying(lambda: self.client.zrangebyscore(
+            f"{self.broker.namespace}:{DRAMATIQ_HEARTBEATS}", time.time() * 1000 - window_ms, "+inf"))
+        return len(beats)
 
     def healthy(self) -> bool:
         try:
@@ -394,8 +412,15 @@ class RedisQueue(JobQueue):
         msg = CurrentMessage.get_current_message()
         job.attempt = int(msg.options.get("retries", 0)) if msg is not None else 0
         assert self._executor is not None
-        if not self._executor.run_once(job, can_retry=job.attempt < self.retries):
+        can_retry = job.attempt < self.retries
+        if self._executor.run_once(job, can_retry=can_retry):
+            return
+        if can_retry:
             raise JobRetryError(f"job {job.job_id} ({job.kind}) failed; retrying")
+        # failed for good, but recording the failure failed too: Dramatiq has no retry left, so the job goes
+        # back as a new message after the longest back-off (it stays outstanding meanwhile)
+        self._retrying(lambda: self._actors[job.kind].send_with_options(
+            args=(data,), delay=int(MAX_BACKOFF_S * 1000)))
 
     def _drain(self, tenant: str, map_id: str) -> None:
         """Actor of the map queue: run the map's lane in order while holding its lock."""
@@ -446,6 +471,13 @@ class RedisQueue(JobQueue):
         self._retrying(lambda: log_event("start"))
         self._executor.run_in_place(job)
         self._retrying(lambda: log_event("end"))
+
+
+class QueueUnavailableError(BackendUnavailableError, redis.ConnectionError):
+    """Redis stayed unreachable for the retry window (HTTP 503 with Retry-After; still a redis ConnectionError
+    for the callers that handle those)."""
+
+    retry_after = QUEUE_RETRY_AFTER_S
 
 
 class JobRetryError(Exception):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import errno
 import hashlib
@@ -35,6 +36,7 @@ from scarf_service.io.images import (
     decode_confidence,
     decode_depth,
     sniff_format,
+    verify_file,
 )
 from scarf_service.io.ply import ply_bytes
 from scarf_service.io.trajectory import format_tum
@@ -42,7 +44,9 @@ from scarf_service.jobs.fused import DEFAULT_CONFIDENCE_PERCENTILE, DEFAULT_VOXE
 from scarf_service.jobs.kinds import DEPTH, MAP, SUBMAP
 from scarf_service.jobs.payloads import MapPayload, SubmapPayload, new_job
 from scarf_service.jobs.queue import Job, JobQueue
+from scarf_service.jobs.quotas import Limits, TenantQuotas
 from scarf_service.jobs.reads import MapReader, current_pose
+from scarf_service.jobs.reconcile import has_room, reconcile_map, retry_failed, stalled_submaps
 from scarf_service.schemas import (
     JobCounts,
     KeyframeCounts,
@@ -67,6 +71,29 @@ from scarf_service.storage.repository import CONFIDENCE_BLOB, DEPTH_BLOB, MapRep
 
 log = logging.getLogger("scarf.service")
 BACKPRESSURE_RETRY_S = 5  # Retry-After of a 503 when the work queue is full
+DEFAULT_PAGE = 100  # maps per page of the map list
+MAX_PAGE = 1000
+
+
+def encode_cursor(created_at: float, map_id: str) -> str:
+    """An opaque page cursor: the (created_at, map_id) of the last map of a page."""
+    return base64.urlsafe_b64encode(json.dumps([created_at, map_id]).encode()).decode().rstrip("=")
+
+
+def decode_cursor(cursor: str) -> tuple[float, str]:
+    """Inverse of ``encode_cursor``; InvalidInputError for anything else."""
+    try:
+        created_at, map_id = json.loads(base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)))
+        return float(created_at), str(map_id)
+    except Exception:
+        raise InvalidInputError("cursor is not one this server returned") from None
+
+
+REPLACE_HINT = "to replace a keyframe whose submaps failed, send it with If-Match: the ETag of GET keyframe"
+
+
+class PreconditionFailedError(ScarfError):
+    """An ``If-Match`` that does not match the stored keyframe (HTTP 412)."""
 
 
 class BackpressureError(ScarfError):
@@ -98,6 +125,8 @@ class MapService:
         self.reader = reader
         self.fused = fused
         self._configs: dict[tuple[str, str], tuple[MapRecord, MapConfig]] = {}
+        self.quotas = TenantQuotas(repo, Limits(settings.tenant_max_maps, settings.tenant_max_keyframes,
+                                                settings.tenant_max_bytes))
 
     # -- maps -------------------------------------------------------------------------------------
     def create_map(self, tenant: str, name: str | None, config: dict[str, Any]) -> MapRecord:
@@ -105,14 +134,29 @@ class MapService:
             cfg = MapConfig(**config)
         except ValidationError as e:
             raise _config_error(e) from None
+        self.quotas.check_map(tenant)
+        self._check_free_space()
         rec = MapRecord(map_id="m-" + uuid.uuid4().hex[:12], tenant=tenant, name=name,
                         config=cfg.model_dump(exclude_unset=False), created_at=time.time())
         self.repo.put_state(tenant, rec.map_id, MapState())
         self.repo.put_map(rec)
+        self.quotas.accepted(tenant, maps=1)
         return rec
 
-    def list_maps(self, tenant: str) -> list[MapStatus]:
-        return [self.status(tenant, m.map_id) for m in self.repo.list_maps(tenant)]
+    def list_maps(self, tenant: str, limit: int = DEFAULT_PAGE, cursor: str | None = None
+                  ) -> tuple[list[MapStatus], str | None]:
+        """One page of the tenant's maps, oldest first: up to ``limit`` after ``cursor`` (from the previous page).
+        Returns (maps, the cursor of the next page or None at the end)."""
+        recs = self.repo.list_maps(tenant)  # by created_at
+        keys = [(r.created_at, r.map_id) for r in recs]
+        start = 0
+        if cursor:
+            after = decode_cursor(cursor)
+            start = next((i for i, k in enumerate(keys) if k > after), len(keys))
+        page = recs[start:start + limit]
+        more = start + limit < len(recs)
+        nxt = encode_cursor(page[-1].created_at, page[-1].map_id) if page and more else None
+        return [self.status(tenant, m.map_id) for m in page], nxt
 
     def status(self, tenant: str, map_id: str) -> MapStatus:
         rec = self.repo.get_map(tenant, map_id)
@@ -124,11 +168,14 @@ class MapService:
         busy = any(jobs["queued"].values()) or any(jobs["running"].values()) \
             or (tenant, map_id) in self.queue.busy_maps()
         idle = not busy and counts["pending"] == 0 and counts["processing"] == 0
+        stalled = stalled_submaps(st, self.queue.outstanding(tenant, map_id)) \
+            if counts["pending"] or counts["processing"] else []
         return MapStatus(
             map_id=map_id, name=rec.name, config=rec.config, created_at=rec.created_at,
             keyframes=KeyframeCounts(received=st.keyframes_received, selected=st.keyframes_selected),
             submaps=SubmapCounts(total=len(st.submaps), **counts), map_version=st.map_version,
             trajectory_version=st.trajectory_version, idle=idle, jobs=JobCounts(**jobs), last_error=st.last_error,
+            stalled_submaps=stalled,
         )
 
     def delete_map(self, tenant: str, map_id: str) -> None:
@@ -142,10 +189,46 @@ class MapService:
         """Validate, store durably, select, batch, enqueue. Idempotent for identical content."""
         check_id(keyframe_id, "keyframe_id")
         config = self._map_config(tenant, map_id)
+        blobs, fmt, content_hash = self._validated_blobs(meta, image, depth, confidence)
+        nbytes = sum(len(b) for b in blobs.values())
+        self._check_free_space()
+        # one upload of a map at a time (across processes): the existence check, the selection and the store see
+        # one state, and no blob is overwritten by a concurrent upload of the same id that then loses with a 409
+        with self.repo.map_lock(tenant, map_id):
+            state = self.repo.get_state_for_update(tenant, map_id)
+            existing = self._existing(tenant, map_id, keyframe_id, content_hash, state)
+            if existing is not None:
+                return UploadResult(False, existing)
+            self.quotas.check_upload(tenant, nbytes)  # (a re-send of a stored keyframe is not refused)
+            if self.queue.pending(DEPTH) + self.queue.pending(SUBMAP) >= self.settings.max_queue_depth:
+                raise BackpressureError(retry_after=BACKPRESSURE_RETRY_S)
+            try:
+                res, jobs = self._store_keyframe(tenant, map_id, keyframe_id, meta, config, blobs, fmt, content_hash,
+                                                 depth is not None, confidence is not None, state)
+            except BaseException as e:
+                # nothing half-stored: the keyframe's folder goes (meta.json may have been written before a
+                # failing state write), the state was not replaced, no job was enqueued
+                with contextlib.suppress(OSError):
+                    self.repo.delete_keyframe(tenant, map_id, keyframe_id)
+                if isinstance(e, OSError) and not isinstance(e, StorageError):
+                    msg = "storage is full (no space left on device)" if e.errno == errno.ENOSPC \
+                        else f"cannot store keyframe: {e.strerror}"
+                    raise StorageError(msg) from e
+                raise
+        for j in jobs:
+            self.queue.enqueue(j)
+        self.quotas.accepted(tenant, keyframes=1, nbytes=nbytes)
+        return res
+
+    def _validated_blobs(self, meta: KeyframeMeta, image: bytes, depth: bytes | None, confidence: bytes | None
+                         ) -> tuple[dict[str, bytes], str, str]:
+        """Every part checked before anything is stored (format, pixel limits, sizes against the camera, image
+        integrity, depth and confidence decoded). Returns (blobs by name, image format, content hash)."""
         fmt = sniff_format(image)
         if fmt not in ("png", "jpeg"):
             raise UnsupportedFormatError("image must be PNG or JPEG")
         w, h = check_pixels(image, self.settings.max_image_pixels, "image")
+        verify_file(image, "image")  # truncated or corrupt: refused before anything is stored
         cam = meta.camera
         if (w, h) != (cam.width, cam.height):
             raise InvalidInputError(f"image is {w}x{h} but camera says {cam.width}x{cam.height}")
@@ -166,32 +249,56 @@ class MapService:
         for k in sorted(blobs):
             hasher.update(k.encode())
             hasher.update(hashlib.sha256(blobs[k]).digest())
-        content_hash = hasher.hexdigest()
-        # one upload of a map at a time (across processes): the existence check, the selection and the store see
-        # one state, and no blob is overwritten by a concurrent upload of the same id that then loses with a 409
+        return blobs, fmt, hasher.hexdigest()
+
+    def _check_free_space(self) -> None:
+        """507 while storage has less than ``min_free_bytes`` free: the rest is kept for processing (submaps,
+        the fused map), so that a full disk never fails work already accepted."""
+        if self.settings.min_free_bytes and self.repo.storage.free_bytes() < self.settings.min_free_bytes:
+            raise StorageError(f"storage is nearly full (less than {self.settings.min_free_bytes} bytes free, "
+                               "SCARF_MIN_FREE_BYTES, kept for processing); retry when space is freed")
+
+    def replace_keyframe(self, tenant: str, map_id: str, keyframe_id: str, if_match: str, meta: KeyframeMeta,
+                         image: bytes, depth: bytes | None = None, confidence: bytes | None = None
+                         ) -> UploadResult:
+        """Overwrite a stored keyframe (``If-Match``: its ETag, the quoted content hash, or ``*``) whose every
+        submap has failed, or that is in no submap yet: its blobs and metadata are replaced, its selection kept,
+        and its failed submaps retried (their depth predicted again). A repeat of the same replacement is a
+        no-op (200). Anything else: 409 (in a submap that is not failed) or 412 (the ETag does not match)."""
+        check_id(keyframe_id, "keyframe_id")
+        blobs, fmt, content_hash = self._validated_blobs(meta, image, depth, confidence)
         with self.repo.map_lock(tenant, map_id):
             state = self.repo.get_state_for_update(tenant, map_id)
-            existing = self._existing(tenant, map_id, keyframe_id, content_hash, state)
-            if existing is not None:
-                return UploadResult(False, existing)
-            if self.queue.pending(DEPTH) + self.queue.pending(SUBMAP) >= self.settings.max_queue_depth:
-                raise BackpressureError(retry_after=BACKPRESSURE_RETRY_S)
-            try:
-                res, jobs = self._store_keyframe(tenant, map_id, keyframe_id, meta, config, blobs, fmt, content_hash,
-                                                 depth is not None, confidence is not None, state)
-            except BaseException as e:
-                # nothing half-stored: the keyframe's folder goes (meta.json may have been written before a
-                # failing state write), the state was not replaced, no job was enqueued
-                with contextlib.suppress(OSError):
-                    self.repo.delete_keyframe(tenant, map_id, keyframe_id)
-                if isinstance(e, OSError) and not isinstance(e, StorageError):
-                    msg = "storage is full (no space left on device)" if e.errno == errno.ENOSPC \
-                        else f"cannot store keyframe: {e.strerror}"
-                    raise StorageError(msg) from e
-                raise
-        for j in jobs:
-            self.queue.enqueue(j)
-        return res
+            old = self.repo.get_keyframe(tenant, map_id, keyframe_id)
+            if old.content_hash == content_hash:
+                return UploadResult(False, self._out(old))
+            if if_match.strip() not in ("*", f'"{old.content_hash}"'):
+                raise PreconditionFailedError(f"keyframe {keyframe_id!r} has ETag \"{old.content_hash}\", not "
+                                              f"{if_match.strip()}")
+            in_submaps = [sid for sid in state.submap_order if keyframe_id in state.submaps[sid].keyframe_ids]
+            busy = [sid for sid in in_submaps if state.submaps[sid].state != "failed"]
+            if busy:
+                raise ConflictError(f"keyframe {keyframe_id!r} is in submap(s) {busy} that did not fail; only a "
+                                    "keyframe whose submaps all failed (or that is in none) can be replaced")
+            rec = old.model_copy(update={
+                "timestamp": meta.timestamp, "camera": CameraRecord(**meta.camera.model_dump()),
+                "position": meta.pose.position, "orientation_xyzw": meta.pose.orientation_xyzw,
+                "depth_scale": meta.depth_scale, "image_ext": "png" if fmt == "png" else "jpg",
+                "has_depth": depth is not None, "has_confidence": confidence is not None,
+                "content_hash": content_hash, "received_at": time.time()})
+            self.repo.replace_keyframe(tenant, map_id, old, rec, blobs)
+            for sid in in_submaps:  # predicted from the old content: predicted again
+                self.repo.storage.delete_prefix(self.repo.depth_key(tenant, map_id, sid))
+            if keyframe_id in state.recent_keyframes:
+                state.recent_keyframes[keyframe_id] = rec
+                self.repo.put_state(tenant, map_id, state)
+        retry_failed(self.repo, self.queue, tenant, map_id, in_submaps)
+        return UploadResult(True, self._out(rec))
+
+    @staticmethod
+    def _out(rec: KeyframeRecord) -> KeyframeOut:
+        return KeyframeOut(keyframe_id=rec.keyframe_id, selected=rec.selected, reason=rec.reason,
+                           submap_id=rec.submap_ids[-1] if rec.submap_ids else None)
 
     def _map_config(self, tenant: str, map_id: str) -> MapConfig:
         """The map's config, validated once per map record this process has read."""
@@ -249,13 +356,13 @@ class MapService:
                 return None
             # counted in state.json but its meta.json was never written (a crash in between): complete it
             if recent.content_hash != content_hash:
-                raise ConflictError(f"keyframe {keyframe_id!r} already exists with different content")
+                raise ConflictError(f"keyframe {keyframe_id!r} already exists with different content ({REPLACE_HINT})")
             self.repo.put_keyframe(tenant, map_id, recent)
         old = self.repo.get_keyframe(tenant, map_id, keyframe_id)
         if not self.repo.keyframe_blobs_exist(tenant, map_id, old):
             return None  # a crash left meta.json without its blobs (and uncounted): store it again
         if old.content_hash != content_hash:
-            raise ConflictError(f"keyframe {keyframe_id!r} already exists with different content")
+            raise ConflictError(f"keyframe {keyframe_id!r} already exists with different content ({REPLACE_HINT})")
         return KeyframeOut(keyframe_id=keyframe_id, selected=old.selected, reason=old.reason,
                            submap_id=old.submap_ids[-1] if old.submap_ids else None)
 
@@ -264,7 +371,8 @@ class MapService:
         sid = f"sm-{state.next_submap:06d}"
         state.next_submap += 1
         state.submaps[sid] = SubmapRecord(submap_id=sid, session=session, keyframe_ids=batch,
-                                          anchor_keyframe_id=batch[len(batch) // 2], d_max=d_max)
+                                          anchor_keyframe_id=batch[len(batch) // 2], d_max=d_max,
+                                          queued_at=time.time())
         state.submap_order.append(sid)
         state.sessions[session].submap_ids.append(sid)
         jobs.append(new_job(DEPTH, tenant, map_id, SubmapPayload(sid)))
@@ -299,6 +407,28 @@ class MapService:
             self.queue.enqueue(new_job(MAP, tenant, map_id, MapPayload("all")))
         return new
 
+    def retry_submap(self, tenant: str, map_id: str, submap_id: str) -> SubmapOut:
+        """A failed submap back to `pending`, its job enqueued (409 when it has not failed)."""
+        self.repo.get_map(tenant, map_id)
+        rec = self.repo.get_state(tenant, map_id).submaps.get(submap_id)
+        if rec is None:
+            raise NotFoundError(f"submap {submap_id!r} not found")
+        reset = retry_failed(self.repo, self.queue, tenant, map_id, [submap_id]) if rec.state == "failed" else []
+        if not reset:
+            raise ConflictError(f"submap {submap_id!r} is {rec.state}; only a failed submap can be retried")
+        return self._submap_out(reset[0])
+
+    def reconcile(self, tenant: str, map_id: str) -> dict[str, int]:
+        """Reconcile one map now (lost jobs re-enqueued, transient failures retried). Returns what was done."""
+        self.repo.get_map(tenant, map_id)
+        counts = reconcile_map(self.repo, self.queue, tenant, map_id,
+                               retry_transient=has_room(self.repo, self.settings.min_free_bytes))
+        return {k: v for k, v in counts.items() if v}
+
+    @staticmethod
+    def _submap_out(rec: SubmapRecord) -> SubmapOut:
+        return SubmapOut(**rec.model_dump(include=set(SubmapOut.model_fields)))
+
     # -- trajectory -------------------------------------------------------------------------------
     def update_trajectory(self, tenant: str, map_id: str, update: TrajectoryUpdate) -> int:
         """Apply corrected poses (all or nothing). Returns the trajectory version; repeats are no-ops."""
@@ -312,9 +442,12 @@ class MapService:
         digest = hashlib.sha256(update.model_dump_json().encode()).hexdigest()
         with self.repo.map_lock(tenant, map_id):
             state = self.repo.get_state(tenant, map_id)
-            for seen in state.trajectory_hashes:  # "digest:version": the same update again is a no-op
-                if seen.split(":")[0] == digest:
-                    return int(seen.split(":")[1])
+            # "digest:version": a repeat of the LATEST update (a client re-sending after a lost reply) is a no-op;
+            # an earlier update sent again after another one is a new correction (A, B, A: version 3, poses A)
+            if state.trajectory_hashes:
+                last_digest, _, last_version = state.trajectory_hashes[-1].partition(":")
+                if last_digest == digest and int(last_version) == state.trajectory_version:
+                    return state.trajectory_version
             overrides = self.repo.get_pose_overrides(tenant, map_id)
             if update.poses:
                 T = pose_from_quat_t(np.array([p.orientation_xyzw for p in update.poses]),
@@ -358,7 +491,7 @@ class MapService:
     def submaps(self, tenant: str, map_id: str) -> list[SubmapOut]:
         self.repo.get_map(tenant, map_id)
         st = self.repo.get_state(tenant, map_id)
-        return [SubmapOut(**st.submaps[s].model_dump(include=set(SubmapOut.model_fields))) for s in st.submap_order]
+        return [self._submap_out(st.submaps[s]) for s in st.submap_order]
 
     def submap_ply(self, tenant: str, map_id: str, submap_id: str) -> bytes:
         self.repo.get_map(tenant, map_id)

@@ -6,6 +6,7 @@ atomically under the map lock; running it twice gives the same state.
 
 from __future__ import annotations
 
+import errno
 import io
 import json
 import logging
@@ -31,7 +32,7 @@ from scarf_service.engine.pipeline import (
 )
 from scarf_service.engine.submap_scale import WindowKind, schedule_window
 from scarf_service.engine.types import Frame, Submap
-from scarf_service.errors import NotFoundError
+from scarf_service.errors import NotFoundError, StorageError
 from scarf_service.jobs import backends, map_ops
 from scarf_service.jobs.fused import FusedMaps
 from scarf_service.jobs.kinds import ASSEMBLE, DEPTH, MAP, SUBMAP
@@ -46,7 +47,7 @@ from scarf_service.jobs.payloads import (
 from scarf_service.jobs.queue import Job, JobQueue
 from scarf_service.jobs.reads import MapReader, current_pose
 from scarf_service.jobs.submaps import put_submap
-from scarf_service.storage.records import MapState, SubmapRecord
+from scarf_service.storage.records import FailureKind, MapState, SubmapRecord
 from scarf_service.storage.repository import MapRepository
 
 log = logging.getLogger("scarf.tasks")
@@ -113,6 +114,22 @@ def next_window(state: MapState) -> WindowKind:
     return schedule_window(sum(1 for s in state.submaps.values() if s.state == "done"))
 
 
+#: errno values of failures that go away by themselves (space freed, a device or server back)
+TRANSIENT_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EIO, errno.EAGAIN, errno.EBUSY, errno.ENOMEM,
+                              errno.EMFILE, errno.ENFILE, errno.ETIMEDOUT, errno.ESTALE})
+
+
+def failure_kind(exc: BaseException) -> FailureKind:
+    """``transient`` for a failure of the environment that goes away by itself (storage full or failing, out of
+    memory, a connection or timeout), ``permanent`` for one of the input or configuration (bad data, missing
+    model weights: running again gives the same result)."""
+    if isinstance(exc, StorageError | MemoryError | ConnectionError | TimeoutError):
+        return "transient"
+    if isinstance(exc, OSError) and exc.errno in TRANSIENT_ERRNOS:
+        return "transient"
+    return "permanent"
+
+
 class JobRunner:
     """Dispatches jobs by kind to their handlers. One per process; uses the process backends."""
 
@@ -155,7 +172,9 @@ class JobRunner:
                                     "seconds": round(time.perf_counter() - t0, 3)})
 
     def on_failure(self, job: Job, exc: BaseException) -> None:
-        """Called when a job has used up its retries: the submap becomes `failed`, the map shows the error."""
+        """Called when a job has used up its retries: the submap becomes `failed` (marked transient or permanent,
+        ``failure_kind``), the map shows the error. Raises when the state cannot be written (the executor then
+        runs the job again later)."""
         msg = f"{type(exc).__name__}: {exc}"
         sid = submap_id_of(job)
         try:
@@ -165,8 +184,11 @@ class JobRunner:
                     state.submaps[sid].rebuilding = False  # the version built before the update stays
                     state.submaps[sid].error = msg
                 elif sid and sid in state.submaps:
-                    state.submaps[sid].state = "failed"
-                    state.submaps[sid].error = msg
+                    rec = state.submaps[sid]
+                    rec.state = "failed"
+                    rec.error = msg
+                    rec.failure = failure_kind(exc)
+                    rec.failed_at = time.time()
                 state.last_error = msg
                 self.repo.put_state(job.tenant, job.map_id, state)
         except NotFoundError:
@@ -322,6 +344,8 @@ class JobRunner:
             srec.state = "done"
             srec.rebuilding = False
             srec.error = None
+            srec.failure = None
+            srec.failed_at = None
             srec.point_count = len(sm.points)
             srec.timings = {k: round(v, 4) for k, v in sm.timings.items()}
             srec.diagnostics = submap_summary(sm)

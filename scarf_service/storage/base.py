@@ -60,6 +60,16 @@ class Storage(ABC):
     def lock(self, key: str) -> Any:
         """A context manager holding an exclusive lock named ``key`` (across processes sharing storage)."""
 
+    @abstractmethod
+    def sweep_leftovers(self, max_age_s: float) -> int:
+        """Remove what interrupted writes and deletes left behind (temp files, half-deleted trees) older than
+        ``max_age_s`` seconds (younger ones may belong to a write in progress in another process). Returns how
+        many were removed."""
+
+    @abstractmethod
+    def free_bytes(self) -> int:
+        """Bytes free for new data (the filesystem's space available to this process)."""
+
     def put_json(self, key: str, obj: Any) -> None:
         self.put_bytes(key, json.dumps(obj, separators=(",", ":"), sort_keys=True).encode())
 

@@ -8,6 +8,7 @@ import fcntl
 import os
 import shutil
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -15,6 +16,7 @@ from scarf_service.errors import InvalidInputError, StorageError
 from scarf_service.storage.base import Storage
 
 MAX_OPEN_LOCKS = 512  # lock files kept open by one LocalStorage
+LEFTOVER_PREFIXES = (".tmp-", ".deleted-")  # names of interrupted writes and deletes (``sweep_leftovers``)
 
 
 def _fsync_dir(path: str) -> None:
@@ -135,6 +137,35 @@ class LocalStorage(Storage):
             shutil.rmtree(trash, ignore_errors=True)
         elif os.path.exists(p):
             os.unlink(p)
+
+    def sweep_leftovers(self, max_age_s: float) -> int:
+        """``.tmp-*`` files (a write killed before its rename) and ``.deleted-*`` trees (a delete killed during
+        its removal) anywhere under the root, older than ``max_age_s``; the lock files stay."""
+        now = time.time()
+        removed = 0
+        for dirpath, dirnames, filenames in os.walk(self._root):
+            if dirpath == self._lock_dir:
+                dirnames[:] = []
+                continue
+            for name in [d for d in dirnames if d.startswith(LEFTOVER_PREFIXES)]:
+                path = os.path.join(dirpath, name)
+                dirnames.remove(name)
+                with contextlib.suppress(OSError):
+                    if now - os.lstat(path).st_mtime > max_age_s:
+                        shutil.rmtree(path, ignore_errors=True)
+                        removed += 1
+            for name in filenames:
+                if name.startswith(LEFTOVER_PREFIXES):
+                    path = os.path.join(dirpath, name)
+                    with contextlib.suppress(OSError):
+                        if now - os.lstat(path).st_mtime > max_age_s:
+                            os.unlink(path)
+                            removed += 1
+        return removed
+
+    def free_bytes(self) -> int:
+        st = os.statvfs(self._root)
+        return int(st.f_bavail * st.f_frsize)
 
     def local_path(self, key: str) -> Path | None:
         return Path(self._path(key))

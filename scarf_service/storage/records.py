@@ -7,6 +7,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, Field
 
 SubmapStateName = Literal["pending", "processing", "done", "failed"]
+FailureKind = Literal["transient", "permanent"]
 LoopState = Literal["pending", "linked", "rejected"]
 
 
@@ -63,6 +64,13 @@ class SubmapRecord(BaseModel):
     diagnostics: dict[str, Any] = Field(default_factory=dict)
     error: str | None = None
     attempts: int = 0
+    #: why a `failed` submap failed: ``transient`` (full disk, I/O: retried by reconciliation once the cause is
+    #: gone) or ``permanent`` (bad input, missing weights: retried only on request); ``failed_at`` Unix seconds
+    failure: FailureKind | None = None
+    failed_at: float | None = None
+    #: Unix seconds when its current work was queued (created, retried); reconciliation gives a submap without
+    #: a queued or running job this long before calling it stalled (its job may be about to be enqueued)
+    queued_at: float | None = None
     #: a done submap queued to be built again after a trajectory update; it stays in the map meanwhile
     rebuilding: bool = False
 

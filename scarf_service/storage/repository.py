@@ -166,6 +166,17 @@ class MapRepository:
                                (f"{kf}/meta.json", rec.model_dump_json().encode())])
         self._remember(self._states, (tenant, map_id), (raw, state))
 
+    def replace_keyframe(self, tenant: str, map_id: str, old: KeyframeRecord, rec: KeyframeRecord,
+                         blobs: dict[str, bytes]) -> None:
+        """Overwrite a stored keyframe: the new blobs, then its meta.json (visible in that order), then the old
+        blobs the new record no longer has (an image of the other format, a dropped depth or confidence). An
+        interrupted replacement leaves the old meta.json: sending the replacement again completes it."""
+        kf = self._kf(tenant, map_id, rec.keyframe_id)
+        self.storage.put_many([*((f"{kf}/{name}", data) for name, data in blobs.items()),
+                               (f"{kf}/meta.json", rec.model_dump_json().encode())])
+        for name in set(keyframe_blob_names(old)) - set(blobs):
+            self.storage.delete_prefix(f"{kf}/{name}")
+
     def get_keyframe_blob(self, tenant: str, map_id: str, kf: str, name: str) -> bytes:
         return self.storage.get_bytes(f"{self._kf(tenant, map_id, kf)}/{name}")
 

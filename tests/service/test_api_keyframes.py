@@ -194,7 +194,8 @@ def _fill(mnt: Path, leave: int) -> Path:
 
 
 def test_full_disk_is_507_and_nothing_half_stored(live_server_factory, small_disk: Path) -> None:
-    srv = live_server_factory(data_dir=small_disk / "data")
+    # no reserve (SCARF_MIN_FREE_BYTES 0): every write of the upload path meets ENOSPC in turn
+    srv = live_server_factory(data_dir=small_disk / "data", min_free_bytes=0)
     c = httpx.Client(base_url=srv.url)
     m = c.post("/v1/maps", json={"config": SMALL_MAP}).json()["map_id"]
     kf_dir = srv.data_dir / "tenants" / "default" / "maps" / m / "keyframes"

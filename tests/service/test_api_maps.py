@@ -72,7 +72,8 @@ def test_ops_endpoints(live_server) -> None:  # type: ignore[no-untyped-def]
     r = c.get("/healthz")
     assert r.status_code == 200 and r.json()["status"] == "ok"
     r = c.get("/readyz")
-    assert r.status_code == 200 and r.json()["checks"] == {"storage": "ok", "queue": "ok"}
+    assert r.status_code == 200 and r.json()["checks"] == {"storage": "ok", "queue": "ok", "workers": "ok"}
+    assert r.json()["workers"] == 1 and r.json()["free_bytes"] > 0
     c.post("/v1/maps", json={})
     r = c.get("/metrics")
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")

@@ -134,10 +134,12 @@ def test_repeated_and_out_of_order_updates_are_safe(service: MapService, dataset
     u1 = TrajectoryUpdate(poses=[_pose(k, f.T_world_cam_gt) for k, f in zip(kfs, frames, strict=True)])
     u2 = TrajectoryUpdate(poses=[_pose(k, shift @ f.T_world_cam_gt) for k, f in zip(kfs, frames, strict=True)])
     assert service.update_trajectory("default", map_id, u1) == 1
+    assert service.update_trajectory("default", map_id, u1) == 1  # a re-send of the latest update: a no-op
     assert service.update_trajectory("default", map_id, u2) == 2
-    assert service.update_trajectory("default", map_id, u1) == 1  # the same update again: a no-op
-    assert service.update_trajectory("default", map_id, u2) == 2
-    assert service.status("default", map_id).trajectory_version == 2
+    assert service.update_trajectory("default", map_id, u1) == 3  # an earlier update after another: applied again
+    assert service.update_trajectory("default", map_id, u2) == 4
+    assert service.update_trajectory("default", map_id, u2) == 4
+    assert service.status("default", map_id).trajectory_version == 4
     bad = TrajectoryUpdate(poses=[_pose(kfs[0], frames[0].T_world_cam), _pose("nope", frames[0].T_world_cam)])
     with pytest.raises(InvalidInputError, match="nope"):
         service.update_trajectory("default", map_id, bad)  # all or nothing

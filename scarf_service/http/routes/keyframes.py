@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 
 from fastapi import APIRouter, Depends, Request
@@ -13,6 +12,7 @@ from pydantic import ValidationError
 from scarf_service.config import Settings
 from scarf_service.errors import InvalidInputError, dotted, validation_message
 from scarf_service.http.deps import get_service, get_settings, get_tenant, map_id_param
+from scarf_service.http.jsonbody import load_json
 from scarf_service.http.multipart import Part, UnsupportedMediaError, parse_multipart
 from scarf_service.io.images import (
     HEADER_PROBE_BYTES,
@@ -42,15 +42,20 @@ _UPLOAD_DOC = {
             }}}},
     },
     "responses": {"200": {"description": "the same keyframe again (idempotent)"},
-                  "409": {"description": "the same id with different content"},
+                  "409": {"description": "the same id with different content (to replace a keyframe whose "
+                                          "submaps failed, send it again with If-Match: its ETag)"},
+                  "412": {"description": "If-Match does not match the stored keyframe's ETag"},
+                  "429": {"description": "the tenant's keyframe limit is reached"},
                   "413": {"description": "a part over the byte limit, or an image over the pixel limit"},
                   "415": {"description": "not multipart, or a part of a type or format not accepted"},
                   "422": {"description": "bad metadata, ids, sizes or numbers"},
-                  "507": {"description": "storage is full; nothing was stored"},
+                  "507": {"description": "storage is full (or the tenant's byte limit is reached); nothing was "
+                                          "stored"},
                   "503": {"description": "work queue full; see Retry-After"}},
 }
 
 OCTET = "application/octet-stream"
+MAX_META_BYTES = 64 * 1024  # the meta part (a few hundred bytes in practice)
 PART_TYPES: dict[str, set[str | None]] = {
     "meta": {None, "application/json", "text/plain"},
     "image": {None, "image/png", "image/jpeg", "image/jpg", "image/pjpeg", OCTET},
@@ -109,25 +114,31 @@ async def put_keyframe(request: Request, keyframe_id: str, map_id: str = Depends
     for required in ("meta", "image"):
         if required not in parts:
             raise InvalidInputError(f"missing part {required!r}")
+    raw_meta = load_json(bytes(parts["meta"].data), "meta", MAX_META_BYTES)
     try:
-        meta = KeyframeMeta.model_validate(json.loads(bytes(parts["meta"].data)))
-    except json.JSONDecodeError as e:
-        raise InvalidInputError(f"meta is not valid JSON: {e}") from None
+        meta = KeyframeMeta.model_validate(raw_meta)
     except ValidationError as e:
         raise InvalidInputError(validation_message(e.errors(), lambda loc: dotted(loc, "meta"))) from None
     opt = {k: bytes(parts[k].data) if k in parts else None for k in ("depth", "confidence")}
-    res = await run_in_threadpool(svc.add_keyframe, tenant, map_id, keyframe_id, meta, bytes(parts["image"].data),
-                                  opt["depth"], opt["confidence"])
+    if_match = request.headers.get("if-match")
+    if if_match:  # a documented overwrite of a keyframe whose submaps failed
+        res = await run_in_threadpool(svc.replace_keyframe, tenant, map_id, keyframe_id, if_match, meta,
+                                      bytes(parts["image"].data), opt["depth"], opt["confidence"])
+    else:
+        res = await run_in_threadpool(svc.add_keyframe, tenant, map_id, keyframe_id, meta,
+                                      bytes(parts["image"].data), opt["depth"], opt["confidence"])
     if res.created:
         UPLOADS.labels(selected=str(res.out.selected).lower()).inc()
         request.app.state.events.publish({"tenant": tenant, "map_id": map_id, "event": "keyframe",
                                           "data": res.out.model_dump()})
-    return JSONResponse(res.out.model_dump(), status_code=201 if res.created else 200,
+    status = 200 if if_match or not res.created else 201
+    return JSONResponse(res.out.model_dump(), status_code=status,
                         headers={"Location": f"/v1/maps/{map_id}/keyframes/{keyframe_id}"})
 
 
 @router.get("/{keyframe_id}", response_model=KeyframeDetail, summary="A keyframe's metadata and selection")
 async def get_keyframe(keyframe_id: str, map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
-                       svc: MapService = Depends(get_service)) -> KeyframeDetail:
+                       svc: MapService = Depends(get_service)) -> JSONResponse:
     rec = await run_in_threadpool(svc.get_keyframe, tenant, map_id, keyframe_id)
-    return KeyframeDetail.model_validate(rec.model_dump())
+    body = KeyframeDetail.model_validate(rec.model_dump())
+    return JSONResponse(body.model_dump(mode="json"), headers={"ETag": f'"{rec.content_hash}"'})

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Response
+from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 
 from scarf_service.http.deps import get_service, get_tenant, map_id_param
-from scarf_service.jobs.service import MapService
+from scarf_service.jobs.service import DEFAULT_PAGE, MAX_PAGE, MapService
 from scarf_service.schemas import FlushAccepted, MapCreate, MapStatus
 
 router = APIRouter(prefix="/v1/maps", tags=["maps"])
@@ -20,9 +20,24 @@ async def create_map(body: MapCreate, response: Response, tenant: str = Depends(
     return await run_in_threadpool(svc.status, tenant, rec.map_id)
 
 
-@router.get("", response_model=list[MapStatus], summary="List this tenant's maps")
-async def list_maps(tenant: str = Depends(get_tenant), svc: MapService = Depends(get_service)) -> list[MapStatus]:
-    return await run_in_threadpool(svc.list_maps, tenant)
+@router.get("", response_model=list[MapStatus], summary="List this tenant's maps (paginated, oldest first)",
+            responses={200: {"headers": {
+                "Link": {"description": 'the next page: `<...?limit=N&cursor=C>; rel="next"` (absent on the last)',
+                         "schema": {"type": "string"}},
+                "X-Next-Cursor": {"description": "the cursor of the next page (absent on the last)",
+                                  "schema": {"type": "string"}}}}})
+async def list_maps(request: Request, response: Response, tenant: str = Depends(get_tenant),
+                    svc: MapService = Depends(get_service),
+                    limit: int = Query(DEFAULT_PAGE, ge=1, le=MAX_PAGE, description="maps per page"),
+                    cursor: str | None = Query(None, max_length=512,
+                                               description="from the previous page's X-Next-Cursor or Link")
+                    ) -> list[MapStatus]:
+    page, nxt = await run_in_threadpool(svc.list_maps, tenant, limit, cursor)
+    if nxt is not None:
+        url = request.url.include_query_params(limit=limit, cursor=nxt)
+        response.headers["Link"] = f'<{url.path}?{url.query}>; rel="next"'
+        response.headers["X-Next-Cursor"] = nxt
+    return page
 
 
 @router.get("/{map_id}", response_model=MapStatus, summary="A map and its status")
@@ -36,6 +51,13 @@ async def delete_map(map_id: str = Depends(map_id_param), tenant: str = Depends(
                      svc: MapService = Depends(get_service)) -> Response:
     await run_in_threadpool(svc.delete_map, tenant, map_id)
     return Response(status_code=204)
+
+
+@router.post("/{map_id}/reconcile", summary="Reconcile the map now: lost jobs re-enqueued, transient failures "
+                                           "retried (also done every SCARF_RECONCILE_INTERVAL_S)")
+async def reconcile_map(map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
+                        svc: MapService = Depends(get_service)) -> dict[str, int]:
+    return await run_in_threadpool(svc.reconcile, tenant, map_id)
 
 
 @router.post("/{map_id}/flush", status_code=202, response_model=FlushAccepted,

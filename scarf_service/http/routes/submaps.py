@@ -31,6 +31,15 @@ async def list_submaps(map_id: str = Depends(map_id_param), tenant: str = Depend
     return await run_in_threadpool(svc.submaps, tenant, map_id)
 
 
+@router.post("/submaps/{submap_id}/retry", status_code=202, response_model=SubmapOut,
+             summary="Retry a failed submap (back to pending, its job enqueued)",
+             responses={404: {"description": "no such map or submap"},
+                        409: {"description": "the submap has not failed"}})
+async def retry_submap(submap_id: str, map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
+                       svc: MapService = Depends(get_service)) -> SubmapOut:
+    return await run_in_threadpool(svc.retry_submap, tenant, map_id, submap_id)
+
+
 @router.get("/submaps/{submap_id}/points.ply", responses=_PLY_DOC, response_class=Response,
             summary="One submap in the world frame")
 async def submap_points(request: Request, submap_id: str, map_id: str = Depends(map_id_param),

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 from fastapi import APIRouter, Depends, Request
 from fastapi.concurrency import run_in_threadpool
@@ -13,6 +11,7 @@ from pydantic import ValidationError
 from scarf_service.errors import InvalidInputError, validation_message
 from scarf_service.geometry.se3 import pose_to_quat_t
 from scarf_service.http.deps import get_service, get_tenant, map_id_param
+from scarf_service.http.jsonbody import load_json
 from scarf_service.http.multipart import PartTooLargeError, UnsupportedMediaError
 from scarf_service.io.trajectory import parse_tum
 from scarf_service.jobs.service import MapService
@@ -64,10 +63,9 @@ async def put_trajectory(request: Request, map_id: str = Depends(map_id_param), 
         if len(body) > MAX_TRAJECTORY_BYTES:
             raise PartTooLargeError(f"trajectory body exceeds {MAX_TRAJECTORY_BYTES} bytes")
     if ctype == "application/json":
+        raw = load_json(bytes(body), "body", MAX_TRAJECTORY_BYTES)
         try:
-            update = TrajectoryUpdate.model_validate(json.loads(bytes(body)))
-        except json.JSONDecodeError as e:
-            raise InvalidInputError(f"body is not valid JSON: {e}") from None
+            update = TrajectoryUpdate.model_validate(raw)
         except ValidationError as e:
             raise InvalidInputError(validation_message(e.errors(), limit=20)) from None
     elif ctype == "text/plain":
