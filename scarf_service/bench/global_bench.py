@@ -18,10 +18,12 @@ previous code at load average 5-13):
 
 from __future__ import annotations
 
+import functools
 import itertools
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -29,6 +31,9 @@ from scarf_service.datasets.analytic import AnalyticScene, default_room, orbit_t
 from scarf_service.engine.types import Submap
 from scarf_service.geometry.projection import backproject_depth
 from scarf_service.geometry.se3 import invert_pose
+
+if TYPE_CHECKING:  # (imported late where used: gtsam loads only when a submap benchmark runs)
+    from scarf_service.engine.submap_scale import Formulation, SubmapLink
 
 
 @dataclass
@@ -87,7 +92,7 @@ def submap_from_frames(submap_id: str, seq: AnalyticSequence, frame_idx: Sequenc
         frame_scales=np.ones(N), scale=1.0)
 
 
-def analytic_submaps(n_submaps: int, *, batch: int = 6, scale_errors: Sequence[float] | None = None,
+def analytic_submaps(n_submaps: int, *, batch: int = 6, scale_errors: Sequence[float] | np.ndarray | None = None,
                      depth_noise: float = 0.0, width: int = 96, height: int = 72, arc_deg: float = 120.0,
                      seed: int = 0) -> tuple[list[Submap], AnalyticSequence]:
     """``n_submaps`` consecutive submaps of ``batch`` frames along an orbit of the analytic room, each
@@ -101,17 +106,21 @@ def analytic_submaps(n_submaps: int, *, batch: int = 6, scale_errors: Sequence[f
     return subs, seq
 
 
-def _chain_problem(n: int, m: int, seed: int = 0) -> tuple[dict, dict, list]:
-    """A synthetic chain of ``n`` submaps with ``m`` exact correspondences per consecutive pair."""
+def _chain_problem(n: int, m: int, seed: int = 0
+                   ) -> tuple[dict[str, np.ndarray], dict[str, float], list[SubmapLink]]:
+    """A synthetic chain of ``n`` submaps with ``m`` exact correspondences per consecutive pair: poses
+    (``T_world_anchor`` (4, 4), metres), unit scales, links."""
     from scarf_service.engine.submap_scale import SubmapLink
 
     rng = np.random.default_rng(seed)
-    poses, scales, links = {}, {}, []
+    poses: dict[str, np.ndarray] = {}
+    scales: dict[str, float] = {}
+    links: list[SubmapLink] = []
     ids = [f"s{k:04d}" for k in range(n)]
     for k, sid in enumerate(ids):
         T = np.eye(4)
-        a = 0.05 * k
-        T[:3, :3] = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+        yaw = 0.05 * k
+        T[:3, :3] = np.array([[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]])
         T[:3, 3] = [0.5 * k, 0.1 * np.sin(k), 0.0]
         poses[sid] = T
         scales[sid] = 1.0
@@ -144,8 +153,8 @@ def bench_submap_opt(repeats: int = 5) -> dict[str, float]:
     cases = (("window3", ids[-3:], 3), ("window10", ids[-10:], 10), ("global500", None, None))
     for name, win, n_links in cases:
         sub = links if n_links is None else links[-n_links:]
-        runs = [_timed(lambda sub=sub, win=win: optimize_submap_scales(poses, scales, sub, window=win))
-                for _ in range(repeats if n_links else max(1, repeats // 2))]
+        solve = functools.partial(optimize_submap_scales, poses, scales, sub, window=win)
+        runs = [_timed(solve) for _ in range(repeats if n_links else max(1, repeats // 2))]
         out[f"{name}_wall_s"] = min(r[0] for r in runs)
         out[f"{name}_cpu_s"] = min(r[1] for r in runs)
         out[f"{name}_wall_median_s"] = float(np.median([r[0] for r in runs]))
@@ -222,8 +231,9 @@ def bench_scale_accuracy(noise_levels: Sequence[float] = (0.0, 0.02, 0.05), n_su
         subs, _ = analytic_submaps(n_submaps, scale_errors=errs, depth_noise=noise, seed=5)
         links = [ln for a, b in itertools.pairwise(subs) if (ln := overlap_link(a, b))]
         poses = {s.submap_id: s.T_world_anchor for s in subs}
-        for form in ("world", "relative"):
-            res = optimize_submap_scales(poses, dict.fromkeys(poses, 1.0), links, formulation=form)  # type: ignore[arg-type]
+        forms: tuple[Formulation, ...] = ("world", "relative")
+        for form in forms:
+            res = optimize_submap_scales(poses, dict.fromkeys(poses, 1.0), links, formulation=form)
             est = np.array([res.scales[s.submap_id] for s in subs]) * errs
             out[f"{form}_noise{noise:g}_abs_err"] = float(np.mean(np.abs(est - 1)))
             out[f"{form}_noise{noise:g}_mean"] = float(np.mean(est))

@@ -16,17 +16,20 @@ import statistics
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 import cv2
 import numpy as np
 import torch
 
 from scarf_service.datasets.analytic import default_room, orbit_trajectory
-from scarf_service.engine.matching.base import Features, Matches
+from scarf_service.datasets.sevenscenes import read_depth_png, read_rgb
 from scarf_service.engine.matching.pairs import select_pairs
 from scarf_service.engine.matching.sift import SiftMatcher
 from scarf_service.engine.matching.verify import verify_matches
 from scarf_service.geometry.camera import scale_intrinsics
+
+R = TypeVar("R")
 
 BENCH_WIDTH, BENCH_HEIGHT = 504, 378
 N_FRAMES = 6
@@ -58,18 +61,18 @@ def sevenscenes_frames(
     K0 = np.loadtxt(d / "camera-intrinsics.txt")
     imgs, depths, poses = [], [], []
     for i in range(first, first + n * step, step):
-        img = cv2.cvtColor(cv2.imread(str(d / f"frame-{i:06d}.color.jpg")), cv2.COLOR_BGR2RGB)
+        img = read_rgb(d / f"frame-{i:06d}.color.jpg")
         h0, w0 = img.shape[:2]
-        dep = cv2.imread(str(d / f"frame-{i:06d}.depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32)
-        dep[dep >= 65535] = 0
+        dep = read_depth_png(d / f"frame-{i:06d}.depth.png", 1000.0, invalid=65535)  # mm, 65535 invalid
         imgs.append(cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA))
-        depths.append(cv2.resize(dep / 1000.0, (width, height), interpolation=cv2.INTER_NEAREST))
+        depths.append(cv2.resize(dep, (width, height), interpolation=cv2.INTER_NEAREST))
         poses.append(np.loadtxt(d / f"frame-{i:06d}.pose.txt"))
     K = scale_intrinsics(K0, width / w0, height / h0)
     return np.stack(imgs), np.stack(depths), np.repeat(K[None], n, axis=0), np.stack(poses)
 
 
-def _time(fn: Callable[[], object], repeats: int) -> tuple[dict, object]:
+def _time(fn: Callable[[], R], repeats: int) -> tuple[dict[str, float], R]:
+    """(best and median seconds over ``repeats`` calls after a warm-up, the last call's result)."""
     out = fn()  # warm-up
     ts = []
     for _ in range(repeats):
@@ -90,11 +93,8 @@ def bench_matching(repeats: int = 5, data_dir: str | Path | None = None, max_fea
     med = np.array([np.median(d[v]) if v.any() else 1.0 for d, v in zip(depth, valid, strict=True)])
 
     t_extract, feats = _time(lambda: [sm.extract(im) for im in imgs], repeats)
-    feats: list[Features]
     t_pairs, pairs = _time(lambda: select_pairs(K, T, depth.shape[1:], med, max_previous=5), repeats)
-    pairs: list[tuple[int, int]]
     t_match, matches = _time(lambda: [sm.match(feats[i], feats[j]) for i, j in pairs], repeats)
-    matches: list[Matches]
 
     def verify() -> list:
         return [

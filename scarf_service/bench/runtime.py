@@ -164,13 +164,13 @@ def _populate_submaps(data_dir: Path, map_id: str, n_points: int) -> int:
     from scarf_service.geometry.se3 import pose_to_quat_t
     from scarf_service.jobs.submaps import put_submap
     from scarf_service.storage.local import LocalStorage
-    from scarf_service.storage.records import KeyframeRecord, SubmapRecord
+    from scarf_service.storage.records import CameraRecord, KeyframeRecord, SubmapRecord
     from scarf_service.storage.repository import MapRepository
 
     repo = MapRepository(LocalStorage(data_dir))
     rng = np.random.default_rng(0)
     n_sub = max(1, int(np.ceil(n_points / SERVER_POINTS_PER_SUBMAP)))
-    cam = {"model": "pinhole", "width": 640, "height": 480, "fx": 525.0, "fy": 525.0, "cx": 319.5, "cy": 239.5}
+    cam = CameraRecord(model="pinhole", width=640, height=480, fx=525.0, fy=525.0, cx=319.5, cy=239.5)
     state = repo.get_state("default", map_id)
     h, w = 378, 504
     left = n_points

@@ -24,18 +24,37 @@ import os
 import sys
 import tempfile
 import time
+from collections.abc import Coroutine
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
 
 from scarf_service.bench.server import free_port, start_server, stop_server
 
-SIZES = {
-    "default": {"robots": 50, "rate_hz": 3.0, "duration_s": 60.0, "closed_s": 20.0, "concurrency": (8, 16, 32),
-                "trajectory_poses": 10_000, "map_points": 1_000_000},
-    "small": {"robots": 10, "rate_hz": 3.0, "duration_s": 8.0, "closed_s": 4.0, "concurrency": (8,),
-              "trajectory_poses": 1_000, "map_points": 100_000},
+
+@dataclass(frozen=True)
+class LoadSize:
+    """One benchmark size: simulated robots, the open loop's upload rate per robot (Hz) and length (s), the
+    closed loop's length (s) per concurrency level, poses in the trajectory update, points in the map download."""
+
+    robots: int
+    rate_hz: float
+    duration_s: float
+    closed_s: float
+    concurrency: tuple[int, ...]
+    trajectory_poses: int
+    map_points: int
+
+
+SIZES: dict[str, LoadSize] = {
+    "default": LoadSize(robots=50, rate_hz=3.0, duration_s=60.0, closed_s=20.0, concurrency=(8, 16, 32),
+                        trajectory_poses=10_000, map_points=1_000_000),
+    "small": LoadSize(robots=10, rate_hz=3.0, duration_s=8.0, closed_s=4.0, concurrency=(8,),
+                      trajectory_poses=1_000, map_points=100_000),
 }
 W, H = 640, 480
 MAP_CONFIG = {"keyframe_selection": "all", "batch_size": 6}  # every upload selected and batched: the most work
@@ -51,7 +70,7 @@ def _images(n: int) -> list[bytes]:
     ds = load_dataset(f"synthetic:room?frames={n}&seed=3&depth=none")
     out = []
     for i in range(n):
-        im = np.asarray(Image.fromarray(ds.frame(i).image).resize((W, H), Image.BILINEAR))
+        im = np.asarray(Image.fromarray(ds.frame(i).image).resize((W, H), Image.Resampling.BILINEAR))
         out.append(encode_jpeg(im, quality=90))
     return out
 
@@ -222,7 +241,8 @@ async def _closed_loop(url: str, maps: list[str], images: list[bytes], concurren
             "per_s": round(codes.get(201, 0) / wall, 1), "latency": _stats(lat)}
 
 
-def _run(coro):  # type: ignore[no-untyped-def]
+def _run(coro: Coroutine[Any, Any, dict[str, Any]]) -> dict[str, Any]:
+    """Run ``coro`` to completion on uvloop (asyncio's loop without it)."""
     try:
         import uvloop
     except ImportError:  # pragma: no cover - uvloop comes with uvicorn[standard]
@@ -230,7 +250,8 @@ def _run(coro):  # type: ignore[no-untyped-def]
     return uvloop.run(coro)
 
 
-def _generator(conn, url: str, task: str, kw: dict) -> None:  # type: ignore[no-untyped-def]
+def _generator(conn: Connection, url: str, task: str, kw: dict[str, Any]) -> None:
+    """The load generator process: runs one loop (``task`` \"open\" or \"closed\") and sends its figures to ``conn``."""
     images = _images(8)
     fn = _open_loop if task == "open" else _closed_loop
     t0 = os.times()
@@ -274,17 +295,17 @@ def _populate_keyframes(data_dir: Path, tenant: str, map_id: str, n: int) -> lis
     from concurrent.futures import ThreadPoolExecutor
 
     from scarf_service.storage.local import LocalStorage
-    from scarf_service.storage.records import KeyframeRecord
+    from scarf_service.storage.records import CameraRecord, KeyframeRecord
     from scarf_service.storage.repository import MapRepository
 
     repo = MapRepository(LocalStorage(data_dir))
-    cam = {"model": "pinhole", "width": W, "height": H, "fx": 525.0, "fy": 525.0, "cx": 319.5, "cy": 239.5}
+    camera = CameraRecord(model="pinhole", width=W, height=H, fx=525.0, fy=525.0, cx=319.5, cy=239.5)
     ids = [(f"kf-{i:06d}", i / 30.0) for i in range(n)]
 
     def put(item: tuple[str, float]) -> None:
         kf, ts = item
         repo.put_keyframe(tenant, map_id, KeyframeRecord(
-            keyframe_id=kf, timestamp=ts, camera=cam, position=[0.01 * ts, 0, 0], orientation_xyzw=[0, 0, 0, 1],
+            keyframe_id=kf, timestamp=ts, camera=camera, position=[0.01 * ts, 0, 0], orientation_xyzw=[0, 0, 0, 1],
             image_ext="jpg", content_hash=kf, received_at=time.time(), selected=True, reason="bench"))
 
     with ThreadPoolExecutor(16) as ex:
@@ -346,19 +367,19 @@ def bench_service(size: str = "default", data_dir: Path | None = None, out: Path
     With ``out``, the open loop's latency over time is drawn in ``out/service_latency.png``."""
     p = SIZES[size]
     tmp = tempfile.TemporaryDirectory(prefix="scarf-bench-service-") if data_dir is None else None
-    root = Path(tmp.name) if tmp else Path(data_dir)  # type: ignore[arg-type]
+    root = Path(tmp.name) if tmp is not None else Path(data_dir or ".")  # data_dir is set when tmp is None
     port = free_port()
     url = f"http://127.0.0.1:{port}"
     proc = start_server(root, port, SCARF_MAX_QUEUE_DEPTH="1000000000")
     try:
         with httpx.Client(base_url=url, timeout=30) as c:
             maps = [c.post("/v1/maps", json={"name": f"robot-{r:02d}", "config": MAP_CONFIG}).json()["map_id"]
-                    for r in range(p["robots"])]
+                    for r in range(p.robots)]
         res: dict = {"size": size, "cpus": os.cpu_count(), "image": f"{W}x{H} JPEG",
                      "loadavg_1m_before": round(os.getloadavg()[0], 2)}
         cpu0 = _cpu_seconds(proc.pid)
-        res["open_loop"] = _in_generator_process(url, "open", maps=maps, rate_hz=p["rate_hz"],
-                                                 duration_s=p["duration_s"])
+        res["open_loop"] = _in_generator_process(url, "open", maps=maps, rate_hz=p.rate_hz,
+                                                 duration_s=p.duration_s)
         cpu1 = _cpu_seconds(proc.pid)
         if cpu0 is not None and cpu1 is not None:
             res["open_loop"]["server_cpu_ms_per_upload"] = round((cpu1 - cpu0) / res["open_loop"]["sent"] * 1e3, 2)
@@ -367,11 +388,11 @@ def bench_service(size: str = "default", data_dir: Path | None = None, out: Path
             res["open_loop"]["stored"] = received
             res["queued_jobs"] = sum(int(float(ln.split()[-1])) for ln in c.get("/metrics").text.splitlines()
                                      if ln.startswith("scarf_queue_depth{"))
-        res["closed_loop"] = [_in_generator_process(url, "closed", maps=maps, concurrency=k, seconds=p["closed_s"],
-                                                    tag=f"c{k}") for k in p["concurrency"]]
+        res["closed_loop"] = [_in_generator_process(url, "closed", maps=maps, concurrency=k, seconds=p.closed_s,
+                                                    tag=f"c{k}") for k in p.concurrency]
         res["max_closed_loop_per_s"] = max(r["per_s"] for r in res["closed_loop"])
-        res["trajectory_update"] = _trajectory_update(url, root, p["trajectory_poses"])
-        res["map_download"] = _map_download(url, root, p["map_points"])
+        res["trajectory_update"] = _trajectory_update(url, root, p.trajectory_poses)
+        res["map_download"] = _map_download(url, root, p.map_points)
         res["loadavg_1m_after"] = round(os.getloadavg()[0], 2)
     finally:
         stop_server(proc)
@@ -383,7 +404,7 @@ def bench_service(size: str = "default", data_dir: Path | None = None, out: Path
         ol = res["open_loop"]
         latency_timeline(Path(out) / "service_latency.png", ol["timeline"],
                          targets={"p50 target": 20.0, "p99 target": 100.0},
-                         title=f"{ol['offered_per_s']:.0f} uploads/s offered by {p['robots']} robots: latency per 2 s")
+                         title=f"{ol['offered_per_s']:.0f} uploads/s offered by {p.robots} robots: latency per 2 s")
     return res
 
 

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from scarf_service.bench.frame_scale_variants import frame_scale_options
 from scarf_service.datasets.analytic import AnalyticScene, default_room, look_at, orbit_trajectory
 from scarf_service.engine.filtering import backproject_valid, filter_depth
 from scarf_service.engine.frame_scale import PairMatches, optimize_frame_scales
@@ -135,9 +136,9 @@ def bench_frame_scale(repeats: int = 20, formulation: str = "relative") -> dict:
     e = rng.uniform(-0.1, 0.1, len(sm.depth))
     depth = sm.depth * (1 + e[:, None, None]).astype(np.float32)
     valid = depth > 0
-    res = optimize_frame_scales(depth, valid, sm.K, sm.T_world_cam, sm.pairs, formulation=formulation)  # type: ignore[arg-type]
-    out = _time(lambda: optimize_frame_scales(depth, valid, sm.K, sm.T_world_cam, sm.pairs,
-                                              formulation=formulation), repeats)  # type: ignore[arg-type]
+    options = frame_scale_options(formulation)
+    res = optimize_frame_scales(depth, valid, sm.K, sm.T_world_cam, sm.pairs, options)
+    out = _time(lambda: optimize_frame_scales(depth, valid, sm.K, sm.T_world_cam, sm.pairs, options), repeats)
     out.update({"stage": "frame_scale", "formulation": formulation, "pairs": len(sm.pairs),
                 "n_matches": res.n_matches, "iterations": res.iterations,
                 "max_scale_error": float(np.max(np.abs(res.scales * (1 + e) - 1)))})
@@ -239,9 +240,8 @@ def compare_formulations(*, trajectory: str = "line", baselines: tuple[float, ..
         for form, anchor, ts in _variants(formulations, anchors, translation_sigmas):
             errs, meds = [], []
             for sm, depth, e in subs:
-                res = optimize_frame_scales(depth, depth > 0, sm.K, sm.T_world_cam, sm.pairs,
-                                            formulation=form,  # type: ignore[arg-type]
-                                            anchor=anchor, translation_sigma=ts, prior_sigma=prior_sigma)
+                res = optimize_frame_scales(depth, depth > 0, sm.K, sm.T_world_cam, sm.pairs, frame_scale_options(
+                    form, anchor=anchor, translation_sigma=ts, prior_sigma=prior_sigma))
                 errs.append(res.scales * (1 + e) - 1)
                 meds.append(float(np.median(res.scales)))
             err = np.abs(np.concatenate(errs))
@@ -256,7 +256,7 @@ def _sift_pairs(images: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray, pair
     """OpenCV SIFT + ratio test, verified against the known poses (Sampson distance < ``epipolar_px``)."""
     import cv2
 
-    sift = cv2.SIFT_create(nfeatures=n_features)
+    sift = cv2.SIFT.create(nfeatures=n_features)
     feats = [sift.detectAndCompute(cv2.cvtColor(im, cv2.COLOR_RGB2GRAY), None) for im in images]
     bf = cv2.BFMatcher(cv2.NORM_L2)
     out = []
@@ -303,7 +303,7 @@ def bench_7scenes_frame_scale(data_dir: str, starts: tuple[int, ...] = (0, 150, 
     common factor (consistency), and the smallest solved scale."""
     from pathlib import Path
 
-    import cv2
+    from scarf_service.datasets.sevenscenes import read_depth_png, read_rgb
 
     root = Path(data_dir)
     K1 = np.loadtxt(root / "camera-intrinsics.txt")
@@ -311,10 +311,9 @@ def bench_7scenes_frame_scale(data_dir: str, starts: tuple[int, ...] = (0, 150, 
     subs = []
     for s0 in starts:
         ids = [s0 + k * step for k in range(n_frames)]
-        imgs = np.stack([cv2.cvtColor(cv2.imread(str(root / f"frame-{i:06d}.color.jpg")), cv2.COLOR_BGR2RGB)
-                         for i in ids])
-        raw = np.stack([cv2.imread(str(root / f"frame-{i:06d}.depth.png"), cv2.IMREAD_UNCHANGED) for i in ids])
-        depth = np.where((raw > 0) & (raw < 65535), raw.astype(np.float32) / 1000.0, 0.0).astype(np.float32)
+        imgs = np.stack([read_rgb(root / f"frame-{i:06d}.color.jpg") for i in ids])
+        # millimetres, 0 and 65535 invalid
+        depth = np.stack([read_depth_png(root / f"frame-{i:06d}.depth.png", 1000.0, invalid=65535) for i in ids])
         T = np.stack([np.loadtxt(root / f"frame-{i:06d}.pose.txt") for i in ids])
         U, _, Vt = np.linalg.svd(T[:, :3, :3])  # KinectFusion rotations are orthonormal to ~1e-4 only
         T[:, :3, :3] = U @ Vt
@@ -334,8 +333,8 @@ def bench_7scenes_frame_scale(data_dir: str, starts: tuple[int, ...] = (0, 150, 
             for depth, K, T, pairs, e, _ in subs:
                 ee = e if corrupt else np.zeros_like(e)
                 d = (depth * (1 + ee)[:, None, None]).astype(np.float32)
-                res = optimize_frame_scales(d, d > 0, K, T, pairs, formulation=form,  # type: ignore[arg-type]
-                                            anchor=anchor, translation_sigma=ts, prior_sigma=prior_sigma)
+                res = optimize_frame_scales(d, d > 0, K, T, pairs, frame_scale_options(
+                    form, anchor=anchor, translation_sigma=ts, prior_sigma=prior_sigma))
                 errs.append(res.scales * (1 + ee) - 1)
                 smin.append(float(res.scales.min()))
             err = np.abs(np.concatenate(errs))

@@ -24,6 +24,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -90,10 +91,14 @@ class _Stack:
     def _n_heartbeats(self) -> int:
         import redis
 
-        return int(redis.Redis.from_url(self.redis_url).zcard("scarf:q:__heartbeats__"))
+        n = redis.Redis.from_url(self.redis_url).zcard("scarf:q:__heartbeats__")
+        if not isinstance(n, int):  # redis-py types its replies for the sync and async clients alike
+            raise TypeError(f"ZCARD returned {type(n).__name__}, expected int")
+        return n
 
     @staticmethod
-    def _wait(pred, what: str, timeout: float = 90) -> None:  # type: ignore[no-untyped-def]
+    def _wait(pred: Callable[[], bool], what: str, timeout: float = 90) -> None:
+        """Poll ``pred`` every 0.1 s until it holds; RuntimeError naming ``what`` after ``timeout`` seconds."""
         t_end = time.monotonic() + timeout
         while not pred():
             if time.monotonic() > t_end:

@@ -60,6 +60,8 @@ class SevenScenesDataset(SequenceDataset):
     camera's pixel grid (same centre and orientation, nearest neighbour; pixels the depth camera does not see
     are 0). ``None`` keeps the shipped K for both."""
 
+    poses_gt: np.ndarray  # always known here (the base allows None)
+
     def __init__(self, root: str | Path, *, start: int = 0, stride: int = 1, frames: int | None = None,
                  depth: str = "sensor", drift: float = 0.0, seed: int = 0, session: str = "default",
                  color_focal: float | None = SEVENSCENES_COLOR_FOCAL) -> None:

@@ -20,6 +20,7 @@ a closed loop (the last frame is one step before the first), sampled at ``rate``
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
 
@@ -37,7 +38,8 @@ LIGHT_DIR = np.array([0.3, -0.8, 0.5]) / np.linalg.norm([0.3, -0.8, 0.5])
 FOCAL_PER_WIDTH = 525.0 / 640.0
 
 
-def _o3d():
+def _o3d() -> ModuleType:
+    """The open3d module (BackendUnavailableError without it)."""
     try:
         import open3d as o3d
     except ImportError as e:  # pragma: no cover - open3d is a declared dependency
@@ -322,6 +324,8 @@ class SyntheticDataset(SequenceDataset):
     confidence, seeded per frame, error levels of a GFM run on batches of ``batch_size``), or "none".
     ``drift`` (m per metre travelled) > 0 drifts the mapper's poses (``sim.drift``), GT in ``T_world_cam_gt``.
     """
+
+    poses_gt: np.ndarray  # always known here (the base allows None)
 
     def __init__(self, layout: str = "room", *, frames: int | None = None, seed: int = 0, width: int = 320,
                  height: int = 240, depth: str = "gt", rate: float = 10.0, drift: float = 0.0,

@@ -81,6 +81,8 @@ class TUMDataset(SequenceDataset):
     """A TUM RGB-D folder. Options as for 7-Scenes: ``start``, ``stride``, ``frames``, ``depth``
     ("sensor" | "none"), ``drift``, ``seed``; plus ``max_dt`` for association."""
 
+    poses_gt: np.ndarray  # always known here (the base allows None)
+
     def __init__(self, root: str | Path, *, start: int = 0, stride: int = 1, frames: int | None = None,
                  depth: str = "sensor", drift: float = 0.0, seed: int = 0, max_dt: float = TUM_MAX_DT,
                  session: str = "default") -> None:

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from collections.abc import Mapping
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -53,10 +54,11 @@ class MapConfig(BaseModel):
     max_pairs_per_frame: int = Field(5, ge=1, le=16, description="previous frames matched per frame")
     huber_k: float = Field(0.1, gt=0, description="robust kernel width of the scale residuals")
     frame_scale_opt: bool = True
-    frame_scale_anchor: bool = Field(True, description="tie the absolute scale to the depth (metric depth sources)")
-    frame_scale_anchor_mode: Literal["mean", "middle"] = Field(
-        "mean", description="what the anchor ties: the mean log-scale of the submap's frames (prior "
-                            "sigma/sqrt(n)) or the middle frame's scale alone (prior sigma)")
+    frame_scale_anchor: Literal["mean", "middle", "none"] = Field(
+        "mean", description="how frame-scale optimization ties the absolute scale to the depth (metric depth "
+                            "sources): the mean log-scale of the submap's frames (prior sigma/sqrt(n)), the middle "
+                            "frame's scale alone (prior sigma), or not at all ('none'). Formerly a bool plus "
+                            "frame_scale_anchor_mode; those are still read (true: the mode, false: 'none')")
     frame_scale_min_gain: float = Field(
         0.15, ge=0, lt=1, description="keep s = 1 unless the solved scales lower the median match residual by "
                                       "at least this fraction (consistent depth needs no correction)")
@@ -81,6 +83,25 @@ class MapConfig(BaseModel):
     point_fusion: bool = True
     processing_resolution: int = Field(504, ge=56, le=2016, description="long side in pixels (multiple of 14)")
     submap_overlap_points: int = Field(1000, ge=10, le=100000, description="correspondences per overlap")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _legacy_anchor(cls, data: Any) -> Any:
+        """Stored maps and older clients: ``frame_scale_anchor`` true/false plus ``frame_scale_anchor_mode``
+        ("mean" | "middle") become the one choice ``frame_scale_anchor`` ("mean" | "middle" | "none")."""
+        if not isinstance(data, Mapping):
+            return data
+        anchor = data.get("frame_scale_anchor")
+        if not isinstance(anchor, bool) and "frame_scale_anchor_mode" not in data:
+            return data
+        out = {k: v for k, v in data.items() if k != "frame_scale_anchor_mode"}
+        mode = data.get("frame_scale_anchor_mode", "mean")
+        if anchor is None or isinstance(anchor, bool):
+            out["frame_scale_anchor"] = mode if anchor is None or anchor else "none"
+        elif anchor != mode:
+            raise ValueError(f"frame_scale_anchor {anchor!r} and the old frame_scale_anchor_mode {mode!r} disagree; "
+                             "give frame_scale_anchor alone")
+        return out
 
     @model_validator(mode="after")
     def _check(self) -> MapConfig:

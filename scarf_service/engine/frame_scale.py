@@ -2,45 +2,49 @@
 
 One log-scale ``a_i`` per frame (``s_i = exp(a_i)`` multiplies frame i's depth). Poses ``T_world_cam``
 stay fixed. Each sparse match ``(u_i, u_j)`` between frames i and j gives a residual. The problem is
-solved per connected component of the match graph with ONE ``gtsam.CustomFactor`` per component: its
-callback evaluates every residual, Jacobian and prior in numpy and hands GTSAM an equivalent
-compressed square-root linearization (``nc + 1`` rows), so there is no Python callback per match.
+solved per connected component of the match graph with ONE compressed GTSAM factor per component
+(``engine.robust_scale``): every residual, Jacobian and prior is evaluated in numpy and GTSAM gets an
+equivalent ``nc + 1``-row square-root linearization, so there is no Python callback per match.
 Robustness is per match: Huber weights psi(|r|)/|r| are recomputed from the current residuals at every
 linearization (IRLS, as GTSAM's robust noise models do), then matches left beyond ``huber_k`` are
 rejected and the problem is solved again on the inliers.
 
-Formulations (``formulation=``), with ``X_i = pi^-1(u_i, D_i(u_i); K_i)``, ``A = R_i X_i``,
-``B = R_j X_j`` and ``dt = t_i - t_j``:
+The residual (``RELATIVE``), with ``X_i = pi^-1(u_i, D_i(u_i); K_i)``, ``A = R_i X_i``, ``B = R_j X_j`` and
+``dt = t_i - t_j``: the paper's world-frame vector ``s_i A - s_j B + dt`` divided by the mean scaled depth
+of the match, ``r = (s_i A - s_j B + dt + delta_ij) / (0.5 (s_i d_i + s_j d_j))`` (unitless, fraction of
+depth). With equal scales it is ``((1/s - 1) dt + delta / s) / d + n / d``: the noise term does not shrink
+with ``s``, so collapse is not rewarded (the paper's metres do reward it). ``delta_ij`` is a per-pair
+translation offset with prior ``translation_sigma`` (metres), eliminated in closed form: the relative
+scales keep all their information, while the absolute scale is set by a pair's baseline only as far as the
+baseline exceeds the translation uncertainty (elsewhere the priors decide).
 
-- ``"world3d"`` (the paper): ``r = s_i A - s_j B + dt`` in metres. With equal scales and depth noise
-  ``n`` it is ``(1 - s) dt + s n``: noise comparable to the baseline pulls ``s`` toward 0.
-- ``"relative"`` (default): the same vector divided by the mean scaled depth of the match,
-  ``r = (s_i A - s_j B + dt + delta_ij) / (0.5 (s_i d_i + s_j d_j))`` (unitless, fraction of depth).
-  With equal scales it is ``((1/s - 1) dt + delta / s) / d + n / d``: the noise term no longer shrinks
-  with ``s``, so collapse is not rewarded. ``delta_ij`` is a per-pair translation offset with prior
-  ``translation_sigma`` (metres), eliminated in closed form: the relative scales keep all their
-  information, while the absolute scale is set by a pair's baseline only as far as the baseline
-  exceeds the translation uncertainty (elsewhere the weak prior toward s = 1 decides).
-- ``"logdepth"``: log-depth consistency after transfer, both ways:
-  ``log z_j(s_i X_i transferred into j) - log(s_j d_j)`` and the same from j into i.
-
-``scarf_service.bench.stages.compare_formulations`` and ``bench_7scenes_frame_scale`` measure them.
+Other residuals plug in as a ``ResidualModel`` (``FrameScaleOptions.residual``): the research formulations
+(the paper's ``world3d``, ``logdepth``) live in ``scarf_service.bench.frame_scale_variants``, measured by
+``bench.stages.compare_formulations`` and ``bench_7scenes_frame_scale``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import gtsam
 import numpy as np
 
+from scarf_service.engine.robust_scale import (
+    LastValueMemo,
+    NormalEquations,
+    compressed_factor,
+    connected_components,
+    huber,
+    levenberg_marquardt,
+)
 from scarf_service.errors import InvalidInputError
 from scarf_service.geometry.se3 import validate_pose
 
-Formulation = Literal["relative", "world3d", "logdepth"]
-FORMULATIONS: tuple[str, ...] = ("relative", "world3d", "logdepth")
+if TYPE_CHECKING:
+    from scarf_service.engine.config import MapConfig
 
 DEFAULT_HUBER_K = 0.1
 DEFAULT_PRIOR_SIGMA = 1.0  # log-scale; weak: a factor e away from 1 costs one sigma
@@ -49,6 +53,8 @@ DEFAULT_MIN_MATCHES = 20  # valid matches for a pair to count as an edge
 DEFAULT_MIN_FRAMES = 3  # frames of a component for it to be optimized
 DEFAULT_MAX_ITERATIONS = 20  # Levenberg-Marquardt iterations per solve (Huber weights renewed at each)
 OUTLIER_PASS_REL_TOL = 1e-4  # the first (Huber) solve only has to tell inliers from outliers
+FINAL_PASS_REL_TOL = 1e-9  # relative cost decrease that ends a full solve
+ABSOLUTE_COST_TOL = 1e-14  # cost decrease (whitened, unitless) that ends any solve
 MAX_ABS_LOG_SCALE = 5.0  # residuals are evaluated with |a| clipped to this (s in [0.0067, 148])
 DEFAULT_TRANSLATION_SIGMA = 0.02  # m: uncertainty of a pair's relative translation (SLAM, ~2 cm)
 #: m: the translation offset of a pair of dense correspondences is as good as free: a transfer of frame i's depth
@@ -56,11 +62,12 @@ DEFAULT_TRANSLATION_SIGMA = 0.02  # m: uncertainty of a pair's relative translat
 #: nothing trustworthy about the absolute scale (measured: with the 2 cm of feature matches they moved whole
 #: GFM-corrupted submaps by 2-9 %); the absolute scale stays with the feature matches and the anchor.
 DENSE_TRANSLATION_SIGMA = 10.0
-# Expected inlier residual size per formulation (its units): whitens the data against the log-scale priors.
-DEFAULT_SIGMA: dict[str, float] = {"relative": 0.02, "world3d": 0.05, "logdepth": 0.02}
-_DIM: dict[str, int] = {"relative": 3, "world3d": 3, "logdepth": 2}
+RELATIVE_SIGMA = 0.02  # expected inlier size of the relative residual (fraction of depth): whitens it
 BILINEAR_REL_TOL = 0.05  # neighbouring depths within 5 % of each other are interpolated, else nearest
-_MIN_TRANSFER_Z = 1e-3  # metres; transferred depths below this are clamped (logdepth)
+
+#: Which frames tie the absolute scale to the depth: one frame's index, "mean" (the mean log-scale of each
+#: component), or None (only the weak prior toward s = 1 and the baselines).
+Anchor = int | Literal["mean"] | None
 
 
 @dataclass
@@ -86,7 +93,7 @@ class FrameScaleResult:
     the solves. n_matches: matches with valid depth at both ends in optimized components;
     n_inliers: those with residual norm <= huber_k after the solve (translation offsets included).
     residual_before/after: at s = 1 and at the solution, median, mean, p90 of the per-match residual
-    norm (formulation units, see ``units``; without translation offsets) and ``world_m_median``, the
+    norm (the residual's units, see ``units``; without translation offsets) and ``world_m_median``, the
     median of the paper's world-frame 3-D distance in metres. components: frame indices per connected
     component of the match graph (every frame appears once). diagnostics: valid matches per input
     pair, components too small to solve, the sigma and translation_sigma used.
@@ -101,15 +108,17 @@ class FrameScaleResult:
     residual_before: dict
     residual_after: dict
     components: list[list[int]]
-    formulation: str = "relative"
+    formulation: str = "relative"  # the residual model's name
     diagnostics: dict = field(default_factory=dict)
 
 
+
 @dataclass
-class _MatchSet:
+class MatchSet:
     """All usable matches of a submap, concatenated. fi, fj ``(M,)`` frame indices (I, J below);
-    A, B ``(3, M)`` camera points rotated into the world frame; dt ``(3, M)`` = t_I - t_J;
-    dI, dJ ``(M,)`` depths (m); zI, zJ ``(3, M)`` optical axes (world) of frames I and J;
+    A, B ``(3, M)`` camera points rotated into the world frame (m); dt ``(3, M)`` = t_I - t_J (m, world);
+    dI, dJ ``(M,)`` depths (m); zI, zJ ``(3, M)`` optical axes (world) of frames I and J (for residuals that
+    transfer depth between the frames, ``bench.frame_scale_variants``);
     w ``(M,)`` prior weights; pair ``(M,)`` index into the input pairs. Vectors are stored
     component-major ``(3, M)``: numpy broadcasts per-match scalars over rows ~3x faster."""
 
@@ -125,12 +134,13 @@ class _MatchSet:
     w: np.ndarray
     pair: np.ndarray
 
-    def take(self, m: np.ndarray) -> _MatchSet:
+    def take(self, m: np.ndarray) -> MatchSet:
         """The matches selected by ``m`` (bool or index array over M)."""
-        return _MatchSet(*(getattr(self, f)[..., m] for f in self.__dataclass_fields__))
+        return MatchSet(*(getattr(self, f)[..., m] for f in self.__dataclass_fields__))
 
     def __len__(self) -> int:
         return len(self.fi)
+
 
 
 def _validate(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
@@ -168,7 +178,7 @@ def _validate(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_cam: 
 
 
 def _gather(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T: np.ndarray,
-            pairs: Sequence[PairMatches]) -> _MatchSet:
+            pairs: Sequence[PairMatches]) -> MatchSet:
     """Concatenate the pairs' matches, look up depth at both ends, keep those valid at both."""
     h, w = depth.shape[1:]
     sizes = np.array([len(p.uv_i) for p in pairs], np.int64)
@@ -176,7 +186,7 @@ def _gather(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T: np.ndarray,
         z3 = np.zeros((3, 0))
         z1 = np.zeros(0)
         zi = np.zeros(0, np.int64)
-        return _MatchSet(zi, zi, z3, z3, z3, z1, z1, z3, z3, z1, zi)
+        return MatchSet(zi, zi, z3, z3, z3, z1, z1, z3, z3, z1, zi)
     fi = np.repeat(np.array([int(p.i) for p in pairs], np.int64), sizes)
     fj = np.repeat(np.array([int(p.j) for p in pairs], np.int64), sizes)
     pair = np.repeat(np.arange(len(pairs)), sizes)
@@ -236,11 +246,38 @@ def _gather(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T: np.ndarray,
     A = cam_points(fi, uvI, dI)
     B = cam_points(fj, uvJ, dJ)
     dt = T[fi, :3, 3] - T[fj, :3, 3]
-    return _MatchSet(fi, fj, A.T.copy(), B.T.copy(), dt.T.copy(), dI, dJ, T[fi, :3, 2].T.copy(),
+    return MatchSet(fi, fj, A.T.copy(), B.T.copy(), dt.T.copy(), dI, dJ, T[fi, :3, 2].T.copy(),
                      T[fj, :3, 2].T.copy(), wts, pair)
 
 
-def _relative_core(ms: _MatchSet, sI: np.ndarray, sJ: np.ndarray) -> tuple[np.ndarray, ...]:
+
+#: (r, dr/da_I, dr/da_J), each ``(dim, M)``, of matches ``ms`` at log-scales ``a`` (N,); the derivatives
+#: only when the flag asks for them (else None).
+ResidualFn = Callable[[MatchSet, np.ndarray, bool], tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]
+
+
+@dataclass(frozen=True)
+class ResidualModel:
+    """A per-match residual of frame-scale optimization: ``name``, ``units`` of its values, ``sigma`` its
+    expected inlier size (those units; whitens the data against the log-scale priors), whether the per-pair
+    translation offsets apply to it (``translation_offsets``: only for the relative residual, whose form
+    ``relative_terms`` eliminates them), and ``evaluate`` (``ResidualFn``)."""
+
+    name: str
+    units: str
+    sigma: float
+    translation_offsets: bool
+    evaluate: ResidualFn
+
+
+def match_scales(ms: MatchSet, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Scales ``(M,)`` of each match's frames I and J at log-scales ``a`` (N,), with ``|a|`` clipped to
+    ``MAX_ABS_LOG_SCALE`` (trial steps of the optimizer stay finite)."""
+    a = np.clip(a, -MAX_ABS_LOG_SCALE, MAX_ABS_LOG_SCALE)
+    return np.exp(a)[ms.fi], np.exp(a)[ms.fj]
+
+
+def _relative_core(ms: MatchSet, sI: np.ndarray, sJ: np.ndarray) -> tuple[np.ndarray, ...]:
     """The depth-relative residual at per-match scales ``sI``, ``sJ`` (M,): (r (3, M), sA, sB (3, M) the
     scaled rotated rays, hI, hJ (M,) half the scaled depths, invD (M,) = 1 / (hI + hJ))."""
     sA = sI * ms.A
@@ -254,44 +291,96 @@ def _relative_core(ms: _MatchSet, sI: np.ndarray, sJ: np.ndarray) -> tuple[np.nd
     return r, sA, sB, hI, hJ, invD
 
 
-def _residuals(ms: _MatchSet, a: np.ndarray, formulation: str, jacobians: bool = True
-               ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """Residuals ``(dim, M)`` at log-scales ``a`` (indexed like ms.fi/ms.fj) and their derivatives with
-    respect to a_I and a_J, each ``(dim, M)`` (component-major: contiguous rows, fast broadcasting)."""
-    a = np.clip(a, -MAX_ABS_LOG_SCALE, MAX_ABS_LOG_SCALE)  # trial steps of the optimizer stay finite
-    sI = np.exp(a)[ms.fi]
-    sJ = np.exp(a)[ms.fj]
-    if formulation == "world3d":
-        sA = sI * ms.A
-        sB = sJ * ms.B
-        r = sA - sB
-        r += ms.dt
-        if not jacobians:
-            return r, None, None
-        return r, sA, -sB
-    if formulation == "relative":
-        r, sA, sB, hI, hJ, invD = _relative_core(ms, sI, sJ)
-        if not jacobians:
-            return r, None, None
-        jI = sA - r * hI
-        jI *= invD
-        jJ = sB + r * hJ
-        jJ *= -invD
-        return r, jI, jJ
-    # logdepth: z-depth of frame i's point in frame j, and of frame j's point in frame i
-    aI = np.einsum("km,km->m", ms.zJ, ms.A)  # optical axis of J . R_I X_I
-    bI = np.einsum("km,km->m", ms.zJ, ms.dt)
-    aJ = np.einsum("km,km->m", ms.zI, ms.B)
-    bJ = -np.einsum("km,km->m", ms.zI, ms.dt)
-    zIJ = np.maximum(sI * aI + bI, _MIN_TRANSFER_Z)
-    zJI = np.maximum(sJ * aJ + bJ, _MIN_TRANSFER_Z)
-    r = np.stack([np.log(zIJ / (sJ * ms.dJ)), np.log(zJI / (sI * ms.dI))])
+def _relative_jacobians(r: np.ndarray, sA: np.ndarray, sB: np.ndarray, hI: np.ndarray, hJ: np.ndarray,
+                        invD: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """dr/da_I, dr/da_J ``(3, M)`` of the relative residual from ``_relative_core``'s terms."""
+    jI = sA - r * hI
+    jI *= invD
+    jJ = sB + r * hJ
+    jJ *= -invD
+    return jI, jJ
+
+
+def relative_residuals(ms: MatchSet, a: np.ndarray, jacobians: bool = True
+                       ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """The relative residual ``(3, M)`` (fraction of depth, no translation offsets) at log-scales ``a``
+    (N,), and its derivatives with respect to a_I and a_J (each ``(3, M)``) when ``jacobians``."""
+    r, sA, sB, hI, hJ, invD = _relative_core(ms, *match_scales(ms, a))
     if not jacobians:
         return r, None, None
-    gI = sI * aI / zIJ
-    gJ = sJ * aJ / zJI
-    minus = -np.ones_like(gI)
-    return r, np.stack([gI, minus]), np.stack([minus, gJ])
+    jI, jJ = _relative_jacobians(r, sA, sB, hI, hJ, invD)
+    return r, jI, jJ
+
+
+def world_residuals(ms: MatchSet, a: np.ndarray) -> np.ndarray:
+    """The paper's world-frame gap ``s_i A - s_j B + dt`` ``(3, M)`` in metres at log-scales ``a`` (N,):
+    the distance between a match's two scaled world points (reported as ``world_m_median``)."""
+    sI, sJ = match_scales(ms, a)
+    r = sI * ms.A - sJ * ms.B
+    r += ms.dt
+    return r
+
+
+#: The production residual (see the module docstring).
+RELATIVE = ResidualModel("relative", "fraction of depth", RELATIVE_SIGMA, True, relative_residuals)
+
+
+@dataclass(frozen=True)
+class FrameScaleOptions:
+    """The tuning of ``optimize_frame_scales`` (log-scales unless a unit is named).
+
+    huber_k: Huber threshold on the per-match residual norm (the residual's units). prior_sigma: weak prior on
+    every log-scale toward 0 (s = 1). anchor: the frame whose log-scale gets a prior of ``anchor_sigma``, or
+    "mean": the mean log-scale of each component gets a prior of ``anchor_sigma / sqrt(frames)`` (a depth
+    source that is metric on average, with independent per-frame errors of about ``anchor_sigma``, fixes the
+    absolute scale by all its frames, not by one), or None. min_matches: valid matches for a pair to be an
+    edge; min_frames: frames of a component for it to be solved. max_iterations: Levenberg-Marquardt
+    iterations per solve (Huber weights renewed at each). reject_outliers: after the Huber solve, drop matches
+    beyond ``huber_k`` and solve again. sigma: expected inlier residual size that whitens the data against the
+    priors (None: the residual's own). translation_sigma: uncertainty (m) of each pair's relative translation,
+    a per-pair offset eliminated in closed form (residuals with ``translation_offsets`` only; None:
+    translations exact): a pair's baseline fixes the absolute scale only as far as it exceeds it.
+    residual: the residual model (``RELATIVE``).
+    """
+
+    huber_k: float = DEFAULT_HUBER_K
+    prior_sigma: float = DEFAULT_PRIOR_SIGMA
+    anchor: Anchor = None
+    anchor_sigma: float = DEFAULT_ANCHOR_SIGMA
+    min_matches: int = DEFAULT_MIN_MATCHES
+    min_frames: int = DEFAULT_MIN_FRAMES
+    max_iterations: int = DEFAULT_MAX_ITERATIONS
+    reject_outliers: bool = True
+    sigma: float | None = None
+    translation_sigma: float | None = DEFAULT_TRANSLATION_SIGMA
+    residual: ResidualModel = RELATIVE
+
+    def __post_init__(self) -> None:
+        for name, val in (("huber_k", self.huber_k), ("prior_sigma", self.prior_sigma),
+                          ("anchor_sigma", self.anchor_sigma), ("sigma", self.inlier_sigma)):
+            if not (np.isfinite(val) and val > 0):
+                raise InvalidInputError(f"{name} must be positive and finite, got {val}")
+        if self.max_iterations < 1 or self.min_matches < 1 or self.min_frames < 2:
+            raise InvalidInputError("max_iterations and min_matches must be >= 1 and min_frames >= 2")
+        ts = self.translation_sigma
+        if ts is not None and not (np.isfinite(ts) and ts > 0):
+            raise InvalidInputError(f"translation_sigma must be positive and finite (m) or None, got {ts}")
+        a = self.anchor
+        if not (a is None or a == "mean" or (isinstance(a, int | np.integer) and not isinstance(a, bool))):
+            raise InvalidInputError(f"anchor must be a frame index, 'mean' or None, got {a!r}")
+
+    @property
+    def inlier_sigma(self) -> float:
+        """The whitening sigma in use: ``sigma``, else the residual's own."""
+        return self.residual.sigma if self.sigma is None else float(self.sigma)
+
+    @classmethod
+    def for_map(cls, config: MapConfig, n_frames: int) -> FrameScaleOptions:
+        """The options a map's ``config`` asks for, for a batch of ``n_frames`` frames (its
+        ``frame_scale_anchor``: "mean", "middle" = frame ``n_frames // 2``, or "none")."""
+        choice = config.frame_scale_anchor
+        anchor: Anchor = "mean" if choice == "mean" else n_frames // 2 if choice == "middle" else None
+        return cls(huber_k=config.huber_k, anchor=anchor)
 
 
 def _norms(r: np.ndarray) -> np.ndarray:
@@ -299,7 +388,8 @@ def _norms(r: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("km,km->m", r, r))
 
 
-def _stats(norms: np.ndarray, world_m: np.ndarray, units: str) -> dict:
+def _stats(norms: np.ndarray, world_m: np.ndarray, units: str) -> dict[str, Any]:
+    """median, mean, p90 of residual norms ``(M,)`` (``units``), the median world gap (m) and the count."""
     if len(norms) == 0:
         return {"median": float("nan"), "mean": float("nan"), "p90": float("nan"), "units": units,
                 "world_m_median": float("nan"), "n": 0}
@@ -308,122 +398,81 @@ def _stats(norms: np.ndarray, world_m: np.ndarray, units: str) -> dict:
             "world_m_median": float(np.median(world_m)), "n": len(norms)}
 
 
-def _components(n: int, edges: list[tuple[int, int]]) -> list[list[int]]:
-    """Connected components (sorted frame lists, ordered by smallest frame) of an undirected graph."""
-    parent = list(range(n))
-
-    def find(x: int) -> int:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
-    for i, j in edges:  # one step per pair, not per match
-        ri, rj = find(i), find(j)
-        if ri != rj:
-            parent[max(ri, rj)] = min(ri, rj)
-    groups: dict[int, list[int]] = {}
-    for f in range(n):
-        groups.setdefault(find(f), []).append(f)
-    return sorted(groups.values(), key=lambda g: g[0])
-
-
-def _huber(nrm: np.ndarray, k: float | None) -> tuple[np.ndarray, np.ndarray]:
-    """Per-match (2 rho(n), IRLS weight psi(n)/n) of the Huber kernel on residual norms ``n``."""
-    if k is None:
-        return nrm * nrm, np.ones_like(nrm)
-    inl = nrm <= k
-    return np.where(inl, nrm * nrm, 2.0 * k * nrm - k * k), np.where(inl, 1.0, k / np.maximum(nrm, 1e-300))
-
-
-@dataclass
 class _Objective:
-    """The robust cost of one component as a function of its log-scales.
+    """The robust cost of one component as a function of its log-scales ``a`` (nc,).
 
-    base_w ``(M,)``: prior weights (0 = rejected); huber_k: Huber threshold on |r| (None = least
-    squares); inv_sigma: 1 / expected inlier residual; inv_tsig2: 1 / translation_sigma^2 (m^-2), or
-    None for no per-pair translation offsets. With offsets, every pair gets a nuisance 3-vector
-    ``delta_p`` (m, world) added to its translation difference, with prior sigma ``translation_sigma``;
-    it is eliminated in closed form (variable projection; its normal matrix is a multiple of I3), so
-    the absolute scale is decided by a pair's baseline only to the extent the baseline exceeds the
-    translation uncertainty, while relative scales keep their full information.
+    base_w ``(M,)``: prior weights (0 = rejected); huber_k: Huber threshold on |r| (None = least squares);
+    inv_sigma: 1 / expected inlier residual; inv_tsig2 ``(P,)``: 1 / translation_sigma^2 (m^-2) per input
+    pair, or None for no per-pair translation offsets. With offsets (residuals with ``translation_offsets``),
+    every pair gets a nuisance 3-vector ``delta_p`` (m, world) added to its translation difference, with
+    prior sigma ``translation_sigma``; it is eliminated in closed form (variable projection; its normal matrix
+    is a multiple of I3), so the absolute scale is decided by a pair's baseline only to the extent the
+    baseline exceeds the translation uncertainty, while relative scales keep their full information.
     """
 
-    ms: _MatchSet
-    formulation: str
-    base_w: np.ndarray
-    huber_k: float | None
-    inv_sigma: float
-    inv_tsig2: float | np.ndarray | None
-
-    def __post_init__(self) -> None:
-        self.n_pairs = int(self.ms.pair.max()) + 1 if len(self.ms) else 0
-        if isinstance(self.inv_tsig2, np.ndarray):  # one prior per input pair
-            self.inv_tsig2 = self.inv_tsig2[: self.n_pairs]
-        # world3d: the offsets would absorb the baseline term, its only defence against collapse
-        self.use_offsets = self.inv_tsig2 is not None and self.formulation == "relative"
-        if self.use_offsets:
-            self.pair_i = np.zeros(self.n_pairs, np.int64)
-            self.pair_j = np.zeros(self.n_pairs, np.int64)
-            self.pair_i[self.ms.pair] = self.ms.fi
-            self.pair_j[self.ms.pair] = self.ms.fj
-            self._idx3 = (self.ms.pair[None, :] + self.n_pairs * np.arange(3)[:, None]).ravel()
+    def __init__(self, ms: MatchSet, residual: ResidualModel, base_w: np.ndarray, huber_k: float | None,
+                 inv_sigma: float, inv_tsig2: np.ndarray | None) -> None:
+        self.ms = ms
+        self.residual = residual
+        self.base_w = base_w
+        self.huber_k = huber_k
+        self.inv_sigma = inv_sigma
+        self.n_pairs = int(ms.pair.max()) + 1 if len(ms) else 0
+        self.inv_tsig2 = None if inv_tsig2 is None else inv_tsig2[: self.n_pairs]
+        # the paper's metres: the offsets would absorb the baseline term, its only defence against collapse
+        self.use_offsets = self.inv_tsig2 is not None and residual.translation_offsets
+        self.pair_i = np.zeros(self.n_pairs, np.int64)
+        self.pair_j = np.zeros(self.n_pairs, np.int64)
+        self.pair_i[ms.pair] = ms.fi
+        self.pair_j[ms.pair] = ms.fj
+        self._idx3 = (ms.pair[None, :] + self.n_pairs * np.arange(3)[:, None]).ravel()
+        # GTSAM evaluates the error at an accepted step and then linearizes at the same values
+        self._relative_terms = LastValueMemo(self._relative_terms_at)
 
     def _bincount3(self, weights: np.ndarray) -> np.ndarray:
         """Per-pair sums ``(3, P)`` of per-match 3-vectors ``(3, M)``."""
         return np.bincount(self._idx3, weights.ravel(), 3 * self.n_pairs).reshape(3, self.n_pairs)
 
-    def _relative_terms(self, a: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Relative residuals with the least-squares offsets: (r, sA, sB, hI, hJ, invD, offset cost).
-
-        Memoized for the last ``a``: GTSAM evaluates the error at an accepted step and then linearizes at
-        the same values. Callers only read the returned arrays."""
-        key = np.asarray(a, np.float64).tobytes()
-        cached = getattr(self, "_memo", None)
-        if cached is not None and cached[0] == key:
-            return cached[1]
-        terms = self._relative_terms_at(a)
-        self._memo = (key, terms)
-        return terms
-
-    def _relative_terms_at(self, a: np.ndarray) -> tuple[np.ndarray, ...]:
+    def _relative_terms_at(self, a: np.ndarray) -> tuple[tuple[np.ndarray, ...], float]:
+        """Relative residuals with the least-squares offsets: ((r, sA, sB, hI, hJ, invD), offset cost)."""
         ms = self.ms
-        a = np.clip(a, -MAX_ABS_LOG_SCALE, MAX_ABS_LOG_SCALE)
-        r, sA, sB, hI, hJ, invD = _relative_core(ms, np.exp(a)[ms.fi], np.exp(a)[ms.fj])
+        inv_tsig2 = self.inv_tsig2
+        assert inv_tsig2 is not None  # only called with offsets
+        r, sA, sB, hI, hJ, invD = _relative_core(ms, *match_scales(ms, a))
         wm = self.base_w * self.inv_sigma**2 * invD
-        h = np.bincount(ms.pair, wm * invD, self.n_pairs) + self.inv_tsig2
+        h = np.bincount(ms.pair, wm * invD, self.n_pairs) + inv_tsig2
         delta = -self._bincount3(wm * r) / h  # (3, P) metres, world frame
         r += delta[:, ms.pair] * invD
-        return r, sA, sB, hI, hJ, invD, float(np.sum(self.inv_tsig2 * np.einsum("kp,kp->p", delta, delta)))
+        return (r, sA, sB, hI, hJ, invD), float(np.sum(inv_tsig2 * np.einsum("kp,kp->p", delta, delta)))
 
     def cost(self, a: np.ndarray) -> float:
         """sum 2 rho(|r|) / sigma^2 (+ offset prior)."""
         if self.use_offsets:
-            r, *_, c_off = self._relative_terms(a)
+            terms, c_off = self._relative_terms(a)
+            r = terms[0]
         else:
-            r, _, _ = _residuals(self.ms, a, self.formulation, jacobians=False)
+            r, _, _ = self.residual.evaluate(self.ms, a, False)
             c_off = 0.0
-        c, _ = _huber(_norms(r), self.huber_k)
+        c, _ = huber(_norms(r), self.huber_k)
         return float(self.base_w @ c) * self.inv_sigma**2 + c_off
 
-    def linearize(self, a: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    def linearize(self, a: np.ndarray) -> NormalEquations:
         """(cost, IRLS gradient ``(nc,)``, IRLS Gauss-Newton Hessian ``(nc, nc)`` with the offsets
         eliminated by Schur complement), Huber weights psi(n)/n from the current residuals, all
         accumulated per frame pair with bincount (no loop over matches)."""
         ms = self.ms
         nc = len(a)
         if self.use_offsets:
-            r, sA, sB, hI, hJ, invD, c_off = self._relative_terms(a)
-            jI = sA - r * hI
-            jI *= invD
-            jJ = sB + r * hJ
-            jJ *= -invD
+            (r, sA, sB, hI, hJ, invD), c_off = self._relative_terms(a)
+            jI, jJ = _relative_jacobians(r, sA, sB, hI, hJ, invD)
         else:
-            r, jI, jJ = _residuals(ms, a, self.formulation)
-            assert jI is not None and jJ is not None
+            r, jI_, jJ_ = self.residual.evaluate(ms, a, True)
+            if jI_ is None or jJ_ is None:
+                raise InvalidInputError(f"residual {self.residual.name!r} returned no Jacobians")
+            jI, jJ = jI_, jJ_
             c_off = 0.0
         nrm = _norms(r)
-        c, w = _huber(nrm, self.huber_k)
+        c, w = huber(nrm, self.huber_k)
         w = w * self.base_w * self.inv_sigma**2
         II = ms.fi * nc + ms.fi
         JJ = ms.fj * nc + ms.fj
@@ -434,7 +483,7 @@ class _Objective:
         H += HIJ + HIJ.T
         g = (np.bincount(ms.fi, w * np.einsum("km,km->m", jI, r), nc)
              + np.bincount(ms.fj, w * np.einsum("km,km->m", jJ, r), nc))
-        if self.use_offsets:
+        if self.use_offsets and self.inv_tsig2 is not None:
             wd = w * invD  # (M,)
             h = np.bincount(ms.pair, wd * invD, self.n_pairs) + self.inv_tsig2
             GI = self._bincount3(wd * jI)
@@ -449,85 +498,77 @@ class _Objective:
     def residuals(self, a: np.ndarray) -> np.ndarray:
         """Per-match residuals ``(dim, M)`` at ``a`` (with the offsets, when used)."""
         if self.use_offsets:
-            return self._relative_terms(a)[0]
-        return _residuals(self.ms, a, self.formulation, jacobians=False)[0]
+            return self._relative_terms(a)[0][0]
+        return self.residual.evaluate(self.ms, a, False)[0]
 
 
-def _solve_component(ms: _MatchSet, frames: list[int], formulation: str, *, huber_k: float, sigma: float,
-                     prior_sigma: float, anchor: int | None, anchor_sigma: float, max_iterations: int,
-                     reject_outliers: bool, translation_sigma: float | np.ndarray | None, mean_anchor: bool = False
-                     ) -> tuple[np.ndarray, int, np.ndarray]:
-    """Robust solve of one component (ms indexes frames locally, 0..len(frames)-1) -> (log-scales,
-    Levenberg-Marquardt iterations, final residuals ``(dim, M)``).
+@dataclass(frozen=True)
+class _Priors:
+    """The log-scale priors of one component of ``nc`` frames: ``info`` ``(nc,)`` per-frame information
+    (weak prior toward 0 plus a one-frame anchor), ``w_mean`` the information of the mean log-scale
+    (the "mean" anchor: ``nc / anchor_sigma^2``; 0 without it)."""
 
-    One GTSAM problem with a single ``CustomFactor`` over the component's log-scales. Its callback
-    evaluates every residual in numpy and, as GTSAM's own robust noise models do, recomputes the Huber
-    IRLS weights at each linearization; it returns the linearization in compressed square-root form,
-    ``nc + 1`` rows ``[L^T; 0]`` and ``[L^-1 g; sqrt(cost - |L^-1 g|^2)]`` with ``L L^T = H``: the same
-    cost, gradient and Gauss-Newton Hessian as the full ``M dim``-row system. With ``reject_outliers``
-    the first (Huber) solve runs without translation offsets and only finds the outliers; a second
-    solve on the matches it left within ``huber_k`` (the others get weight 0, so gross outliers do not
-    bias the result by their bounded pull) uses the full model.
+    info: np.ndarray
+    w_mean: float
+
+    def cost(self, a: np.ndarray) -> float:
+        """sum info a^2 + w_mean mean(a)^2 at log-scales ``a`` (nc,)."""
+        mean = float(a.mean())
+        return float(self.info @ (a * a)) + self.w_mean * mean * mean
+
+    def add_to(self, a: np.ndarray, eq: NormalEquations) -> NormalEquations:
+        """The normal equations ``eq`` at ``a`` with the priors' cost, gradient and Hessian added (in place)."""
+        cost, g, H = eq
+        nc = len(a)
+        mean = float(a.mean())
+        g = g + self.info * a + self.w_mean * mean / nc
+        H[np.diag_indices(nc)] += self.info
+        H += self.w_mean / nc**2
+        return cost + self.cost(a), g, H
+
+
+def _solve_component(ms: MatchSet, nc: int, anchor_local: int | None, opts: FrameScaleOptions,
+                     inv_tsig2: np.ndarray | None) -> tuple[np.ndarray, int, np.ndarray]:
+    """Robust solve of one component of ``nc`` frames (ms indexes frames locally, 0..nc-1; ``anchor_local``:
+    the anchored frame's local index) -> (log-scales (nc,), Levenberg-Marquardt iterations, final residuals
+    ``(dim, M)``).
+
+    One GTSAM problem with a single compressed factor over the component's log-scales
+    (``robust_scale.compressed_factor``), Huber IRLS weights renewed at each linearization. With
+    ``reject_outliers`` the first (Huber) solve runs without translation offsets and only finds the outliers;
+    a second solve on the matches it left within ``huber_k`` (the others get weight 0, so gross outliers do
+    not bias the result by their bounded pull) uses the full model.
     """
-    nc = len(frames)
-    anchor_local = frames.index(anchor) if anchor is not None and anchor in frames else None
-    prior_info = np.full(nc, 1.0 / prior_sigma**2)
+    info = np.full(nc, 1.0 / opts.prior_sigma**2)
     if anchor_local is not None:
-        prior_info[anchor_local] += 1.0 / anchor_sigma**2
+        info[anchor_local] += 1.0 / opts.anchor_sigma**2
     # mean anchor: the mean log-scale of the component ~ N(0, (anchor_sigma / sqrt(nc))^2), a rank-one term
-    w_mean = nc / anchor_sigma**2 if mean_anchor else 0.0
-    inv_sigma = 1.0 / sigma
-    inv_tsig2 = None if translation_sigma is None else 1.0 / translation_sigma**2
+    priors = _Priors(info, nc / opts.anchor_sigma**2 if opts.anchor == "mean" else 0.0)
+    inv_sigma = 1.0 / opts.inlier_sigma
+    keys = list(range(nc))
 
-    def make_error(obj: _Objective):
-        def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
-            a = np.array([values.atDouble(c) for c in range(nc)])
-            out = np.zeros(nc + 1)
-            mean = float(a.mean())
-            prior_cost = float(prior_info @ (a * a)) + w_mean * mean * mean
-            if H is None:
-                out[nc] = np.sqrt(obj.cost(a) + prior_cost)
-                return out
-            cost, g, Hm = obj.linearize(a)
-            g = g + prior_info * a + w_mean * mean / nc
-            Hm[np.diag_indices(nc)] += prior_info
-            Hm += w_mean / nc**2
-            L = np.linalg.cholesky(Hm)
-            top = np.linalg.solve(L, g)
-            out[:nc] = top
-            out[nc] = np.sqrt(max(cost + prior_cost - float(top @ top), 0.0))
-            Jc = np.zeros((nc + 1, nc))
-            Jc[:nc] = L.T
-            for c in range(nc):
-                H[c] = Jc[:, c: c + 1].copy()
-            return out
+    def read(values: gtsam.Values) -> np.ndarray:
+        return np.array([values.atDouble(c) for c in keys])
 
-        return error
-
-    noise = gtsam.noiseModel.Unit.Create(nc + 1)
-
-    def solve(a0: np.ndarray, base_w: np.ndarray, tsig2: float | None, rel_tol: float = 1e-9
+    def solve(a0: np.ndarray, base_w: np.ndarray, tsig2: np.ndarray | None, rel_tol: float = FINAL_PASS_REL_TOL
               ) -> tuple[np.ndarray, int, _Objective]:
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(max_iterations)
-        params.setRelativeErrorTol(rel_tol)
-        params.setAbsoluteErrorTol(1e-14)
+        obj = _Objective(ms, opts.residual, base_w, opts.huber_k, inv_sigma, tsig2)
         graph = gtsam.NonlinearFactorGraph()
-        obj = _Objective(ms, formulation, base_w, huber_k, inv_sigma, tsig2)
-        graph.add(gtsam.CustomFactor(noise, list(range(nc)), make_error(obj)))
+        graph.add(compressed_factor(keys, read, lambda a: obj.cost(a) + priors.cost(a),
+                                    lambda a: priors.add_to(a, obj.linearize(a))))
         init = gtsam.Values()
-        for c in range(nc):
+        for c in keys:
             init.insert(c, float(a0[c]))
-        opt = gtsam.LevenbergMarquardtOptimizer(graph, init, params)
-        sol = opt.optimize()
-        return np.array([sol.atDouble(c) for c in range(nc)]), int(opt.iterations()), obj
+        sol, iters = levenberg_marquardt(graph, init, max_iterations=opts.max_iterations, relative_tol=rel_tol,
+                                         absolute_tol=ABSOLUTE_COST_TOL)
+        return read(sol), iters, obj
 
-    if not reject_outliers:
+    if not opts.reject_outliers:
         a, iters, obj = solve(np.zeros(nc), ms.w, inv_tsig2)
         return a, iters, obj.residuals(a)
     # 1. Huber solve without translation offsets: finds the outliers (and is cheaper)
     a, iters, obj = solve(np.zeros(nc), ms.w, None, OUTLIER_PASS_REL_TOL)
-    keep = _norms(obj.residuals(a)) <= huber_k
+    keep = _norms(obj.residuals(a)) <= opts.huber_k
     # 2. the full model on the inliers, from the prior mean (where offsets are used, their closed-form
     #    elimination is exact here: every kept residual starts inside the quadratic zone of the kernel)
     if keep.any() and (inv_tsig2 is not None or not keep.all()):
@@ -536,90 +577,32 @@ def _solve_component(ms: _MatchSet, frames: list[int], formulation: str, *, hube
     return a, iters, obj.residuals(a)
 
 
-def optimize_frame_scales(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
-                          pairs: Sequence[PairMatches], *, huber_k: float = DEFAULT_HUBER_K,
-                          prior_sigma: float = DEFAULT_PRIOR_SIGMA, anchor: int | None = None,
-                          anchor_sigma: float = DEFAULT_ANCHOR_SIGMA, mean_anchor: bool = False,
-                          min_matches: int = DEFAULT_MIN_MATCHES,
-                          min_frames: int = DEFAULT_MIN_FRAMES, max_iterations: int = DEFAULT_MAX_ITERATIONS,
-                          reject_outliers: bool = True, formulation: Formulation = "relative",
-                          sigma: float | None = None,
-                          translation_sigma: float | None = DEFAULT_TRANSLATION_SIGMA) -> FrameScaleResult:
-    """Per-frame depth scales of a submap from sparse matches, poses fixed.
+@dataclass
+class _Solved:
+    """What the per-component solves left: scales (N,), optimized (N,) bool, Levenberg-Marquardt
+    iterations, which matches were in solved components (M,) bool and their final residual norms (M,)."""
 
-    depth ``(N, h, w)`` z-depth (m), valid ``(N, h, w)`` bool, K ``(N, 3, 3)`` intrinsics of the depth
-    maps, T_world_cam ``(N, 4, 4)`` camera-to-world. Depth is looked up bilinearly (nearest pixel at
-    depth edges); matches invalid at either end are dropped. Pairs with fewer than ``min_matches`` usable
-    matches are not edges; components of the remaining graph with fewer than ``min_frames`` frames keep
-    s = 1. ``huber_k``: Huber threshold on the per-match residual norm (formulation units);
-    ``prior_sigma``: weak prior on every log-scale toward 0 (s = 1); ``anchor``: frame whose log-scale
-    gets a prior of ``anchor_sigma`` (None: none; the relative formulation needs none); ``mean_anchor``:
-    instead, the mean log-scale of each component gets a prior of ``anchor_sigma / sqrt(frames)``: a depth
-    source that is metric on average (independent per-frame scale errors of about ``anchor_sigma``) fixes
-    the absolute scale by all its frames, not by one;
-    ``max_iterations``: Levenberg-Marquardt iterations per solve (Huber weights renewed at each);
-    ``reject_outliers``: after the Huber solve, drop matches beyond ``huber_k`` and solve again;
-    ``sigma``: expected inlier residual size that whitens the data against the priors (default per
-    formulation, ``DEFAULT_SIGMA``); ``translation_sigma``: uncertainty (m) of each pair's relative
-    translation, modelled by a per-pair offset eliminated in closed form (relative formulation only;
-    None: translations exact). It decides how much the baselines, rather than the prior, fix the absolute
-    scale: a pair's baseline counts only as far as it exceeds ``translation_sigma``.
-    """
-    if formulation not in FORMULATIONS:
-        raise InvalidInputError(f"formulation must be one of {list(FORMULATIONS)}, got {formulation!r}")
-    for name, val in (("huber_k", huber_k), ("prior_sigma", prior_sigma), ("anchor_sigma", anchor_sigma)):
-        if not (np.isfinite(val) and val > 0):
-            raise InvalidInputError(f"{name} must be positive and finite, got {val}")
-    if max_iterations < 1 or min_matches < 1 or min_frames < 2:
-        raise InvalidInputError("max_iterations and min_matches must be >= 1 and min_frames >= 2")
-    depth, valid, K, T = _validate(depth, valid, K, T_world_cam, pairs)
-    n = depth.shape[0]
-    if anchor is not None and not 0 <= int(anchor) < n:
-        raise InvalidInputError(f"anchor must be a frame index in [0, {n}), got {anchor}")
-    if anchor is not None and mean_anchor:
-        raise InvalidInputError("give either anchor (one frame) or mean_anchor (all frames), not both")
-    sig = DEFAULT_SIGMA[formulation] if sigma is None else float(sigma)
-    if not (np.isfinite(sig) and sig > 0):
-        raise InvalidInputError(f"sigma must be positive and finite, got {sigma}")
-    if translation_sigma is not None and not (np.isfinite(translation_sigma) and translation_sigma > 0):
-        raise InvalidInputError(f"translation_sigma must be positive and finite (m) or None, "
-                                f"got {translation_sigma}")
-    # per pair: dense correspondences carry no absolute scale (DENSE_TRANSLATION_SIGMA)
-    tsig = None if translation_sigma is None else np.array(
-        [DENSE_TRANSLATION_SIGMA if p.kind == "dense" else translation_sigma for p in pairs] or [translation_sigma])
-    units = "m" if formulation == "world3d" else ("log" if formulation == "logdepth" else "fraction of depth")
+    scales: np.ndarray
+    optimized: np.ndarray
+    iterations: int
+    solved_mask: np.ndarray
+    final_norm: np.ndarray
+    skipped: list[list[int]] = field(default_factory=list)
 
-    scales = np.ones(n)
-    optimized = np.zeros(n, bool)
-    ms_all = _gather(depth, valid, K, T, list(pairs))
-    counts = np.bincount(ms_all.pair, minlength=len(pairs)) if len(pairs) else np.zeros(0, np.int64)
-    edge_ok = counts >= min_matches
-    edges = [(int(p.i), int(p.j)) for p, ok in zip(pairs, edge_ok, strict=True) if ok]
-    components = _components(n, edges)
-    ms = ms_all.take(edge_ok[ms_all.pair]) if len(ms_all) and not edge_ok.all() else ms_all
 
-    def empty(reason: str) -> FrameScaleResult:
-        st = _stats(np.zeros(0), np.zeros(0), units)
-        return FrameScaleResult(scales, optimized, reason, 0, 0, 0, st, dict(st), components, formulation,
-                                {"pair_matches": counts.tolist()})
-
-    if n < min_frames:
-        return empty(f"{n} frames < min_frames={min_frames}: scales kept at 1")
-    if not edges:
-        return empty(f"no pair with >= {min_matches} valid matches ({len(pairs)} pairs given): "
-                     "scales kept at 1")
-
-    skipped: list[list[int]] = []
-    iterations = 0
+def _solve_components(ms: MatchSet, n: int, components: list[list[int]], opts: FrameScaleOptions,
+                      inv_tsig2: np.ndarray | None) -> _Solved:
+    """Solve every component of at least ``min_frames`` frames on its own (a loop over the few components,
+    vectorized over matches); the others keep s = 1."""
+    out = _Solved(np.ones(n), np.zeros(n, bool), 0, np.zeros(len(ms), bool), np.zeros(len(ms)))
     comp_of = np.full(n, -1)
     for c, frames in enumerate(components):
         comp_of[frames] = c
-    solved_mask = np.zeros(len(ms), bool)
-    final_norm = np.zeros(len(ms))
+    one_frame = opts.anchor if isinstance(opts.anchor, int | np.integer) else None
     for c, frames in enumerate(components):
-        if len(frames) < min_frames:
+        if len(frames) < opts.min_frames:
             if len(frames) > 1:
-                skipped.append(frames)
+                out.skipped.append(frames)
             continue
         if len(frames) == n:
             sel = np.ones(len(ms), bool)
@@ -631,38 +614,82 @@ def optimize_frame_scales(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T
             local[frames] = np.arange(len(frames))
             sub.fi = local[sub.fi]
             sub.fj = local[sub.fj]
-        a, it, r_fin = _solve_component(sub, frames, formulation, huber_k=huber_k, sigma=sig,
-                                        prior_sigma=prior_sigma,
-                                        anchor=None if anchor is None else int(anchor),
-                                        anchor_sigma=anchor_sigma, max_iterations=max_iterations,
-                                        reject_outliers=reject_outliers, translation_sigma=tsig,
-                                        mean_anchor=mean_anchor)
-        final_norm[sel] = _norms(r_fin)
-        iterations += it
-        scales[frames] = np.exp(a)
-        optimized[frames] = True
-        solved_mask |= sel
+        anchor_local = frames.index(int(one_frame)) if one_frame is not None and one_frame in frames else None
+        a, it, r_fin = _solve_component(sub, len(frames), anchor_local, opts, inv_tsig2)
+        out.final_norm[sel] = _norms(r_fin)
+        out.iterations += it
+        out.scales[frames] = np.exp(a)
+        out.optimized[frames] = True
+        out.solved_mask |= sel
+    return out
 
-    if not optimized.any():
-        return empty(f"no connected component with >= {min_frames} frames (components {components}): "
-                     "scales kept at 1")
-    used = ms if solved_mask.all() else ms.take(solved_mask)
-    a_all = np.log(scales)
-    r0, _, _ = _residuals(used, np.zeros(n), formulation, jacobians=False)
-    r1, _, _ = _residuals(used, a_all, formulation, jacobians=False)
-    w0, _, _ = _residuals(used, np.zeros(n), "world3d", jacobians=False)
-    w1, _, _ = _residuals(used, a_all, "world3d", jacobians=False)
-    n1 = _norms(r1)
-    lonely = [f for f in range(n) if not optimized[f]]
+
+def optimize_frame_scales(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
+                          pairs: Sequence[PairMatches], options: FrameScaleOptions | None = None
+                          ) -> FrameScaleResult:
+    """Per-frame depth scales of a submap from sparse (and dense) matches, poses fixed.
+
+    depth ``(N, h, w)`` z-depth (m), valid ``(N, h, w)`` bool, K ``(N, 3, 3)`` intrinsics of the depth
+    maps, T_world_cam ``(N, 4, 4)`` camera-to-world (m). Depth is looked up bilinearly (nearest pixel at
+    depth edges); matches invalid at either end are dropped. Pairs with fewer than ``min_matches`` usable
+    matches are not edges; components of the remaining graph with fewer than ``min_frames`` frames keep
+    s = 1. ``options``: the tuning (``FrameScaleOptions``; None: the defaults).
+    """
+    opts = FrameScaleOptions() if options is None else options
+    depth, valid, K, T = _validate(depth, valid, K, T_world_cam, pairs)
+    n = depth.shape[0]
+    if isinstance(opts.anchor, int | np.integer) and not 0 <= int(opts.anchor) < n:
+        raise InvalidInputError(f"anchor must be a frame index in [0, {n}), got {opts.anchor}")
+    units = opts.residual.units
+    ms_all = _gather(depth, valid, K, T, list(pairs))
+    counts = np.bincount(ms_all.pair, minlength=len(pairs)) if len(pairs) else np.zeros(0, np.int64)
+    edge_ok = counts >= opts.min_matches
+    edges = [(int(p.i), int(p.j)) for p, ok in zip(pairs, edge_ok, strict=True) if ok]
+    components = connected_components(list(range(n)), edges)
+    ms = ms_all.take(edge_ok[ms_all.pair]) if len(ms_all) and not edge_ok.all() else ms_all
+
+    def unsolved(reason: str) -> FrameScaleResult:
+        st = _stats(np.zeros(0), np.zeros(0), units)
+        return FrameScaleResult(np.ones(n), np.zeros(n, bool), reason, 0, 0, 0, st, dict(st), components,
+                                opts.residual.name, {"pair_matches": counts.tolist()})
+
+    if n < opts.min_frames:
+        return unsolved(f"{n} frames < min_frames={opts.min_frames}: scales kept at 1")
+    if not edges:
+        return unsolved(f"no pair with >= {opts.min_matches} valid matches ({len(pairs)} pairs given): "
+                        "scales kept at 1")
+    # per pair: dense correspondences carry no absolute scale (DENSE_TRANSLATION_SIGMA)
+    ts = opts.translation_sigma
+    inv_tsig2 = None if ts is None else 1.0 / np.array(
+        [DENSE_TRANSLATION_SIGMA if p.kind == "dense" else ts for p in pairs] or [ts]) ** 2
+    sv = _solve_components(ms, n, components, opts, inv_tsig2)
+    if not sv.optimized.any():
+        return unsolved(f"no connected component with >= {opts.min_frames} frames (components {components}): "
+                        "scales kept at 1")
+    return _result(ms, sv, components, counts, opts)
+
+
+def _result(ms: MatchSet, sv: _Solved, components: list[list[int]], counts: np.ndarray,
+            opts: FrameScaleOptions) -> FrameScaleResult:
+    """The result of solved components: residual statistics at s = 1 and at the solution over the matches
+    of solved components, which frames were left alone and why."""
+    n = len(sv.scales)
+    used = ms if sv.solved_mask.all() else ms.take(sv.solved_mask)
+    a_all = np.log(sv.scales)
+    evaluate = opts.residual.evaluate
+    r0 = evaluate(used, np.zeros(n), False)[0]
+    r1 = evaluate(used, a_all, False)[0]
+    lonely = [f for f in range(n) if not sv.optimized[f]]
     reason = "ok" if not lonely else (
-        f"frames {lonely} kept at s = 1 (components with < {min_frames} frames or no usable pair: "
-        f"{[g for g in components if not optimized[g[0]]]})")
+        f"frames {lonely} kept at s = 1 (components with < {opts.min_frames} frames or no usable pair: "
+        f"{[g for g in components if not sv.optimized[g[0]]]})")
+    units = opts.residual.units
     return FrameScaleResult(
-        scales=scales, optimized=optimized, reason=reason, iterations=iterations, n_matches=len(used),
-        n_inliers=int(np.sum(final_norm[solved_mask] <= huber_k)),
-        residual_before=_stats(_norms(r0), _norms(w0), units),
-        residual_after=_stats(n1, _norms(w1), units),
-        components=components, formulation=formulation,
-        diagnostics={"pair_matches": counts.tolist(), "skipped_components": skipped, "sigma": sig,
-                     "translation_sigma": translation_sigma},
+        scales=sv.scales, optimized=sv.optimized, reason=reason, iterations=sv.iterations, n_matches=len(used),
+        n_inliers=int(np.sum(sv.final_norm[sv.solved_mask] <= opts.huber_k)),
+        residual_before=_stats(_norms(r0), _norms(world_residuals(used, np.zeros(n))), units),
+        residual_after=_stats(_norms(r1), _norms(world_residuals(used, a_all)), units),
+        components=components, formulation=opts.residual.name,
+        diagnostics={"pair_matches": counts.tolist(), "skipped_components": sv.skipped,
+                     "sigma": opts.inlier_sigma, "translation_sigma": opts.translation_sigma},
     )

@@ -185,7 +185,7 @@ class KeyframeSelector:
             if (ts is None) != (pose is None):
                 raise InvalidInputError(
                     "keyframe selector state needs both last_timestamp and last_pose, or neither")
-            if pose is not None:
+            if pose is not None and ts is not None:  # (both or neither, checked above)
                 pose_arr = np.asarray(pose, np.float64).reshape(4, 4)
                 sel._last_pose = validate_pose(pose_arr, name="state last_pose")
                 sel._last_timestamp = float(ts)

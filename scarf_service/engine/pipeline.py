@@ -14,7 +14,7 @@ from scarf_service.engine.config import MapConfig
 from scarf_service.engine.consistency import dense_correspondences
 from scarf_service.engine.depth.base import DepthModel, DepthPrediction
 from scarf_service.engine.filtering import filter_depth
-from scarf_service.engine.frame_scale import FrameScaleResult, PairMatches, optimize_frame_scales
+from scarf_service.engine.frame_scale import FrameScaleOptions, FrameScaleResult, PairMatches, optimize_frame_scales
 from scarf_service.engine.fusion import fuse_frames
 from scarf_service.engine.matching.base import Matcher
 from scarf_service.engine.matching.pairs import select_pairs
@@ -261,13 +261,10 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
             # (measured on 7-Scenes with SIFT matches). By default the mean log-scale of all frames is tied to
             # it (per-frame errors average out: 7-Scenes batch 6 precision 43.5 -> 60.5 %), not one frame as in
             # the authors' configuration ("middle").
-            anchor_on = config.frame_scale_anchor
+            options = FrameScaleOptions.for_map(config, n)
 
             def solve(pm: list[PairMatches]) -> FrameScaleResult:
-                return optimize_frame_scales(
-                    depth, valid_match, K, batch.T_world_cam, pm, huber_k=config.huber_k,
-                    anchor=n // 2 if anchor_on and config.frame_scale_anchor_mode == "middle" else None,
-                    mean_anchor=anchor_on and config.frame_scale_anchor_mode == "mean")
+                return optimize_frame_scales(depth, valid_match, K, batch.T_world_cam, pm, options)
 
             res = solve(pair_matches)
             sparse = [p for p in pair_matches if p.kind != "dense"]

@@ -33,6 +33,14 @@ import gtsam
 import numpy as np
 
 from scarf_service.engine.config import MapConfig
+from scarf_service.engine.robust_scale import (
+    LastValueMemo,
+    NormalEquations,
+    compressed_factor,
+    connected_components,
+    huber_sqrt_weights,
+    levenberg_marquardt,
+)
 from scarf_service.engine.types import Submap
 from scarf_service.errors import InvalidInputError
 
@@ -47,6 +55,11 @@ POINT_SIGMA = 0.05
 MAX_SCALE_CHANGE = 2.0
 #: Every this many submaps the latest-10 window runs instead of the latest-3 one.
 LONG_WINDOW_EVERY = 5
+#: Levenberg-Marquardt stops when the cost (whitened, unitless) drops by less than this fraction, or this much.
+RELATIVE_COST_TOL = 1e-10
+ABSOLUTE_COST_TOL = 1e-12
+#: Relative ridge on a link's J^T J (its trace times this on the diagonal): keeps its Cholesky factor defined.
+LINK_RIDGE = 1e-12
 
 
 @dataclass
@@ -269,32 +282,6 @@ def _median(x: np.ndarray) -> float:
     return float(srt[h]) if n % 2 else float((srt[h - 1] + srt[h]) / 2)
 
 
-def _huber_sqrt_weights(r: np.ndarray, k: float) -> np.ndarray:
-    """Per-correspondence sqrt IRLS weights (M,) of the Huber kernel on the residual norms of r (3, M)."""
-    n = np.sqrt(np.einsum("ij,ij->j", r, r))
-    return np.sqrt(k / np.maximum(n, k))
-
-
-def _components(nodes: list[str], edges: list[tuple[str, str]]) -> list[list[str]]:
-    """Connected components (lists in ``nodes`` order) of an undirected graph (union-find)."""
-    parent = {n: n for n in nodes}
-
-    def find(x: str) -> str:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
-    for a, b in edges:
-        ra, rb = find(a), find(b)
-        if ra != rb:
-            parent[rb] = ra
-    groups: dict[str, list[str]] = {}
-    for n in nodes:
-        groups.setdefault(find(n), []).append(n)
-    return list(groups.values())
-
-
 def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str, float],
                            links: Sequence[SubmapLink], *, window: Sequence[str] | None = None,
                            huber_k: float = 0.1, prior_sigma: float = 1.0, anchor_sigma: float = 0.05,
@@ -395,7 +382,7 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
     tied = ({d.link.a for d in data if d.link.b not in free_set}
             | {d.link.b for d in data if d.link.a not in free_set})
     anchors: list[str] = []
-    for comp in _components(free, edges):
+    for comp in connected_components(free, edges):
         if tied.intersection(comp) or own_prior.keys() >= set(comp):
             continue
         pick = anchor if anchor in comp else comp[0]
@@ -403,12 +390,8 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
         graph.add(gtsam.PriorFactorVector(key_of[pick], np.array([np.log(out_scales[pick])]),
                                           gtsam.noiseModel.Isotropic.Sigma(1, anchor_sigma)))
 
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(max_iterations)
-    params.setRelativeErrorTol(1e-10)
-    params.setAbsoluteErrorTol(1e-12)
-    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-    result = optimizer.optimize()
+    result, iterations = levenberg_marquardt(graph, values, max_iterations=max_iterations,
+                                             relative_tol=RELATIVE_COST_TOL, absolute_tol=ABSOLUTE_COST_TOL)
     solved = {sid: float(np.exp(result.atVector(key_of[sid])[0])) for sid in free}
     ratio = np.array([solved[sid] / out_scales[sid] for sid in free])
     notes = [f"anchored: {', '.join(anchors)}"] if anchors else []
@@ -419,7 +402,7 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
         worst = free[int(np.flatnonzero(bad)[0])]
         reason = (f"rejected: the solution changes the scale of {worst} by a factor "
                   f"{solved[worst] / out_scales[worst]:.3g} (limit {max_scale_change:g}); scales kept")
-        return SubmapScaleResult(out_scales, int(optimizer.iterations()), [], fixed, residual_before,
+        return SubmapScaleResult(out_scales, iterations, [], fixed, residual_before,
                                  dict(residual_before), reason)
     if accept_gate:
         solved, kept = _gate_by_residual(data, out_scales, solved)
@@ -429,7 +412,7 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
     residual_after = {k: d.distance(out_scales[d.link.a], out_scales[d.link.b])
                       for k, d in zip(keys, data, strict=True)}
     reason = "ok" + (f" ({'; '.join(notes)})" if notes else "")
-    return SubmapScaleResult(out_scales, int(optimizer.iterations()), free, fixed, residual_before,
+    return SubmapScaleResult(out_scales, iterations, free, fixed, residual_before,
                              residual_after, reason)
 
 
@@ -468,23 +451,19 @@ def _link_factor(d: _LinkData, key_of: Mapping[str, int], scales: Mapping[str, f
                  ) -> gtsam.CustomFactor:
     """One GTSAM factor for all of a link's residuals, Huber-reweighted at each evaluation.
 
-    The link's whitened residual ``e`` (3M,) with Jacobian ``J`` (3M, k) (k = 1 or 2 free scales) is
-    handed to GTSAM compressed to k + 1 rows: ``[R; 0]`` with ``R^T R = J^T J`` (Cholesky) and residual
-    ``[R^-T J^T e, sqrt(|e|^2 - |R^-T J^T e|^2)]``. Same cost, gradient and Gauss-Newton Hessian as the
-    3M rows, so the optimization is unchanged while GTSAM eliminates k + 1 rows instead of 3M.
+    The link's whitened residual ``e`` (3M,) with Jacobian ``J`` (3M, k) (k = 1 or 2 free log-scales) is
+    handed to GTSAM compressed to k + 1 rows (``robust_scale.compressed_factor``, with a relative 1e-12
+    ridge on ``J^T J``): same cost, gradient and Gauss-Newton Hessian as the 3M rows, so the optimization
+    is unchanged while GTSAM eliminates k + 1 rows instead of 3M.
 
     Per-evaluation cost: GTSAM's Levenberg-Marquardt evaluates the error at new values and then, once
     the step is accepted, linearizes at those same values. Every evaluation therefore computes the
-    weighted residual and Jacobian together and keeps them for the next call at the same scales, and
-    the k x k algebra (k <= 2) is written out in scalars instead of LAPACK calls.
+    weighted residual and Jacobian together, memoized for the next call at the same values.
     """
     a, b = d.link.a, d.link.b
-    keys = [key_of[s] for s in (a, b) if s in key_of]
     free_a = a in key_of
     free_b = b in key_of
-    key_a = key_of.get(a)
-    key_b = key_of.get(b)
-    k = len(keys)
+    keys = [key_of[s] for s in (a, b) if s in key_of]
     s_a_fixed = scales[a]
     s_b_fixed = scales[b]
     gain = np.sqrt(d.link.weight) / point_sigma
@@ -493,58 +472,26 @@ def _link_factor(d: _LinkData, key_of: Mapping[str, int], scales: Mapping[str, f
         info = float(np.sum((gain * dr_a) ** 2))
         if info > 1.0 / link_sigma**2:
             gain = gain / (link_sigma * np.sqrt(info))
-    noise = gtsam.noiseModel.Unit.Create(k + 1)
-    # last evaluation: (s_a, s_b) -> (|e|^2, J^T J entries, J^T e entries) of the whitened rows
-    cache: dict[str, tuple] = {}
 
-    def normal_equations(s_a: float, s_b: float) -> tuple:
-        hit = cache.get("last")
-        if hit is not None and hit[0] == s_a and hit[1] == s_b:
-            return hit[2]
+    def read(v: gtsam.Values) -> np.ndarray:
+        return np.array([v.atVector(key)[0] for key in keys])
+
+    def normal_equations(x: np.ndarray) -> NormalEquations:
+        """|e|^2, J^T e (k,), J^T J (k, k) of the whitened rows at the free log-scales ``x`` (k,)."""
+        s_a = float(np.exp(x[0])) if free_a else s_a_fixed
+        s_b = float(np.exp(x[-1])) if free_b else s_b_fixed
         r, dr_a, dr_b = d.residual(s_a, s_b, formulation, jac=True)
-        w = gain * _huber_sqrt_weights(r, huber_k)
+        w = gain * huber_sqrt_weights(np.sqrt(np.einsum("ij,ij->j", r, r)), huber_k)
         e = r * w
         e = e.reshape(-1)
-        cols = [c for c, f in ((dr_a, free_a), (dr_b, free_b)) if f]
-        J = [(c * w).reshape(-1) for c in cols]  # k columns (3M,)
+        J = [(c * w).reshape(-1) for c, f in ((dr_a, free_a), (dr_b, free_b)) if f and c is not None]
         ee = float(e @ e)
         g00 = float(J[0] @ J[0])
         b0 = float(J[0] @ e)
-        if k == 2:
+        if len(J) == 2:
             g01 = float(J[0] @ J[1])
-            g11 = float(J[1] @ J[1])
-            b1 = float(J[1] @ e)
-            out = (ee, g00, g01, g11, b0, b1)
-        else:
-            out = (ee, g00, 0.0, 0.0, b0, 0.0)
-        cache["last"] = (s_a, s_b, out)
-        return out
+            return ee, np.array([b0, float(J[1] @ e)]), np.array([[g00, g01], [g01, float(J[1] @ J[1])]])
+        return ee, np.array([b0]), np.array([[g00]])
 
-    def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
-        s_a = float(np.exp(v.atVector(key_a)[0])) if free_a else s_a_fixed
-        s_b = float(np.exp(v.atVector(key_b)[0])) if free_b else s_b_fixed
-        ee, g00, g01, g11, b0, b1 = normal_equations(s_a, s_b)
-        out = np.zeros(k + 1)
-        if H is None:
-            out[k] = np.sqrt(ee)
-            return out
-        # Cholesky of G = J^T J (+ a relative 1e-12 ridge on the diagonal), L lower triangular
-        ridge = 1e-12 * max(g00 + g11, 1e-300)
-        l00 = np.sqrt(g00 + ridge)
-        top0 = b0 / l00
-        if k == 1:
-            out[0] = top0
-            out[1] = np.sqrt(max(ee - top0 * top0, 0.0))
-            H[0] = np.array([[l00], [0.0]])
-            return out
-        l10 = g01 / l00
-        l11 = np.sqrt(g11 + ridge - l10 * l10)
-        top1 = (b1 - l10 * top0) / l11
-        out[0] = top0
-        out[1] = top1
-        out[2] = np.sqrt(max(ee - (top0 * top0 + top1 * top1), 0.0))
-        H[0] = np.array([[l00], [0.0], [0.0]])
-        H[1] = np.array([[l10], [l11], [0.0]])
-        return out
-
-    return gtsam.CustomFactor(noise, keys, error)
+    linearize = LastValueMemo(normal_equations)
+    return compressed_factor(keys, read, lambda x: linearize(x)[0], linearize, ridge=LINK_RIDGE)

@@ -33,6 +33,7 @@ GT_PIXEL_STRIDE = 4
 def load_ground_truth(gt: str, with_surface: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """``--gt`` -> (timestamps (N,), GT poses (N, 4, 4), GT surface points (M, 3) or None; None too when
     ``with_surface`` is False)."""
+    from scarf_service.datasets.base import SequenceDataset
     from scarf_service.datasets.loader import load_dataset
     from scarf_service.io.trajectory import read_trajectory
 
@@ -42,15 +43,18 @@ def load_ground_truth(gt: str, with_surface: bool = True) -> tuple[np.ndarray, n
         ts, T = read_trajectory(p)
         return ts, T, None
     ds = load_dataset(gt)
-    ts, T = np.asarray(ds.timestamps), np.asarray(ds.poses_gt)  # type: ignore[attr-defined]
+    if not isinstance(ds, SequenceDataset) or ds.poses_gt is None:
+        raise InvalidInputError(f"{gt!r} has no ground-truth poses")
+    ts, T = np.asarray(ds.timestamps), np.asarray(ds.poses_gt)
     if not with_surface:
         return ts, T, None
     surface = ds.gt_surface()
     if surface is None:
         idx = np.unique(np.linspace(0, len(ds) - 1, min(GT_MAX_VIEWS, len(ds))).round().astype(int))
         frames = [ds.frame(int(i)) for i in idx]
-        if all(f.depth_gt is not None for f in frames):
-            D = np.stack([f.depth_gt for f in frames])  # type: ignore[misc]
+        depths = [f.depth_gt for f in frames if f.depth_gt is not None]
+        if len(depths) == len(frames):
+            D = np.stack(depths)
             surface, _ = backproject_frames(D, frames[0].camera.K, T[idx], stride=GT_PIXEL_STRIDE)
     return ts, T, None if surface is None else np.asarray(surface, np.float64)
 
@@ -88,7 +92,7 @@ def evaluate(gt: str, *, map_ply: str | None = None, trajectory: str | None = No
             raise InvalidInputError(f"ground truth {gt!r} has no surface (a trajectory file): cannot score a map")
         pts, _, conf = read_ply(map_ply)
         varying = conf.size > 0 and float(conf.max()) > float(conf.min())
-        if T_e is None:
+        if T_e is None or T_g is None:
             T_e = T_g = T_gt  # map assumed in the GT frame: identity alignment
         m, S = evaluate_global(pts.astype(np.float64), T_e, T_g, surface, confidence=conf if varying else None,
                                threshold=threshold, voxel=voxel, with_scale=sim3)

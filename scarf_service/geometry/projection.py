@@ -56,7 +56,7 @@ def sample_nearest(image: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.nd
     in-bounds mask ``(N,)``). Out-of-bounds entries return the value at (0, 0) and False."""
     H, W = image.shape[:2]
     uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
-    finite = np.isfinite(uv).all(axis=1)
+    finite = np.isfinite(uv[:, 0]) & np.isfinite(uv[:, 1])
     uv = np.where(finite[:, None], np.clip(uv, -1.0, max(H, W) + 1.0), -1.0)  # no NaN/huge -> int cast
     ui = np.rint(uv[:, 0]).astype(np.int64)
     vi = np.rint(uv[:, 1]).astype(np.int64)

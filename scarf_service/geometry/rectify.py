@@ -118,8 +118,9 @@ def build_maps(source: Camera, target: Camera) -> RectifyMaps:
     uv, ok = project(source, rays.reshape(-1, 3))
     ok &= (uv[:, 0] >= 0) & (uv[:, 0] <= source.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= source.height - 1)
     uv = np.where(ok[:, None], uv, _OUTSIDE).astype(np.float32).reshape(target.height, target.width, 2)
-    linear = cv2.convertMaps(uv, None, cv2.CV_16SC2, nninterpolation=False)
-    nearest, _ = cv2.convertMaps(uv, None, cv2.CV_16SC2, nninterpolation=True)
+    # (OpenCV's stubs type map2 as a required array; None is its documented "no second map")
+    linear = cv2.convertMaps(uv, None, cv2.CV_16SC2, nninterpolation=False)  # type: ignore[call-overload]
+    nearest, _ = cv2.convertMaps(uv, None, cv2.CV_16SC2, nninterpolation=True)  # type: ignore[call-overload]
     return RectifyMaps(target, (linear[0], linear[1]), nearest, ok.reshape(target.height, target.width), uv)
 
 
@@ -190,5 +191,6 @@ class Rectifier:
     @staticmethod
     def _nearest(arr: np.ndarray, m: RectifyMaps) -> np.ndarray:
         """Nearest-neighbour lookup of a (H, W) map; 0 outside the source image."""
-        return cv2.remap(np.ascontiguousarray(arr), m.nearest, None, cv2.INTER_NEAREST,
+        # (OpenCV's stubs type map2 as a required array; None: ``m.nearest`` holds both coordinates)
+        return cv2.remap(np.ascontiguousarray(arr), m.nearest, None, cv2.INTER_NEAREST,  # type: ignore[call-overload]
                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)

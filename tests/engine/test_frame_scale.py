@@ -9,8 +9,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from scarf_service.bench.frame_scale_variants import frame_scale_options
 from scarf_service.bench.stages import SyntheticSubmap, exact_matches, synthetic_submap
-from scarf_service.engine.frame_scale import PairMatches, optimize_frame_scales
+from scarf_service.engine.frame_scale import FrameScaleOptions, PairMatches, optimize_frame_scales
 from scarf_service.errors import GeometryError, InvalidInputError
 from scarf_service.geometry.se3 import make_pose, quat_to_rotmat
 
@@ -45,7 +46,7 @@ def test_exact_matches_are_correct(orbit: SyntheticSubmap) -> None:
     assert len(orbit.pairs) == 15 and all(len(p.uv_i) == 150 for p in orbit.pairs)
     p = orbit.pairs[-1]
     res = optimize_frame_scales(orbit.depth, orbit.depth > 0, orbit.K, orbit.T_world_cam, [p],
-                                min_frames=2)
+                                FrameScaleOptions(min_frames=2))
     assert res.residual_before["world_m_median"] < 2e-3
 
 
@@ -54,7 +55,7 @@ def test_recovers_scales_with_correct_matches(orbit: SyntheticSubmap, formulatio
     e = scale_errors(3)
     depth = perturbed(orbit, e)
     res = optimize_frame_scales(depth, depth > 0, orbit.K, orbit.T_world_cam, orbit.pairs,
-                                formulation=formulation)
+                                frame_scale_options(formulation))
     assert res.reason == "ok" and res.optimized.all() and res.components == [[0, 1, 2, 3, 4, 5]]
     assert res.scales.dtype == np.float64 and res.scales.shape == (6,)
     assert np.max(np.abs(res.scales * (1 + e) - 1)) < 0.005
@@ -86,8 +87,8 @@ def test_paper_residual_collapses_where_the_relative_one_does_not(orbit_outliers
     e = scale_errors(5)
     depth = perturbed(orbit_outliers, e)
     args = (depth, depth > 0, orbit_outliers.K, orbit_outliers.T_world_cam, orbit_outliers.pairs)
-    paper = optimize_frame_scales(*args, formulation="world3d")
-    ours = optimize_frame_scales(*args, formulation="relative")
+    paper = optimize_frame_scales(*args, frame_scale_options("world3d"))
+    ours = optimize_frame_scales(*args, FrameScaleOptions())
     assert np.median(paper.scales * (1 + e)) < 0.7
     assert np.max(np.abs(ours.scales * (1 + e) - 1)) < 0.01
 
@@ -110,8 +111,8 @@ def test_zero_weights_remove_matches(orbit_outliers: SyntheticSubmap, orbit: Syn
 def test_anchor_pins_its_frame(orbit: SyntheticSubmap) -> None:
     e = scale_errors(7)
     depth = perturbed(orbit, e)
-    res = optimize_frame_scales(depth, depth > 0, orbit.K, orbit.T_world_cam, orbit.pairs, anchor=2,
-                                anchor_sigma=1e-6)
+    res = optimize_frame_scales(depth, depth > 0, orbit.K, orbit.T_world_cam, orbit.pairs,
+                                FrameScaleOptions(anchor=2, anchor_sigma=1e-6))
     assert res.scales[2] == pytest.approx(1.0, abs=1e-5)
     # the others stay consistent with the anchor frame's (wrong) scale
     np.testing.assert_allclose(res.scales * (1 + e) / (1 + e[2]), 1.0, atol=0.005)
@@ -122,14 +123,16 @@ def test_mean_anchor_pins_the_mean_log_scale(orbit: SyntheticSubmap) -> None:
     all frames together: s_i = gmean(1 + e) / (1 + e_i)."""
     e = scale_errors(9)
     depth = perturbed(orbit, e)
-    res = optimize_frame_scales(depth, depth > 0, orbit.K, orbit.T_world_cam, orbit.pairs, mean_anchor=True,
-                                anchor_sigma=1e-6)
+    res = optimize_frame_scales(depth, depth > 0, orbit.K, orbit.T_world_cam, orbit.pairs,
+                                FrameScaleOptions(anchor="mean", anchor_sigma=1e-6))
     assert np.mean(np.log(res.scales)) == pytest.approx(0.0, abs=1e-5)
     gmean = np.exp(np.mean(np.log1p(e)))
     np.testing.assert_allclose(res.scales * (1 + e) / gmean, 1.0, atol=0.005)
-    # one frame or the mean, not both
+    # one frame or the mean, not both (one choice in the options; the benchmarks' old keywords still check it)
     with pytest.raises(InvalidInputError, match="not both"):
-        optimize_frame_scales(depth, depth > 0, orbit.K, orbit.T_world_cam, orbit.pairs, anchor=1, mean_anchor=True)
+        frame_scale_options(anchor=1, mean_anchor=True)
+    with pytest.raises(InvalidInputError, match="anchor"):
+        FrameScaleOptions(anchor="both")  # type: ignore[arg-type]
 
 
 def test_mean_anchor_beats_a_one_frame_anchor_when_the_baselines_cannot_fix_the_scale() -> None:
@@ -142,8 +145,8 @@ def test_mean_anchor_beats_a_one_frame_anchor_when_the_baselines_cannot_fix_the_
     for seed in range(8):
         e = np.random.default_rng(100 + seed).normal(0.0, 0.05, 6)
         depth = perturbed(sm, e)
-        one = optimize_frame_scales(depth, depth > 0, sm.K, sm.T_world_cam, noisy, anchor=3)
-        mean = optimize_frame_scales(depth, depth > 0, sm.K, sm.T_world_cam, noisy, mean_anchor=True)
+        one = optimize_frame_scales(depth, depth > 0, sm.K, sm.T_world_cam, noisy, FrameScaleOptions(anchor=3))
+        mean = optimize_frame_scales(depth, depth > 0, sm.K, sm.T_world_cam, noisy, FrameScaleOptions(anchor="mean"))
         err_one.append(np.abs(np.log(one.scales * (1 + e))).mean())  # remaining scale error per frame
         err_mean.append(np.abs(np.log(mean.scales * (1 + e))).mean())
     assert np.mean(err_mean) < 0.6 * np.mean(err_one)
@@ -179,7 +182,7 @@ def test_no_matches_keep_unit_scale(orbit: SyntheticSubmap) -> None:
 def test_too_few_matches_per_pair_are_not_edges(orbit: SyntheticSubmap) -> None:
     depth = perturbed(orbit, scale_errors(11))
     few = [PairMatches(p.i, p.j, p.uv_i[:5], p.uv_j[:5]) for p in orbit.pairs]
-    res = optimize_frame_scales(depth, depth > 0, orbit.K, orbit.T_world_cam, few, min_matches=20)
+    res = optimize_frame_scales(depth, depth > 0, orbit.K, orbit.T_world_cam, few, FrameScaleOptions(min_matches=20))
     np.testing.assert_array_equal(res.scales, np.ones(6))
     assert "no pair" in res.reason
 
@@ -210,7 +213,8 @@ def test_matches_on_invalid_depth_are_dropped(orbit: SyntheticSubmap) -> None:
     depth = perturbed(orbit, e)
     valid = depth > 0
     valid[:, :, : W // 2] = False  # left halves filtered out (e.g. low confidence)
-    res = optimize_frame_scales(depth, valid, orbit.K, orbit.T_world_cam, orbit.pairs, min_matches=10)
+    res = optimize_frame_scales(depth, valid, orbit.K, orbit.T_world_cam, orbit.pairs,
+                                FrameScaleOptions(min_matches=10))
     assert 0 < res.n_matches < 15 * 150
     assert np.max(np.abs(res.scales[res.optimized] * (1 + e[res.optimized]) - 1)) < 0.005
 
@@ -262,9 +266,9 @@ def test_rejects_bad_input(orbit: SyntheticSubmap) -> None:
         args = dict(depth=d, valid=v, K=K, T_world_cam=T, pairs=pairs)
         kw = {k: case.pop(k) for k in list(case) if k not in args}
         args.update(case)
-        with pytest.raises(InvalidInputError):
+        with pytest.raises(InvalidInputError):  # bad options are refused when they are made, or by the solver
             optimize_frame_scales(args["depth"], args["valid"], args["K"], args["T_world_cam"], args["pairs"],
-                                  **kw)
+                                  frame_scale_options(**kw))
     bad = T.copy()
     bad[0, :3, :3] *= 2.0
     with pytest.raises(GeometryError):
@@ -278,7 +282,8 @@ def test_without_baseline_support_the_prior_keeps_the_absolute_scale() -> None:
     sm = synthetic_submap(6, W, H, trajectory="line", baseline=0.002, matches_per_pair=150, seed=2)
     e = scale_errors(25)  # common factor: the true scales have a geometric mean of 1.074
     depth = perturbed(sm, e)
-    res = optimize_frame_scales(depth, depth > 0, sm.K, sm.T_world_cam, sm.pairs, translation_sigma=0.02)
+    res = optimize_frame_scales(depth, depth > 0, sm.K, sm.T_world_cam, sm.pairs,
+                                FrameScaleOptions(translation_sigma=0.02))
     assert res.reason == "ok"
     assert np.exp(np.mean(np.log(res.scales))) == pytest.approx(1.0, abs=0.02)  # None: 1.05
     corrected = res.scales * (1 + e)
@@ -290,5 +295,5 @@ def test_translation_offsets_leave_well_supported_scales_alone(orbit: SyntheticS
     depth = perturbed(orbit, e)
     for ts in (None, 0.005, 0.02):
         res = optimize_frame_scales(depth, depth > 0, orbit.K, orbit.T_world_cam, orbit.pairs,
-                                    translation_sigma=ts)
+                                    FrameScaleOptions(translation_sigma=ts))
         assert np.max(np.abs(res.scales * (1 + e) - 1)) < 0.005, ts

@@ -207,7 +207,7 @@ def _reference_link_factor(d: object, key_of: dict, scales: dict, huber_k: float
     assert link_sigma is None  # the comparison runs without the information cap
     import gtsam
 
-    from scarf_service.engine.submap_scale import _huber_sqrt_weights
+    from scarf_service.engine.robust_scale import huber_sqrt_weights
 
     a, b = d.link.a, d.link.b
     keys = [key_of[s] for s in (a, b) if s in key_of]
@@ -218,7 +218,7 @@ def _reference_link_factor(d: object, key_of: dict, scales: dict, huber_k: float
         s_a = float(np.exp(v.atVector(key_of[a])[0])) if free_a else scales[a]
         s_b = float(np.exp(v.atVector(key_of[b])[0])) if free_b else scales[b]
         r, dr_a, dr_b = d.residual(s_a, s_b, formulation, jac=H is not None)
-        w = gain * _huber_sqrt_weights(r, huber_k)
+        w = gain * huber_sqrt_weights(np.sqrt(np.einsum("ij,ij->j", r, r)), huber_k)
         e = (r * w).reshape(-1)
         out = np.zeros(k + 1)
         if H is None:

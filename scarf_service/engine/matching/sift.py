@@ -148,7 +148,7 @@ class SiftMatcher:
         name = "sift_weak" if weak else "sift"
         det = getattr(self._local, name, None)
         if det is None:
-            det = cv2.SIFT_create(
+            det = cv2.SIFT.create(
                 nfeatures=self.max_features,
                 contrastThreshold=self.weak_contrast_threshold if weak else self.contrast_threshold,
                 edgeThreshold=self.edge_threshold,
