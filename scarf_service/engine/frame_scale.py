@@ -34,7 +34,6 @@ import numpy as np
 
 from scarf_service.engine.robust_scale import (
     LastValueMemo,
-    NormalEquations,
     compressed_factor,
     connected_components,
     huber,
@@ -398,6 +397,10 @@ def _stats(norms: np.ndarray, world_m: np.ndarray, units: str) -> dict[str, Any]
             "world_m_median": float(np.median(world_m)), "n": len(norms)}
 
 
+#: ``robust_scale.NormalEquations`` with arrays: (cost, gradient (nc,), Hessian (nc, nc)).
+_Linearization = tuple[float, np.ndarray, np.ndarray]
+
+
 class _Objective:
     """The robust cost of one component as a function of its log-scales ``a`` (nc,).
 
@@ -456,7 +459,7 @@ class _Objective:
         c, _ = huber(_norms(r), self.huber_k)
         return float(self.base_w @ c) * self.inv_sigma**2 + c_off
 
-    def linearize(self, a: np.ndarray) -> NormalEquations:
+    def linearize(self, a: np.ndarray) -> _Linearization:
         """(cost, IRLS gradient ``(nc,)``, IRLS Gauss-Newton Hessian ``(nc, nc)`` with the offsets
         eliminated by Schur complement), Huber weights psi(n)/n from the current residuals, all
         accumulated per frame pair with bincount (no loop over matches)."""
@@ -516,7 +519,7 @@ class _Priors:
         mean = float(a.mean())
         return float(self.info @ (a * a)) + self.w_mean * mean * mean
 
-    def add_to(self, a: np.ndarray, eq: NormalEquations) -> NormalEquations:
+    def add_to(self, a: np.ndarray, eq: _Linearization) -> _Linearization:
         """The normal equations ``eq`` at ``a`` with the priors' cost, gradient and Hessian added (in place)."""
         cost, g, H = eq
         nc = len(a)

@@ -15,6 +15,7 @@ the compressed factor and the Levenberg-Marquardt call.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Hashable, Iterable, Sequence
 from typing import Generic, TypeVar
 
@@ -24,8 +25,9 @@ import numpy as np
 N = TypeVar("N", bound=Hashable)
 R = TypeVar("R")
 
-#: (cost |e|^2, gradient J^T e (k,), Gauss-Newton Hessian J^T J (k, k)) of one factor's whitened residuals.
-NormalEquations = tuple[float, np.ndarray, np.ndarray]
+#: (cost |e|^2, gradient J^T e (k,), Gauss-Newton Hessian J^T J (k, k)) of one factor's whitened residuals;
+#: for k <= 2 the gradient and Hessian may be plain nested tuples of floats (cheaper than arrays).
+NormalEquations = tuple[float, np.ndarray | Sequence[float], np.ndarray | Sequence[Sequence[float]]]
 
 
 def connected_components(nodes: Sequence[N], edges: Iterable[tuple[N, N]]) -> list[list[N]]:
@@ -82,42 +84,40 @@ class LastValueMemo(Generic[R]):
         return self._value
 
 
-def compressed_rows(cost: float, g: np.ndarray, H: np.ndarray, ridge: float = 0.0
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def compressed_rows(cost: float, g: np.ndarray | Sequence[float], H: np.ndarray | Sequence[Sequence[float]],
+                    ridge: float = 0.0) -> tuple[np.ndarray, list[np.ndarray]]:
     """The k + 1 rows equivalent to a least-squares system with ``cost`` = |e|^2, gradient ``g`` (k,) and
-    Gauss-Newton Hessian ``H`` (k, k) -> (residual (k + 1,), Jacobian (k + 1, k)). ``ridge``: added to H's
-    diagonal, relative to its trace (0: none). For k <= 2 the Cholesky factor is written out in scalars
-    (the factor of one submap link, evaluated thousands of times), else LAPACK."""
+    Gauss-Newton Hessian ``H`` (k, k) -> (residual (k + 1,), the Jacobian's k columns, each (k + 1, 1), as
+    GTSAM takes them). ``ridge``: added to H's diagonal, relative to its trace (0: none). For k <= 2 the
+    Cholesky factor is written out in scalars (the factor of one submap link, evaluated thousands of
+    times), else LAPACK."""
     k = len(g)
+    if k <= 2:  # Python floats: a few hundred ns instead of LAPACK's per-call overhead
+        gl = g.tolist() if isinstance(g, np.ndarray) else g
+        Hl = H.tolist() if isinstance(H, np.ndarray) else H
+        g00 = Hl[0][0]
+        g11 = Hl[1][1] if k == 2 else 0.0
+        rid = ridge * max(g00 + g11, 1e-300) if ridge else 0.0
+        l00 = math.sqrt(g00 + rid)
+        top0 = gl[0] / l00
+        if k == 1:
+            return np.array([top0, math.sqrt(max(cost - top0 * top0, 0.0))]), [np.array([[l00], [0.0]])]
+        l10 = Hl[0][1] / l00
+        l11 = float(np.sqrt(g11 + rid - l10 * l10))  # (NaN, not an exception, if H is not positive definite)
+        top1 = (gl[1] - l10 * top0) / l11
+        last = math.sqrt(max(cost - (top0 * top0 + top1 * top1), 0.0))
+        return np.array([top0, top1, last]), [np.array([[l00], [0.0], [0.0]]), np.array([[l10], [l11], [0.0]])]
     out = np.zeros(k + 1)
     J = np.zeros((k + 1, k))
-    if k <= 2:
-        g00 = float(H[0, 0])
-        g11 = float(H[1, 1]) if k == 2 else 0.0
-        rid = ridge * max(g00 + g11, 1e-300) if ridge else 0.0
-        l00 = np.sqrt(g00 + rid)
-        top0 = float(g[0]) / l00
-        out[0] = top0
-        J[0, 0] = l00
-        if k == 1:
-            out[1] = np.sqrt(max(cost - top0 * top0, 0.0))
-            return out, J
-        l10 = float(H[0, 1]) / l00
-        l11 = np.sqrt(g11 + rid - l10 * l10)
-        top1 = (float(g[1]) - l10 * top0) / l11
-        out[1] = top1
-        out[2] = np.sqrt(max(cost - (top0 * top0 + top1 * top1), 0.0))
-        J[0, 1] = l10
-        J[1, 1] = l11
-        return out, J
+    Ha = np.asarray(H, np.float64)
     if ridge:
-        H = H + ridge * max(float(np.trace(H)), 1e-300) * np.eye(k)
-    L = np.linalg.cholesky(H)
-    top = np.linalg.solve(L, g)
+        Ha = Ha + ridge * max(float(np.trace(Ha)), 1e-300) * np.eye(k)
+    L = np.linalg.cholesky(Ha)
+    top = np.linalg.solve(L, np.asarray(g, np.float64))
     out[:k] = top
     out[k] = np.sqrt(max(cost - float(top @ top), 0.0))
     J[:k] = L.T
-    return out, J
+    return out, [J[:, c: c + 1].copy() for c in range(k)]
 
 
 def compressed_factor(keys: Sequence[int], read: Callable[[gtsam.Values], np.ndarray],
@@ -136,9 +136,9 @@ def compressed_factor(keys: Sequence[int], read: Callable[[gtsam.Values], np.nda
             out = np.zeros(k + 1)
             out[k] = np.sqrt(cost(x))
             return out
-        out, J = compressed_rows(*linearize(x), ridge=ridge)
-        for c in range(k):
-            H[c] = J[:, c: c + 1].copy()
+        out, columns = compressed_rows(*linearize(x), ridge=ridge)
+        for c, col in enumerate(columns):  # (GTSAM's JacobianVector: one block per key)
+            H[c] = col
         return out
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(k + 1), list(keys), error)

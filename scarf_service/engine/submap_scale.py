@@ -490,8 +490,8 @@ def _link_factor(d: _LinkData, key_of: Mapping[str, int], scales: Mapping[str, f
         b0 = float(J[0] @ e)
         if len(J) == 2:
             g01 = float(J[0] @ J[1])
-            return ee, np.array([b0, float(J[1] @ e)]), np.array([[g00, g01], [g01, float(J[1] @ J[1])]])
-        return ee, np.array([b0]), np.array([[g00]])
+            return ee, (b0, float(J[1] @ e)), ((g00, g01), (g01, float(J[1] @ J[1])))
+        return ee, (b0,), ((g00,),)
 
     linearize = LastValueMemo(normal_equations)
     return compressed_factor(keys, read, lambda x: linearize(x)[0], linearize, ridge=LINK_RIDGE)
