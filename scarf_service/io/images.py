@@ -219,6 +219,24 @@ def decode_image(data: bytes) -> np.ndarray:
         raise InvalidInputError(f"cannot decode image: {e}") from None
 
 
+def _load_npy(data: bytes, what: str) -> np.ndarray:
+    """A .npy array (no pickles); InvalidInputError naming ``what`` when it is truncated or malformed."""
+    try:
+        return np.asarray(np.load(io.BytesIO(data), allow_pickle=False))
+    except Exception as e:  # numpy raises ValueError, EOFError, OSError for bad files
+        raise InvalidInputError(f"cannot read {what} .npy: {e}") from None
+
+
+def _load_png(data: bytes, what: str) -> np.ndarray:
+    """A PNG's pixels, after ``verify_png``; InvalidInputError naming ``what`` when it cannot be decoded."""
+    verify_png(data, what)
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            return np.asarray(im)
+    except Exception as e:
+        raise InvalidInputError(f"cannot decode {what} PNG: {e}") from None
+
+
 def decode_depth(data: bytes, depth_scale: float = 1000.0) -> np.ndarray:
     """16-bit PNG (units of ``depth_scale`` per metre, 0 invalid) or float32 .npy (metres) -> (H, W) float32 m.
 
@@ -226,20 +244,12 @@ def decode_depth(data: bytes, depth_scale: float = 1000.0) -> np.ndarray:
     """
     fmt = sniff_format(data)
     if fmt == "npy":
-        try:
-            arr = np.load(io.BytesIO(data), allow_pickle=False)
-        except Exception as e:
-            raise InvalidInputError(f"cannot read depth .npy: {e}") from None
+        arr = _load_npy(data, "depth")
         if arr.ndim != 2 or arr.dtype.kind != "f":
             raise InvalidInputError(f"depth .npy must be 2-D float, got {arr.dtype} {arr.shape}")
         d = arr.astype(np.float32)
     elif fmt == "png":
-        verify_png(data, "depth")
-        try:
-            with Image.open(io.BytesIO(data)) as im:
-                raw = np.asarray(im)
-        except Exception as e:
-            raise InvalidInputError(f"cannot decode depth PNG: {e}") from None
+        raw = _load_png(data, "depth")
         if raw.ndim != 2 or raw.dtype not in (np.uint16, np.int32, np.uint8):
             raise InvalidInputError(f"depth PNG must be single-channel 16-bit, got {raw.dtype} {raw.shape}")
         if depth_scale <= 0:
@@ -256,20 +266,12 @@ def decode_confidence(data: bytes) -> np.ndarray:
     """float32 .npy or 8/16-bit PNG -> (H, W) float32 (PNG values scaled to [0, 1])."""
     fmt = sniff_format(data)
     if fmt == "npy":
-        try:
-            arr = np.load(io.BytesIO(data), allow_pickle=False)
-        except Exception as e:  # truncated or malformed: numpy raises ValueError, EOFError, OSError
-            raise InvalidInputError(f"cannot read confidence .npy: {e}") from None
+        arr = _load_npy(data, "confidence")
         if arr.ndim != 2 or arr.dtype.kind not in "fiu":
             raise InvalidInputError(f"confidence .npy must be 2-D numeric, got {arr.dtype} {arr.shape}")
         c = arr.astype(np.float32)
     elif fmt == "png":
-        verify_png(data, "confidence")
-        try:
-            with Image.open(io.BytesIO(data)) as im:
-                raw = np.asarray(im)
-        except Exception as e:
-            raise InvalidInputError(f"cannot decode confidence PNG: {e}") from None
+        raw = _load_png(data, "confidence")
         if raw.ndim != 2:
             raise InvalidInputError("confidence PNG must be single-channel")
         c = raw.astype(np.float32) / (65535.0 if raw.dtype == np.uint16 else 255.0)

@@ -6,8 +6,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import shutil
-import subprocess
 from pathlib import Path
 
 import httpx
@@ -168,17 +166,9 @@ def test_backpressure_503_then_accepts(live_server_factory) -> None:  # type: ig
 
 
 @pytest.fixture
-def small_disk(tmp_path: Path):  # type: ignore[no-untyped-def]
+def small_disk(tmpfs) -> Path:  # type: ignore[no-untyped-def]
     """A real 2 MiB filesystem (tmpfs; needs root), so that writes fail with ENOSPC."""
-    mnt = tmp_path / "disk"
-    mnt.mkdir()
-    if os.geteuid() != 0 or shutil.which("mount") is None:
-        pytest.skip("mounting a small tmpfs needs root")
-    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mnt)], capture_output=True)
-    if res.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs: {res.stderr.decode().strip()}")
-    yield mnt
-    subprocess.run(["umount", "-l", str(mnt)], check=False)
+    return tmpfs("2m")  # type: ignore[no-any-return]
 
 
 def _fill(mnt: Path, leave: int) -> Path:

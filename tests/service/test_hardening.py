@@ -7,37 +7,32 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import struct
-import subprocess
 import time
 import uuid
 import zlib
+from collections.abc import Callable
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
 
+from scarf_service.compose import Components
 from scarf_service.config import load_settings, parse_api_keys
 from scarf_service.engine.global_map import GlobalMapAssembler, PointCloud
 from scarf_service.errors import ConfigError
-from scarf_service.jobs.executor import JobExecutor
+from scarf_service.jobs.executor import JobExecutor, wait_until
 from scarf_service.jobs.job import Job
 from scarf_service.jobs.queue import EmbeddedQueue
 from scarf_service.jobs.reconcile import STALL_GRACE_S, Reconciler, reconcile
 from scarf_service.storage.local import LocalStorage
-from tests.conftest import free_port
+from tests.conftest import LiveServer, free_port
 from tests.service.api_support import SMALL_MAP, assert_problem, depth_png, jpeg, meta, npy, png, upload
 
 
-def wait_for(pred, timeout: float = 60.0, interval: float = 0.1) -> bool:  # type: ignore[no-untyped-def]
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        if pred():
-            return True
-        time.sleep(interval)
-    return False
+def wait_for(pred: Callable[[], bool], timeout: float = 60.0) -> bool:
+    return wait_until(pred, timeout, 0.1)
 
 
 def corrupt_idat(data: bytes) -> bytes:
@@ -260,17 +255,9 @@ def test_executor_never_raises() -> None:
 
 
 @pytest.fixture
-def small_disk(tmp_path: Path):  # type: ignore[no-untyped-def]
+def small_disk(tmpfs) -> Path:  # type: ignore[no-untyped-def]
     """A real 8 MiB filesystem (tmpfs; needs root)."""
-    mnt = tmp_path / "disk"
-    mnt.mkdir()
-    if os.geteuid() != 0 or shutil.which("mount") is None:
-        pytest.skip("mounting a small tmpfs needs root")
-    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8m", "tmpfs", str(mnt)], capture_output=True)
-    if res.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs: {res.stderr.decode().strip()}")
-    yield mnt
-    subprocess.run(["umount", "-l", str(mnt)], check=False)
+    return tmpfs("8m")  # type: ignore[no-any-return]
 
 
 def fill(mnt: Path, leave: int) -> Path:
@@ -281,20 +268,27 @@ def fill(mnt: Path, leave: int) -> Path:
     return filler
 
 
+def held_submap(srv: LiveServer) -> tuple[httpx.Client, str, Components]:
+    """A map with one flushed 3-keyframe submap whose processing is held (the embedded workers stopped; start
+    them again with ``compose.start_workers``). Returns (client, map id, the server's object graph)."""
+    c = httpx.Client(base_url=srv.url)
+    m = c.post("/v1/maps", json={"config": {**SMALL_MAP, "batch_size": 3, "overlap": 1}}).json()["map_id"]
+    d = ("depth.png", depth_png(), "image/png")
+    parts: Components = srv.app.state.components  # type: ignore[attr-defined]
+    parts.queue.stop()
+    for i in range(3):
+        assert upload(c, m, f"kf-{i}", meta(i), png(seed=i), image_type="image/png", depth=d).status_code == 201
+    c.post(f"/v1/maps/{m}/flush")
+    return c, m, parts
+
+
 def test_full_disk_during_processing_recovers_when_space_returns(live_server_factory, small_disk: Path
                                                                  ) -> None:
     """Keyframes accepted; the disk fills before their submaps are built, so the jobs fail (ENOSPC) and so does
     recording it. Once space is freed, without a restart: the worker still runs, the submaps end `done`."""
     srv = live_server_factory(data_dir=small_disk / "data", min_free_bytes=0, job_retries=1,
                               reconcile_interval_s=0.5)
-    c = httpx.Client(base_url=srv.url)
-    m = c.post("/v1/maps", json={"config": {**SMALL_MAP, "batch_size": 3, "overlap": 1}}).json()["map_id"]
-    d = ("depth.png", depth_png(), "image/png")
-    parts = srv.app.state.components  # type: ignore[attr-defined]
-    parts.queue.stop()  # hold processing until the disk is full
-    for i in range(3):
-        assert upload(c, m, f"kf-{i}", meta(i), png(seed=i), image_type="image/png", depth=d).status_code == 201
-    c.post(f"/v1/maps/{m}/flush")
+    c, m, parts = held_submap(srv)
     filler = fill(small_disk, 0)
     from scarf_service.compose import start_workers
 
@@ -317,14 +311,7 @@ def test_transient_failure_is_retried_by_reconciliation_and_on_request(live_serv
     periodic pass retries it. A permanent failure waits for POST .../retry."""
     srv = live_server_factory(data_dir=small_disk / "data", min_free_bytes=0, job_retries=0,
                               reconcile_interval_s=0)
-    c = httpx.Client(base_url=srv.url)
-    m = c.post("/v1/maps", json={"config": {**SMALL_MAP, "batch_size": 3, "overlap": 1}}).json()["map_id"]
-    d = ("depth.png", depth_png(), "image/png")
-    parts = srv.app.state.components  # type: ignore[attr-defined]
-    parts.queue.stop()
-    for i in range(3):
-        assert upload(c, m, f"kf-{i}", meta(i), png(seed=i), image_type="image/png", depth=d).status_code == 201
-    c.post(f"/v1/maps/{m}/flush")
+    c, m, parts = held_submap(srv)
     state_bytes = (srv.data_dir / "tenants" / "default" / "maps" / m / "state.json").stat().st_size
     # room for the state (twice: temp file and rename), not for the depth prediction (~40 kB)
     filler = fill(small_disk, 2 * state_bytes + 8192)
