@@ -29,11 +29,13 @@ def _settings(args: argparse.Namespace) -> Settings:
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
+    from scarf_service.config import warn_unknown_env
     from scarf_service.http.app import check_bind, create_app
     from scarf_service.logs import setup_logging
 
     settings = _settings(args)
     setup_logging(settings.log_format, settings.log_level)
+    warn_unknown_env()
     check_bind(settings)
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_config=None,
                 access_log=False, timeout_graceful_shutdown=10)
@@ -41,10 +43,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def cmd_worker(args: argparse.Namespace) -> int:
+    from scarf_service.config import warn_unknown_env
     from scarf_service.logs import setup_logging
 
     settings = _settings(args)
     setup_logging(settings.log_format, settings.log_level)
+    warn_unknown_env()
     if settings.embedded:
         print("scarf worker: SCARF_REDIS_URL is not set. In the embedded mode `scarf serve` runs its own "
               "workers; set SCARF_REDIS_URL to run separate workers.", file=sys.stderr)

@@ -5,7 +5,11 @@ Every setting is documented in the README's configuration table (a test keeps th
 
 from __future__ import annotations
 
+import difflib
 import ipaddress
+import logging
+import os
+from collections.abc import Mapping
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, Literal
@@ -142,6 +146,47 @@ def load_settings(**overrides: Any) -> Settings:
             return f"SCARF_{str(loc[0]).upper() if loc else '?'}"
 
         raise ConfigError("invalid configuration: " + validation_message(e.errors(), env_var)) from None
+
+
+ENV_PREFIX = "SCARF_"
+#: ``SCARF_*`` variables that are read elsewhere, not settings: the replay's API key, the test Redis, the setup
+#: script's torch version, the benchmarks' data, cache and commit.
+OTHER_ENV_VARS = frozenset({"SCARF_API_KEY", "SCARF_TEST_REDIS_URL", "SCARF_TORCH_VERSION", "SCARF_7SCENES",
+                            "SCARF_WORLD_CACHE", "SCARF_BENCH_COMMIT"})
+
+
+def setting_env_vars() -> list[str]:
+    """The environment variable of every setting (``SCARF_DATA_DIR``, ...)."""
+    return sorted(ENV_PREFIX + name.upper() for name in Settings.model_fields)
+
+
+def unknown_env_vars(environ: Mapping[str, str] | None = None) -> list[tuple[str, str | None]]:
+    """``SCARF_*`` variables that are neither a setting nor one of ``OTHER_ENV_VARS`` (the settings ignore them,
+    so a misspelt one silently changes nothing), each with the closest known name (difflib) or None."""
+    env = os.environ if environ is None else environ
+    known = setting_env_vars() + sorted(OTHER_ENV_VARS)
+    suffixes = {k.removeprefix(ENV_PREFIX): k for k in known}
+    out: list[tuple[str, str | None]] = []
+    for name in sorted(env):
+        upper = name.upper()  # the settings read names case-insensitively
+        if not upper.startswith(ENV_PREFIX) or upper in known:
+            continue
+        # compared without the prefix that every name shares (it would make any two names look alike)
+        close = difflib.get_close_matches(upper.removeprefix(ENV_PREFIX), list(suffixes), n=1, cutoff=0.6)
+        out.append((name, suffixes[close[0]] if close else None))
+    return out
+
+
+def warn_unknown_env(environ: Mapping[str, str] | None = None, logger: logging.Logger | None = None) -> list[str]:
+    """Log (and return) one warning per unknown ``SCARF_*`` variable; called at the start of ``scarf serve`` and
+    ``scarf worker``."""
+    logger = logger or logging.getLogger("scarf.config")
+    lines = []
+    for name, close in unknown_env_vars(environ):
+        hint = f"; did you mean {close}?" if close else ""
+        lines.append(f"{name} is not a scarf setting and is ignored{hint}")
+        logger.warning(lines[-1])
+    return lines
 
 
 @lru_cache(maxsize=1)

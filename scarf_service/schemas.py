@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import math
 import re
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, field_validator, model_validator
 
 from scarf_service.geometry.camera import CAMERA_MODELS, Camera
 from scarf_service.geometry.se3 import QUAT_UNIT_TOL
@@ -43,14 +43,23 @@ def _finite(v: float, name: str) -> float:
 class CameraIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    model: Literal["pinhole", "opencv", "fisheye"] = Field(..., description=f"one of {list(CAMERA_MODELS)}")
-    width: int = Field(..., ge=1, le=4096)
-    height: int = Field(..., ge=1, le=4096)
-    fx: float = Field(..., gt=0)
-    fy: float = Field(..., gt=0)
-    cx: float
-    cy: float
-    distortion: list[float] = Field(default_factory=list, max_length=5)
+    model: Literal["pinhole", "opencv", "fisheye"] = Field(
+        ..., description=f"camera model, one of {list(CAMERA_MODELS)}: 'opencv' = radial-tangential "
+                         "(k1 k2 p1 p2 [k3]), 'fisheye' = equidistant (k1 k2 k3 k4)", examples=["pinhole"])
+    width: int = Field(..., ge=1, le=4096, description="image width (pixels); must equal the uploaded image's",
+                       examples=[640])
+    height: int = Field(..., ge=1, le=4096, description="image height (pixels); must equal the uploaded image's",
+                        examples=[480])
+    fx: float = Field(..., gt=0, description="focal length along x (pixels); the field of view must be "
+                                             f"{MIN_FOV_DEG:g}-{MAX_FOV_DEG:g} deg", examples=[525.0])
+    fy: float = Field(..., gt=0, description="focal length along y (pixels)", examples=[525.0])
+    cx: float = Field(..., description="principal point x (pixels, from the left edge of the first pixel)",
+                      examples=[319.5])
+    cy: float = Field(..., description="principal point y (pixels, from the top edge of the first pixel)",
+                      examples=[239.5])
+    distortion: list[float] = Field(default_factory=list, max_length=5,
+                                    description="distortion coefficients in the model's order (empty for "
+                                                "'pinhole')", examples=[[]])
 
     @model_validator(mode="after")
     def _check(self) -> CameraIn:
@@ -80,8 +89,13 @@ class PoseIn(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    position: list[float] = Field(..., min_length=3, max_length=3)
-    orientation_xyzw: list[float] = Field(..., min_length=4, max_length=4)
+    position: list[float] = Field(..., min_length=3, max_length=3,
+                                  description="camera centre in the world frame [x, y, z] (metres)",
+                                  examples=[[0.0, 0.0, 1.5]])
+    orientation_xyzw: list[float] = Field(..., min_length=4, max_length=4,
+                                          description="camera-to-world rotation as a unit quaternion "
+                                                      "[qx, qy, qz, qw] (normalized on receipt)",
+                                          examples=[[0.0, 0.0, 0.0, 1.0]])
 
     @field_validator("position")
     @classmethod
@@ -120,10 +134,11 @@ class KeyframeMeta(BaseModel):
     timestamp: float = Field(..., ge=0, le=MAX_TIMESTAMP_S,
                              description="seconds (from boot or the Unix epoch; at most 4102444800, year 2100)",
                              examples=[1718000000.25])
-    session: str = Field("default", description="SLAM session (sessions of one map build their own chains)")
-    camera: CameraIn
-    pose: PoseIn
-    depth_scale: float = Field(1000.0, gt=0, description="16-bit depth PNG units per metre")
+    session: str = Field("default", description="SLAM session (sessions of one map build their own chains)",
+                         examples=["default"])
+    camera: CameraIn = Field(..., description="the intrinsics of this keyframe's image")
+    pose: PoseIn = Field(..., description="the SLAM pose of this keyframe (camera-to-world)")
+    depth_scale: float = Field(1000.0, gt=0, description="16-bit depth PNG units per metre", examples=[1000.0])
 
     @field_validator("timestamp")
     @classmethod
@@ -137,101 +152,148 @@ class KeyframeMeta(BaseModel):
 
 
 class KeyframeOut(BaseModel):
-    keyframe_id: str
-    selected: bool
-    reason: str
-    submap_id: str | None = None
+    """The answer to a keyframe upload: whether keyframe selection kept it, and the submap it went into."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [
+        {"keyframe_id": "kf-000006", "selected": True, "reason": "translation 0.23 m >= tau_t 0.20 m",
+         "submap_id": "sm-000001"}]})
+
+    keyframe_id: str = Field(..., description="the keyframe's id (from the URL)", examples=["kf-000006"])
+    selected: bool = Field(..., description="whether keyframe selection kept it for mapping")
+    reason: str = Field(..., description="why it was (not) selected, for people",
+                        examples=["translation 0.23 m >= tau_t 0.20 m"])
+    submap_id: str | None = Field(None, description="the submap batch it completed (null while its batch is "
+                                                     "still filling, or when not selected)")
 
 
 class KeyframeCamera(BaseModel):
     """A stored keyframe's camera as uploaded (pixels; ``distortion`` in the model's own order)."""
 
-    model: str
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    distortion: list[float] = Field(default_factory=list)
+    model: str = Field(..., description="camera model: pinhole, opencv or fisheye")
+    width: int = Field(..., description="image width (pixels)")
+    height: int = Field(..., description="image height (pixels)")
+    fx: float = Field(..., description="focal length along x (pixels)")
+    fy: float = Field(..., description="focal length along y (pixels)")
+    cx: float = Field(..., description="principal point x (pixels)")
+    cy: float = Field(..., description="principal point y (pixels)")
+    distortion: list[float] = Field(default_factory=list, description="distortion coefficients (model order)")
 
 
 class KeyframeDetail(BaseModel):
     """``GET keyframe``: a stored keyframe's metadata and selection. ``position`` metres and
     ``orientation_xyzw`` camera-to-world as uploaded (the current pose is in the trajectory)."""
 
-    keyframe_id: str
-    timestamp: float
-    session: str = "default"
-    camera: KeyframeCamera
-    position: list[float]
-    orientation_xyzw: list[float]
-    depth_scale: float = 1000.0
-    image_ext: str
-    has_depth: bool = False
-    has_confidence: bool = False
-    content_hash: str
-    received_at: float
-    selected: bool = False
-    reason: str = ""
-    submap_ids: list[str] = Field(default_factory=list)
+    keyframe_id: str = Field(..., description="the keyframe's id", examples=["kf-000006"])
+    timestamp: float = Field(..., description="capture time (seconds) as uploaded", examples=[1718000000.25])
+    session: str = Field("default", description="the SLAM session it belongs to")
+    camera: KeyframeCamera = Field(..., description="the camera as uploaded")
+    position: list[float] = Field(..., description="uploaded camera centre [x, y, z] (metres, world frame)")
+    orientation_xyzw: list[float] = Field(..., description="uploaded camera-to-world quaternion [qx, qy, qz, qw]")
+    depth_scale: float = Field(1000.0, description="16-bit depth PNG units per metre")
+    image_ext: str = Field(..., description="stored image format: png or jpg")
+    has_depth: bool = Field(False, description="whether a depth part was uploaded")
+    has_confidence: bool = Field(False, description="whether a confidence part was uploaded")
+    content_hash: str = Field(..., description="hash of the uploaded content; also the ETag (send it as If-Match "
+                                               "to replace a keyframe whose submaps failed)")
+    received_at: float = Field(..., description="when the server stored it (Unix time, seconds)")
+    selected: bool = Field(False, description="whether keyframe selection kept it")
+    reason: str = Field("", description="why it was (not) selected")
+    submap_ids: list[str] = Field(default_factory=list, description="the submaps it is part of")
+
+
+#: ``MapCreate.config`` is validated by ``MapConfig`` in the map service (so that its errors name ``config.<key>``
+#: and stored maps keep their own dicts); the contract (http/contract.py) shows it as the MapConfig schema.
+_MAP_CONFIG_SCHEMA = WithJsonSchema({"allOf": [{"$ref": "#/components/schemas/MapConfig"}]})
 
 
 class MapCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    """A new map: an optional name and the engine configuration (omitted keys take MapConfig's defaults)."""
 
-    name: str | None = Field(None, max_length=256)
-    config: dict[str, Any] = Field(default_factory=dict, description="engine configuration (see MapConfig)")
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"name": "lab", "config": {"batch_size": 6, "depth_source": "auto"}}]})
+
+    name: str | None = Field(None, max_length=256, description="a label for people (not unique)",
+                             examples=["lab"])
+    config: Annotated[dict[str, Any], _MAP_CONFIG_SCHEMA] = Field(
+        default_factory=dict, description="engine configuration (MapConfig); omitted keys take their defaults, an "
+                                          "unknown key is a 422")
 
 
 class KeyframeCounts(BaseModel):
-    received: int
-    selected: int
+    """Keyframes of one map."""
+
+    received: int = Field(..., description="keyframes uploaded (each id once)", examples=[12])
+    selected: int = Field(..., description="keyframes kept by keyframe selection", examples=[10])
 
 
 class SubmapCounts(BaseModel):
-    total: int
-    pending: int
-    processing: int
-    done: int
-    failed: int
+    """Submaps of one map by state."""
+
+    total: int = Field(..., description="all submaps", examples=[2])
+    pending: int = Field(..., description="waiting for their jobs", examples=[0])
+    processing: int = Field(..., description="being built now", examples=[0])
+    done: int = Field(..., description="built; their points are in the map", examples=[2])
+    failed: int = Field(..., description="failed (see SubmapOut.failure)", examples=[0])
 
 
 class JobCounts(BaseModel):
     """Jobs of one map by kind (depth, submap, map, assemble): queued and running right now."""
 
-    queued: dict[str, int] = Field(default_factory=dict)
-    running: dict[str, int] = Field(default_factory=dict)
+    queued: dict[str, int] = Field(default_factory=dict, description="queued jobs by kind",
+                                   examples=[{"depth": 1, "submap": 0, "map": 0, "assemble": 0}])
+    running: dict[str, int] = Field(default_factory=dict, description="running jobs by kind",
+                                    examples=[{"depth": 0, "submap": 1, "map": 0, "assemble": 0}])
 
 
 class MapStatus(BaseModel):
-    map_id: str
-    name: str | None
-    config: dict[str, Any]
-    created_at: float
-    keyframes: KeyframeCounts
-    submaps: SubmapCounts
-    map_version: int
-    trajectory_version: int
-    idle: bool
+    """A map and where its processing stands."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "map_id": "m-3f2a9c1b7d4e", "name": "lab", "config": {"batch_size": 6, "overlap": 1},
+        "created_at": 1718000000.0, "keyframes": {"received": 12, "selected": 10},
+        "submaps": {"total": 2, "pending": 0, "processing": 0, "done": 2, "failed": 0}, "map_version": 3,
+        "trajectory_version": 1, "idle": True, "jobs": {"queued": {}, "running": {}}, "last_error": None,
+        "stalled_submaps": []}]})
+
+    map_id: str = Field(..., description="the map's id (server-assigned)", examples=["m-3f2a9c1b7d4e"])
+    name: str | None = Field(..., description="the name given at creation", examples=["lab"])
+    config: dict[str, Any] = Field(..., description="the map's full engine configuration as stored (every "
+                                                    "MapConfig key, defaults filled in)",
+                                    examples=[{"batch_size": 6, "overlap": 1, "depth_source": "auto"}])
+    created_at: float = Field(..., description="creation time (Unix time, seconds)", examples=[1718000000.0])
+    keyframes: KeyframeCounts = Field(..., description="keyframes received and selected")
+    submaps: SubmapCounts = Field(..., description="submaps by state")
+    map_version: int = Field(..., description="bumped whenever the fused map changes (part of map.ply's ETag)",
+                             examples=[3])
+    trajectory_version: int = Field(..., description="bumped by every accepted trajectory update", examples=[1])
+    idle: bool = Field(..., description="true when nothing is queued, running, pending or processing: the map "
+                                        "is up to date", examples=[True])
     jobs: JobCounts = Field(default_factory=JobCounts, description="what is queued and running for this map")
-    last_error: str | None = None
+    last_error: str | None = Field(None, description="the latest processing error of this map, if any")
     stalled_submaps: list[str] = Field(
         default_factory=list, description="submaps pending or processing with no job queued or running for them "
-                                          "(a lost queue); the next reconciliation pass re-enqueues them")
+                                          "(a lost queue); the next reconciliation pass re-enqueues them",
+        examples=[[]])
 
 
 class SubmapOut(BaseModel):
-    submap_id: str
-    session: str
-    keyframe_ids: list[str]
-    anchor_keyframe_id: str
-    scale: float
-    state: Literal["pending", "processing", "done", "failed"]
-    point_count: int
-    version: int
-    timings: dict[str, float]
-    error: str | None = None
+    """One submap: a batch of keyframes fused into a point cloud in its anchor keyframe's frame."""
+
+    submap_id: str = Field(..., description="the submap's id", examples=["sm-000001"])
+    session: str = Field(..., description="the SLAM session of its keyframes", examples=["default"])
+    keyframe_ids: list[str] = Field(..., description="its keyframes, in order",
+                                    examples=[["kf-000000", "kf-000001", "kf-000002"]])
+    anchor_keyframe_id: str = Field(..., description="the keyframe whose pose carries the submap (the middle one)",
+                                    examples=["kf-000001"])
+    scale: float = Field(..., description="the submap's scale factor from submap-scale optimization",
+                         examples=[1.0])
+    state: Literal["pending", "processing", "done", "failed"] = Field(..., description="processing state",
+                                                                      examples=["done"])
+    point_count: int = Field(..., description="points in the submap (0 until done)", examples=[48211])
+    version: int = Field(..., description="bumped when the submap is built again", examples=[1])
+    timings: dict[str, float] = Field(..., description="seconds spent per processing stage",
+                                      examples=[{"depth": 0.8, "matching": 0.2, "frame_opt": 0.05, "fusion": 0.1}])
+    error: str | None = Field(None, description="why it failed (state failed)")
     failure: Literal["transient", "permanent"] | None = Field(
         None, description="why a failed submap failed: transient (full disk, I/O; retried automatically once the "
                           "cause is gone) or permanent (retried only by POST .../retry)")
@@ -244,38 +306,105 @@ class SubmapOut(BaseModel):
 class TrajectoryPose(PoseIn):
     """A corrected camera-to-world pose of one keyframe (the fields and checks of ``PoseIn``)."""
 
-    keyframe_id: str
+    keyframe_id: str = Field(..., description="an uploaded keyframe of this map", examples=["kf-000006"])
 
 
 class LoopClosure(BaseModel):
+    """Two keyframes the SLAM system found to see the same place (a loop-closure pair)."""
+
     model_config = ConfigDict(extra="forbid")
 
-    a: str
-    b: str
+    a: str = Field(..., description="one keyframe of the pair", examples=["kf-000000"])
+    b: str = Field(..., description="the other keyframe of the pair", examples=["kf-000118"])
 
 
 class TrajectoryUpdate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    """Corrected poses (after a loop closure or bundle adjustment) and loop-closure pairs; applied all or
+    nothing. Sending the latest update again is a no-op."""
 
-    poses: list[TrajectoryPose] = Field(default_factory=list)
-    loop_closures: list[LoopClosure] = Field(default_factory=list)
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
+        "poses": [{"keyframe_id": "kf-000006", "position": [0.51, 0.0, 1.49],
+                   "orientation_xyzw": [0.0, 0.0871557, 0.0, 0.9961947]}],
+        "loop_closures": [{"a": "kf-000000", "b": "kf-000118"}]}]})
+
+    poses: list[TrajectoryPose] = Field(default_factory=list, description="new poses of some or all keyframes")
+    loop_closures: list[LoopClosure] = Field(default_factory=list,
+                                             description="keyframe pairs that see the same place")
+
+
+class TrajectoryPoseOut(BaseModel):
+    """The current pose of one keyframe (the uploaded one, or the latest correction)."""
+
+    keyframe_id: str = Field(..., description="the keyframe's id", examples=["kf-000006"])
+    timestamp: float = Field(..., description="capture time (seconds)", examples=[1718000000.25])
+    session: str = Field(..., description="the SLAM session", examples=["default"])
+    selected: bool = Field(..., description="whether keyframe selection kept it")
+    position: list[float] = Field(..., description="camera centre [x, y, z] (metres, world frame)",
+                                  examples=[[0.51, 0.0, 1.49]])
+    orientation_xyzw: list[float] = Field(..., description="camera-to-world quaternion [qx, qy, qz, qw]",
+                                          examples=[[0.0, 0.0871557, 0.0, 0.9961947]])
+
+
+class Trajectory(BaseModel):
+    """The current poses of all keyframes of a map, by timestamp."""
+
+    trajectory_version: int = Field(..., description="the version these poses are at", examples=[1])
+    poses: list[TrajectoryPoseOut] = Field(..., description="one pose per keyframe, by timestamp")
 
 
 class FlushAccepted(BaseModel):
     """The submaps that the flush created (queued for processing)."""
 
-    submap_ids: list[str]
+    model_config = ConfigDict(json_schema_extra={"examples": [{"submap_ids": ["sm-000002"]}]})
+
+    submap_ids: list[str] = Field(..., description="the new submaps (empty when nothing was pending)",
+                                  examples=[["sm-000002"]])
 
 
 class TrajectoryAccepted(BaseModel):
-    trajectory_version: int
+    """A trajectory update was accepted; the affected submaps move or are rebuilt in the background."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{"trajectory_version": 2}]})
+
+    trajectory_version: int = Field(..., description="the trajectory version after this update", examples=[2])
+
+
+class Health(BaseModel):
+    """Liveness: the process answers."""
+
+    status: Literal["ok"] = Field(..., description="always 'ok'")
+    version: str = Field(..., description="the scarf version", examples=["0.1.0"])
+
+
+class Readiness(BaseModel):
+    """Readiness: every check passed (when one fails the answer is a 503 problem with the same fields)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    status: Literal["ready"] = Field(..., description="always 'ready' (a failed check is a 503)")
+    checks: dict[str, str] = Field(..., description="each check ('storage', 'queue', 'workers', model weights): "
+                                                    "'ok' or 'error: why'", examples=[{"storage": "ok", "queue": "ok",
+                                                                                       "workers": "ok"}])
+    free_bytes: int | None = Field(None, description="free bytes of the data directory's storage")
+    workers: int | None = Field(None, description="live workers (threads in embedded mode, processes in "
+                                                  "distributed mode)")
+    reconciliation: dict[str, Any] | None = Field(None, description="the last reconciliation pass: at (Unix "
+                                                                     "time), counts, error")
 
 
 class Problem(BaseModel):
-    """RFC 9457 problem details."""
+    """RFC 9457 problem details: the body of every error (media type ``application/problem+json``)."""
 
-    type: str = "about:blank"
-    title: str
-    status: int
-    detail: str | None = None
-    instance: str | None = None
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "type": "about:blank", "title": "Not Found", "status": 404, "detail": "map 'm-000000000000' not found",
+        "instance": "/v1/maps/m-000000000000"}]})
+
+    type: str = Field("about:blank", description="a URI reference that identifies the problem type "
+                                                 "('about:blank': the status code says it all)",
+                      examples=["about:blank"])
+    title: str = Field(..., description="the status code's standard reason phrase", examples=["Not Found"])
+    status: int = Field(..., description="the HTTP status code", examples=[404])
+    detail: str | None = Field(None, description="what went wrong, for people (names the field or the id)",
+                               examples=["map 'm-000000000000' not found"])
+    instance: str | None = Field(None, description="the request path the problem occurred on",
+                                 examples=["/v1/maps/m-000000000000"])

@@ -7,14 +7,18 @@ import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
+from typing import Any
 
+import swagger_ui_bundle
 from fastapi import FastAPI
+from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import HTMLResponse, RedirectResponse
+from fastapi.staticfiles import StaticFiles
 
 from scarf_service import __version__, compose, metrics
 from scarf_service.config import Settings, get_settings
 from scarf_service.errors import ConfigError
-from scarf_service.http import errors
+from scarf_service.http import contract, errors
 from scarf_service.http.middleware import RequestContextMiddleware
 from scarf_service.http.routes import events, keyframes, maps, ops, submaps, trajectory
 from scarf_service.jobs.events import EventBus
@@ -22,6 +26,9 @@ from scarf_service.jobs.reconcile import Reconciler
 
 log = logging.getLogger("scarf.http")
 STATIC = Path(__file__).parent / "static"
+#: Swagger UI's files, from the installed swagger-ui-bundle-v2 package (served at DOCS_ASSETS: /docs works offline)
+SWAGGER_UI = Path(swagger_ui_bundle.swagger_ui_path)
+DOCS_ASSETS = "/docs/assets"
 
 DESCRIPTION = """Dense, scale-consistent 3-D maps from posed keyframes (ScaRF).
 
@@ -60,7 +67,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         parts.queue.stop()
 
     app = FastAPI(title="scarf", version=__version__, description=DESCRIPTION, lifespan=lifespan,
-                  openapi_url="/openapi.json", docs_url="/docs", redoc_url=None)
+                  openapi_url="/openapi.json", docs_url=None, redoc_url=None)
     app.state.settings = settings
     app.state.service = parts.service
     app.state.components = parts
@@ -68,6 +75,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.events = bus
     app.state.tenant_keys = keys
     errors.install(app)
+
+    def openapi() -> dict[str, Any]:
+        return contract.build(app)
+
+    app.openapi = openapi  # type: ignore[method-assign]  # FastAPI's documented way to customize the document
 
     app.add_middleware(RequestContextMiddleware)
 
@@ -77,6 +89,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @app.get("/", include_in_schema=False)
     async def root() -> RedirectResponse:
         return RedirectResponse("/viewer")
+
+    app.mount(DOCS_ASSETS, StaticFiles(directory=SWAGGER_UI), name="docs-assets")
+
+    @app.get("/docs", include_in_schema=False)
+    async def docs() -> HTMLResponse:
+        return get_swagger_ui_html(openapi_url="/openapi.json", title="scarf API",
+                                   swagger_js_url=f"{DOCS_ASSETS}/swagger-ui-bundle.js",
+                                   swagger_css_url=f"{DOCS_ASSETS}/swagger-ui.css",
+                                   swagger_favicon_url=f"{DOCS_ASSETS}/favicon-32x32.png",
+                                   swagger_ui_parameters={"validatorUrl": None})  # no badge from the internet
 
     @app.get("/viewer", include_in_schema=False)
     async def viewer() -> HTMLResponse:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import hmac
 
-from fastapi import Depends, Request
+from fastapi import Depends, Path, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.exceptions import HTTPException
 
@@ -53,7 +53,8 @@ async def get_tenant(request: Request, creds: HTTPAuthorizationCredentials | Non
     return tenant
 
 
-async def map_id_param(map_id: str) -> str:
+async def map_id_param(map_id: str = Path(..., description="the map's id (from POST /v1/maps)",
+                                          examples=["m-3f2a9c1b7d4e"])) -> str:
     try:
         return check_id(map_id, "map_id")
     except ValueError as e:

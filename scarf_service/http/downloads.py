@@ -71,6 +71,16 @@ def _plan(request: Request, size: int, etag: str) -> tuple[int, int, int, dict[s
     return 206, first, last, headers
 
 
+def head_download(request: Request, size: int, etag: str, media_type: str, filename: str) -> Response:
+    """The answer to ``HEAD``: the headers a ``GET`` without Range would send (ETag, Content-Length of the whole
+    file), no body; 304 when If-None-Match lists the ETag. (Range is defined for GET only: ignored here.)"""
+    if etag_matches(request.headers.get("if-none-match"), etag):
+        return _not_modified(etag)
+    headers = {"ETag": etag, "Accept-Ranges": "bytes", "Content-Length": str(size),
+               "Content-Disposition": f'attachment; filename="{filename}"'}
+    return Response(status_code=200, media_type=media_type, headers=headers)
+
+
 def bytes_download(request: Request, data: bytes, etag: str, media_type: str, filename: str) -> Response:
     """``data`` with ETag, Range and Content-Length handling."""
     plan = _plan(request, len(data), etag)

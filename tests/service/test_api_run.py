@@ -83,11 +83,16 @@ def read_ply(data: bytes) -> tuple[list[str], np.ndarray]:
 
 
 def check_download(c: httpx.Client, url: str) -> tuple[str, bytes]:
-    """200 with ETag and Content-Length; If-None-Match -> 304; Range -> 206; past the end -> 416."""
+    """200 with ETag and Content-Length; If-None-Match -> 304; Range -> 206; past the end -> 416; HEAD -> the
+    same ETag and Content-Length without the body."""
     r = c.get(url)
     assert r.status_code == 200, r.text[:300]
     etag = r.headers["etag"]
     assert int(r.headers["content-length"]) == len(r.content) > 0
+    head = c.head(url)
+    assert head.status_code == 200 and head.content == b"" and head.headers["etag"] == etag
+    assert head.headers["content-length"] == r.headers["content-length"]
+    assert c.head(url, headers={"If-None-Match": etag}).status_code == 304
     assert r.headers["accept-ranges"] == "bytes"
     props, pts = read_ply(r.content)
     assert props == PLY_PROPS and len(pts) > 100 and np.isfinite(pts["x"]).all()

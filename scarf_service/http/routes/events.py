@@ -19,7 +19,11 @@ KEEPALIVE_S = 15.0
 
 
 @router.get("/events", response_class=StreamingResponse, summary="Live events (text/event-stream)",
-            responses={200: {"content": {"text/event-stream": {}}}})
+            operation_id="map_events",
+            responses={200: {"description": "server-sent events: first a `map` event with the MapStatus, then "
+                                            "`keyframe`, `submap`, `map`, `trajectory` and `error` events (JSON "
+                                            "data) as they happen, and keep-alive comments",
+                             "content": {"text/event-stream": {"schema": {"type": "string"}}}}})
 async def events(request: Request, map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
                  svc: MapService = Depends(get_service), bus: EventBus = Depends(get_events)) -> StreamingResponse:
     status = await run_in_threadpool(svc.status, tenant, map_id)  # 404 before the stream starts

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Depends, Path, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
@@ -41,7 +42,9 @@ _UPLOAD_DOC = {
                 "confidence": {"type": "string", "format": "binary", "description": "float32 .npy or 8/16-bit PNG"},
             }}}},
     },
-    "responses": {"200": {"description": "the same keyframe again (idempotent)"},
+    "responses": {"200": {"description": "the same keyframe again (idempotent), or a replacement (If-Match)",
+                          "content": {"application/json": {"schema": {"$ref": "#/components/schemas/KeyframeOut"}}}},
+                  "404": {"description": "no such map"},
                   "409": {"description": "the same id with different content (to replace a keyframe whose "
                                           "submaps failed, send it again with If-Match: its ETag)"},
                   "412": {"description": "If-Match does not match the stored keyframe's ETag"},
@@ -98,9 +101,14 @@ def part_checker(max_pixels: int) -> Callable[[Part], bool]:
     return check
 
 
+def keyframe_id_path() -> Any:
+    return Path(..., description="the keyframe's id, chosen by the client ([A-Za-z0-9._-]{1,128})",
+                examples=["kf-000006"])
+
+
 @router.put("/{keyframe_id}", status_code=201, response_model=KeyframeOut, openapi_extra=_UPLOAD_DOC,
-            summary="Upload one posed keyframe")
-async def put_keyframe(request: Request, keyframe_id: str, map_id: str = Depends(map_id_param),
+            summary="Upload one posed keyframe", operation_id="put_keyframe")
+async def put_keyframe(request: Request, keyframe_id: str = keyframe_id_path(), map_id: str = Depends(map_id_param),
                        tenant: str = Depends(get_tenant), svc: MapService = Depends(get_service),
                        settings: Settings = Depends(get_settings)) -> JSONResponse:
     try:
@@ -136,9 +144,13 @@ async def put_keyframe(request: Request, keyframe_id: str, map_id: str = Depends
                         headers={"Location": f"/v1/maps/{map_id}/keyframes/{keyframe_id}"})
 
 
-@router.get("/{keyframe_id}", response_model=KeyframeDetail, summary="A keyframe's metadata and selection")
-async def get_keyframe(keyframe_id: str, map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
-                       svc: MapService = Depends(get_service)) -> JSONResponse:
+@router.get("/{keyframe_id}", response_model=KeyframeDetail, summary="A keyframe's metadata and selection",
+            operation_id="get_keyframe",
+            responses={200: {"headers": {"ETag": {"description": "the keyframe's content hash (for If-Match)",
+                                                  "schema": {"type": "string"}}}},
+                       404: {"description": "no such map or keyframe"}})
+async def get_keyframe(keyframe_id: str = keyframe_id_path(), map_id: str = Depends(map_id_param),
+                       tenant: str = Depends(get_tenant), svc: MapService = Depends(get_service)) -> JSONResponse:
     rec = await run_in_threadpool(svc.get_keyframe, tenant, map_id, keyframe_id)
     body = KeyframeDetail.model_validate(rec.model_dump())
     return JSONResponse(body.model_dump(mode="json"), headers={"ETag": f'"{rec.content_hash}"'})

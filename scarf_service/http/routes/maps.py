@@ -12,7 +12,12 @@ from scarf_service.schemas import FlushAccepted, MapCreate, MapStatus
 router = APIRouter(prefix="/v1/maps", tags=["maps"])
 
 
-@router.post("", status_code=201, response_model=MapStatus, summary="Create a map")
+@router.post("", status_code=201, response_model=MapStatus, summary="Create a map", operation_id="create_map",
+             responses={201: {"headers": {"Location": {"description": "the new map's URL, /v1/maps/{map_id}",
+                                                       "schema": {"type": "string"}}}},
+                        422: {"description": "a bad body: not JSON, an unknown key, a config value out of range"},
+                        429: {"description": "the tenant's map limit is reached"},
+                        507: {"description": "storage is nearly full; no map was created"}})
 async def create_map(body: MapCreate, response: Response, tenant: str = Depends(get_tenant),
                      svc: MapService = Depends(get_service)) -> MapStatus:
     rec = await run_in_threadpool(svc.create_map, tenant, body.name, body.config)
@@ -21,6 +26,7 @@ async def create_map(body: MapCreate, response: Response, tenant: str = Depends(
 
 
 @router.get("", response_model=list[MapStatus], summary="List this tenant's maps (paginated, oldest first)",
+            operation_id="list_maps",
             responses={200: {"headers": {
                 "Link": {"description": 'the next page: `<...?limit=N&cursor=C>; rel="next"` (absent on the last)',
                          "schema": {"type": "string"}},
@@ -40,13 +46,13 @@ async def list_maps(request: Request, response: Response, tenant: str = Depends(
     return page
 
 
-@router.get("/{map_id}", response_model=MapStatus, summary="A map and its status")
+@router.get("/{map_id}", response_model=MapStatus, summary="A map and its status", operation_id="get_map")
 async def get_map(map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
                   svc: MapService = Depends(get_service)) -> MapStatus:
     return await run_in_threadpool(svc.status, tenant, map_id)
 
 
-@router.delete("/{map_id}", status_code=204, summary="Delete a map and all its data")
+@router.delete("/{map_id}", status_code=204, summary="Delete a map and all its data", operation_id="delete_map")
 async def delete_map(map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
                      svc: MapService = Depends(get_service)) -> Response:
     await run_in_threadpool(svc.delete_map, tenant, map_id)
@@ -54,14 +60,16 @@ async def delete_map(map_id: str = Depends(map_id_param), tenant: str = Depends(
 
 
 @router.post("/{map_id}/reconcile", summary="Reconcile the map now: lost jobs re-enqueued, transient failures "
-                                           "retried (also done every SCARF_RECONCILE_INTERVAL_S)")
+                                           "retried (also done every SCARF_RECONCILE_INTERVAL_S)",
+             operation_id="reconcile_map",
+             responses={200: {"description": "what was done: counts by action (only those not zero)"}})
 async def reconcile_map(map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
                         svc: MapService = Depends(get_service)) -> dict[str, int]:
     return await run_in_threadpool(svc.reconcile, tenant, map_id)
 
 
 @router.post("/{map_id}/flush", status_code=202, response_model=FlushAccepted,
-             summary="End of a run: the pending partial batch becomes a submap")
+             summary="End of a run: the pending partial batch becomes a submap", operation_id="flush_map")
 async def flush(map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
                 svc: MapService = Depends(get_service)) -> FlushAccepted:
     new = await run_in_threadpool(svc.flush, tenant, map_id)

@@ -15,17 +15,21 @@ from scarf_service.jobs.backends import weights_problems
 from scarf_service.jobs.kinds import JOB_KINDS
 from scarf_service.jobs.reconcile import Reconciler
 from scarf_service.metrics import JOBS_RUNNING, QUEUE_DEPTH, REGISTRY
+from scarf_service.schemas import Health, Readiness
 
 router = APIRouter(tags=["ops"])
 
 
-@router.get("/healthz", summary="Liveness")
-async def healthz() -> dict[str, Any]:
-    return {"status": "ok", "version": __version__}
+@router.get("/healthz", summary="Liveness", operation_id="healthz", response_model=Health)
+async def healthz() -> Health:
+    return Health(status="ok", version=__version__)
 
 
 @router.get("/readyz", summary="Readiness: storage writable with room, queue reachable, workers alive, model "
-                                "weights present")
+                                "weights present", operation_id="readyz", response_model=None,
+            responses={200: {"model": Readiness, "description": "every check passed"},
+                       503: {"description": "a check failed: a problem whose detail lists the failed checks, with "
+                                            "the same fields as the ready answer"}})
 async def readyz(request: Request) -> JSONResponse:
     checks, info = await run_in_threadpool(readiness, request.app.state.components, request.app.state.reconciler)
     if all(v == "ok" for v in checks.values()):
@@ -75,8 +79,9 @@ def readiness(parts: Components, reconciler: Reconciler) -> tuple[dict[str, str]
     return checks, info
 
 
-@router.get("/metrics", summary="Prometheus metrics", response_class=Response,
-            responses={200: {"content": {CONTENT_TYPE_LATEST: {}}}})
+@router.get("/metrics", summary="Prometheus metrics", response_class=Response, operation_id="metrics",
+            responses={200: {"description": "the Prometheus text format",
+                             "content": {CONTENT_TYPE_LATEST: {"schema": {"type": "string"}}}}})
 async def metrics(request: Request) -> Response:
     q = request.app.state.service.queue
     for k in JOB_KINDS:

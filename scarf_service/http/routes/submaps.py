@@ -2,70 +2,110 @@
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
-from fastapi import APIRouter, Depends, Query, Request
+from fastapi import APIRouter, Depends, Path, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import Response
 
 from scarf_service.errors import NotFoundError
 from scarf_service.http.deps import get_service, get_tenant, map_id_param
-from scarf_service.http.downloads import bytes_download, etag_matches, file_download
+from scarf_service.http.downloads import bytes_download, etag_matches, file_download, head_download
 from scarf_service.jobs.fused import DEFAULT_CONFIDENCE_PERCENTILE, DEFAULT_VOXEL_SIZE
 from scarf_service.jobs.service import MapService
 from scarf_service.schemas import SubmapOut
 
 router = APIRouter(prefix="/v1/maps/{map_id}", tags=["submaps"])
 PLY = "application/octet-stream"
+_BINARY = {PLY: {"schema": {"type": "string", "format": "binary"}}}
 _PLY_DOC: dict[int | str, dict[str, Any]] = {
-            200: {"content": {PLY: {}}, "description": "binary little-endian PLY: x y z float32, red green "
-                                                       "blue uchar, confidence float32"},
-            304: {"description": "not modified (ETag)"}, 206: {"description": "partial content (Range)"},
-            404: {"description": "no such map or submap, or the submap has no points yet"},
-            416: {"description": "the range is outside the file"}}
+    200: {"content": _BINARY,
+          "description": "binary little-endian PLY: x y z float32, red green blue uchar, confidence float32"},
+    206: {"content": _BINARY, "description": "partial content (Range)"},
+    304: {"description": "not modified (ETag)"},
+    404: {"description": "no such map or submap, or the submap has no points yet"},
+    416: {"description": "the range is outside the file"}}
+_HEAD_DOC: dict[int | str, dict[str, Any]] = {
+    200: {"description": "the headers of the download (ETag, Content-Length of the whole file), no body"},
+    304: {"description": "not modified (ETag)"},
+    404: {"description": "no such map or submap, or the submap has no points yet"}}
 
 
-@router.get("/submaps", response_model=list[SubmapOut], summary="The map's submaps")
+def submap_id_path() -> Any:
+    return Path(..., description="the submap's id (from GET .../submaps)", examples=["sm-000001"])
+
+
+@router.get("/submaps", response_model=list[SubmapOut], summary="The map's submaps", operation_id="list_submaps")
 async def list_submaps(map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
                        svc: MapService = Depends(get_service)) -> list[SubmapOut]:
     return await run_in_threadpool(svc.submaps, tenant, map_id)
 
 
 @router.post("/submaps/{submap_id}/retry", status_code=202, response_model=SubmapOut,
-             summary="Retry a failed submap (back to pending, its job enqueued)",
+             summary="Retry a failed submap (back to pending, its job enqueued)", operation_id="retry_submap",
              responses={404: {"description": "no such map or submap"},
                         409: {"description": "the submap has not failed"}})
-async def retry_submap(submap_id: str, map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
-                       svc: MapService = Depends(get_service)) -> SubmapOut:
+async def retry_submap(submap_id: str = submap_id_path(), map_id: str = Depends(map_id_param),
+                       tenant: str = Depends(get_tenant), svc: MapService = Depends(get_service)) -> SubmapOut:
     return await run_in_threadpool(svc.retry_submap, tenant, map_id, submap_id)
 
 
-@router.get("/submaps/{submap_id}/points.ply", responses=_PLY_DOC, response_class=Response,
-            summary="One submap in the world frame")
-async def submap_points(request: Request, submap_id: str, map_id: str = Depends(map_id_param),
-                        tenant: str = Depends(get_tenant), svc: MapService = Depends(get_service)) -> Response:
+async def _submap_etag(svc: MapService, tenant: str, map_id: str, submap_id: str) -> str:
     subs = await run_in_threadpool(svc.submaps, tenant, map_id)
     st = await run_in_threadpool(svc.status, tenant, map_id)
     rec = next((s for s in subs if s.submap_id == submap_id), None)
     if rec is None:
         raise NotFoundError(f"submap {submap_id!r} not found")
-    etag = f'"{map_id}-{submap_id}-v{rec.version}-t{st.trajectory_version}-s{rec.scale:.9g}"'
+    return f'"{map_id}-{submap_id}-v{rec.version}-t{st.trajectory_version}-s{rec.scale:.9g}"'
+
+
+@router.get("/submaps/{submap_id}/points.ply", responses=_PLY_DOC, response_class=Response,
+            summary="One submap in the world frame", operation_id="get_submap_ply")
+async def submap_points(request: Request, submap_id: str = submap_id_path(), map_id: str = Depends(map_id_param),
+                        tenant: str = Depends(get_tenant), svc: MapService = Depends(get_service)) -> Response:
+    etag = await _submap_etag(svc, tenant, map_id, submap_id)
     if etag_matches(request.headers.get("if-none-match"), etag):
         return Response(status_code=304, headers={"ETag": etag})
     data = await run_in_threadpool(svc.submap_ply, tenant, map_id, submap_id)
     return bytes_download(request, data, etag, PLY, f"{map_id}-{submap_id}.ply")
 
 
-@router.get("/map.ply", responses=_PLY_DOC, response_class=Response, summary="The fused global map")
+@router.head("/submaps/{submap_id}/points.ply", responses=_HEAD_DOC, response_class=Response,
+             summary="One submap's ETag and size, without the body", operation_id="head_submap_ply")
+async def head_submap_points(request: Request, submap_id: str = submap_id_path(),
+                             map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
+                             svc: MapService = Depends(get_service)) -> Response:
+    etag = await _submap_etag(svc, tenant, map_id, submap_id)
+    if etag_matches(request.headers.get("if-none-match"), etag):
+        return Response(status_code=304, headers={"ETag": etag})
+    data = await run_in_threadpool(svc.submap_ply, tenant, map_id, submap_id)
+    return head_download(request, len(data), etag, PLY, f"{map_id}-{submap_id}.ply")
+
+
+def voxel_size_query() -> Any:
+    return Query(DEFAULT_VOXEL_SIZE, ge=0, le=10, description="voxel size in metres (0 = none)")
+
+
+def percentile_query() -> Any:
+    return Query(DEFAULT_CONFIDENCE_PERCENTILE, ge=0, lt=100,
+                 description="points below this percentile of confidence are left out")
+
+
+async def _fused(svc: MapService, tenant: str, map_id: str, voxel_size: float, confidence_percentile: float
+                 ) -> tuple[str, int, str]:
+    """(storage key, map version, ETag) of the fused map, assembled when not cached."""
+    key, version = await run_in_threadpool(svc.fused_map, tenant, map_id, voxel_size or None, confidence_percentile)
+    return key, version, f'"{map_id}-v{version}-vox{voxel_size:g}-p{confidence_percentile:g}"'
+
+
+@router.get("/map.ply", responses=_PLY_DOC, response_class=Response, summary="The fused global map",
+            operation_id="get_map_ply")
 async def map_ply(request: Request, map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
-                  svc: MapService = Depends(get_service),
-                  voxel_size: float = Query(DEFAULT_VOXEL_SIZE, ge=0, le=10,
-                                            description="voxel size in metres (0 = none)"),
-                  confidence_percentile: float = Query(DEFAULT_CONFIDENCE_PERCENTILE, ge=0, lt=100)) -> Response:
+                  svc: MapService = Depends(get_service), voxel_size: float = voxel_size_query(),
+                  confidence_percentile: float = percentile_query()) -> Response:
     for attempt in range(3):
-        key, version = await run_in_threadpool(svc.fused_map, tenant, map_id, voxel_size or None,
-                                               confidence_percentile)
-        etag = f'"{map_id}-v{version}-vox{voxel_size:g}-p{confidence_percentile:g}"'
+        key, version, etag = await _fused(svc, tenant, map_id, voxel_size, confidence_percentile)
         if etag_matches(request.headers.get("if-none-match"), etag):
             return Response(status_code=304, headers={"ETag": etag})
         path = svc.repo.storage.local_path(key)
@@ -79,4 +119,28 @@ async def map_ply(request: Request, map_id: str = Depends(map_id_param), tenant:
                 raise
             continue  # a newer version replaced this one between assembling and opening: take that one
         return file_download(request, f, etag, PLY, f"{map_id}-v{version}.ply")
+    raise AssertionError("unreachable")
+
+
+@router.head("/map.ply", responses=_HEAD_DOC, response_class=Response,
+             summary="The fused map's ETag and size, without the body (assembles it when not cached)",
+             operation_id="head_map_ply")
+async def head_map_ply(request: Request, map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
+                       svc: MapService = Depends(get_service), voxel_size: float = voxel_size_query(),
+                       confidence_percentile: float = percentile_query()) -> Response:
+    for attempt in range(3):
+        key, version, etag = await _fused(svc, tenant, map_id, voxel_size, confidence_percentile)
+        if etag_matches(request.headers.get("if-none-match"), etag):
+            return Response(status_code=304, headers={"ETag": etag})
+        path = svc.repo.storage.local_path(key)
+        try:
+            if path is None:
+                size = len(await run_in_threadpool(svc.repo.storage.get_bytes, key))
+            else:
+                size = (await run_in_threadpool(os.stat, path)).st_size
+        except FileNotFoundError:
+            if attempt == 2:
+                raise
+            continue
+        return head_download(request, size, etag, PLY, f"{map_id}-v{version}.ply")
     raise AssertionError("unreachable")

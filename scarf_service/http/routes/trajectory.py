@@ -15,7 +15,7 @@ from scarf_service.http.jsonbody import load_json
 from scarf_service.http.multipart import PartTooLargeError, UnsupportedMediaError
 from scarf_service.io.trajectory import parse_tum
 from scarf_service.jobs.service import MapService
-from scarf_service.schemas import TrajectoryAccepted, TrajectoryPose, TrajectoryUpdate
+from scarf_service.schemas import Trajectory, TrajectoryAccepted, TrajectoryPose, TrajectoryUpdate
 
 router = APIRouter(prefix="/v1/maps/{map_id}/trajectory", tags=["trajectory"])
 
@@ -24,8 +24,12 @@ TIMESTAMP_TOL_S = 1e-3
 
 _PUT_DOC = {"requestBody": {"required": True, "content": {
     "application/json": {"schema": {"$ref": "#/components/schemas/TrajectoryUpdate"}},
-    "text/plain": {"schema": {"type": "string", "description": "TUM lines: timestamp tx ty tz qx qy qz qw"}},
-}}}
+    "text/plain": {"schema": {"type": "string", "description": "TUM lines: timestamp tx ty tz qx qy qz qw, matched "
+                                                             "to keyframes by timestamp (within 1 ms)"}},
+}}, "responses": {"413": {"description": f"the body exceeds {MAX_TRAJECTORY_BYTES} bytes"},
+                  "415": {"description": "a content type other than application/json or text/plain"},
+                  "422": {"description": "not valid JSON, a bad pose, an unknown keyframe id, a TUM line that "
+                                         "matches no keyframe"}}}
 
 
 def tum_to_update(text: str, svc: MapService, tenant: str, map_id: str) -> TrajectoryUpdate:
@@ -53,7 +57,7 @@ def tum_to_update(text: str, svc: MapService, tenant: str, map_id: str) -> Traje
 
 
 @router.put("", status_code=202, response_model=TrajectoryAccepted, openapi_extra=_PUT_DOC,
-            summary="Corrected poses and loop-closure pairs (all or nothing)")
+            summary="Corrected poses and loop-closure pairs (all or nothing)", operation_id="update_trajectory")
 async def put_trajectory(request: Request, map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
                          svc: MapService = Depends(get_service)) -> JSONResponse:
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
@@ -79,7 +83,10 @@ async def put_trajectory(request: Request, map_id: str = Depends(map_id_param), 
 
 
 @router.get("", summary="Current poses of all keyframes (TUM text with Accept: text/plain, else JSON)",
-            responses={200: {"content": {"text/plain": {}, "application/json": {}}}})
+            operation_id="get_trajectory", response_model=None,
+            responses={200: {"model": Trajectory, "description": "the current poses, by timestamp",
+                             "content": {"text/plain": {"schema": {
+                                 "type": "string", "description": "TUM lines: timestamp tx ty tz qx qy qz qw"}}}}})
 async def get_trajectory(request: Request, map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
                          svc: MapService = Depends(get_service)) -> Response:
     accept = request.headers.get("accept", "")
