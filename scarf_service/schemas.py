@@ -9,7 +9,7 @@ import math
 import re
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, RootModel, WithJsonSchema, field_validator, model_validator
 
 from scarf_service.geometry.camera import CAMERA_MODELS, Camera
 from scarf_service.geometry.se3 import QUAT_UNIT_TOL
@@ -367,6 +367,13 @@ class TrajectoryAccepted(BaseModel):
     model_config = ConfigDict(json_schema_extra={"examples": [{"trajectory_version": 2}]})
 
     trajectory_version: int = Field(..., description="the trajectory version after this update", examples=[2])
+
+
+class ReconcileCounts(RootModel[dict[str, int]]):
+    """What reconciling a map did, by action, only those not zero: jobs re-enqueued by kind (depth, submap, map,
+    assemble), ``stalled`` submaps found, transiently failed submaps ``retried``."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{"submap": 1, "stalled": 1}]})
 
 
 class Health(BaseModel):

@@ -97,12 +97,16 @@ def test_generated_client_maps_a_sequence(generated: ModuleType, live_server_fac
     # keyframes as multipart: meta (the KeyframeMeta JSON), image, depth
     ds = load_dataset("synthetic:room?frames=30&seed=1")
     frames = [ds.frame(i) for i in range(9)]
-    meta_type = str(attrs.fields(models.PutKeyframeBody).meta.type)
+    # the meta part: a string of JSON, or the KeyframeMeta model where the contract gives the part that schema
+    as_model = "KeyframeMeta" in str(attrs.fields(models.PutKeyframeBody).meta.type)
+
+    def meta_part(meta: dict[str, Any]) -> Any:
+        return models.KeyframeMeta.from_dict(meta) if as_model else json.dumps(meta)
+
     for f in frames:
         parts = keyframe_parts(f)
-        meta = json.loads(parts["meta"][1])
         body = models.PutKeyframeBody(
-            meta=models.KeyframeMeta.from_dict(meta) if "KeyframeMeta" in meta_type else json.dumps(meta),
+            meta=meta_part(json.loads(parts["meta"][1])),
             image=types.File(payload=io.BytesIO(parts["image"][1]), file_name="image.jpg", mime_type="image/jpeg"),
             depth=types.File(payload=io.BytesIO(parts["depth"][1]), file_name="depth.png", mime_type="image/png"))
         r = put_keyframe.sync_detailed(map_id, f.keyframe_id, client=client, body=body)
@@ -112,7 +116,8 @@ def test_generated_client_maps_a_sequence(generated: ModuleType, live_server_fac
     again = put_keyframe.sync_detailed(map_id, frames[0].keyframe_id, client=client, body=body)
     assert again.status_code == 409 and isinstance(again.parsed, models.Problem)  # other content, same id
     assert "already exists" in (again.parsed.detail or "")
-    bad = models.PutKeyframeBody(meta="{}", image=types.File(payload=io.BytesIO(parts["image"][1])))
+    bad = models.PutKeyframeBody(meta=meta_part({**json.loads(parts["meta"][1]), "timestamp": -1.0}),
+                                 image=types.File(payload=io.BytesIO(parts["image"][1])))
     unprocessable = put_keyframe.sync(map_id, "kf-bad", client=client, body=bad)
     assert isinstance(unprocessable, models.Problem) and unprocessable.status == 422
     assert "meta.timestamp" in (unprocessable.detail or "")

@@ -7,7 +7,7 @@ from fastapi.concurrency import run_in_threadpool
 
 from scarf_service.http.deps import get_service, get_tenant, map_id_param
 from scarf_service.jobs.service import DEFAULT_PAGE, MAX_PAGE, MapService
-from scarf_service.schemas import FlushAccepted, MapCreate, MapStatus
+from scarf_service.schemas import FlushAccepted, MapCreate, MapStatus, ReconcileCounts
 
 router = APIRouter(prefix="/v1/maps", tags=["maps"])
 
@@ -61,11 +61,10 @@ async def delete_map(map_id: str = Depends(map_id_param), tenant: str = Depends(
 
 @router.post("/{map_id}/reconcile", summary="Reconcile the map now: lost jobs re-enqueued, transient failures "
                                            "retried (also done every SCARF_RECONCILE_INTERVAL_S)",
-             operation_id="reconcile_map",
-             responses={200: {"description": "what was done: counts by action (only those not zero)"}})
+             operation_id="reconcile_map", response_model=ReconcileCounts)
 async def reconcile_map(map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
-                        svc: MapService = Depends(get_service)) -> dict[str, int]:
-    return await run_in_threadpool(svc.reconcile, tenant, map_id)
+                        svc: MapService = Depends(get_service)) -> ReconcileCounts:
+    return ReconcileCounts(await run_in_threadpool(svc.reconcile, tenant, map_id))
 
 
 @router.post("/{map_id}/flush", status_code=202, response_model=FlushAccepted,
