@@ -150,9 +150,9 @@ def load_settings(**overrides: Any) -> Settings:
 
 ENV_PREFIX = "SCARF_"
 #: ``SCARF_*`` variables that are read elsewhere, not settings: the replay's API key, the test Redis, the setup
-#: script's torch version, the benchmarks' data, cache and commit.
-OTHER_ENV_VARS = frozenset({"SCARF_API_KEY", "SCARF_TEST_REDIS_URL", "SCARF_TORCH_VERSION", "SCARF_7SCENES",
-                            "SCARF_WORLD_CACHE", "SCARF_BENCH_COMMIT"})
+#: script's torch version, compose.yaml's host folder of model weights, the benchmarks' data, cache and commit.
+OTHER_ENV_VARS = frozenset({"SCARF_API_KEY", "SCARF_TEST_REDIS_URL", "SCARF_TORCH_VERSION", "SCARF_WEIGHTS_DIR",
+                            "SCARF_7SCENES", "SCARF_WORLD_CACHE", "SCARF_BENCH_COMMIT"})
 
 
 def setting_env_vars() -> list[str]:

@@ -255,7 +255,15 @@ def test_unknown_settings_variables_are_named_with_their_close_match(caplog: pyt
     assert lines[0] == "SCARF_DATA_DIRR is not a scarf setting and is ignored; did you mean SCARF_DATA_DIR?"
     assert lines[2] == "SCARF_ZZZ is not a scarf setting and is ignored"
     assert [r.getMessage() for r in caplog.records] == lines
-    assert unknown_env_vars({"SCARF_DATA_DIR": "x", "SCARF_API_KEYS_FILE": "f"}) == []
+    assert unknown_env_vars({"SCARF_DATA_DIR": "x", "SCARF_API_KEYS_FILE": "f", "SCARF_WEIGHTS_DIR": "w"}) == []
+
+
+def test_the_deployment_files_use_no_unknown_variable() -> None:
+    root = Path(__file__).resolve().parents[2]
+    names = {n for f in ("compose.yaml", "Dockerfile", "scripts/setup", "scripts/test", ".ci/run")
+             if (root / f).exists() for n in re.findall(r"SCARF_[A-Z0-9_]+", (root / f).read_text())}
+    assert "SCARF_API_KEYS" in names
+    assert unknown_env_vars(dict.fromkeys(names, "1")) == []
 
 
 def test_serve_warns_at_start_up(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
