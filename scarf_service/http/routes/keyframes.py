@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
+from typing import Any
 
 from fastapi import APIRouter, Depends, Request
 from fastapi.concurrency import run_in_threadpool
@@ -27,13 +28,30 @@ from scarf_service.schemas import KeyframeDetail, KeyframeMeta, KeyframeOut, che
 
 router = APIRouter(prefix="/v1/maps/{map_id}/keyframes", tags=["keyframes"])
 
+def _inlined(schema: dict[str, Any]) -> dict[str, Any]:
+    """A pydantic JSON schema with its ``$defs`` references replaced by the definitions: the schema of a multipart
+    part must stand alone (the document's components do not hold KeyframeMeta and its parts)."""
+    defs = schema.pop("$defs", {})
+
+    def sub(node: Any) -> Any:
+        if isinstance(node, dict) and "$ref" in node:
+            return sub(defs[node["$ref"].rsplit("/", 1)[-1]])
+        if isinstance(node, dict):
+            return {k: sub(v) for k, v in node.items()}
+        return [sub(v) for v in node] if isinstance(node, list) else node
+
+    out: dict[str, Any] = sub(schema)
+    return out
+
+
 _UPLOAD_DOC = {
     "requestBody": {
         "required": True,
-        "content": {"multipart/form-data": {"schema": {
+        "content": {"multipart/form-data": {"encoding": {"meta": {"contentType": "application/json"}}, "schema": {
             "type": "object", "required": ["meta", "image"],
             "properties": {
-                "meta": {"type": "string", "description": "JSON, see the KeyframeMeta schema"},
+                "meta": {**_inlined(KeyframeMeta.model_json_schema()),
+                         "description": "JSON (KeyframeMeta): the keyframe's time, session, camera and pose"},
                 "image": {"type": "string", "format": "binary", "description": "PNG or JPEG"},
                 "depth": {"type": "string", "format": "binary",
                           "description": "16-bit PNG (meta.depth_scale units per metre, 0 = invalid) "
