@@ -1,43 +1,60 @@
-"""Fixtures of the reliability suites: one live uvicorn server (loopback, thread) shared by a module."""
+"""Fixtures of the reliability suites: a real `scarf serve` process (loopback) shared by a module.
+
+A separate process rather than a uvicorn thread inside pytest: hostile input makes the server hit errors (a
+RecursionError in the JSON decoder) that would otherwise happen inside the test process itself."""
 
 from __future__ import annotations
 
-import threading
+import os
+import subprocess
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
+import httpx
 import pytest
 
 from tests.conftest import LiveServer, free_port
+from tests.service.test_distributed_support import ROOT, scarf_cmd
 
 
-def start_live_server(data_dir: Path, **overrides: Any) -> tuple[LiveServer, threading.Thread]:
-    import uvicorn
-
-    from scarf_service.config import load_settings
-    from scarf_service.http.app import create_app
-
+def start_scarf_serve(data_dir: Path, log: Path, **settings: str) -> tuple[LiveServer, subprocess.Popen]:
+    """`scarf serve` in the embedded mode on a free loopback port, with ``SCARF_*`` ``settings``."""
     port = free_port()
-    base = {"data_dir": data_dir, "host": "127.0.0.1", "port": port, "api_keys": None, "api_keys_file": None,
-            "redis_url": None}
-    app = create_app(load_settings(**{**base, **overrides}))
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_config=None, access_log=False))
-    th = threading.Thread(target=server.run, daemon=True)
-    th.start()
-    t_end = time.monotonic() + 20
-    while not server.started:
-        if time.monotonic() > t_end or not th.is_alive():
-            raise RuntimeError("uvicorn did not start")
-        time.sleep(0.02)
-    return LiveServer(url=f"http://127.0.0.1:{port}", app=app, data_dir=data_dir, server=server), th
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SCARF_")}
+    env.update({"SCARF_DATA_DIR": str(data_dir), "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1",
+                **{f"SCARF_{k.upper()}": v for k, v in settings.items()}})
+    with open(log, "wb") as f:
+        proc = subprocess.Popen([*scarf_cmd(), "serve", "--host", "127.0.0.1", "--port", str(port)], cwd=ROOT,
+                                env=env, stdout=f, stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    t_end = time.monotonic() + 60
+    while True:
+        try:
+            if httpx.get(url + "/healthz", timeout=1).status_code == 200:
+                break
+        except httpx.HTTPError:
+            pass
+        if proc.poll() is not None or time.monotonic() > t_end:
+            proc.kill()
+            raise RuntimeError(f"scarf serve did not start:\n{log.read_text(errors='replace')[-3000:]}")
+        time.sleep(0.1)
+    return LiveServer(url=url, app=None, data_dir=data_dir, server=proc), proc
+
+
+def stop(proc: subprocess.Popen) -> None:
+    proc.terminate()
+    try:
+        proc.wait(15)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(5)
 
 
 @pytest.fixture(scope="module")
 def idle_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
     """A server whose embedded worker does not run (uploads are checked and stored, nothing is processed)."""
-    srv, th = start_live_server(tmp_path_factory.mktemp("idle") / "data", embedded_workers=0, max_queue_depth=10_000)
+    tmp = tmp_path_factory.mktemp("idle")
+    srv, proc = start_scarf_serve(tmp / "data", tmp / "serve.log", embedded_workers="0", max_queue_depth="10000")
     yield srv
-    srv.server.should_exit = True  # type: ignore[attr-defined]
-    th.join(15)
+    stop(proc)

@@ -238,13 +238,15 @@ def _traj(position: str, kf: str = "kf-0", loops: str = "[]") -> str:
     pytest.param(_traj("1e400"), id="overflow"),
     pytest.param(_traj("0", kf="nosuch"), id="unknown-keyframe"),
     pytest.param('{"poses": "', id="not-json"),
+    pytest.param("\udcab\udcff", id="not-utf8", marks=_xfail("a JSON trajectory that is not UTF-8 is a 500")),
 ])
 def test_bad_trajectory_is_refused_and_nothing_changes(body: str, fresh_map: tuple[httpx.Client, str]) -> None:
     c, m = fresh_map
     assert upload(c, m, "kf-0", meta(0, w=W, h=H), jpeg(W, H)).status_code == 201
     before = c.get(f"/v1/maps/{m}/trajectory").json()
     version = c.get(f"/v1/maps/{m}").json()["trajectory_version"]
-    r = c.put(f"/v1/maps/{m}/trajectory", content=body.encode(), headers={"content-type": "application/json"})
+    r = c.put(f"/v1/maps/{m}/trajectory", content=body.encode("utf-8", "surrogateescape"),
+              headers={"content-type": "application/json"})
     assert_refused(r)
     assert c.get(f"/v1/maps/{m}/trajectory").json() == before
     assert c.get(f"/v1/maps/{m}").json()["trajectory_version"] == version
