@@ -117,7 +117,8 @@ class KeyframeSelector:
         dt = t - self._last_timestamp
         if dt < 0:
             return self._decision(False, f"refused: timestamp {t:.3f} s is earlier than the last "
-                                         f"keyframe's {self._last_timestamp:.3f} s")
+                                         f"keyframe's {self._last_timestamp:.3f} s (a session's clock only runs "
+                                         "forward: to restart it, upload under a new session name)")
         translation = float(np.linalg.norm(T[:3, 3] - self._last_pose[:3, 3]))
         angle = view_angle_deg(self._last_pose, T)
         if cfg.keyframe_selection == "all":
@@ -185,7 +186,7 @@ class KeyframeSelector:
             if (ts is None) != (pose is None):
                 raise InvalidInputError(
                     "keyframe selector state needs both last_timestamp and last_pose, or neither")
-            if pose is not None:
+            if pose is not None and ts is not None:  # (both or neither, checked above)
                 pose_arr = np.asarray(pose, np.float64).reshape(4, 4)
                 sel._last_pose = validate_pose(pose_arr, name="state last_pose")
                 sel._last_timestamp = float(ts)
