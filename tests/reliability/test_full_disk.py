@@ -59,11 +59,11 @@ def stored_keyframes(data_dir: Path, map_id: str) -> list[str]:
     return sorted(p.name for p in d.iterdir() if not p.name.startswith(".")) if d.exists() else []
 
 
-@pytest.mark.xfail(strict=True, reason="issue 14 defects 1 and 8: a job failing on the full disk kills the embedded "
-                                       "worker for good, and submaps failed by ENOSPC stay failed")
 def test_full_disk_507_nothing_half_stored_then_processing_recovers(tmpfs: Path, tmp_path: Path) -> None:
     data = tmpfs / "data"
-    srv, proc = start_scarf_serve(data, tmp_path / "serve.log", job_retries="1", embedded_workers="1")
+    # no free-space reserve (SCARF_MIN_FREE_BYTES=0): the writes themselves meet ENOSPC; reconciliation every 5 s
+    srv, proc = start_scarf_serve(data, tmp_path / "serve.log", job_retries="1", embedded_workers="1",
+                                  min_free_bytes="0", reconcile_interval_s="5")
     client = ScarfClient(srv.url, timeout=60)
     try:
         ds = load_dataset(SOURCE)

@@ -97,8 +97,6 @@ def test_published_contract_has_no_dangling_references() -> None:
                      "which api/openapi.json does not define")
 
 
-@pytest.mark.xfail(strict=True, reason="issue 14 defect: a JSON trajectory body that is not UTF-8 is a 500 "
-                                      "(UnicodeDecodeError); test_hostile_input.py pins it")
 def test_generated_requests_get_no_server_error(target: tuple[LiveServer, str, str]) -> None:
     srv, map_id, kf = target
     doc = with_missing_components(httpx.get(srv.url + "/openapi.json").json())

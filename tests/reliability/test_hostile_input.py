@@ -120,41 +120,31 @@ def _cam(**over: float) -> dict:
 OCT = "application/octet-stream"
 CASES: list[object] = [
     # defect 2: truncated and corrupt images
-    pytest.param(lambda: Bad(meta_json(), jpeg(W, H)[:300]), id="jpeg-first-300-bytes",
-                 marks=_xfail("a truncated JPEG is accepted")),
-    pytest.param(lambda: Bad(meta_json(), jpeg(W, H)[: len(jpeg(W, H)) // 2]), id="jpeg-truncated-half",
-                 marks=_xfail("a truncated JPEG is accepted")),
-    pytest.param(lambda: Bad(meta_json(), jpeg(W, H)[:-2]), id="jpeg-without-end-marker",
-                 marks=_xfail("a JPEG without its EOI marker is accepted")),
+    pytest.param(lambda: Bad(meta_json(), jpeg(W, H)[:300]), id="jpeg-first-300-bytes"),
+    pytest.param(lambda: Bad(meta_json(), jpeg(W, H)[: len(jpeg(W, H)) // 2]), id="jpeg-truncated-half"),
+    pytest.param(lambda: Bad(meta_json(), jpeg(W, H)[:-2]), id="jpeg-without-end-marker"),
     pytest.param(lambda: Bad(meta_json(), jpeg_bogus_huffman()), id="jpeg-bogus-huffman-table",
-                 marks=_xfail("a corrupt JPEG is accepted")),
-    pytest.param(lambda: Bad(meta_json(), png_header_only(), "image/png"), id="png-header-only",
-                 marks=_xfail("a header-only PNG is accepted")),
-    pytest.param(lambda: Bad(meta_json(), png(W, H)[: len(png(W, H)) // 2], "image/png"), id="png-truncated-half",
-                 marks=_xfail("a truncated PNG is accepted")),
-    pytest.param(lambda: Bad(meta_json(), png_bad_crc(), "image/png"), id="png-bad-idat-crc",
-                 marks=_xfail("a PNG with a corrupt IDAT chunk is accepted")),
+                 marks=_xfail("a JPEG with a corrupt Huffman table is accepted (the structural check does not "
+                              "decode the scan)")),
+    pytest.param(lambda: Bad(meta_json(), png_header_only(), "image/png"), id="png-header-only"),
+    pytest.param(lambda: Bad(meta_json(), png(W, H)[: len(png(W, H)) // 2], "image/png"), id="png-truncated-half"),
+    pytest.param(lambda: Bad(meta_json(), png_bad_crc(), "image/png"), id="png-bad-idat-crc"),
     pytest.param(lambda: Bad(meta_json(), jpeg(W, H), depth=("d.png", truncated_depth_png(), "image/png")),
-                 id="depth-png-truncated", marks=_xfail("a truncated depth PNG is accepted")),
+                 id="depth-png-truncated"),
     pytest.param(lambda: Bad(meta_json(), jpeg(W, H), depth=("d.npy", truncated_npy(), OCT)), id="depth-npy-truncated"),
     # defect 5: truncated confidence maps
     pytest.param(lambda: Bad(meta_json(), jpeg(W, H), confidence=("c.npy", truncated_npy(), OCT)),
-                 id="confidence-npy-truncated", marks=_xfail("a truncated confidence .npy is a 500")),
+                 id="confidence-npy-truncated"),
     pytest.param(lambda: Bad(meta_json(), jpeg(W, H), confidence=("c.png", confidence_png(True), "image/png")),
-                 id="confidence-png-truncated", marks=_xfail("a truncated confidence PNG is a 500")),
+                 id="confidence-png-truncated"),
     # defect 3: absurd intrinsics
-    pytest.param(lambda: Bad(meta_json(camera=_cam(fx=1e-300, fy=1e-300)), jpeg(W, H)), id="fx-fy-1e-300",
-                 marks=_xfail("fx = fy = 1e-300 is accepted")),
+    pytest.param(lambda: Bad(meta_json(camera=_cam(fx=1e-300, fy=1e-300)), jpeg(W, H)), id="fx-fy-1e-300"),
     # defect 5: JSON that breaks the decoder
-    pytest.param(lambda: Bad(meta_with_raw("timestamp", big_int(5000)), jpeg(W, H)), id="meta-5000-digit-integer",
-                 marks=_xfail("a 5000-digit integer in meta is a 500 (ValueError)")),
-    pytest.param(lambda: Bad(meta_with_raw("extra", deep_json(10_000)), jpeg(W, H)), id="meta-10000-deep-nesting",
-                 marks=_xfail("10 000-deep nesting in meta is a 500 (RecursionError)")),
+    pytest.param(lambda: Bad(meta_with_raw("timestamp", big_int(5000)), jpeg(W, H)), id="meta-5000-digit-integer"),
+    pytest.param(lambda: Bad(meta_with_raw("extra", deep_json(10_000)), jpeg(W, H)), id="meta-10000-deep-nesting"),
     # defect 6: implausible timestamps
-    pytest.param(lambda: Bad(meta_json(timestamp=1e308), jpeg(W, H)), id="timestamp-1e308",
-                 marks=_xfail("timestamp 1e308 is accepted and blocks the session")),
-    pytest.param(lambda: Bad(meta_json(timestamp=1.7e18), jpeg(W, H)), id="timestamp-nanoseconds-as-seconds",
-                 marks=_xfail("a timestamp in nanoseconds is accepted and blocks the session")),
+    pytest.param(lambda: Bad(meta_json(timestamp=1e308), jpeg(W, H)), id="timestamp-1e308"),
+    pytest.param(lambda: Bad(meta_json(timestamp=1.7e18), jpeg(W, H)), id="timestamp-nanoseconds-as-seconds"),
     # the earlier hostile-input tests
     pytest.param(lambda: Bad(meta_with_raw("timestamp", "NaN"), jpeg(W, H)), id="timestamp-NaN"),
     pytest.param(lambda: Bad(meta_with_raw("timestamp", "-Infinity"), jpeg(W, H)), id="timestamp-minus-infinity"),
@@ -170,8 +160,7 @@ CASES: list[object] = [
     pytest.param(lambda: Bad("[]", jpeg(W, H)), id="meta-json-array"),
     pytest.param(lambda: Bad('"x"', jpeg(W, H)), id="meta-json-string"),
     pytest.param(lambda: Bad("{", jpeg(W, H)), id="meta-not-json"),
-    pytest.param(lambda: Bad("\udcff", jpeg(W, H)), id="meta-not-utf8",
-                 marks=_xfail("meta that is not UTF-8 is a 500 (UnicodeDecodeError)")),
+    pytest.param(lambda: Bad("\udcff", jpeg(W, H)), id="meta-not-utf8"),
     pytest.param(lambda: Bad(meta_json(), png_bomb(), "image/png"), id="png-decompression-bomb"),
     pytest.param(lambda: Bad(meta_json(), b""), id="image-empty"),
     pytest.param(lambda: Bad(meta_json(), b"\xff\xd8\xff"), id="image-jpeg-magic-only"),
@@ -230,15 +219,13 @@ def _traj(position: str, kf: str = "kf-0", loops: str = "[]") -> str:
 
 
 @pytest.mark.parametrize("body", [
-    pytest.param(_traj(big_int(5000)), id="5000-digit-integer",
-                 marks=_xfail("a 5000-digit integer in a JSON trajectory is a 500 (ValueError)")),
-    pytest.param(_traj("0", loops=deep_json(10_000)), id="10000-deep-nesting",
-                 marks=_xfail("10 000-deep nesting in a JSON trajectory is a 500 (RecursionError)")),
+    pytest.param(_traj(big_int(5000)), id="5000-digit-integer"),
+    pytest.param(_traj("0", loops=deep_json(10_000)), id="10000-deep-nesting"),
     pytest.param(_traj("NaN"), id="NaN"),
     pytest.param(_traj("1e400"), id="overflow"),
     pytest.param(_traj("0", kf="nosuch"), id="unknown-keyframe"),
     pytest.param('{"poses": "', id="not-json"),
-    pytest.param("\udcab\udcff", id="not-utf8", marks=_xfail("a JSON trajectory that is not UTF-8 is a 500")),
+    pytest.param("\udcab\udcff", id="not-utf8"),
 ])
 def test_bad_trajectory_is_refused_and_nothing_changes(body: str, fresh_map: tuple[httpx.Client, str]) -> None:
     c, m = fresh_map
@@ -253,8 +240,8 @@ def test_bad_trajectory_is_refused_and_nothing_changes(body: str, fresh_map: tup
 
 
 @pytest.mark.parametrize("first", [
-    pytest.param(1e308, id="1e308", marks=_xfail("timestamp 1e308 blocks every later keyframe of the session")),
-    pytest.param(1.7e18, id="nanoseconds", marks=_xfail("a timestamp in nanoseconds blocks the session")),
+    pytest.param(1e308, id="1e308"),
+    pytest.param(1.7e18, id="nanoseconds"),
 ])
 def test_absurd_first_timestamp_does_not_block_the_session(first: float, fresh_map: tuple[httpx.Client, str]) -> None:
     c, m = fresh_map
