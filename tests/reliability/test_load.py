@@ -54,8 +54,8 @@ class Robot:
     latencies: list[float] = field(default_factory=list)
 
 
-@pytest.mark.xfail(SECONDS >= 30, strict=True, reason="issue 14 (new): over 60 s of load the server's RSS grows all the "
-                   "time (191 -> 380 MiB while uploading, 595 MiB drained; docs/reliability.md)")
+@pytest.mark.xfail(SECONDS >= 30, strict=True, reason="issue 14 (new): over 60 s of load the server's RSS grows all "
+                   "the time (191 -> 380 MiB while uploading, 595 MiB drained; docs/reliability.md)")
 def test_fifty_robots_on_one_map(tmp_path: Path) -> None:
     srv, proc = start_scarf_serve(tmp_path / "data", tmp_path / "serve.log", embedded_workers="1",
                                   max_queue_depth="8", log_level="WARNING")
