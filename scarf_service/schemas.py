@@ -29,7 +29,7 @@ ID_RE = re.compile(ID_PATTERN)
 
 def check_id(value: str, what: str) -> str:
     """Ids are ``[A-Za-z0-9._-]{1,128}`` and not '.' or '..'."""
-    if not ID_RE.match(value) or value in (".", ".."):
+    if not ID_RE.fullmatch(value) or value in (".", ".."):
         raise ValueError(f"{what} must match [A-Za-z0-9._-]{{1,128}}, got {value[:140]!r}")
     return value
 

@@ -135,10 +135,28 @@ def verify_png(data: bytes, what: str = "image") -> None:
         raise InvalidInputError(f"{what}: PNG without image data (no IDAT chunk)")
 
 
+def _check_huffman_tables(seg: bytes, what: str) -> None:
+    """The Huffman tables of one DHT segment (without its marker and length) are well formed: each gives code
+    counts for lengths 1-16 that form a prefix code (Kraft sum at most 1, at most 256 symbols) and its symbols
+    fit in the segment."""
+    i = 0
+    while i < len(seg):
+        if i + 17 > len(seg) or seg[i] >> 4 > 1 or seg[i] & 0x0F > 3:
+            raise InvalidInputError(f"{what}: corrupt JPEG (bad Huffman table header)")
+        counts = seg[i + 1:i + 17]
+        total = sum(counts)
+        kraft = sum(c << (16 - length) for length, c in enumerate(counts, start=1))
+        if total > 256 or kraft > 1 << 16 or i + 17 + total > len(seg):
+            raise InvalidInputError(f"{what}: corrupt JPEG (impossible Huffman code lengths)")
+        i += 17 + total
+
+
 def verify_jpeg(data: bytes, what: str = "image") -> None:
     """Structural check of a whole JPEG: the marker segments up to the first start-of-scan are complete, a
     frame header precedes it, scan data follows, and the file ends with the end-of-image marker (trailing
-    zero padding allowed). Catches truncation without decoding. Raises InvalidInputError naming ``what``."""
+    zero padding allowed), and its Huffman tables form prefix codes. Catches truncation and corrupt tables without
+    decoding (corrupt entropy-coded data is found only by decoding: the submap job then fails for good and the
+    keyframe can be replaced with If-Match). Raises InvalidInputError naming ``what``."""
     n = len(data)
     i = 2
     sof = False
@@ -159,6 +177,8 @@ def verify_jpeg(data: bytes, what: str = "image") -> None:
         seg = int.from_bytes(data[i + 2:i + 4], "big")
         if seg < 2 or i + 2 + seg > n:
             raise InvalidInputError(f"{what}: truncated JPEG (segment runs past the end)")
+        if marker == 0xC4:
+            _check_huffman_tables(data[i + 4:i + 2 + seg], what)
         sof |= marker in _JPEG_SOF
         i += 2 + seg
         if marker == 0xDA:

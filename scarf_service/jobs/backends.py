@@ -43,7 +43,9 @@ def matcher_for(settings: Settings, name: str) -> Matcher:
 def weights_problems(settings: Settings) -> dict[str, str]:
     """Configured model weights that cannot be used: {setting: "error: why"} (empty when every configured
     directory holds its files; an unset one is not a problem: that backend is just unavailable)."""
-    from scarf_service.engine.depth.da3 import CONFIG_FILE, WEIGHTS_FILE  # late: torch
+    if settings.da3_weights is None and settings.lightglue_weights is None:
+        return {}  # (the imports below load torch and kornia: seconds, not for every readiness probe)
+    from scarf_service.engine.depth.da3 import CONFIG_FILE, WEIGHTS_FILE
     from scarf_service.engine.matching.lightglue import DISK_FILE, LIGHTGLUE_FILE
 
     out: dict[str, str] = {}

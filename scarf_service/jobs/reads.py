@@ -22,15 +22,23 @@ from scarf_service.storage.records import KeyframeRecord, MapState
 from scarf_service.storage.repository import CONFIDENCE_BLOB, DEPTH_BLOB, MapRepository
 
 PoseOverrides = dict[str, np.ndarray]  # keyframe id -> (4, 4) T_world_cam from trajectory updates
-SUBMAP_CACHE_SIZE = 64  # loaded submaps a process keeps
+SUBMAP_CACHE_SIZE = 64  # loaded submaps a process keeps at most
+SUBMAP_CACHE_BYTES = 128 * 1024 * 1024  # ... and at most this many bytes of their arrays (memory stays bounded)
+
+
+def submap_nbytes(sm: Submap) -> int:
+    """Bytes of a submap's arrays."""
+    return sum(int(v.nbytes) for v in vars(sm).values() if isinstance(v, np.ndarray))
 
 
 class SubmapCache:
-    """A small LRU of loaded submaps keyed by (tenant, map, submap, version)."""
+    """A small LRU of loaded submaps keyed by (tenant, map, submap, version), bounded in count and in bytes."""
 
-    def __init__(self, capacity: int = SUBMAP_CACHE_SIZE) -> None:
+    def __init__(self, capacity: int = SUBMAP_CACHE_SIZE, max_bytes: int = SUBMAP_CACHE_BYTES) -> None:
         self.capacity = capacity
-        self._d: OrderedDict[tuple[str, str, str, int], Submap] = OrderedDict()
+        self.max_bytes = max_bytes
+        self.nbytes = 0
+        self._d: OrderedDict[tuple[str, str, str, int], tuple[Submap, int]] = OrderedDict()
         self._lock = Lock()
 
     def get(self, repo: MapRepository, tenant: str, map_id: str, sid: str, version: int) -> Submap:
@@ -38,12 +46,15 @@ class SubmapCache:
         with self._lock:
             if key in self._d:
                 self._d.move_to_end(key)
-                return self._d[key]
+                return self._d[key][0]
         sm = get_submap(repo, tenant, map_id, sid)
+        size = submap_nbytes(sm)
         with self._lock:
-            self._d[key] = sm
-            while len(self._d) > self.capacity:
-                self._d.popitem(last=False)
+            if key not in self._d:
+                self._d[key] = (sm, size)
+                self.nbytes += size
+            while self._d and (len(self._d) > self.capacity or self.nbytes > self.max_bytes):
+                self.nbytes -= self._d.popitem(last=False)[1][1]
         return sm
 
 

@@ -60,22 +60,6 @@ def unresolved_refs(doc: dict[str, Any]) -> set[str]:
     return refs
 
 
-def with_missing_components(doc: dict[str, Any]) -> dict[str, Any]:
-    """The document with the schemas of dangling ``#/components/schemas/X`` references added from the pydantic
-    models of scarf_service.schemas (so that the fuzzer can generate those bodies too)."""
-    import scarf_service.schemas as models
-
-    comps = doc.setdefault("components", {}).setdefault("schemas", {})
-    for ref in sorted(unresolved_refs(doc)):
-        name = ref.rsplit("/", 1)[-1]
-        model = getattr(models, name, None)
-        if ref.startswith("#/components/schemas/") and model is not None:
-            schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
-            comps.update(schema.pop("$defs", {}))
-            comps[name] = schema
-    return doc
-
-
 @pytest.fixture(scope="module")
 def target(idle_server: LiveServer) -> Iterator[tuple[LiveServer, str, str]]:
     """The idle server with one real map holding one keyframe."""
@@ -91,15 +75,13 @@ def test_published_contract_has_no_dangling_references() -> None:
     from pathlib import Path
 
     doc = json.loads((Path(__file__).resolve().parents[2] / "api" / "openapi.json").read_text())
-    assert not unresolved_refs(doc) - {"#/components/schemas/TrajectoryUpdate"}
-    if unresolved_refs(doc):
-        pytest.xfail("issue 14 (new): PUT trajectory's request body refers to #/components/schemas/TrajectoryUpdate, "
-                     "which api/openapi.json does not define")
+    assert not unresolved_refs(doc)
 
 
 def test_generated_requests_get_no_server_error(target: tuple[LiveServer, str, str]) -> None:
     srv, map_id, kf = target
-    doc = with_missing_components(httpx.get(srv.url + "/openapi.json").json())
+    doc = httpx.get(srv.url + "/openapi.json").json()
+    assert not unresolved_refs(doc)
     schema = schemathesis.openapi.from_dict(doc)
     session = requests.Session()
     counts: Counter[str] = Counter()

@@ -24,10 +24,6 @@ W, H = 160, 120
 MAP_CONFIG = {"processing_resolution": 252, "keyframe_selection": "all", "batch_size": 64}
 
 
-def _xfail(what: str) -> pytest.MarkDecorator:
-    return pytest.mark.xfail(strict=True, reason=f"issue 14 defect: {what}")
-
-
 def _png_chunks(data: bytes) -> list[tuple[bytes, bytes]]:
     out, i = [], 8
     while i + 8 <= len(data):
@@ -123,9 +119,7 @@ CASES: list[object] = [
     pytest.param(lambda: Bad(meta_json(), jpeg(W, H)[:300]), id="jpeg-first-300-bytes"),
     pytest.param(lambda: Bad(meta_json(), jpeg(W, H)[: len(jpeg(W, H)) // 2]), id="jpeg-truncated-half"),
     pytest.param(lambda: Bad(meta_json(), jpeg(W, H)[:-2]), id="jpeg-without-end-marker"),
-    pytest.param(lambda: Bad(meta_json(), jpeg_bogus_huffman()), id="jpeg-bogus-huffman-table",
-                 marks=_xfail("a JPEG with a corrupt Huffman table is accepted (the structural check does not "
-                              "decode the scan)")),
+    pytest.param(lambda: Bad(meta_json(), jpeg_bogus_huffman()), id="jpeg-bogus-huffman-table"),
     pytest.param(lambda: Bad(meta_json(), png_header_only(), "image/png"), id="png-header-only"),
     pytest.param(lambda: Bad(meta_json(), png(W, H)[: len(png(W, H)) // 2], "image/png"), id="png-truncated-half"),
     pytest.param(lambda: Bad(meta_json(), png_bad_crc(), "image/png"), id="png-bad-idat-crc"),
@@ -292,8 +286,6 @@ def test_concurrent_same_id_uploads_store_one(fresh_map: tuple[httpx.Client, str
     assert c.get(f"/v1/maps/{m}").json()["keyframes"]["received"] == 1
 
 
-@_xfail("(new) an id with a trailing newline passes check_id (`$` matches before a final \\n): the keyframe "
-        "is stored and the response is dropped (a newline in the Location header)")
 def test_id_with_a_trailing_newline_is_refused(fresh_map: tuple[httpx.Client, str]) -> None:
     c, m = fresh_map
     try:

@@ -496,3 +496,29 @@ def test_api_keys_file_may_not_give_a_key_to_another_tenant(tmp_path: Path) -> N
     s = load_settings(api_keys="ops:shared-key", api_keys_file=f, data_dir=str(tmp_path))
     with pytest.raises(ConfigError, match="one tenant"):
         s.tenant_keys()
+
+
+# -- load: the submap cache is bounded in bytes, so a long run's memory levels off ------------------------------
+def test_submap_cache_is_bounded_in_bytes(tmp_path: Path) -> None:
+    from scarf_service.engine.types import Submap
+    from scarf_service.jobs.reads import SubmapCache, submap_nbytes
+    from scarf_service.jobs.submaps import put_submap
+    from scarf_service.storage.repository import MapRepository
+
+    repo = MapRepository(LocalStorage(tmp_path / "data"))
+    n_pts, n, h, w = 20_000, 2, 30, 40
+    for i in range(6):
+        put_submap(repo, "t", "m", Submap(
+            submap_id=f"sm-{i}", keyframe_ids=["a", "b"], anchor_keyframe_id="a", T_world_anchor=np.eye(4),
+            points=np.zeros((n_pts, 3), np.float32), colors=np.zeros((n_pts, 3), np.uint8),
+            confidence=np.ones(n_pts, np.float32), pixel_index=np.zeros((n, h, w), np.int32),
+            depth=np.ones((n, h, w), np.float32), depth_confidence=np.ones((n, h, w), np.float32),
+            K=np.stack([np.eye(3)] * n), T_world_cam=np.stack([np.eye(4)] * n), frame_scales=np.ones(n)))
+    one = submap_nbytes(repo_submap := SubmapCache().get(repo, "t", "m", "sm-0", 1))
+    assert one > n_pts * 19 and repo_submap.submap_id == "sm-0"
+    cache = SubmapCache(capacity=64, max_bytes=int(2.5 * one))
+    for i in range(6):
+        assert cache.get(repo, "t", "m", f"sm-{i}", 1).submap_id == f"sm-{i}"
+        assert cache.nbytes <= cache.max_bytes
+    assert cache.nbytes == 2 * one  # the two most recent
+    assert cache.get(repo, "t", "m", "sm-5", 1) is cache.get(repo, "t", "m", "sm-5", 1)  # a hit
