@@ -149,10 +149,13 @@ def load_settings(**overrides: Any) -> Settings:
 
 
 ENV_PREFIX = "SCARF_"
-#: ``SCARF_*`` variables that are read elsewhere, not settings: the replay's API key, the test Redis, the setup
-#: script's torch version, compose.yaml's host folder of model weights, the benchmarks' data, cache and commit.
-OTHER_ENV_VARS = frozenset({"SCARF_API_KEY", "SCARF_TEST_REDIS_URL", "SCARF_TORCH_VERSION", "SCARF_WEIGHTS_DIR",
-                            "SCARF_7SCENES", "SCARF_WORLD_CACHE", "SCARF_BENCH_COMMIT"})
+#: ``SCARF_*`` variables that are read elsewhere, not settings: the replay's API key, the test Redis and the test
+#: command's worker count, the setup script's torch version, compose.yaml's host folder of model weights, the
+#: benchmarks' data, cache and commit, the sizes of the long reliability suites (docs/reliability.md).
+OTHER_ENV_VARS = frozenset({"SCARF_API_KEY", "SCARF_TEST_REDIS_URL", "SCARF_TEST_WORKERS", "SCARF_TORCH_VERSION",
+                            "SCARF_WEIGHTS_DIR", "SCARF_7SCENES", "SCARF_WORLD_CACHE", "SCARF_BENCH_COMMIT",
+                            "SCARF_FAULT_TRIALS", "SCARF_FAULT_SEED", "SCARF_FAULT_REPORT", "SCARF_FUZZ_SCALE",
+                            "SCARF_FUZZ_FAILURES", "SCARF_LOAD_SECONDS", "SCARF_LOAD_ROBOTS", "SCARF_LOAD_RATE_HZ"})
 
 
 def setting_env_vars() -> list[str]:
