@@ -55,6 +55,22 @@ ROW_ALIASES: dict[str, str] = {"full": "full", "direct": "direct aggregation",
                                "nosubmap": "w/o submap opt", "w/o submap opt": "w/o submap opt",
                                "nofusion": "w/o fusion", "w/o fusion": "w/o fusion"}
 MAIN_ROWS = ("direct aggregation", "full")
+DC_ROW = "full, depth correction "
+"""Rows ``dc=MODE`` (``dc=off``, ``dc=tilt``, ...): the full pipeline with ``depth_correction`` set to MODE whatever the
+default, run on every seed like the main rows (before/after of ``engine.depth_correction`` on the same code)."""
+
+
+def row_switches(row: str) -> dict:
+    """The ``MapConfig`` switches of a row name (``ABLATION_ROWS`` or a depth-correction row)."""
+    if row.startswith(DC_ROW):
+        return {"depth_correction": row[len(DC_ROW):]}
+    return ABLATION_ROWS[row]
+
+
+def _row_name(alias: str) -> str:
+    if alias.startswith("dc="):
+        return DC_ROW + alias[3:]
+    return ROW_ALIASES[alias]
 ABLATION_ONLY = ("w/o frame opt", "w/o submap opt", "w/o fusion")
 
 
@@ -160,9 +176,15 @@ def frame_diagnostics(records: list[dict], true_scale: np.ndarray, index: dict[s
     ``diagnostics.frame_scales``) against the injected ``true_scale`` (N,) of the uploaded frames
     (``index``: keyframe id -> frame). Every (submap, frame) pair counts once (the overlap frame twice)."""
     before, after, uncorrected, n = [], [], 0, 0
+    fields, tilts = 0, []
     for r in records:
         if r.get("state") != "done":
             continue
+        dc = (r.get("diagnostics") or {}).get("depth_correction") or {}
+        if dc.get("applied"):  # frames whose depth correction (engine.depth_correction) was accepted
+            acc = np.asarray(dc["accepted"], bool)
+            fields += int(acc.sum())
+            tilts += np.hypot(*np.asarray(dc["coeffs"], np.float64)[acc][:, :2].T).tolist()
         fs = (r.get("diagnostics") or {}).get("frame_scales")
         if fs is None or len(fs) != len(r["keyframe_ids"]):
             continue
@@ -177,7 +199,8 @@ def frame_diagnostics(records: list[dict], true_scale: np.ndarray, index: dict[s
         return {"frames": 0, "before_mean": None, "before_worst": None, "after_mean": None, "after_worst": None,
                 "uncorrected": 0}
     return {"frames": n, "before_mean": float(np.mean(before)), "before_worst": float(np.max(before)),
-            "after_mean": float(np.mean(after)), "after_worst": float(np.max(after)), "uncorrected": uncorrected}
+            "after_mean": float(np.mean(after)), "after_worst": float(np.max(after)), "uncorrected": uncorrected,
+            "depth_corrected": fields, "depth_correction_tilt_mean": float(np.mean(tilts)) if tilts else 0.0}
 
 
 def _metrics(points: np.ndarray, gt_vox: np.ndarray, voxel: float) -> dict:
@@ -201,7 +224,7 @@ def run_unit(kind: str, seed: int, spec: GenSize, models: tuple[str, ...], rows_
         frames = [dataclasses.replace(f, depth=depth[i], confidence=conf[i]) for i, f in enumerate(w.frames)]
         for row in rows_for_seed:
             rw = work / f"{kind}-{seed}-{model}-{row.replace(' ', '_').replace('/', '')}"
-            run = map_frames(frames, rw, _config(spec.resolution, ABLATION_ROWS[row]),
+            run = map_frames(frames, rw, _config(spec.resolution, row_switches(row)),
                              name=f"{kind} s{seed} {model} {row}")
             records, fused_pts, fused_s = _service_outputs(rw, row in spec.fused_rows)
             res: dict[str, Any] = {
@@ -405,11 +428,11 @@ def bench_generalization(size: str = "default", out: Path | None = None, *, seed
     n_abl = min(spec.ablation_seeds if ablation_seeds is None else ablation_seeds, n_seeds)
     if rows:
         try:
-            chosen = tuple(dict.fromkeys(ROW_ALIASES[r.strip()] for r in rows))
+            chosen = tuple(dict.fromkeys(_row_name(r.strip()) for r in rows))
         except KeyError as e:
             raise ValueError(f"unknown row {e.args[0]!r}; expected some of {sorted(ROW_ALIASES)}") from None
-        main = tuple(r for r in chosen if r in MAIN_ROWS)
-        abl = tuple(r for r in chosen if r not in MAIN_ROWS)
+        main = tuple(r for r in chosen if r in MAIN_ROWS or r.startswith(DC_ROW))
+        abl = tuple(r for r in chosen if r not in main)
         if not main:  # only ablation rows asked for: run them on every seed
             main, abl, n_abl = abl, (), 0
     else:

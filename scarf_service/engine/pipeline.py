@@ -13,6 +13,7 @@ import numpy as np
 from scarf_service.engine.config import MapConfig
 from scarf_service.engine.consistency import dense_correspondences
 from scarf_service.engine.depth.base import DepthModel, DepthPrediction
+from scarf_service.engine.depth_correction import DepthCorrection, fit_depth_correction
 from scarf_service.engine.filtering import filter_depth
 from scarf_service.engine.frame_scale import FrameScaleResult, PairMatches, optimize_frame_scales
 from scarf_service.engine.fusion import fuse_frames
@@ -204,7 +205,17 @@ def submap_summary(sm: Submap) -> dict:
         "d_max": d.get("d_max"), "confidence_filter": flt.get("mode"),
         "confidence_threshold": flt.get("threshold"), "confidence_cut_share": flt.get("cut_share"),
         "fused_fraction": (d.get("fusion") or {}).get("fused_fraction"),
+        "depth_correction": _correction_summary(d.get("depth_correction")),
     }
+
+
+def _correction_summary(dc: dict | None) -> dict | None:
+    """Per frame the fitted correction and whether it was accepted (``engine.depth_correction``), for the record."""
+    if not dc:
+        return None
+    keys = ("mode", "reason", "applied", "basis", "coeffs", "log_scale", "shift", "median_depth", "accepted",
+            "per_frame_gain", "residual_before", "residual_after", "seconds")
+    return {k: dc.get(k) for k in keys}
 
 
 def _frame_match_counts(pairs: Sequence[PairMatches], n: int) -> dict[str, list[int]]:
@@ -215,6 +226,19 @@ def _frame_match_counts(pairs: Sequence[PairMatches], n: int) -> dict[str, list[
         counts[p.i] += len(p.uv_i)
         counts[p.j] += len(p.uv_i)
     return out
+
+
+def apply_depth_correction(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
+                           scales: np.ndarray, config: MapConfig, diagnostics: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The per-frame low-order depth correction (``engine.depth_correction``, ``config.depth_correction``) of depth
+    ``(N, h, w)`` metres with the frame ``scales`` ``(N,)`` applied: -> (corrected depth, scales with each frame's
+    accepted log-scale refinement folded in). The fit and what was accepted go to ``diagnostics["depth_correction"]``;
+    the field without the scale is what ``stored_prediction`` undoes."""
+    corr = fit_depth_correction(depth, valid, K, T_world_cam, config.depth_correction)
+    diagnostics["depth_correction"] = corr.summary()
+    if not corr.applied:
+        return depth, scales
+    return corr.apply(depth), scales * np.exp(corr.log_scale)
 
 
 def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, depth_model: DepthModel | None,
@@ -304,6 +328,11 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
             "frame_matches": _frame_match_counts(pair_matches, n),
         }
         depth = depth * scales[:, None, None].astype(np.float32)
+        if config.depth_correction != "off":
+            with timer.stage("depth_correction"):
+                depth, scales = apply_depth_correction(depth, valid_match, K, batch.T_world_cam, scales, config,
+                                                       diagnostics)
+                valid = valid & (depth > 0)
     conf = np.where(valid, prediction.confidence, 0.0).astype(np.float32)
     with timer.stage("fusion"):
         fused = fuse_frames(depth, valid, conf, batch.images, K, batch.T_world_cam,
@@ -338,7 +367,11 @@ def stored_prediction(sm: Submap) -> DepthPrediction:
     """The depth a submap was built from, as a prediction to build it again: its stored (filtered) depth with
     the frame scales undone, its confidence and intrinsics. Pixels the filter dropped stay dropped."""
     scales = np.asarray(sm.frame_scales, np.float64)
-    depth = np.where(sm.depth > 0, sm.depth / scales[:, None, None], 0.0).astype(np.float32)
+    stored = sm.depth
+    dc = sm.diagnostics.get("depth_correction")
+    if dc and dc.get("applied"):  # the correction's field (its scale part is in the frame scales)
+        stored = DepthCorrection.from_summary(dc).undo(np.asarray(stored, np.float64))
+    depth = np.where(stored > 0, stored / scales[:, None, None], 0.0).astype(np.float32)
     return DepthPrediction(depth=depth, confidence=np.where(depth > 0, sm.depth_confidence, 0.0).astype(np.float32),
                            K=np.asarray(sm.K, np.float64), diagnostics={"rebuilt_from": sm.submap_id})
 
