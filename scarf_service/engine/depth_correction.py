@@ -1,5 +1,5 @@
 """Per-frame depth correction richer than one scale (issue 12): a low-order field per frame, fitted jointly over a
-submap's frames from dense depth transfers with the known poses, gated on held-out pixels.
+submap's frames from dense depth transfers with the known poses, gated on held-out pairs and pixels.
 
 A GFM's depth error is not only a per-frame scale: a smooth tilt across the image, an affine shift, a
 low-frequency warp leave errors that one scale per frame cannot remove. After frame-scale optimization
@@ -13,22 +13,28 @@ x*y); ``c_i`` a log-scale refinement (folded into the frame scale by the caller)
 fraction of the frame's median depth ``m_i`` (``*_shift`` modes).
 
 Observations: every ordered frame pair (i, j) of the submap, frame i's valid depth (sampled on a grid)
-transferred into frame j with the poses ``T_world_cam`` (``engine.consistency.transfer_depth``); the residual
+transferred into frame j with the poses ``T_world_cam`` (as ``engine.consistency.transfer_depth``); the residual
 is ``r = log z_ij - log d'_j(u_j)`` (unitless). Its Jacobian in frame i's parameters is
 ``g * d log d'_i / d theta`` with ``g = (z_ij - t_z) / z_ij`` (how much of z_ij scales with frame i's depth), in
 frame j's ``-d log d'_j / d theta``. Gauss-Newton with the transfers redone at every iteration (the landing pixel
 moves with the correction), Huber weights on the robust residual scale, occlusions (``|r|`` beyond
 ``consistency.OCCLUSION_LOG`` or 5 robust sigmas) rejected, each pair counted as at most ``PAIR_EFFECTIVE``
 independent samples (the errors are spatially correlated), Gaussian priors toward no correction, and the gauge:
-the mean of ``c`` over the frames is held at 0 (the absolute scale stays the one of the metric frame scales).
+the mean over the frames of ``c`` and of every coefficient is held at 0 (the absolute scale stays the one of the
+metric frame scales; a field common to all frames is only weakly observable from transfers and is not
+corrected: without this gauge the fit ran off to common tilts of 10-15 %).
 
-Gate (cannot hurt where the depth has no such error): a quarter of the samples (interleaved on the pixel grid)
-is held out of the fit. A frame keeps its correction only when removing it raises the median ``|r|`` of the
-held-out samples of its pairs by at least ``min_gain``; the others are refitted with those frames locked at no
-correction, and the whole submap keeps the result only when the held-out median of all pairs drops by
-``min_gain`` against no correction at all.
+Gates (it must not hurt where the depth has no such error, nor where the error has another form), in order:
+(1) per frame, cross-validation on held-out pairs (``pair_folds``): the correction fitted on one fold must lower
+the median ``|r|`` of the other fold's pairs touching the frame by ``min_gain`` against the same correction with
+that frame's part removed; (2) no coefficient beyond ``MAX_COEFF``; (3) adequacy: refitted on all pairs with the
+rejected frames held at no correction, the correction must remove at least half of the held-out pixels' median
+``|r|`` (one sample in ``HOLDOUT_MOD``, interleaved on the grid, is never fitted): ``MAX_ADEQUATE_RATIO``;
+(4) a field common to all frames (``SHARED_MODE``, with per-frame scales) must not explain the residual about as
+well (``SHARED_MARGIN``). A frame or submap that fails keeps its depth as it was and the result says why.
 
-Cost: a few transfers of every ordered pair per iteration (30 pairs for 6 frames): numpy only, no loop per pixel.
+Cost (6 frames; about 330 transfers of ~3000 samples when accepted): 0.4-0.5 s of one core at 252x189, 0.6-0.7 s
+at 504x378 measured on a loaded box; 0.12-0.26 s when gate (1) already rejects. numpy only, no loop per pixel.
 """
 
 from __future__ import annotations
@@ -287,7 +293,8 @@ class _Transfers:
 def _held_cost(res: list[_Pair], n: int) -> tuple[float, np.ndarray]:
     """Held-out median |r| of all pairs and per frame (pairs touching it), occlusions (|r| >= OCCLUSION_LOG)
     left out -> (all, (N,) per frame; nan where a frame has none)."""
-    allr, per = [], [[] for _ in range(n)]
+    allr: list[np.ndarray] = []
+    per: list[list[np.ndarray]] = [[] for _ in range(n)]
     for p in res:
         a = np.abs(p.r[p.held])
         a = a[a < OCCLUSION_LOG]
@@ -497,10 +504,12 @@ def fit_depth_correction(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_
     fit_r: list[list[np.ndarray]] = [[] for _ in range(n)]
     loo_r: list[list[np.ndarray]] = [[] for _ in range(n)]
     iters = 0
+    fold_theta = []
     for fit_pairs, eval_pairs in (pair_folds(pairs, n), pair_folds(pairs, n)[::-1]):
         if not fit_pairs or not eval_pairs:
             continue
         th, info = _fit(depth, tr, fit_pairs, med, ~seen)
+        fold_theta.append(th)
         iters += info["iterations"]
         depth_fold = corr_of(th).apply(depth)
         per = _abs_residuals(tr.residuals(depth_fold, eval_pairs), n)
@@ -528,6 +537,7 @@ def fit_depth_correction(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_
                 theta, info = _fit(depth, tr, pairs, med, ~keep)
                 iters += info["iterations"]
     diag: dict = {"iterations": iters, "stride": stride, "pairs": len(pairs),
+                  "fold_coeffs": [t[:, 1:].tolist() for t in fold_theta],
                   "frame_residual_before": [None if not np.isfinite(x) else float(x) for x in pf0]}
     ident.per_frame_gain = gain
     ident.diagnostics = diag
