@@ -190,6 +190,9 @@ def main(argv: list[str] | None = None) -> int:
     # mode the first gigabyte a process touches then stalls in page compaction (measured here: a 10 M point
     # global map assembly 4.8 s -> 2.0 s in a fresh process; 1 GB first allocation 4.0 -> 0.4 s).
     os.environ.setdefault("NUMPY_MADVISE_HUGEPAGE", "0")
+    from scarf_service.process import tune_allocator
+
+    tune_allocator()
     args = build_parser().parse_args(argv)
     from scarf_service.errors import ConfigError, ScarfError
 

@@ -19,6 +19,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "scarf_service"
 ALLOWED: dict[str, set[str]] = {
     "errors": set(),
     "logs": set(),
+    "process": set(),
     "jobs.kinds": set(),
     "geometry": {"errors"},
     "engine": {"geometry", "errors"},  # the core: no storage, no jobs, no HTTP, no settings
@@ -41,8 +42,8 @@ ALLOWED: dict[str, set[str]] = {
     "openapi": {"config", "http"},
     "bench": {"client", "compose", "config", "datasets", "engine", "errors", "eval", "geometry", "io", "jobs",
               "jobs.kinds", "schemas", "sim", "storage"},
-    "cli": {"__init__", "bench", "config", "errors", "eval", "http", "logs", "offline", "openapi", "replay",
-            "worker"},
+    "cli": {"__init__", "bench", "config", "errors", "eval", "http", "logs", "offline", "openapi", "process",
+            "replay", "worker"},
     "__init__": set(),
 }
 

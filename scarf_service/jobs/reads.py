@@ -23,7 +23,7 @@ from scarf_service.storage.repository import CONFIDENCE_BLOB, DEPTH_BLOB, MapRep
 
 PoseOverrides = dict[str, np.ndarray]  # keyframe id -> (4, 4) T_world_cam from trajectory updates
 SUBMAP_CACHE_SIZE = 64  # loaded submaps a process keeps at most
-SUBMAP_CACHE_BYTES = 128 * 1024 * 1024  # ... and at most this many bytes of their arrays (memory stays bounded)
+SUBMAP_CACHE_BYTES = 64 * 1024 * 1024  # ... and at most this many bytes of their arrays (memory stays bounded)
 
 
 def submap_nbytes(sm: Submap) -> int:
