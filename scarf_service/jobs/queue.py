@@ -22,7 +22,7 @@ from collections.abc import Iterator
 
 from scarf_service.jobs.executor import JobExecutor, Outcome, backoff_delay, wait_until
 from scarf_service.jobs.job import FailureHandler, Job, JobHandler
-from scarf_service.jobs.kinds import JOB_KINDS, MAP, parse_kinds
+from scarf_service.jobs.kinds import DEPTH, JOB_KINDS, MAP, SUBMAP, parse_kinds
 
 __all__ = ["EmbeddedQueue", "FailureHandler", "Job", "JobHandler", "JobQueue", "backoff_delay",
            "counted_failures", "instrumented", "parse_kinds"]
@@ -45,6 +45,12 @@ class JobQueue(ABC):
     @abstractmethod
     def pending(self, kind: str | None = None) -> int:
         """Jobs queued but not started (of ``kind`` or all)."""
+
+    def backlog(self, max_age_s: float = 0.0) -> int:
+        """Queued depth and submap jobs, the figure uploads are refused on (``SCARF_MAX_QUEUE_DEPTH``). A backend
+        whose count costs a round trip may answer from a count up to ``max_age_s`` old (plus its own enqueues
+        since); this default counts now."""
+        return self.pending(DEPTH) + self.pending(SUBMAP)
 
     @abstractmethod
     def running(self) -> int:

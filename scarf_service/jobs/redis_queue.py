@@ -115,6 +115,9 @@ class RedisQueue(JobQueue):
         self._executor: JobExecutor | None = None
         self._worker: dramatiq.Worker | None = None
         self._host = socket.gethostname()
+        self._backlog: tuple[float, int] = (float("-inf"), 0)  # (monotonic time of the count, count)
+        self._backlog_added = 0  # depth/submap jobs this process enqueued since that count
+        self._backlog_guard = threading.Lock()
 
     @classmethod
     def from_settings(cls, settings: Settings, namespace: str = "scarf", retry_s: float = REDIS_RETRY_S
@@ -160,7 +163,36 @@ class RedisQueue(JobQueue):
             args=(data,), delay=int(delay * 1000) if delay > 0 else None))
         self._retrying(lambda: self._mark_sent(keys=[self._k("out", job.kind)],
                                                args=[job.job_id, json.dumps({**data, "sent": True})]))
+        if job.kind in (DEPTH, SUBMAP):
+            with self._backlog_guard:
+                self._backlog_added += 1
         return job.job_id
+
+    def backlog(self, max_age_s: float = 0.0) -> int:
+        """Queued depth + submap jobs: one pipelined read, reused for ``max_age_s`` (uploads pass 0.25 s, so
+        that 150 uploads/s cost a few Redis round trips a second, not two each), plus this process's own
+        enqueues since that read."""
+        now = time.monotonic()
+        with self._backlog_guard:
+            at, count = self._backlog
+            if now - at <= max_age_s:
+                return count + self._backlog_added
+        count = self._pending_pair()
+        with self._backlog_guard:
+            self._backlog = (now, count)
+            self._backlog_added = 0
+        return count
+
+    def _pending_pair(self) -> int:
+        def read() -> list[int]:
+            pipe = self.client.pipeline(transaction=False)
+            for k in (DEPTH, SUBMAP):
+                pipe.hlen(self._k("out", k))
+                pipe.hlen(self._k("run", k))
+            return pipe.execute()
+
+        res: list[int] = self._retrying(read)
+        return max(0, res[0] - res[1]) + max(0, res[2] - res[3])
 
     def _push_map_job(self, job: Job) -> int:
         """Take the map's next sequence number and append the job to its lane (and the out hash) in one

@@ -41,7 +41,8 @@ from scarf_service.io.images import (
 from scarf_service.io.ply import ply_bytes
 from scarf_service.io.trajectory import format_tum
 from scarf_service.jobs.fused import DEFAULT_CONFIDENCE_PERCENTILE, DEFAULT_VOXEL_SIZE, FusedMaps
-from scarf_service.jobs.kinds import DEPTH, MAP, SUBMAP
+from scarf_service.jobs.ingest import Group, GroupCommitter, Upload
+from scarf_service.jobs.kinds import DEPTH, MAP
 from scarf_service.jobs.payloads import MapPayload, SubmapPayload, new_job
 from scarf_service.jobs.queue import Job, JobQueue
 from scarf_service.jobs.quotas import Limits, TenantQuotas
@@ -71,6 +72,8 @@ from scarf_service.storage.repository import CONFIDENCE_BLOB, DEPTH_BLOB, MapRep
 
 log = logging.getLogger("scarf.service")
 BACKPRESSURE_RETRY_S = 5  # Retry-After of a 503 when the work queue is full
+#: how old a remote queue's depth count may be when an upload group is checked against SCARF_MAX_QUEUE_DEPTH
+QUEUE_DEPTH_MAX_AGE_S = 0.25
 DEFAULT_PAGE = 100  # maps per page of the map list
 MAX_PAGE = 1000
 
@@ -110,6 +113,16 @@ class UploadResult:
     out: KeyframeOut
 
 
+def _store_error(e: BaseException) -> BaseException:
+    """What a failed store answers (a fresh exception per upload: several threads raise it)."""
+    if isinstance(e, ScarfError):
+        return type(e)(str(e)) if isinstance(e, StorageError) else e
+    if isinstance(e, OSError):
+        return StorageError("storage is full (no space left on device)" if e.errno == errno.ENOSPC
+                            else f"cannot store keyframe: {e.strerror}")
+    return StorageError(f"cannot store keyframe: {e}")
+
+
 def _config_error(e: ValidationError) -> InvalidInputError:
     return InvalidInputError(validation_message(e.errors(), lambda loc: dotted(loc or ("config",), "config")))
 
@@ -125,6 +138,7 @@ class MapService:
         self.reader = reader
         self.fused = fused
         self._configs: dict[tuple[str, str], tuple[MapRecord, MapConfig]] = {}
+        self._commits = GroupCommitter()
         self.quotas = TenantQuotas(repo, Limits(settings.tenant_max_maps, settings.tenant_max_keyframes,
                                                 settings.tenant_max_bytes))
 
@@ -186,39 +200,93 @@ class MapService:
     # -- keyframes --------------------------------------------------------------------------------
     def add_keyframe(self, tenant: str, map_id: str, keyframe_id: str, meta: KeyframeMeta, image: bytes,
                      depth: bytes | None = None, confidence: bytes | None = None) -> UploadResult:
-        """Validate, store durably, select, batch, enqueue. Idempotent for identical content."""
+        """Validate, stage the blobs durably (no lock), commit with the map's other pending uploads (selection,
+        batching, one state write under the map lock), write meta.json, enqueue. Idempotent for identical
+        content. Decision record: docs/decisions/0002-upload-path.md."""
         check_id(keyframe_id, "keyframe_id")
         config = self._map_config(tenant, map_id)
         blobs, fmt, content_hash = self._validated_blobs(meta, image, depth, confidence)
         nbytes = sum(len(b) for b in blobs.values())
         self._check_free_space()
-        # one upload of a map at a time (across processes): the existence check, the selection and the store see
-        # one state, and no blob is overwritten by a concurrent upload of the same id that then loses with a 409
-        with self.repo.map_lock(tenant, map_id):
-            state = self.repo.get_state_for_update(tenant, map_id)
-            existing = self._existing(tenant, map_id, keyframe_id, content_hash, state)
-            if existing is not None:
-                return UploadResult(False, existing)
-            self.quotas.check_upload(tenant, nbytes)  # (a re-send of a stored keyframe is not refused)
-            if self.queue.pending(DEPTH) + self.queue.pending(SUBMAP) >= self.settings.max_queue_depth:
-                raise BackpressureError(retry_after=BACKPRESSURE_RETRY_S)
+        staged = self.repo.stage_keyframe(tenant, map_id, keyframe_id, blobs)
+        up = Upload(keyframe_id, meta, blobs, fmt, content_hash, depth is not None, confidence is not None, nbytes,
+                    staged)
+        try:
+            self._commits.submit((tenant, map_id), up, lambda: self.repo.map_lock(tenant, map_id),
+                                 lambda group: self._commit_group(tenant, map_id, config, group))
+        finally:
+            self.repo.storage.discard_staged(staged)  # (nothing left to discard once committed)
+        if up.error is not None:
+            raise up.error
+        if up.rec is not None and up.group is not None:
             try:
-                res, jobs = self._store_keyframe(tenant, map_id, keyframe_id, meta, config, blobs, fmt, content_hash,
-                                                 depth is not None, confidence is not None, state)
+                # counted and kept in recent_keyframes until this exists: a crash before it is completed by a retry
+                self.repo.put_keyframe(tenant, map_id, up.rec)
+            finally:
+                up.group.meta_written()
+            up.group.wait()  # every keyframe of the group complete before any of its jobs can run
+            for j in up.jobs:
+                self.queue.enqueue(j)
+        assert up.out is not None
+        return UploadResult(up.created, up.out)
+
+    def _commit_group(self, tenant: str, map_id: str, config: MapConfig, group: list[Upload]) -> None:
+        """Under the map lock: every upload of ``group`` checked in arrival order (re-send, conflict, quota,
+        backpressure), the new ones selected and batched, their staged blobs moved into place and ONE state.json
+        written that counts them all. Sets each upload's outcome; a failing store fails only the new ones and
+        leaves nothing of them (their folders removed, the state not replaced)."""
+        state = self.repo.get_state_for_update(tenant, map_id)
+        full = self.queue.backlog(QUEUE_DEPTH_MAX_AGE_S) >= self.settings.max_queue_depth
+        accepted: dict[str, Upload] = {}
+        repeats: list[tuple[Upload, Upload]] = []
+        new: list[Upload] = []
+        for u in group:
+            try:
+                first = accepted.get(u.keyframe_id)
+                if first is not None:  # the same id twice in one group
+                    if first.content_hash != u.content_hash:
+                        raise ConflictError(f"keyframe {u.keyframe_id!r} already exists with different content "
+                                            f"({REPLACE_HINT})")
+                    repeats.append((u, first))
+                    continue
+                existing = self._existing(tenant, map_id, u.keyframe_id, u.content_hash, state)
+                if existing is not None:
+                    u.out = existing
+                    continue
+                self.quotas.check_upload(tenant, u.nbytes)  # (a re-send of a stored keyframe is not refused)
+                if full:
+                    raise BackpressureError(retry_after=BACKPRESSURE_RETRY_S)
+                self.quotas.accepted(tenant, keyframes=1, nbytes=u.nbytes)  # seen by the next upload of the group
+                accepted[u.keyframe_id] = u
+                new.append(u)
+            except ScarfError as e:
+                u.error = e
+        if new:
+            try:
+                for u in new:
+                    self._store_keyframe(tenant, map_id, config, u, state)
+                self.repo.commit_keyframes(tenant, map_id, [u.staged for u in new], [u.rec for u in new if u.rec],
+                                           state)
             except BaseException as e:
-                # nothing half-stored: the keyframe's folder goes (meta.json may have been written before a
-                # failing state write), the state was not replaced, no job was enqueued
-                with contextlib.suppress(OSError):
-                    self.repo.delete_keyframe(tenant, map_id, keyframe_id)
-                if isinstance(e, OSError) and not isinstance(e, StorageError):
-                    msg = "storage is full (no space left on device)" if e.errno == errno.ENOSPC \
-                        else f"cannot store keyframe: {e.strerror}"
-                    raise StorageError(msg) from e
-                raise
-        for j in jobs:
-            self.queue.enqueue(j)
-        self.quotas.accepted(tenant, keyframes=1, nbytes=nbytes)
-        return res
+                # nothing half-stored: the new keyframes' folders go, the state was not replaced, no job enqueued
+                self.quotas.accepted(tenant, keyframes=-len(new), nbytes=-sum(u.nbytes for u in new))
+                for u in new:
+                    with contextlib.suppress(OSError):
+                        if u.staged.path is None:  # moved into place before the failure
+                            self.repo.delete_keyframe(tenant, map_id, u.keyframe_id)
+                    u.error = _store_error(e)
+                    u.rec, u.out, u.jobs = None, None, []
+                if not isinstance(e, Exception):
+                    raise
+            else:
+                done = Group(len(new))
+                for u in new:
+                    u.group, u.created = done, True
+        for u, first in repeats:
+            if first.error is not None:
+                u.error = _store_error(first.error)
+            else:
+                u.out = first.out
 
     def _validated_blobs(self, meta: KeyframeMeta, image: bytes, depth: bytes | None, confidence: bytes | None
                          ) -> tuple[dict[str, bytes], str, str]:
@@ -312,17 +380,16 @@ class MapService:
             self._configs.pop(next(iter(self._configs)), None)
         return config
 
-    def _store_keyframe(self, tenant: str, map_id: str, keyframe_id: str, meta: KeyframeMeta, config: MapConfig,
-                        blobs: dict[str, bytes], fmt: str, content_hash: str, has_depth: bool,
-                        has_confidence: bool, state: MapState) -> tuple[UploadResult, list[Job]]:
-        """Under the map lock: selection and batching, then blobs, state.json and meta.json stored (visible in
-        that order). Returns the result and the jobs to enqueue."""
+    def _store_keyframe(self, tenant: str, map_id: str, config: MapConfig, u: Upload, state: MapState) -> None:
+        """Under the map lock: the selection and batching of one new upload applied to ``state`` (stored by the
+        caller with the rest of its group); sets the upload's record, answer and jobs."""
+        meta = u.meta
         rec = KeyframeRecord(
-            keyframe_id=keyframe_id, timestamp=meta.timestamp, session=meta.session,
+            keyframe_id=u.keyframe_id, timestamp=meta.timestamp, session=meta.session,
             camera=CameraRecord(**meta.camera.model_dump()), position=meta.pose.position,
             orientation_xyzw=meta.pose.orientation_xyzw, depth_scale=meta.depth_scale,
-            image_ext="png" if fmt == "png" else "jpg", has_depth=has_depth,
-            has_confidence=has_confidence, content_hash=content_hash, received_at=time.time(),
+            image_ext="png" if u.fmt == "png" else "jpg", has_depth=u.has_depth,
+            has_confidence=u.has_confidence, content_hash=u.content_hash, received_at=time.time(),
         )
         jobs: list[Job] = []
         sess = state.sessions.setdefault(meta.session, SessionState())
@@ -335,7 +402,7 @@ class MapService:
         if decision.selected:
             batcher = SubmapBatcher.from_state(sess.batcher) if sess.batcher \
                 else SubmapBatcher(config.batch_size, config.overlap)
-            batch = batcher.add(keyframe_id)
+            batch = batcher.add(u.keyframe_id)
             sess.batcher = batcher.state_dict()
             state.keyframes_selected += 1
             if batch is not None:
@@ -344,9 +411,8 @@ class MapService:
         sess.selector = selector.state_dict()
         sess.flushed = False
         state.keyframes_received += 1
-        self.repo.put_keyframe_with_state(tenant, map_id, rec, blobs, state)
-        return UploadResult(True, KeyframeOut(keyframe_id=keyframe_id, selected=rec.selected, reason=rec.reason,
-                                              submap_id=submap_id)), jobs
+        u.rec, u.jobs = rec, jobs
+        u.out = KeyframeOut(keyframe_id=u.keyframe_id, selected=rec.selected, reason=rec.reason, submap_id=submap_id)
 
     def _existing(self, tenant: str, map_id: str, keyframe_id: str, content_hash: str,
                   state: MapState) -> KeyframeOut | None:

@@ -20,8 +20,19 @@ from __future__ import annotations
 import json
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+
+@dataclass
+class Staged:
+    """Files prepared by ``Storage.stage`` for the folder ``key``, not visible until ``commit_staged``.
+    ``path``: where a backend keeps them meanwhile (None: ``files`` are held in memory)."""
+
+    key: str
+    files: dict[str, bytes] = field(default_factory=dict)
+    path: str | None = None
 
 
 class Storage(ABC):
@@ -36,6 +47,22 @@ class Storage(ABC):
         them visible). Backends may overlap the writes; this default stores them one after the other."""
         for key, data in items:
             self.put_bytes(key, data)
+
+    def stage(self, key: str, files: dict[str, bytes]) -> Staged:
+        """Make ``files`` (name -> bytes) durable for the folder ``key`` without making them visible (no lock
+        needed: the staging place is private to the caller). This default keeps them in memory."""
+        return Staged(key, dict(files))
+
+    def commit_staged(self, staged: list[Staged]) -> None:
+        """Each staged folder replaces whatever is at its ``key`` (its files and nothing else), durably, before
+        this returns; the caller holds the lock that makes these keys its own. This default writes the files."""
+        for st in staged:
+            self.delete_prefix(st.key)
+            self.put_many([(f"{st.key}/{name}", data) for name, data in st.files.items()])
+
+    def discard_staged(self, staged: Staged) -> None:
+        """Forget a staged folder that was not committed (no error when it is gone)."""
+        staged.files.clear()
 
     @abstractmethod
     def get_bytes(self, key: str) -> bytes:

@@ -13,7 +13,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from scarf_service.errors import InvalidInputError, StorageError
-from scarf_service.storage.base import Storage
+from scarf_service.storage.base import Staged, Storage
 
 MAX_OPEN_LOCKS = 512  # lock files kept open by one LocalStorage
 LEFTOVER_PREFIXES = (".tmp-", ".deleted-")  # names of interrupted writes and deletes (``sweep_leftovers``)
@@ -113,6 +113,72 @@ class LocalStorage(Storage):
                     with contextlib.suppress(OSError):
                         os.unlink(tmp)
             raise _storage_error(e, f"{items[0][0] if items else ''}…") from e
+
+    def _ensure_dir(self, d: str) -> None:
+        """``d`` and its missing parents created, each new entry made durable (fsync of its parent)."""
+        missing = []
+        while not os.path.isdir(d) and d != self._root:
+            missing.append(d)
+            d = os.path.dirname(d)
+        for m in reversed(missing):
+            with contextlib.suppress(FileExistsError):
+                os.mkdir(m)
+            _fsync_dir(os.path.dirname(m))
+
+    def stage(self, key: str, files: dict[str, bytes]) -> Staged:
+        """The files in a private folder ``.tmp-stage-*`` beside ``key`` (each file and the folder fsynced; swept
+        by ``sweep_leftovers`` when a crash leaves it), so that ``commit_staged`` is one rename per folder."""
+        final = self._path(key)
+        parent = os.path.dirname(final)
+        try:
+            self._ensure_dir(parent)
+            path = f"{parent}/.tmp-stage-{os.path.basename(final)}-{os.urandom(6).hex()}"
+            os.mkdir(path)
+            try:
+                for name, data in files.items():
+                    fd = os.open(f"{path}/{name}", os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644)
+                    try:
+                        view = memoryview(data)
+                        while view:
+                            view = view[os.write(fd, view):]
+                        os.fsync(fd)
+                    finally:
+                        os.close(fd)
+                _fsync_dir(path)
+            except BaseException:
+                shutil.rmtree(path, ignore_errors=True)
+                raise
+        except OSError as e:
+            raise _storage_error(e, key) from e
+        return Staged(key, {}, path)
+
+    def commit_staged(self, staged: list[Staged]) -> None:
+        """One rename per staged folder (what was at its key before is moved aside and removed), then one fsync
+        per parent folder: committing N keyframes of one map costs N renames and one fsync."""
+        parents: dict[str, None] = {}
+        try:
+            for st in staged:
+                if st.path is None:
+                    super().commit_staged([st])
+                    continue
+                final = self._path(st.key)
+                if os.path.lexists(final):  # leftovers of an interrupted upload (never counted): replaced
+                    trash = f"{os.path.dirname(final)}/.deleted-{os.path.basename(final)}-{os.urandom(6).hex()}"
+                    os.replace(final, trash)
+                    shutil.rmtree(trash, ignore_errors=True)
+                os.replace(st.path, final)
+                st.path = None
+                parents[os.path.dirname(final)] = None
+            for d in parents:
+                _fsync_dir(d)
+        except OSError as e:
+            raise _storage_error(e, staged[0].key if staged else "") from e
+
+    def discard_staged(self, staged: Staged) -> None:
+        if staged.path is not None:
+            shutil.rmtree(staged.path, ignore_errors=True)
+            staged.path = None
+        staged.files.clear()
 
     def get_bytes(self, key: str) -> bytes:
         with open(self._path(key), "rb") as f:

@@ -13,9 +13,10 @@ from typing import Any
 import numpy as np
 
 from scarf_service.errors import NotFoundError
-from scarf_service.storage.base import Storage
+from scarf_service.storage.base import Staged, Storage
 from scarf_service.storage.records import KeyframeRecord, MapRecord, MapState
 
+#: accepted keyframes kept in ``MapState.recent_keyframes`` (more while some of them have no meta.json yet)
 RECENT_KEYFRAMES = 8
 PARSED_CACHE = 256  # maps whose last parsed map.json / written state.json this process keeps
 DEPTH_BLOB = "depth.bin"  # a keyframe's uploaded depth as sent (16-bit PNG or float32 .npy)
@@ -152,18 +153,41 @@ class MapRepository:
 
     def put_keyframe_with_state(self, tenant: str, map_id: str, rec: KeyframeRecord, blobs: dict[str, bytes],
                                 state: MapState) -> None:
-        """A new keyframe in one go, made visible in this order (``Storage.put_many``: the fsyncs overlap): its
-        blobs, then the map state that counts it (and keeps ``rec`` in ``recent_keyframes``), then meta.json,
-        which marks it complete. A crash before the state leaves uncounted blobs (the retry stores them
-        again); a crash after it is completed from ``recent_keyframes`` by the retry."""
-        kf = self._kf(tenant, map_id, rec.keyframe_id)
-        state.recent_keyframes[rec.keyframe_id] = rec
-        while len(state.recent_keyframes) > RECENT_KEYFRAMES:
-            state.recent_keyframes.pop(next(iter(state.recent_keyframes)))
+        """A new keyframe in one go, made visible in this order: its blobs, then the map state that counts it
+        (and keeps ``rec`` in ``recent_keyframes``), then meta.json, which marks it complete. A crash before the
+        state leaves uncounted blobs (the retry stores them again); a crash after it is completed from
+        ``recent_keyframes`` by the retry. (The upload path itself commits groups: ``commit_keyframes``.)"""
+        staged = self.stage_keyframe(tenant, map_id, rec.keyframe_id, blobs)
+        try:
+            self.commit_keyframes(tenant, map_id, [staged], [rec], state)
+        finally:
+            self.storage.discard_staged(staged)
+        self.put_keyframe(tenant, map_id, rec)
+
+    def stage_keyframe(self, tenant: str, map_id: str, kf: str, blobs: dict[str, bytes]) -> Staged:
+        """The keyframe's blobs made durable out of sight (no lock needed; ``commit_keyframes`` shows them)."""
+        return self.storage.stage(self._kf(tenant, map_id, kf), blobs)
+
+    def commit_keyframes(self, tenant: str, map_id: str, staged: list[Staged], recs: list[KeyframeRecord],
+                         state: MapState) -> None:
+        """Under the map lock, a group of new keyframes: their staged blobs moved into place (durable), then ONE
+        state.json that counts them all and keeps their records in ``recent_keyframes``. Their meta.json files
+        (``put_keyframe``) follow, outside the lock; until a keyframe's meta.json exists its record stays in
+        ``recent_keyframes``, so that a retry after a crash completes it rather than counting it again."""
+        if staged:
+            self.storage.commit_staged(staged)
+        for rec in recs:
+            state.recent_keyframes[rec.keyframe_id] = rec
+        fresh = {r.keyframe_id for r in recs}
+        for kf in list(state.recent_keyframes):
+            if len(state.recent_keyframes) <= max(RECENT_KEYFRAMES, len(fresh)):
+                break
+            if kf in fresh:
+                continue
+            if self.keyframe_exists(tenant, map_id, kf):  # complete: no longer needed for a retry
+                state.recent_keyframes.pop(kf)
         raw = state.model_dump_json().encode()
-        self.storage.put_many([*((f"{kf}/{name}", data) for name, data in blobs.items()),
-                               (f"{_map_prefix(tenant, map_id)}/state.json", raw),
-                               (f"{kf}/meta.json", rec.model_dump_json().encode())])
+        self.storage.put_bytes(f"{_map_prefix(tenant, map_id)}/state.json", raw)
         self._remember(self._states, (tenant, map_id), (raw, state))
 
     def replace_keyframe(self, tenant: str, map_id: str, old: KeyframeRecord, rec: KeyframeRecord,
