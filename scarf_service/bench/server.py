@@ -24,9 +24,10 @@ def start_server(data_dir: Path, port: int, timeout_s: float = 90, **env: str) -
     import httpx
 
     full = {**os.environ, "SCARF_DATA_DIR": str(data_dir), "SCARF_PORT": str(port), "SCARF_HOST": "127.0.0.1",
-            "SCARF_EMBEDDED_WORKERS": "0", "SCARF_LOG_LEVEL": "WARNING", **env}
+            "SCARF_EMBEDDED_WORKERS": "0", "SCARF_LOG_LEVEL": "WARNING"}
     for k in ("SCARF_API_KEYS", "SCARF_API_KEYS_FILE", "SCARF_REDIS_URL"):
         full.pop(k, None)
+    full.update(env)  # (``SCARF_REDIS_URL`` here: distributed mode; ``PYTHONPATH``: another checkout's server)
     proc = subprocess.Popen([sys.executable, "-m", "scarf_service.cli", "serve"], env=full)
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:

@@ -75,9 +75,9 @@ def _images(n: int) -> list[bytes]:
     return out
 
 
-def _meta(i: int, robot: int) -> bytes:
+def _meta(i: int, robot: int, session: str = "default") -> bytes:
     return json.dumps({
-        "timestamp": i / 3.0, "session": "default",
+        "timestamp": i / 3.0, "session": session,
         "camera": {"model": "pinhole", "width": W, "height": H, "fx": 525.0, "fy": 525.0, "cx": 319.5, "cy": 239.5},
         "pose": {"position": [0.05 * i, 0.01 * robot, 0.0], "orientation_xyzw": [0.0, 0.0, 0.0, 1.0]},
         "depth_scale": 1000}).encode()
@@ -158,20 +158,24 @@ def _host_port(url: str) -> tuple[str, int]:
     return host, int(port)
 
 
-async def _open_loop(url: str, maps: list[str], images: list[bytes], rate_hz: float, duration_s: float) -> dict:
+async def _open_loop(url: str, maps: list[str], images: list[bytes], rate_hz: float, duration_s: float,
+                     urls: list[str] | None = None, sessions: bool = False) -> dict:
     """Each robot sends on a fixed timetable over its own connection; latency is counted from the scheduled
-    send time, so a late answer also delays (and is charged to) the uploads queued behind it."""
-    host, port = _host_port(url)
+    send time, so a late answer also delays (and is charged to) the uploads queued behind it. ``urls``: robot r
+    talks to ``urls[r % len(urls)]`` (several API processes); ``sessions``: each robot is its own SLAM session
+    (robots sharing one map)."""
+    addrs = [_host_port(u) for u in (urls or [url])]
     samples: list[tuple[float, float, int]] = []  # (scheduled send time from the start s, latency s, status)
     t0 = time.perf_counter() + 0.5
     n_each = int(duration_s * rate_hz)
 
     async def robot(r: int) -> None:
-        conn = _Connection(host, port)
+        conn = _Connection(*addrs[r % len(addrs)])
+        session = f"robot-{r:02d}" if sessions else "default"
         for i in range(n_each):
             due = t0 + (i + r / len(maps)) / rate_hz  # robots evenly staggered within each period
             await asyncio.sleep(max(0.0, due - time.perf_counter()))
-            body = _multipart(_meta(i, r), images[(r + i) % len(images)])
+            body = _multipart(_meta(i, r, session), images[(r + i) % len(images)])
             code = await conn.request("PUT", f"/v1/maps/{maps[r]}/keyframes/r{r:02d}-{i:05d}", body, CONTENT_TYPE,
                                       timeout=60)
             samples.append((due - t0, time.perf_counter() - due, code))
@@ -215,17 +219,18 @@ def _timeline(samples: list[tuple[float, float, int]], window_s: float) -> list[
 
 
 async def _closed_loop(url: str, maps: list[str], images: list[bytes], concurrency: int, seconds: float,
-                       tag: str) -> dict:
-    host, port = _host_port(url)
+                       tag: str, urls: list[str] | None = None, sessions: bool = False) -> dict:
+    addrs = [_host_port(u) for u in (urls or [url])]
     lat: list[float] = []
     codes: dict[int, int] = {}
     t_end = time.perf_counter() + seconds
 
     async def client(k: int) -> None:
-        conn = _Connection(host, port)
+        conn = _Connection(*addrs[k % len(addrs)])
+        session = f"client-{k:02d}" if sessions else "default"
         i = 0
         while time.perf_counter() < t_end:
-            body = _multipart(_meta(i, k), images[(k + i) % len(images)])
+            body = _multipart(_meta(i, k, session), images[(k + i) % len(images)])
             t = time.perf_counter()
             code = await conn.request("PUT", f"/v1/maps/{maps[k % len(maps)]}/keyframes/{tag}-{k:02d}-{i:05d}", body,
                                       CONTENT_TYPE, timeout=30)
@@ -432,11 +437,181 @@ def markdown(res: dict) -> str:
     return "\n".join(rows) + "\n"
 
 
+# -- fleet ingest (issue 15): {50 maps, 1 shared map} x {embedded, distributed}, two API processes ----------
+@dataclass(frozen=True)
+class FleetSize:
+    """The fleet matrix: robots at ``rate_hz`` for ``duration_s`` per cell, the closed loops' length and clients."""
+
+    robots: int
+    rate_hz: float
+    duration_s: float
+    closed_s: float
+    clients: int
+
+
+FLEET_SIZES: dict[str, FleetSize] = {
+    "default": FleetSize(robots=50, rate_hz=3.0, duration_s=60.0, closed_s=20.0, clients=32),
+    "small": FleetSize(robots=10, rate_hz=3.0, duration_s=4.0, closed_s=2.0, clients=8),
+}
+
+
+class PrivateRedis:
+    """A ``redis-server`` of this benchmark's own on a free port (no persistence); stopped by ``stop``."""
+
+    def __init__(self, folder: Path) -> None:
+        import shutil
+        import subprocess
+
+        if shutil.which("redis-server") is None:
+            raise RuntimeError("redis-server is not installed: the distributed cells need it")
+        self.port = free_port()
+        self.proc = subprocess.Popen(["redis-server", "--bind", "127.0.0.1", "--port", str(self.port), "--dir",
+                                      str(folder), "--save", "", "--appendonly", "no"],
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        import redis
+
+        t_end = time.monotonic() + 10
+        while True:
+            try:
+                if redis.Redis(port=self.port).ping():
+                    return
+            except redis.RedisError:
+                if time.monotonic() > t_end:
+                    self.stop()
+                    raise RuntimeError("redis-server did not answer") from None
+                time.sleep(0.05)
+
+    @property
+    def url(self) -> str:
+        return f"redis://127.0.0.1:{self.port}/0"
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        self.proc.wait(10)
+
+
+def _busy_loop() -> None:  # pragma: no cover - a CPU hog beside the server
+    while True:
+        pass
+
+
+def _fleet_cell(p: FleetSize, mode: str, shared: bool, apis: int, closed: bool, env: dict[str, str]) -> dict:
+    """One cell: fresh data directory and server(s) (``apis`` of them on it), ``p.robots`` robots into one map
+    (each its own session) or each into its own map, open loop; then optionally a closed loop into the map."""
+    with tempfile.TemporaryDirectory(prefix="scarf-bench-fleet-") as tmp:
+        root = Path(tmp)
+        rds = PrivateRedis(root) if mode == "distributed" else None
+        extra = {**env, "SCARF_MAX_QUEUE_DEPTH": "1000000000"}
+        if rds is not None:
+            extra["SCARF_REDIS_URL"] = rds.url
+        procs: list[Any] = []
+        urls: list[str] = []
+        try:
+            for _ in range(apis):
+                port = free_port()
+                procs.append(start_server(root / "data", port, timeout_s=90, **extra))
+                urls.append(f"http://127.0.0.1:{port}")
+            with httpx.Client(base_url=urls[0], timeout=30) as c:
+                n_maps = 1 if shared else p.robots
+                made = [c.post("/v1/maps", json={"name": f"fleet-{r:02d}", "config": MAP_CONFIG}).json()["map_id"]
+                        for r in range(n_maps)]
+            maps = made * p.robots if shared else made
+            res: dict[str, Any] = {"mode": mode, "maps": 1 if shared else p.robots, "apis": apis,
+                                   "loadavg_1m_before": round(os.getloadavg()[0], 2)}
+            cpu0 = [_cpu_seconds(pr.pid) or 0.0 for pr in procs]
+            ol = _in_generator_process(urls[0], "open", maps=maps, rate_hz=p.rate_hz, duration_s=p.duration_s,
+                                       urls=urls, sessions=shared)
+            cpu1 = [_cpu_seconds(pr.pid) or 0.0 for pr in procs]
+            ol["server_cpu_ms_per_upload"] = round((sum(cpu1) - sum(cpu0)) / max(1, ol["sent"]) * 1e3, 2)
+            with httpx.Client(base_url=urls[-1], timeout=30) as c:
+                ol["stored"] = sum(c.get(f"/v1/maps/{m}").json()["keyframes"]["received"] for m in made)
+            res["open_loop"] = ol
+            if closed:
+                res["closed_loop"] = _in_generator_process(urls[0], "closed", maps=[made[0]], concurrency=p.clients,
+                                                           seconds=p.closed_s, tag="c", urls=urls, sessions=True)
+                with httpx.Client(base_url=urls[-1], timeout=30) as c:
+                    st = c.get(f"/v1/maps/{made[0]}").json()
+                res["closed_loop"]["stored_total"] = st["keyframes"]["received"]
+            res["loadavg_1m_after"] = round(os.getloadavg()[0], 2)
+            return res
+        finally:
+            for pr in procs:
+                stop_server(pr)
+            if rds is not None:
+                rds.stop()
+
+
+FLEET_CELLS = [  # (mode, one shared map, API processes, closed loop too)
+    ("embedded", False, 1, False), ("embedded", True, 1, True),
+    ("distributed", False, 1, False), ("distributed", True, 1, True),
+    ("distributed", True, 2, True),
+]
+
+
+def bench_fleet(size: str = "default", server_src: str | None = None, busy: int = 0,
+                out: Path | None = None) -> dict:
+    """The fleet matrix (``FLEET_CELLS``) with ``busy`` CPU-bound processes running beside the server(s);
+    ``server_src``: a checkout whose ``scarf_service`` the servers run (a before/after comparison)."""
+    p = FLEET_SIZES[size]
+    env = {"PYTHONPATH": server_src} if server_src else {}
+    ctx = mp.get_context("spawn")
+    hogs = [ctx.Process(target=_busy_loop, daemon=True) for _ in range(busy)]
+    for h in hogs:
+        h.start()
+    try:
+        cells = [_fleet_cell(p, *cell, env=env) for cell in FLEET_CELLS]
+    finally:
+        for h in hogs:
+            h.terminate()
+            h.join(5)
+    res = {"size": size, "robots": p.robots, "rate_hz": p.rate_hz, "duration_s": p.duration_s, "busy": busy,
+           "server_src": server_src or "this checkout", "cpus": os.cpu_count(), "cells": cells}
+    if out is not None:
+        from scarf_service.bench.plots import latency_timeline
+
+        for c in cells:
+            if c["maps"] == 1 and c["apis"] == 1:
+                latency_timeline(Path(out) / f"fleet_{c['mode']}_one_map_busy{busy}.png", c["open_loop"]["timeline"],
+                                 targets={"p50 target": 20.0, "p99 target": 100.0},
+                                 title=f"{p.robots} robots x {p.rate_hz:g} Hz into ONE map ({c['mode']}, "
+                                       f"{busy} CPU hogs): latency per 2 s")
+    return res
+
+
+def fleet_markdown(res: dict) -> str:
+    """The fleet matrix as a table."""
+    rows = ["| cell | offered/s | stored / sent (codes) | p50 ms | p99 ms | max ms | server CPU ms/upload | "
+            "closed loop into the map: uploads/s (p50 ms) | load avg |", "|---|---|---|---|---|---|---|---|---|"]
+    for c in res["cells"]:
+        ol = c["open_loop"]
+        lat = ol["latency"]
+        name = f"{c['mode']}, {'1 shared map' if c['maps'] == 1 else str(c['maps']) + ' maps'}" + \
+            (f", {c['apis']} API processes" if c["apis"] > 1 else "")
+        cl = c.get("closed_loop")
+        closed = f"{cl['per_s']} ({cl['latency']['p50_ms']})" if cl else "-"
+        rows.append(f"| {name} | {ol['offered_per_s']:.0f} | {ol['stored']} / {ol['sent']} ({ol['codes']}) | "
+                    f"{lat.get('p50_ms')} | {lat.get('p99_ms')} | {lat.get('max_ms')} | "
+                    f"{ol['server_cpu_ms_per_upload']} | {closed} | "
+                    f"{c['loadavg_1m_before']} → {c['loadavg_1m_after']} |")
+    return "\n".join(rows) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", choices=sorted(SIZES), default="default")
     ap.add_argument("--json", help="write the result JSON here")
+    ap.add_argument("--fleet", action="store_true", help="the fleet matrix (issue 15) instead of the figures above")
+    ap.add_argument("--busy", type=int, default=0, help="fleet: CPU-bound processes beside the server")
+    ap.add_argument("--server-src", help="fleet: run the servers from this checkout (PYTHONPATH), e.g. a baseline")
+    ap.add_argument("--out", help="fleet: folder for the latency plots")
     args = ap.parse_args(argv)
+    if args.fleet:
+        fres = bench_fleet(args.size, args.server_src, args.busy, Path(args.out) if args.out else None)
+        print(json.dumps(fres, indent=2))
+        print(fleet_markdown(fres))
+        if args.json:
+            Path(args.json).write_text(json.dumps(fres, indent=2) + "\n")
+        return 0
     res = bench_service(args.size)
     print(json.dumps(res, indent=2))
     print(markdown(res))
