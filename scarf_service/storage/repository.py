@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import threading
+import time
 from collections import OrderedDict
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -18,6 +19,9 @@ from scarf_service.storage.records import KeyframeRecord, MapRecord, MapState
 
 #: accepted keyframes kept in ``MapState.recent_keyframes`` (more while some of them have no meta.json yet)
 RECENT_KEYFRAMES = 8
+#: a counted keyframe without meta.json this long after it was received lost its upload (a crash between the
+#: state and its meta.json, never retried): a later commit writes its meta.json from ``recent_keyframes``
+ORPHAN_S = 60.0
 PARSED_CACHE = 256  # maps whose last parsed map.json / written state.json this process keeps
 DEPTH_BLOB = "depth.bin"  # a keyframe's uploaded depth as sent (16-bit PNG or float32 .npy)
 CONFIDENCE_BLOB = "confidence.bin"  # a keyframe's uploaded confidence as sent (8/16-bit PNG or float32 .npy)
@@ -184,7 +188,11 @@ class MapRepository:
                 break
             if kf in fresh:
                 continue
+            rec = state.recent_keyframes[kf]
             if self.keyframe_exists(tenant, map_id, kf):  # complete: no longer needed for a retry
+                state.recent_keyframes.pop(kf)
+            elif time.time() - rec.received_at > ORPHAN_S:  # its upload died after the state: completed here
+                self.put_keyframe(tenant, map_id, rec)
                 state.recent_keyframes.pop(kf)
         raw = state.model_dump_json().encode()
         self.storage.put_bytes(f"{_map_prefix(tenant, map_id)}/state.json", raw)

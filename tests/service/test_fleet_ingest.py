@@ -229,3 +229,28 @@ def test_two_apis_with_redis_one_sigkilled_during_concurrent_uploads(tmp_path: P
     after = fingerprint(c.data_dir, map_id)
     assert after == ref
     assert all(after["keyframes"][k] == before["keyframes"][k] for k in acked)
+
+
+def test_a_counted_keyframe_whose_upload_died_is_completed_by_later_commits(tmp_path: Path,
+                                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    """A crash after the group's state.json and before one member's meta.json, never retried: a later group
+    writes that meta.json from ``recent_keyframes`` once the record is ``ORPHAN_S`` old (0 here)."""
+    from scarf_service.storage import repository
+
+    monkeypatch.setattr(repository, "ORPHAN_S", 0.0)
+    svc = build_service(load_settings(data_dir=tmp_path, redis_url=None, api_keys=None, api_keys_file=None,
+                                      embedded_workers=0))
+    m = svc.create_map("default", "orphan", CONFIG)
+
+    def put(i: int) -> bool:
+        return svc.add_keyframe("default", m.map_id, _kf(0, i), KeyframeMeta.model_validate(_meta(0, i)),
+                                _image(0, i)).created
+
+    assert all(put(i) for i in range(3))
+    orphan = tmp_path / "tenants/default/maps" / m.map_id / "keyframes" / _kf(0, 1) / "meta.json"
+    expected = orphan.read_bytes()
+    orphan.unlink()  # what the crash left: counted in state.json, no meta.json
+    assert all(put(i) for i in range(3, 3 + repository.RECENT_KEYFRAMES))
+    assert orphan.read_bytes() == expected
+    assert not put(1)  # a late re-send is answered from the stored keyframe, not counted again
+    assert svc.status("default", m.map_id).keyframes.received == 3 + repository.RECENT_KEYFRAMES
