@@ -367,9 +367,11 @@ def _map_download(url: str, data_dir: Path, n_points: int, repeats: int = 5) -> 
 
 
 # -- the benchmark -----------------------------------------------------------------------------------------
-def bench_service(size: str = "default", data_dir: Path | None = None, out: Path | None = None) -> dict:
+def bench_service(size: str = "default", data_dir: Path | None = None, out: Path | None = None,
+                  fleet: bool | None = None) -> dict:
     """Run the four measurements against one fresh server; returns the figures (see the module docstring).
-    With ``out``, the open loop's latency over time is drawn in ``out/service_latency.png``."""
+    With ``out``, the open loop's latency over time is drawn in ``out/service_latency.png``. ``fleet`` (default:
+    for the default size only): the fleet matrix too (``bench_fleet``, ``res["fleet"]``)."""
     p = SIZES[size]
     tmp = tempfile.TemporaryDirectory(prefix="scarf-bench-service-") if data_dir is None else None
     root = Path(tmp.name) if tmp is not None else Path(data_dir or ".")  # data_dir is set when tmp is None
@@ -410,6 +412,8 @@ def bench_service(size: str = "default", data_dir: Path | None = None, out: Path
         latency_timeline(Path(out) / "service_latency.png", ol["timeline"],
                          targets={"p50 target": 20.0, "p99 target": 100.0},
                          title=f"{ol['offered_per_s']:.0f} uploads/s offered by {p.robots} robots: latency per 2 s")
+    if fleet if fleet is not None else size == "default":
+        res["fleet"] = bench_fleet(size, out=out)
     return res
 
 
@@ -434,7 +438,8 @@ def markdown(res: dict) -> str:
         f"| cached map.ply, {res['map_download']['points']} points ({res['map_download']['bytes'] / 1e6:.1f} MB) | "
         f"≤ 1 s | {res['map_download']['median_ms']} ms median, {res['map_download']['max_ms']} ms max |",
     ]
-    return "\n".join(rows) + "\n"
+    fleet = "\n" + fleet_markdown(res["fleet"]) if "fleet" in res else ""
+    return "\n".join(rows) + "\n" + fleet
 
 
 # -- fleet ingest (issue 15): {50 maps, 1 shared map} x {embedded, distributed}, two API processes ----------
@@ -549,10 +554,13 @@ FLEET_CELLS = [  # (mode, one shared map, API processes, closed loop too)
 
 
 def bench_fleet(size: str = "default", server_src: str | None = None, busy: int = 0,
-                out: Path | None = None) -> dict:
+                out: Path | None = None, duration_s: float | None = None) -> dict:
     """The fleet matrix (``FLEET_CELLS``) with ``busy`` CPU-bound processes running beside the server(s);
-    ``server_src``: a checkout whose ``scarf_service`` the servers run (a before/after comparison)."""
+    ``server_src``: a checkout whose ``scarf_service`` the servers run (a before/after comparison);
+    ``duration_s``: the open loop's length instead of the size's."""
     p = FLEET_SIZES[size]
+    if duration_s:
+        p = FleetSize(p.robots, p.rate_hz, duration_s, p.closed_s, p.clients)
     env = {"PYTHONPATH": server_src} if server_src else {}
     ctx = mp.get_context("spawn")
     hogs = [ctx.Process(target=_busy_loop, daemon=True) for _ in range(busy)]
@@ -604,9 +612,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--busy", type=int, default=0, help="fleet: CPU-bound processes beside the server")
     ap.add_argument("--server-src", help="fleet: run the servers from this checkout (PYTHONPATH), e.g. a baseline")
     ap.add_argument("--out", help="fleet: folder for the latency plots")
+    ap.add_argument("--duration", type=float, help="fleet: open-loop seconds per cell (default: the size's)")
     args = ap.parse_args(argv)
     if args.fleet:
-        fres = bench_fleet(args.size, args.server_src, args.busy, Path(args.out) if args.out else None)
+        fres = bench_fleet(args.size, args.server_src, args.busy, Path(args.out) if args.out else None,
+                           args.duration)
         print(json.dumps(fres, indent=2))
         print(fleet_markdown(fres))
         if args.json:
