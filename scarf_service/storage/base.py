@@ -7,6 +7,7 @@ Layout (per tenant and map; documented in the README):
     tenants/{tenant}/maps/{map_id}/keyframes/{kf}/meta.json keyframe metadata and selection decision
     tenants/{tenant}/maps/{map_id}/keyframes/{kf}/image.*   the uploaded image bytes (png / jpg)
     tenants/{tenant}/maps/{map_id}/keyframes/{kf}/depth.bin / confidence.bin   optional, as uploaded (PNG or .npy)
+    tenants/{tenant}/maps/{map_id}/keyframes/.tmp-stage-{kf}-*/ an upload's blobs before its group commit
     tenants/{tenant}/maps/{map_id}/depth/{sid}.npz          a DEPTH job's prediction, until the SUBMAP job used it
     tenants/{tenant}/maps/{map_id}/submaps/{sid}.npz        a built submap (named arrays + JSON metadata)
     tenants/{tenant}/maps/{map_id}/links/loop-{a}-{b}.npz   a verified loop link's correspondences
