@@ -85,15 +85,7 @@ class LocalStorage(Storage):
         try:
             created: list[str] = []  # folders this call made, parents first
             for d in dict.fromkeys(os.path.dirname(p) for p in paths):
-                if not os.path.isdir(d):
-                    missing = []
-                    while not os.path.isdir(d) and d != self._root:
-                        missing.append(d)
-                        d = os.path.dirname(d)
-                    for m in reversed(missing):
-                        with contextlib.suppress(FileExistsError):
-                            os.mkdir(m)
-                        created.append(m)
+                created += self._make_dirs(d)
             for p, (_, data) in zip(paths, items, strict=True):
                 tmps.append(_write_synced(p, data))
             i = 0
@@ -114,8 +106,9 @@ class LocalStorage(Storage):
                         os.unlink(tmp)
             raise _storage_error(e, f"{items[0][0] if items else ''}…") from e
 
-    def _ensure_dir(self, d: str) -> None:
-        """``d`` and its missing parents created, each new entry made durable (fsync of its parent)."""
+    def _make_dirs(self, d: str) -> list[str]:
+        """``d`` and its missing parents (up to the root) created; returns those it created, parents first (their
+        entries are not yet durable: the caller fsyncs their parents)."""
         missing = []
         while not os.path.isdir(d) and d != self._root:
             missing.append(d)
@@ -123,6 +116,11 @@ class LocalStorage(Storage):
         for m in reversed(missing):
             with contextlib.suppress(FileExistsError):
                 os.mkdir(m)
+        return missing[::-1]
+
+    def _ensure_dir(self, d: str) -> None:
+        """``d`` and its missing parents created, each new entry made durable (fsync of its parent)."""
+        for m in self._make_dirs(d):
             _fsync_dir(os.path.dirname(m))
 
     def stage(self, key: str, files: dict[str, bytes]) -> Staged:
