@@ -1,4 +1,5 @@
-"""The `scarf` command line: serve, worker, replay, demo, map, eval, bench, openapi, version."""
+"""The `scarf` command line: serve, worker, replay, status, download, trajectory, demo, map, eval, bench, openapi,
+version."""
 
 from __future__ import annotations
 
@@ -7,11 +8,12 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from scarf_service import __version__
 
 if TYPE_CHECKING:
+    from scarf_service.client import ScarfClient
     from scarf_service.config import Settings
 
 
@@ -58,19 +60,104 @@ def cmd_worker(args: argparse.Namespace) -> int:
     return run_worker(settings, args.kinds or settings.worker_kinds)
 
 
-def cmd_replay(args: argparse.Namespace) -> int:
-    from scarf_service.replay import replay
+def _config_json(text: str | None) -> dict[str, Any]:
+    """``--config`` as a JSON object; a ConfigError (one line, exit 2) when it is not one."""
+    from scarf_service.errors import ConfigError
 
-    config = json.loads(args.config) if args.config else {}
-    replay(args.source, url=args.url, api_key=args.api_key or os.environ.get("SCARF_API_KEY"), out=args.out,
-           name=args.name, config=config, with_depth=not args.no_depth, limit=args.limit)
+    if not text:
+        return {}
+    try:
+        config = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"--config is not valid JSON ({e.msg} at line {e.lineno} column {e.colno}): "
+                          f"{text[:80]!r}") from None
+    if not isinstance(config, dict):
+        raise ConfigError(f"--config must be a JSON object like '{{\"batch_size\": 6}}', got {text[:80]!r}")
+    return config
+
+
+def _client(args: argparse.Namespace) -> ScarfClient:
+    from scarf_service.client import ScarfClient
+
+    return ScarfClient(args.url, args.api_key or os.environ.get("SCARF_API_KEY"))
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from scarf_service.errors import ConfigError
+    from scarf_service.replay import replay, summary
+
+    config = _config_json(args.config)
+    if args.map_id and args.resume:
+        raise ConfigError("give --map-id or --resume, not both")
+    if args.rate is not None and args.rate <= 0:
+        raise ConfigError(f"--rate must be above 0 Hz, got {args.rate}")
+    report = replay(args.source, url=args.url, api_key=args.api_key or os.environ.get("SCARF_API_KEY"),
+                    out=args.out, name=args.name, config=config, with_depth=not args.no_depth, limit=args.limit,
+                    map_id=args.map_id, resume=args.resume, rate=args.rate)
+    print(summary(report, Path(args.out).resolve()))
+    return 0 if report["submaps"]["failed"] == 0 else 1
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    client = _client(args)
+    try:
+        st = client.map_status(args.map_id)
+    finally:
+        client.close()
+    if args.json:
+        print(json.dumps(st, indent=2))
+        return 0
+    kf, sm = st["keyframes"], st["submaps"]
+    print(f"map {st['map_id']} ({st.get('name') or 'no name'}): {'idle' if st['idle'] else 'working'}")
+    print(f"keyframes: {kf['received']} received, {kf['selected']} selected")
+    print(f"submaps:   {sm['total']} total, {sm['done']} done, {sm['pending']} pending, "
+          f"{sm['processing']} processing, {sm['failed']} failed")
+    print(f"versions:  map {st['map_version']}, trajectory {st['trajectory_version']}")
+    if st.get("stalled_submaps"):
+        print(f"stalled:   {', '.join(st['stalled_submaps'])}")
+    if st.get("last_error"):
+        print(f"last error: {st['last_error']}")
+    return 0
+
+
+def cmd_download(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    client = _client(args)
+    try:
+        if args.submap:
+            url, params = f"/v1/maps/{args.map_id}/submaps/{args.submap}/points.ply", None
+        else:
+            url, params = f"/v1/maps/{args.map_id}/map.ply", {"voxel_size": args.voxel_size}
+        nbytes = client.download(url, out, params=params)
+    finally:
+        client.close()
+    print(f"{out}: {nbytes} bytes")
+    return 0
+
+
+def cmd_trajectory(args: argparse.Namespace) -> int:
+    client = _client(args)
+    try:
+        if args.put:
+            path = Path(args.put)
+            if not path.is_file():
+                from scarf_service.errors import ConfigError
+
+                raise ConfigError(f"--put {args.put}: no such file")
+            version = client.put_trajectory_file(args.map_id, path)
+            print(f"map {args.map_id}: trajectory version {version}")
+        else:
+            sys.stdout.write(client.trajectory_tum(args.map_id))
+    finally:
+        client.close()
     return 0
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from scarf_service.replay import demo
 
-    config = json.loads(args.config) if args.config else {}
+    config = _config_json(args.config)
     return demo(args.source, out=Path(args.out), port=args.port, config=config, keep_serving=args.keep_serving,
                 with_depth=not args.no_depth, limit=args.limit)
 
@@ -136,13 +223,42 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--no-depth", action="store_true", help="do not upload sensor depth (use a depth model)")
         s.add_argument("--limit", type=int, help="use only the first N frames")
 
+    def server_args(s: argparse.ArgumentParser) -> None:
+        s.add_argument("--url", default="http://127.0.0.1:8000", help="the server (default http://127.0.0.1:8000)")
+        s.add_argument("--api-key", help="API key (or SCARF_API_KEY)")
+
     s = sub.add_parser("replay", help="upload a dataset to a running server and download the map")
     dataset_args(s)
-    s.add_argument("--url", default="http://127.0.0.1:8000")
-    s.add_argument("--api-key", help="API key (or SCARF_API_KEY)")
-    s.add_argument("--name", help="map name")
+    server_args(s)
+    s.add_argument("--name", help="map name (default 'replay SOURCE')")
     s.add_argument("--out", default="out", help="where map.ply, trajectory.txt and report.json go")
+    s.add_argument("--map-id", help="continue into this existing map (keyframes already there are skipped by "
+                                    "the server: a re-sent keyframe is answered 200)")
+    s.add_argument("--resume", action="store_true",
+                   help="continue into the newest map called --name (or the default name); a new map if none")
+    s.add_argument("--rate", type=float, metavar="HZ", help="upload at most HZ keyframes per second")
     s.set_defaults(func=cmd_replay)
+
+    s = sub.add_parser("status", help="print a map's status")
+    s.add_argument("map_id", metavar="MAP_ID")
+    server_args(s)
+    s.add_argument("--json", action="store_true", help="the whole status as JSON")
+    s.set_defaults(func=cmd_status)
+
+    s = sub.add_parser("download", help="download a map's fused PLY (streamed; resumes a partial OUT.part)")
+    s.add_argument("map_id", metavar="MAP_ID")
+    server_args(s)
+    s.add_argument("--out", default="map.ply", help="the file to write (default map.ply)")
+    s.add_argument("--voxel-size", type=float, default=0.02, help="voxel size of the fused map (m)")
+    s.add_argument("--submap", help="download this submap's points.ply instead of the fused map")
+    s.set_defaults(func=cmd_download)
+
+    s = sub.add_parser("trajectory", help="print a map's trajectory (TUM) or send corrected poses")
+    s.add_argument("map_id", metavar="MAP_ID")
+    server_args(s)
+    s.add_argument("--put", metavar="FILE", help="send FILE as a trajectory update: .json as JSON "
+                                                 "({\"poses\": [...], \"loop_closures\": [...]}), else TUM lines")
+    s.set_defaults(func=cmd_trajectory)
 
     s = sub.add_parser("demo", help="start an embedded server, map a sequence through the HTTP API, write outputs")
     dataset_args(s)
@@ -202,10 +318,22 @@ def main(argv: list[str] | None = None) -> int:
         print(f"scarf: configuration error: {e}", file=sys.stderr)
         return 2
     except ScarfError as e:
-        print(f"scarf: {e}", file=sys.stderr)
+        from scarf_service.client import ApiError
+
+        if isinstance(e, ApiError):  # problem+json: its detail, not the request line
+            print(f"scarf: the server answered {e.status_code}: {e.detail}", file=sys.stderr)
+        else:
+            print(f"scarf: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         return 130
+    except Exception as e:
+        import httpx
+
+        if isinstance(e, httpx.TransportError):  # the server went away mid-run
+            print(f"scarf: lost the connection to the server: {type(e).__name__}: {e}", file=sys.stderr)
+            return 1
+        raise
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from scarf_service.client import ScarfClient
+from scarf_service.client import ScarfClient, keyframe_parts
 from scarf_service.datasets.loader import load_dataset
 
 
@@ -78,23 +78,73 @@ def quality_vs_ground_truth(ds: Sized, points: np.ndarray, n_frames: int) -> dic
                             f"({n_frames} uploaded), threshold 3 cm"}
 
 
+class Pacer:
+    """Paces a loop at ``rate`` iterations per second (None or 0: as fast as possible); the schedule is absolute,
+    so a slow upload is caught up on, not added to every later interval."""
+
+    def __init__(self, rate: float | None) -> None:
+        self.interval = 1.0 / rate if rate else 0.0
+        self.t_next = time.monotonic()
+
+    def wait(self) -> None:
+        if not self.interval:
+            return
+        delay = self.t_next - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        self.t_next = max(self.t_next + self.interval, time.monotonic())
+
+
+def _target_map(client: ScarfClient, name: str, config: dict[str, Any], map_id: str | None,
+                resume: bool) -> tuple[str, str]:
+    """(map id, how it was found): ``--map-id`` (must exist), ``--resume`` (the newest map called ``name``,
+    created when there is none), else a new map."""
+    if map_id:
+        return client.map_status(map_id)["map_id"], "continuing the given map"
+    if resume:
+        found = client.find_map(name)
+        if found is not None:
+            return str(found["map_id"]), f"resuming map {name!r}"
+    return str(client.create_map(name, config)["map_id"]), "new map"
+
+
 def replay(source: str, *, url: str, api_key: str | None, out: str | Path, name: str | None = None,
            config: dict[str, Any] | None = None, with_depth: bool = True, limit: int | None = None,
-           quiet: bool = False) -> dict[str, Any]:
-    """Upload every frame of ``source``, flush, wait until idle, download map.ply + trajectory.txt."""
+           quiet: bool = False, map_id: str | None = None, resume: bool = False,
+           rate: float | None = None) -> dict[str, Any]:
+    """Upload every frame of ``source``, flush, wait until idle, download map.ply + trajectory.txt.
+
+    ``map_id`` / ``resume`` continue an earlier (killed or limited) run in the same map: keyframes already there
+    are answered 200 by the server and counted as ``already_there``. ``rate`` paces the uploads (Hz)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     ds = load_dataset(source)
     n = min(len(ds), limit) if limit else len(ds)
     t0 = time.perf_counter()
-    client = ScarfClient(url, api_key)
+
+    def say(msg: str) -> None:
+        if not quiet:
+            sys.stderr.write(msg + "\n")
+            sys.stderr.flush()
+
+    def throttled(status: int, seconds: float) -> None:
+        say(f"\nthrottled ({status}), retrying in {seconds:g} s")
+
+    client = ScarfClient(url, api_key, on_throttle=throttled)
+    name = name or f"replay {source}"
     try:
-        m = client.create_map(name or f"replay {source}", config or {})
-        map_id = m["map_id"]
+        map_id, how = _target_map(client, name, config or {}, map_id, resume)
+        say(f"map {map_id} ({how})")
+        new = again = 0
+        pacer = Pacer(rate)
         for i in range(n):
-            client.upload(map_id, ds.frame(i), with_depth=with_depth)
+            frame = ds.frame(i)
+            pacer.wait()
+            code, _ = client.put_keyframe(map_id, frame.keyframe_id, keyframe_parts(frame, with_depth=with_depth))
+            new, again = (new + 1, again) if code == 201 else (new, again + 1)
             if not quiet:
                 _progress(i + 1, n, "upload ")
+        upload_seconds = time.perf_counter() - t0
         client.flush(map_id)
 
         def prog(st: dict[str, Any]) -> None:
@@ -116,11 +166,28 @@ def replay(source: str, *, url: str, api_key: str | None, out: str | Path, name:
 
         render_preview(pts, cols, out / "map.png", title=f"{source}: {npts:,} points")
         extra = {"source": source, "map_bytes": nbytes, "map_points": npts, "seconds": time.perf_counter() - t0,
-                 "url": url, **quality_vs_ground_truth(ds, pts, n)}
+                 "upload_seconds": upload_seconds, "url": url, "name": name,
+                 "uploaded": {"new": new, "already_there": again, "frames": n},
+                 **quality_vs_ground_truth(ds, pts, n)}
         report = write_report(out, status, submaps, extra)
     finally:
         client.close()
     return report
+
+
+def summary(report: dict[str, Any], out: Path) -> str:
+    """The lines `scarf replay` prints at the end: map id, keyframe counts, submaps, where the outputs are."""
+    up, kf, sm = report["uploaded"], report["keyframes"], report["submaps"]
+    lines = [f"map id:     {report['map_id']}  ({report.get('name', '')})",
+             f"keyframes:  {up['new']} uploaded, {up['already_there']} already there; the map has "
+             f"{kf['received']} received, {kf['selected']} selected",
+             f"submaps:    {sm['done']} done, {sm['failed']} failed",
+             f"map:        {out / 'map.ply'}  ({report['map_points']} points)",
+             f"trajectory: {out / 'trajectory.txt'}",
+             f"report:     {out / 'report.md'}  (preview: {out / 'map.png'})"]
+    if report.get("last_error"):
+        lines.append(f"last error: {report['last_error']}")
+    return "\n".join(lines)
 
 
 def _free_port() -> int:

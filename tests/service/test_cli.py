@@ -12,7 +12,8 @@ from scarf_service import __version__
 from scarf_service.cli import build_parser, main
 
 ROOT = Path(__file__).resolve().parents[2]
-SUBCOMMANDS = {"serve", "worker", "replay", "demo", "map", "eval", "bench", "openapi", "version"}
+SUBCOMMANDS = {"serve", "worker", "replay", "status", "download", "trajectory", "demo", "map", "eval", "bench",
+               "openapi", "version"}
 
 
 def test_entry_point_is_installed() -> None:
