@@ -42,7 +42,7 @@ ALLOWED: dict[str, set[str]] = {
     "openapi": {"config", "http"},
     "bench": {"client", "compose", "config", "datasets", "engine", "errors", "eval", "geometry", "io", "jobs",
               "jobs.kinds", "schemas", "sim", "storage"},
-    "cli": {"__init__", "bench", "config", "errors", "eval", "http", "logs", "offline", "openapi", "process",
+    "cli": {"__init__", "bench", "client", "config", "errors", "eval", "http", "logs", "offline", "openapi", "process",
             "replay", "worker"},
     "__init__": set(),
 }
