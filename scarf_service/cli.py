@@ -330,10 +330,18 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:
         import httpx
 
-        if isinstance(e, httpx.TransportError):  # the server went away mid-run
-            print(f"scarf: lost the connection to the server: {type(e).__name__}: {e}", file=sys.stderr)
-            return 1
-        raise
+        if not isinstance(e, httpx.TransportError):
+            raise
+        where = getattr(args, "url", None) or "the server"
+        if isinstance(e, httpx.ConnectError):
+            print(f"scarf: cannot reach the scarf server at {where} ({e}); is `scarf serve` running there?",
+                  file=sys.stderr)
+        elif isinstance(e, httpx.TimeoutException):
+            print(f"scarf: the scarf server at {where} did not answer in time ({type(e).__name__})", file=sys.stderr)
+        else:  # the server went away mid-run
+            print(f"scarf: lost the connection to the scarf server at {where}: {type(e).__name__}: {e}",
+                  file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -32,10 +32,6 @@ class ApiError(ScarfError):
         self.detail = str(detail) if detail is not None else response.reason_phrase
 
 
-class ServerUnreachableError(ScarfError):
-    """No answer from the server (connection refused, unknown host, timeout)."""
-
-
 _NEXT_LINK = re.compile(r'<([^>]*)>\s*;\s*rel="?next"?')
 
 
@@ -66,15 +62,9 @@ class ScarfClient:
         self.on_throttle = on_throttle  # called with (status, seconds) before waiting out a 503/429
 
     def _send(self, method: str, url: str, **kw: Any) -> httpx.Response:
-        """One request; a transport failure becomes ServerUnreachableError (a one-line message)."""
-        try:
-            return self.http.request(method, url, **kw)
-        except httpx.ConnectError as e:
-            raise ServerUnreachableError(f"cannot reach the scarf server at {self.base_url} ({e}); "
-                                         "is `scarf serve` running there?") from None
-        except httpx.TimeoutException:
-            raise ServerUnreachableError(f"the scarf server at {self.base_url} did not answer in time "
-                                         f"({method} {url})") from None
+        """One request. Transport failures stay httpx errors (callers such as the reliability tests retry on
+        ``httpx.TransportError``); the CLI turns them into one-line messages."""
+        return self.http.request(method, url, **kw)
 
     def close(self) -> None:
         self.http.close()
@@ -165,19 +155,14 @@ class ScarfClient:
         have = part.stat().st_size if part.exists() else 0
         etag = etag_file.read_text().strip() if etag_file.exists() else ""
         headers = {"Range": f"bytes={have}-", "If-Range": etag} if have and etag else {}
-        try:
-            with self.http.stream("GET", url, params=params, headers=headers) as r:
-                if r.status_code == 416:  # the .part is not a prefix of the current file
-                    have, headers = 0, {}
-                    r.read()
-                else:
-                    self._ok_stream(r)
-                    return self._write_stream(r, part, etag_file, path, have, progress)
-            with self.http.stream("GET", url, params=params) as r:
+        with self.http.stream("GET", url, params=params, headers=headers) as r:
+            if r.status_code != 416:
                 self._ok_stream(r)
-                return self._write_stream(r, part, etag_file, path, 0, progress)
-        except httpx.ConnectError as e:
-            raise ServerUnreachableError(f"cannot reach the scarf server at {self.base_url} ({e})") from None
+                return self._write_stream(r, part, etag_file, path, have, progress)
+            r.read()  # 416: the .part is longer than the current file; start over
+        with self.http.stream("GET", url, params=params) as r:
+            self._ok_stream(r)
+            return self._write_stream(r, part, etag_file, path, 0, progress)
 
     def _ok_stream(self, r: httpx.Response) -> None:
         if r.status_code >= 400:
