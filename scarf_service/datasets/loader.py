@@ -8,6 +8,9 @@ Source forms:
 - a 7-Scenes folder (``frame-000000.color.jpg`` + ``camera-intrinsics.txt``), options ``start``,
   ``stride``, ``frames``, ``depth`` (sensor | none), ``drift``, ``seed``; e.g. ``/data/redkitchen?stride=2``.
 - a TUM RGB-D folder (``rgb.txt``, ``depth.txt``, ``groundtruth.txt``), the same options plus ``max_dt``.
+- a posed-keyframe folder (``rgb/<n>.jpg``, optional ``depth/<n>.png``, ``poses.tum``, ``camera.json``: the
+  robot-side format of the README), options ``start``, ``stride``, ``frames``, ``depth``, ``session``,
+  ``depth_scale``.
 
 Keyword options override query-string options. Values in the query string are parsed as int, then
 float, else kept as strings. A bad source raises ``InvalidInputError`` saying what was expected.
@@ -82,6 +85,12 @@ def load_dataset(source: str, **options: Any) -> Dataset:
     if is_tum_folder(path):
         _check_options("TUM", opts, _TUM_OPTIONS)
         return TUMDataset(path, **opts)
+    from scarf_service.datasets.posed_folder import POSED_FOLDER_OPTIONS, PosedFolderDataset, is_posed_folder
+
+    if is_posed_folder(path):
+        _check_options("posed folder", opts, POSED_FOLDER_OPTIONS)
+        return PosedFolderDataset(path, **opts)
     raise InvalidInputError(
-        f"dataset folder {str(path)!r} is neither 7-Scenes (frame-000000.color.jpg + camera-intrinsics.txt) "
-        "nor TUM RGB-D (rgb.txt, depth.txt, groundtruth.txt)")
+        f"dataset folder {str(path)!r} is neither 7-Scenes (frame-000000.color.jpg + camera-intrinsics.txt), "
+        "TUM RGB-D (rgb.txt, depth.txt, groundtruth.txt) nor a posed-keyframe folder (rgb/, poses.tum, "
+        "camera.json)")

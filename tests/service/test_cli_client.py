@@ -234,3 +234,20 @@ def test_status_download_and_trajectory_commands(live_server: Any, tmp_path: Pat
     code, _, err = _run(capsys, "trajectory", map_id, "--url", live_server.url, "--put", str(tmp_path / "nope.tum"))
     assert code == 2 and "no such file" in err
     client.close()
+
+
+@pytest.mark.slow  # maps a short sequence
+def test_replay_of_a_posed_folder(live_server: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from tests.datasets.test_posed_folder import write_posed_folder
+
+    write_posed_folder(tmp_path / "seq", n=6)
+    code, _, err = _run(capsys, "replay", str(tmp_path / "seq"), "--url", live_server.url, "--out",
+                          str(tmp_path / "out"), "--config", CONFIG)
+    assert code == 0, err
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["uploaded"] == {"new": 6, "already_there": 0, "frames": 6}
+    assert report["keyframes"] == {"received": 6, "selected": 6} and report["map_points"] > 500
+    client = ScarfClient(live_server.url)
+    kfs = [p["keyframe_id"] for p in client.http.get(f"/v1/maps/{report['map_id']}/trajectory").json()["poses"]]
+    client.close()
+    assert kfs == [f"kf-{i:06d}" for i in range(6)]  # the ids of the README's curl walkthrough
