@@ -3,6 +3,7 @@ errors, against real servers on loopback."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import subprocess
 import sys
@@ -251,3 +252,62 @@ def test_replay_of_a_posed_folder(live_server: Any, tmp_path: Path, capsys: pyte
     kfs = [p["keyframe_id"] for p in client.http.get(f"/v1/maps/{report['map_id']}/trajectory").json()["poses"]]
     client.close()
     assert kfs == [f"kf-{i:06d}" for i in range(6)]  # the ids of the README's curl walkthrough
+
+
+def _wait_refused(url: str, timeout: float = 20.0) -> None:
+    import httpx
+
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        try:
+            httpx.get(f"{url}/healthz", timeout=1)
+        except httpx.TransportError:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"{url} still answers")
+
+
+@pytest.mark.slow  # a subprocess replay, killed, then resumed against a restarted server
+def test_throttled_replay_killed_then_resumed(live_server_factory: Any, tmp_path: Path) -> None:
+    import queue as queue_mod
+
+    data_dir = tmp_path / "data"
+    # no workers and a queue of 1: the second submap's upload is answered 503 + Retry-After, and stays so
+    stuck = live_server_factory(data_dir=data_dir, embedded_workers=0, max_queue_depth=1)
+    exe = Path(sys.executable).parent / "scarf"
+    proc = subprocess.Popen([str(exe), "replay", SOURCE, "--url", stuck.url, "--out", str(tmp_path / "a"),
+                             "--name", "robot 7", "--config", CONFIG], stderr=subprocess.PIPE, text=True)
+    lines: queue_mod.Queue[str] = queue_mod.Queue()
+    assert proc.stderr is not None
+    reader = threading.Thread(target=lambda: [lines.put(x) for x in proc.stderr], daemon=True)  # type: ignore[union-attr]
+    reader.start()
+    seen: list[str] = []
+    try:
+        t_end = time.monotonic() + 90
+        while not any("throttled (503), retrying in 5 s" in x for x in seen):
+            assert time.monotonic() < t_end and proc.poll() is None, "".join(seen)
+            with contextlib.suppress(queue_mod.Empty):
+                seen.append(lines.get(timeout=1))
+    finally:
+        proc.kill()
+        proc.wait(30)
+        reader.join(10)
+    assert not any("Traceback" in x for x in seen)
+    stuck.server.should_exit = True  # type: ignore[attr-defined]
+    _wait_refused(stuck.url)
+
+    srv = live_server_factory(data_dir=data_dir)
+    client = ScarfClient(srv.url)
+    before = [m for m in client.list_maps() if m["name"] == "robot 7"]
+    assert len(before) == 1 and 0 < before[0]["keyframes"]["received"] < 10
+    done = before[0]["keyframes"]["received"]
+    code = main(["replay", SOURCE, "--url", srv.url, "--out", str(tmp_path / "b"), "--name", "robot 7", "--resume",
+                 "--config", CONFIG])
+    assert code == 0
+    report = json.loads((tmp_path / "b" / "report.json").read_text())
+    assert report["map_id"] == before[0]["map_id"]
+    assert report["uploaded"] == {"new": 10 - done, "already_there": done, "frames": 10}
+    assert [m["map_id"] for m in client.list_maps() if m["name"] == "robot 7"] == [before[0]["map_id"]]
+    st = client.map_status(report["map_id"])
+    assert st["keyframes"] == {"received": 10, "selected": 10} and st["submaps"]["failed"] == 0
+    client.close()
