@@ -135,6 +135,8 @@ def replay(source: str, *, url: str, api_key: str | None, out: str | Path, name:
     try:
         map_id, how = _target_map(client, name, config or {}, map_id, resume)
         say(f"map {map_id} ({how})")
+        if config and how != "new map":
+            say("note: --config applies to new maps only; the existing map keeps its configuration")
         new = again = 0
         pacer = Pacer(rate)
         for i in range(n):

@@ -52,9 +52,10 @@ def test_limited_replay_resumed_gives_one_map_with_every_keyframe_once(
     pages = list(client.list_maps(page_size=2))
     assert len(pages) == 4 and len({m["map_id"] for m in pages}) == 4
     code, out, err = _run(capsys, "replay", SOURCE, "--url", srv.url, "--out", str(tmp_path / "b"), "--name", "lab",
-                          "--resume", "--rate", "10")
+                          "--resume", "--rate", "10", "--config", CONFIG)
     assert code == 0, err
     assert "resuming map 'lab'" in err and "Traceback" not in err
+    assert "--config applies to new maps only" in err
     second = json.loads((tmp_path / "b" / "report.json").read_text())
     assert second["map_id"] == first["map_id"]
     assert second["uploaded"] == {"new": 6, "already_there": 4, "frames": 10}
@@ -213,6 +214,11 @@ def test_status_download_and_trajectory_commands(live_server: Any, tmp_path: Pat
     code, _, err = _run(capsys, "download", map_id, "--url", live_server.url, "--out", str(tmp_path / "resumed.ply"))
     assert code == 0, err
     assert (tmp_path / "resumed.ply").read_bytes() == body
+    code, _, err = _run(capsys, "download", map_id, "--url", live_server.url, "--submap", "sm-000000",
+                        "--out", str(tmp_path / "sm0.ply"))
+    assert code == 0, err
+    sm0 = client.http.get(f"/v1/maps/{map_id}/submaps/sm-000000/points.ply")
+    assert sm0.status_code == 200 and (tmp_path / "sm0.ply").read_bytes() == sm0.content
 
     # trajectory: print (TUM), send TUM text, send JSON (by extension)
     code, tum, _ = _run(capsys, "trajectory", map_id, "--url", live_server.url)
