@@ -39,12 +39,16 @@ ENV PATH=/opt/venv/bin:$PATH \
     SCARF_HOST=0.0.0.0 \
     SCARF_PORT=8000 \
     SCARF_LOG_FORMAT=json \
+    SCARF_WORKER_METRICS_PORT=9100 \
     NUMPY_MADVISE_HUGEPAGE=0
 USER scarf
 WORKDIR /home/scarf
 VOLUME ["/data"]
 EXPOSE 8000
-HEALTHCHECK --interval=15s --timeout=3s --start-period=20s --retries=3 \
-  CMD curl -fsS "http://127.0.0.1:${SCARF_PORT}/healthz" || exit 1
+EXPOSE 9100
+# liveness of either command: `scarf serve` answers /healthz, `scarf worker` its metrics port once it consumes
+HEALTHCHECK --interval=15s --timeout=3s --start-period=60s --retries=3 \
+  CMD curl -fsS -o /dev/null "http://127.0.0.1:${SCARF_PORT}/healthz" \
+   || curl -fsS -o /dev/null "http://127.0.0.1:${SCARF_WORKER_METRICS_PORT}/metrics" || exit 1
 ENTRYPOINT ["scarf"]
 CMD ["serve"]

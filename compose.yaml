@@ -1,6 +1,45 @@
 # A distributed scarf: Redis (append-only persistence), the API, and GPU workers sharing one data volume.
-#   SCARF_API_KEYS="fleet:change-me" docker compose up --build --scale worker=2
+#   mkdir -p secrets && echo "fleet:change-me" > secrets/api-keys.txt && chmod 644 secrets/api-keys.txt
+#   docker compose up --build                    # Redis, the API, one worker on GPU 0
+#   docker compose --profile gpu1 up --build     # ... and a second worker on GPU 1
+# One worker service per GPU, each pinned with `device_ids`: `--scale worker=N` would give every replica the
+# same GPU (Compose reserves devices per service, not per replica). For more GPUs copy `worker-gpu1` with the
+# next device id (and its own profile). Every worker serves Prometheus /metrics on port 9100 (its healthcheck).
 name: scarf
+
+x-worker: &worker
+  build:
+    context: .
+    args:
+      VARIANT: cuda
+  image: scarf:cuda
+  command: ["worker"]
+  environment:
+    SCARF_REDIS_URL: redis://redis:6379/0
+    SCARF_DATA_DIR: /data
+    SCARF_HOST: 0.0.0.0
+    SCARF_DEVICE: cuda
+    SCARF_DA3_VARIANT: ${SCARF_DA3_VARIANT:-da3-large}
+    SCARF_DA3_WEIGHTS: /weights/da3
+    SCARF_LIGHTGLUE_WEIGHTS: /weights/lightglue
+    SCARF_LOG_FORMAT: json
+    SCARF_WORKER_METRICS_PORT: "9100"
+  expose:
+    - "9100"
+  volumes:
+    - scarf-data:/data
+    - ${SCARF_WEIGHTS_DIR:-./weights}:/weights:ro
+  depends_on:
+    redis:
+      condition: service_healthy
+  healthcheck:
+    # the worker itself: its metrics endpoint answers only once it consumes jobs (reconciled, queue joined)
+    test: ["CMD", "curl", "-fsS", "-o", "/dev/null", "http://127.0.0.1:9100/metrics"]
+    interval: 30s
+    timeout: 5s
+    retries: 3
+    start_period: 120s
+  restart: unless-stopped
 
 services:
   redis:
@@ -27,8 +66,10 @@ services:
       SCARF_DATA_DIR: /data
       SCARF_HOST: 0.0.0.0
       SCARF_PORT: "8000"
-      SCARF_API_KEYS: ${SCARF_API_KEYS:?set SCARF_API_KEYS=tenant:key}
+      SCARF_API_KEYS_FILE: /run/secrets/scarf_api_keys
       SCARF_LOG_FORMAT: json
+    secrets:
+      - scarf_api_keys
     ports:
       - "8000:8000"
     volumes:
@@ -37,46 +78,38 @@ services:
       redis:
         condition: service_healthy
     healthcheck:
-      test: ["CMD", "curl", "-fsS", "http://127.0.0.1:8000/healthz"]
+      # readiness, not liveness: storage writable with room, Redis reachable, a live worker, weights present
+      test: ["CMD", "curl", "-fsS", "-o", "/dev/null", "http://127.0.0.1:8000/readyz"]
       interval: 15s
       timeout: 3s
       retries: 3
+      start_period: 120s
     restart: unless-stopped
 
   worker:
-    build:
-      context: .
-      args:
-        VARIANT: cuda
-    image: scarf:cuda
-    command: ["worker"]
-    environment:
-      SCARF_REDIS_URL: redis://redis:6379/0
-      SCARF_DATA_DIR: /data
-      SCARF_DEVICE: cuda
-      SCARF_DA3_VARIANT: ${SCARF_DA3_VARIANT:-da3-large}
-      SCARF_DA3_WEIGHTS: /weights/da3
-      SCARF_LIGHTGLUE_WEIGHTS: /weights/lightglue
-      SCARF_LOG_FORMAT: json
-    volumes:
-      - scarf-data:/data
-      - ${SCARF_WEIGHTS_DIR:-./weights}:/weights:ro
-    depends_on:
-      redis:
-        condition: service_healthy
+    <<: *worker
     deploy:
       resources:
         reservations:
           devices:
             - driver: nvidia
-              count: 1
+              device_ids: ["0"]
               capabilities: [gpu]
-    healthcheck:
-      test: ["CMD", "python", "-c", "import redis, os; redis.Redis.from_url(os.environ['SCARF_REDIS_URL']).ping()"]
-      interval: 30s
-      timeout: 5s
-      retries: 3
-    restart: unless-stopped
+
+  worker-gpu1:
+    <<: *worker
+    profiles: ["gpu1"]
+    deploy:
+      resources:
+        reservations:
+          devices:
+            - driver: nvidia
+              device_ids: ["1"]
+              capabilities: [gpu]
+
+secrets:
+  scarf_api_keys:
+    file: ./secrets/api-keys.txt
 
 volumes:
   redis-data:

@@ -55,6 +55,8 @@ class Settings(BaseSettings):
     tenant_max_bytes: int = Field(0, ge=0, description="stored bytes per tenant (507 beyond); 0 = no limit")
     worker_stale_s: float = Field(60.0, gt=0, description="distributed mode: readiness needs a worker heartbeat "
                                   "younger than this")
+    worker_metrics_port: int = Field(0, ge=0, le=65535, description="port of the Prometheus `/metrics` that `scarf "
+                                     "worker` serves on SCARF_HOST; 0 = none")
 
     @field_validator("redis_url")
     @classmethod

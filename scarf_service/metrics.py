@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+import platform
+import threading
 from collections.abc import Iterator
+from importlib import metadata
 from typing import Any
+from wsgiref.simple_server import WSGIServer
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, ProcessCollector, start_http_server
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily, Metric
 from prometheus_client.registry import Collector
+
+from scarf_service.jobs.kinds import JOB_KINDS
 
 REGISTRY = CollectorRegistry(auto_describe=True)
 
@@ -25,6 +31,36 @@ JOB_RETRIES = Counter("scarf_job_retries_total", "job retries", ["kind"], regist
 STAGE_BUCKETS: tuple[float, ...] = (0.001, 0.005, 0.01, 0.03, 0.06, 0.1, 0.3, 1, 3, 10, 30)
 STAGE_SECONDS = Histogram("scarf_stage_seconds", "engine stage duration per submap (submaps built in this process)",
                           ["stage"], buckets=STAGE_BUCKETS, registry=REGISTRY)
+
+for _kind in JOB_KINDS:  # every kind from the start (zeros), so that rates and dashboards need no "absent" case
+    JOB_SECONDS.labels(kind=_kind)
+    JOB_FAILURES.labels(kind=_kind)
+    JOB_RETRIES.labels(kind=_kind)
+SUBMAPS = Gauge("scarf_submaps", "submaps of the stored maps by state (computed at scrape time, cached a few "
+                "seconds)", ["state"], registry=REGISTRY)
+SUBMAP_STATES: tuple[str, ...] = ("pending", "processing", "done", "failed")
+BUILD_INFO = Gauge("scarf_build_info", "the scarf build: version, Python and torch versions (value 1)",
+                   ["version", "python", "torch"], registry=REGISTRY)
+ProcessCollector(registry=REGISTRY)  # process_resident_memory_bytes, process_cpu_seconds_total, ... (Linux)
+
+
+def _dist_version(name: str) -> str:
+    """The installed version of distribution ``name`` (read from its metadata: torch is not imported)."""
+    try:
+        return metadata.version(name)
+    except metadata.PackageNotFoundError:
+        return "none"
+
+
+BUILD_INFO.labels(version=_dist_version("scarf-service"), python=platform.python_version(),
+                  torch=_dist_version("torch")).set(1)
+
+
+def serve_metrics(host: str, port: int) -> tuple[WSGIServer, threading.Thread]:
+    """Serve this process's registry as Prometheus text on ``http://host:port/metrics`` (any path answers) from a
+    daemon thread; ``server.shutdown()`` stops it. Raises OSError when the port is taken."""
+    return start_http_server(port, addr=host, registry=REGISTRY)
+
 
 #: Upper bounds (s) of the job-duration histograms, shared by the per-process and the fleet-wide one.
 JOB_BUCKETS: tuple[float, ...] = (0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120, 300)
@@ -48,7 +84,6 @@ class FleetCollector(Collector):
             running = q.running_jobs()
         except Exception:  # Redis unreachable: no fleet metrics in this scrape
             return
-        from scarf_service.jobs.kinds import JOB_KINDS
 
         total = CounterMetricFamily("scarf_fleet_jobs", "jobs run by all workers", labels=["kind", "outcome"])
         hist = HistogramMetricFamily("scarf_fleet_job_seconds", "job duration, all workers", labels=["kind"])

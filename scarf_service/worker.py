@@ -18,9 +18,11 @@ import time
 from scarf_service.compose import build_workers
 from scarf_service.config import Settings
 from scarf_service.jobs.events import EventBus
+from scarf_service.jobs.job import Job
 from scarf_service.jobs.kinds import parse_kinds
 from scarf_service.jobs.reconcile import Reconciler
 from scarf_service.jobs.redis_queue import RedisQueue
+from scarf_service.metrics import JOBS_RUNNING, serve_metrics
 
 log = logging.getLogger("scarf.worker")
 CONNECT_WAIT_S = 60.0  # how long a starting worker waits for Redis
@@ -52,12 +54,32 @@ def run_worker(settings: Settings, kinds: set[str] | str | None = None, threads:
     signal.signal(signal.SIGINT, on_signal)
     reconciler = Reconciler(parts.repo, queue, settings.reconcile_interval_s, min_free_bytes=settings.min_free_bytes)
     reconciler.run_pass()  # before consuming: what a crash lost is queued again first
-    queue.start(parts.handler(), parts.on_failure(), kinds=wanted, threads=threads)
+    handler = parts.handler()
+
+    def handle(job: Job) -> None:
+        with JOBS_RUNNING.track_inprogress():  # scarf_jobs_running of this worker's /metrics
+            handler(job)
+
+    queue.start(handle, parts.on_failure(), kinds=wanted, threads=threads)
     reconciler.start_periodic()
+    server = None
+    if settings.worker_metrics_port:  # once ready: a healthcheck on it then means "consuming"
+        try:
+            server, _ = serve_metrics(settings.host, settings.worker_metrics_port)
+        except OSError as e:
+            print(f"scarf worker: cannot serve metrics on {settings.host}:{settings.worker_metrics_port} "
+                  f"(SCARF_WORKER_METRICS_PORT): {e}", file=sys.stderr)
+            reconciler.stop()
+            queue.stop(timeout=settings.job_timeout_s)
+            return 1
+        log.info("scarf worker metrics on http://%s:%d/metrics", settings.host, settings.worker_metrics_port)
     log.info("scarf worker ready (pid %d, kinds %s, data_dir %s)", os.getpid(), ",".join(sorted(wanted)),
              settings.data_dir)
     while not stop.wait(1.0):
         pass
     reconciler.stop()
     queue.stop(timeout=settings.job_timeout_s)
+    if server is not None:
+        server.shutdown()
+        server.server_close()
     return 0

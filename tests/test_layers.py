@@ -36,7 +36,7 @@ ALLOWED: dict[str, set[str]] = {
     "compose": {"config", "jobs", "jobs.kinds", "storage"},
     "http": {"__init__", "compose", "config", "errors", "geometry", "io", "jobs", "jobs.kinds", "logs", "metrics",
              "schemas", "storage"},
-    "worker": {"compose", "config", "jobs", "jobs.kinds"},
+    "worker": {"compose", "config", "jobs", "jobs.kinds", "metrics"},
     "offline": {"client", "compose", "config", "datasets", "io", "replay", "schemas"},
     "replay": {"client", "config", "datasets", "eval", "http", "io", "logs"},
     "openapi": {"config", "http"},

@@ -262,7 +262,7 @@ def test_the_deployment_files_use_no_unknown_variable() -> None:
     root = Path(__file__).resolve().parents[2]
     names = {n for f in ("compose.yaml", "Dockerfile", "scripts/setup", "scripts/test", ".ci/run")
              if (root / f).exists() for n in re.findall(r"SCARF_[A-Z0-9_]+", (root / f).read_text())}
-    assert "SCARF_API_KEYS" in names
+    assert {"SCARF_API_KEYS_FILE", "SCARF_WORKER_METRICS_PORT"} <= names
     assert unknown_env_vars(dict.fromkeys(names, "1")) == []
 
 

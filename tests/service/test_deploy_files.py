@@ -62,7 +62,72 @@ def test_compose_services_agree_with_settings() -> None:
     assert svcs["api"]["command"] == ["serve"] and svcs["worker"]["command"] == ["worker"]
     port = str(svcs["api"]["environment"]["SCARF_PORT"])
     assert f"{port}:{port}" in svcs["api"]["ports"]
-    assert "SCARF_API_KEYS" in svcs["api"]["environment"]  # a non-loopback bind needs keys
-    gpu = svcs["worker"]["deploy"]["resources"]["reservations"]["devices"][0]
-    assert gpu["driver"] == "nvidia" and "gpu" in gpu["capabilities"]
     assert set(c["volumes"]) >= {"redis-data", "scarf-data"}
+
+
+def _workers(c: dict) -> dict[str, dict]:
+    return {n: s for n, s in c["services"].items() if s.get("command") == ["worker"]}
+
+
+def test_compose_api_keys_come_from_a_secret_file() -> None:
+    c = _compose()
+    api = c["services"]["api"]
+    env = api["environment"]
+    assert "SCARF_API_KEYS" not in env  # not in the environment (docker inspect, /proc/*/environ)
+    assert api["secrets"] == ["scarf_api_keys"]
+    assert env["SCARF_API_KEYS_FILE"] == "/run/secrets/scarf_api_keys"
+    assert c["secrets"]["scarf_api_keys"]["file"].startswith("./secrets/")
+    assert not any("API_KEY" in k for w in _workers(c).values() for k in w["environment"])  # workers need none
+
+
+def test_compose_healthchecks_check_readiness_and_the_worker_itself() -> None:
+    c = _compose()
+    api_check = " ".join(c["services"]["api"]["healthcheck"]["test"])
+    assert "/readyz" in api_check and "/healthz" not in api_check
+    assert f":{c['services']['api']['environment']['SCARF_PORT']}/readyz" in api_check
+    workers = _workers(c)
+    assert "worker" in workers and len(workers) >= 2
+    for name, w in workers.items():
+        check = w["healthcheck"]["test"]
+        port = str(w["environment"]["SCARF_WORKER_METRICS_PORT"])
+        assert int(port) > 0 and w["environment"]["SCARF_HOST"] == "0.0.0.0"  # scrapable from other containers
+        assert check[0] == "CMD" and check[1] == "curl" and check[-1] == f"http://127.0.0.1:{port}/metrics", name
+        assert "redis" not in " ".join(check).lower()  # the worker, not its Redis
+        assert port in [str(p) for p in w["expose"]]
+
+
+def test_compose_pins_one_gpu_per_worker_service() -> None:
+    workers = _workers(_compose())
+    ids: list[str] = []
+    for name, w in workers.items():
+        [dev] = w["deploy"]["resources"]["reservations"]["devices"]
+        assert dev["driver"] == "nvidia" and "gpu" in dev["capabilities"]
+        assert "count" not in dev and len(dev["device_ids"]) == 1, name  # one GPU each, named
+        ids += dev["device_ids"]
+        assert w["environment"]["SCARF_DEVICE"] == "cuda"
+        assert w["environment"]["SCARF_REDIS_URL"].startswith("redis://redis:")
+    assert len(ids) == len(set(ids)), "two worker services share a GPU"
+    assert "profiles" not in workers["worker"]  # the default `up` starts one worker
+    text = (ROOT / "compose.yaml").read_text()
+    assert "device_ids" in text and "--scale worker" in text  # the comment says why not --scale
+    readme = (ROOT / "README.md").read_text()
+    assert "device_ids" in readme and "secrets/api-keys.txt" in readme and "SCARF_WORKER_METRICS_PORT" in readme
+
+
+def test_dockerfile_worker_metrics_port_is_exposed_and_health_checked() -> None:
+    text = (ROOT / "Dockerfile").read_text()
+    port = re.search(r"SCARF_WORKER_METRICS_PORT=(\d+)", text)
+    assert port and re.search(rf"^EXPOSE {port.group(1)}$", text, flags=re.M)
+    health = text[text.index("HEALTHCHECK"):text.index("ENTRYPOINT")]
+    assert "/healthz" in health and "${SCARF_WORKER_METRICS_PORT}/metrics" in health
+
+
+def test_dockerignore_keeps_the_build_context_small() -> None:
+    lines = {ln.strip().rstrip("/") for ln in (ROOT / ".dockerignore").read_text().splitlines()
+             if ln.strip() and not ln.startswith("#")}
+    assert {".venv", "out", "data", ".git", "weights", "secrets"} <= lines
+    assert any("__pycache__" in ln for ln in lines) and ".mypy_cache" in lines and ".pytest_cache" in lines
+    # what the Dockerfile copies is not excluded
+    copied = re.findall(r"^COPY (?!--from)(.*) \S+$", (ROOT / "Dockerfile").read_text(), flags=re.M)
+    for src in " ".join(copied).split():
+        assert src not in lines and not any(src.startswith(ln + "/") for ln in lines), src

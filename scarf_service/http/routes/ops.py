@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+import threading
+import time
 from typing import Any
 
 from fastapi import APIRouter, Request
@@ -14,8 +17,9 @@ from scarf_service.compose import Components
 from scarf_service.jobs.backends import weights_problems
 from scarf_service.jobs.kinds import JOB_KINDS
 from scarf_service.jobs.reconcile import Reconciler
-from scarf_service.metrics import JOBS_RUNNING, QUEUE_DEPTH, REGISTRY
+from scarf_service.metrics import JOBS_RUNNING, QUEUE_DEPTH, REGISTRY, SUBMAP_STATES, SUBMAPS
 from scarf_service.schemas import Health, Readiness
+from scarf_service.storage.repository import MapRepository
 
 router = APIRouter(tags=["ops"])
 
@@ -87,4 +91,36 @@ async def metrics(request: Request) -> Response:
     for k in JOB_KINDS:
         QUEUE_DEPTH.labels(kind=k).set(q.pending(k))
     JOBS_RUNNING.set(q.running())
+    counts = await run_in_threadpool(submap_counts, request.app.state.components.repo)
+    for state, n in counts.items():
+        SUBMAPS.labels(state=state).set(n)
     return Response(generate_latest(REGISTRY), media_type=CONTENT_TYPE_LATEST)
+
+
+SUBMAP_COUNTS_TTL_S = 5.0  # scrapes closer together than this reuse the last count
+_counts_lock = threading.Lock()
+_counts_cache: dict[int, tuple[float, dict[str, int]]] = {}
+
+
+def submap_counts(repo: MapRepository, ttl_s: float = SUBMAP_COUNTS_TTL_S) -> dict[str, int]:
+    """Submaps of every stored map (all tenants) by state: one read of each map's state.json, at most every
+    ``ttl_s`` per repository (concurrent scrapes wait for the one count)."""
+    with _counts_lock:
+        hit = _counts_cache.get(id(repo))
+        if hit is not None and time.monotonic() - hit[0] < ttl_s:
+            return hit[1]
+        counts = dict.fromkeys(SUBMAP_STATES, 0)
+        storage = repo.storage
+        for tenant in repo.list_tenants():
+            for map_id in storage.list(f"tenants/{tenant}/maps"):
+                try:
+                    raw = storage.get_bytes(f"{repo.map_prefix(tenant, map_id)}/state.json")
+                    submaps = json.loads(raw).get("submaps", {})
+                except (OSError, ValueError, AttributeError):  # gone, being deleted, or not written yet
+                    continue
+                for sm in submaps.values():
+                    state = sm.get("state", "pending") if isinstance(sm, dict) else None
+                    if state in counts:
+                        counts[state] += 1
+        _counts_cache[id(repo)] = (time.monotonic(), counts)
+        return counts
