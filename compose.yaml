@@ -33,8 +33,9 @@ x-worker: &worker
     redis:
       condition: service_healthy
   healthcheck:
-    # the worker itself: its metrics endpoint answers only once it consumes jobs (reconciled, queue joined)
-    test: ["CMD", "curl", "-fsS", "-o", "/dev/null", "http://127.0.0.1:9100/metrics"]
+    # the worker itself: its metrics endpoint answers once it consumes jobs (reconciled, queue joined), and
+    # scarf_worker_up is 1 while its consumer threads are alive and Redis answers
+    test: ["CMD-SHELL", "curl -fsS http://127.0.0.1:9100/metrics | grep -q '^scarf_worker_up 1'"]
     interval: 30s
     timeout: 5s
     retries: 3

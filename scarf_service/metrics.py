@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import platform
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from importlib import metadata
 from typing import Any
 from wsgiref.simple_server import WSGIServer
@@ -60,6 +60,26 @@ def serve_metrics(host: str, port: int) -> tuple[WSGIServer, threading.Thread]:
     """Serve this process's registry as Prometheus text on ``http://host:port/metrics`` (any path answers) from a
     daemon thread; ``server.shutdown()`` stops it. Raises OSError when the port is taken."""
     return start_http_server(port, addr=host, registry=REGISTRY)
+
+
+class WorkerUpCollector(Collector):
+    """``scarf_worker_up``: 1 while ``check()`` says this worker consumes, else 0 (asked at every scrape)."""
+
+    def __init__(self, check: Callable[[], bool]) -> None:
+        self.check = check
+
+    def collect(self) -> Iterator[Metric]:
+        try:
+            up = bool(self.check())
+        except Exception:
+            up = False
+        yield GaugeMetricFamily("scarf_worker_up", "1 while this scarf worker consumes jobs: its queue threads are "
+                                "alive and Redis answers", value=1.0 if up else 0.0)
+
+
+def watch_worker(check: Callable[[], bool]) -> None:
+    """Export ``scarf_worker_up`` (from ``check``) from this process's registry; called by ``scarf worker`` only."""
+    REGISTRY.register(WorkerUpCollector(check))
 
 
 #: Upper bounds (s) of the job-duration histograms, shared by the per-process and the fleet-wide one.

@@ -22,7 +22,7 @@ from scarf_service.jobs.job import Job
 from scarf_service.jobs.kinds import parse_kinds
 from scarf_service.jobs.reconcile import Reconciler
 from scarf_service.jobs.redis_queue import RedisQueue
-from scarf_service.metrics import JOBS_RUNNING, serve_metrics
+from scarf_service.metrics import JOBS_RUNNING, serve_metrics, watch_worker
 
 log = logging.getLogger("scarf.worker")
 CONNECT_WAIT_S = 60.0  # how long a starting worker waits for Redis
@@ -62,6 +62,7 @@ def run_worker(settings: Settings, kinds: set[str] | str | None = None, threads:
 
     queue.start(handle, parts.on_failure(), kinds=wanted, threads=threads)
     reconciler.start_periodic()
+    watch_worker(lambda: consuming(queue))
     server = None
     if settings.worker_metrics_port:  # once ready: a healthcheck on it then means "consuming"
         try:
@@ -83,3 +84,12 @@ def run_worker(settings: Settings, kinds: set[str] | str | None = None, threads:
         server.shutdown()
         server.server_close()
     return 0
+
+
+def consuming(queue: RedisQueue) -> bool:
+    """True while ``queue`` consumes: its Dramatiq consumer and worker threads are all alive and Redis answers."""
+    worker = getattr(queue, "_worker", None)  # the dramatiq.Worker that RedisQueue.start made; None once stopped
+    if worker is None:
+        return False
+    threads = [*worker.consumers.values(), *worker.workers]
+    return bool(threads) and all(t.is_alive() for t in threads) and queue.healthy()

@@ -91,7 +91,8 @@ def test_compose_healthchecks_check_readiness_and_the_worker_itself() -> None:
         check = w["healthcheck"]["test"]
         port = str(w["environment"]["SCARF_WORKER_METRICS_PORT"])
         assert int(port) > 0 and w["environment"]["SCARF_HOST"] == "0.0.0.0"  # scrapable from other containers
-        assert check[0] == "CMD" and check[1] == "curl" and check[-1] == f"http://127.0.0.1:{port}/metrics", name
+        assert check[0] == "CMD-SHELL" and len(check) == 2, name
+        assert check[1] == f"curl -fsS http://127.0.0.1:{port}/metrics | grep -q '^scarf_worker_up 1'", name
         assert "redis" not in " ".join(check).lower()  # the worker, not its Redis
         assert port in [str(p) for p in w["expose"]]
 

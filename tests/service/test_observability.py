@@ -5,6 +5,8 @@ the submaps of the stored maps by state."""
 from __future__ import annotations
 
 import platform
+import shutil
+import subprocess
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -86,6 +88,7 @@ def test_worker_serves_its_job_and_process_metrics(cluster: Cluster) -> None:
     assert value(after, "scarf_job_seconds_count", kind="submap") >= status["submaps"]["done"]
     assert value(after, "scarf_job_seconds_sum") > 0
     assert value(after, "scarf_jobs_running") == 0  # idle now
+    assert value(after, "scarf_worker_up") == 1
     assert value(after, "process_resident_memory_bytes") > 50e6  # torch and the models are loaded
     assert value(after, "process_cpu_seconds_total") > 0
     info = build_info(after)
@@ -96,6 +99,21 @@ def test_worker_serves_its_job_and_process_metrics(cluster: Cluster) -> None:
     assert build_info(api_page) == info
     assert value(api_page, "process_resident_memory_bytes") > 0
     assert value(api_page, "scarf_submaps", state="done") == status["submaps"]["done"]
+
+    assert "scarf_worker_up" not in {n for n, _ in api_page}  # a worker's own health, not the API's
+
+    # the compose healthcheck's test, as the container runs it
+    check = f"curl -fsS {url} | grep -q '^scarf_worker_up 1'"
+    curl = shutil.which("curl") is not None
+    assert not curl or subprocess.run(["sh", "-c", check]).returncode == 0
+    cluster.stop_redis()  # the worker lives on but cannot consume: its healthcheck fails
+    assert value(scrape(url), "scarf_worker_up") == 0
+    assert not curl or subprocess.run(["sh", "-c", check]).returncode == 1
+    cluster.start_redis()
+    t_end = time.monotonic() + 30
+    while value(scrape(url), "scarf_worker_up") != 1:  # back once Redis is
+        assert time.monotonic() < t_end, worker.text()[-2000:]
+        time.sleep(0.5)
 
     cluster.close()  # SIGTERM: the worker stops its metrics server with the rest
     assert worker.popen.returncode == 0, worker.text()[-2000:]
