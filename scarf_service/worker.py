@@ -88,8 +88,4 @@ def run_worker(settings: Settings, kinds: set[str] | str | None = None, threads:
 
 def consuming(queue: RedisQueue) -> bool:
     """True while ``queue`` consumes: its Dramatiq consumer and worker threads are all alive and Redis answers."""
-    worker = getattr(queue, "_worker", None)  # the dramatiq.Worker that RedisQueue.start made; None once stopped
-    if worker is None:
-        return False
-    threads = [*worker.consumers.values(), *worker.workers]
-    return bool(threads) and all(t.is_alive() for t in threads) and queue.healthy()
+    return queue.consuming() and queue.healthy()

@@ -396,6 +396,15 @@ class RedisQueue(JobQueue):
             self._worker.stop(timeout=int(timeout * 1000))
             self._worker = None
 
+    def consuming(self) -> bool:
+        """True while this process consumes (``start`` ran, not stopped) and every Dramatiq consumer and worker
+        thread of it is alive."""
+        worker = self._worker
+        if worker is None:
+            return False
+        threads = [*worker.consumers.values(), *worker.workers]
+        return bool(threads) and all(t.is_alive() for t in threads)
+
     def join(self, timeout: float = 60.0) -> bool:
         """Wait until no job of any process is outstanding (queued or running)."""
         return wait_until(lambda: not any(self._out().values()), timeout, JOIN_POLL_S)
