@@ -100,22 +100,26 @@ def reconcile_map(repo: MapRepository, queue: JobQueue, tenant: str, map_id: str
         return counts
     config = MapConfig(**mrec.config)
     state = repo.get_state(tenant, map_id)
-    out = queue.outstanding(tenant, map_id)
+    in_work = any(s.state in ("pending", "processing") for s in state.submaps.values())
+    n_done = sum(1 for s in state.submaps.values() if s.state == "done")
+    map_behind = False  # the last map job left an older map version than the current one
+    if config.submap_scale_opt and n_done >= 2:
+        key = repo.map_applied_key(tenant, map_id)
+        applied = repo.storage.get_json(key) if repo.storage.exists(key) else {}
+        map_behind = applied.get("map_version") != state.map_version
+    # the queue is asked only about maps with something to check (an idle, settled map costs no queue call)
+    out = queue.outstanding(tenant, map_id) if in_work or map_behind else []
     for sid in stalled_submaps(state, out, stall_grace_s):
         job = submap_job(repo, tenant, map_id, sid)
         queue.enqueue(job)
         counts[job.kind] += 1
         counts["stalled"] += 1
-    if retry_transient:
+    if retry_transient and any(s.state == "failed" and s.failure == "transient" for s in state.submaps.values()):
         counts["retried"] += len(retry_failed(repo, queue, tenant, map_id, transient_only=True))
-    n_done = sum(1 for s in state.submaps.values() if s.state == "done")
     # only when nothing of the map is under way: a submap job in work enqueues its own map job when it ends
-    if config.submap_scale_opt and n_done >= 2 and not out and not counts:
-        key = repo.map_applied_key(tenant, map_id)
-        applied = repo.storage.get_json(key) if repo.storage.exists(key) else {}
-        if applied.get("map_version") != state.map_version:
-            queue.enqueue(new_job(MAP, tenant, map_id, MapPayload("all")))
-            counts[MAP] += 1
+    if map_behind and not out and not counts:
+        queue.enqueue(new_job(MAP, tenant, map_id, MapPayload("all")))
+        counts[MAP] += 1
     return counts
 
 
