@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Awaitable, Callable
 from typing import Any
 
 from fastapi import APIRouter, Depends, Path, Query, Request
@@ -99,27 +100,40 @@ async def _fused(svc: MapService, tenant: str, map_id: str, voxel_size: float, c
     return key, version, f'"{map_id}-v{version}-vox{voxel_size:g}-p{confidence_percentile:g}"'
 
 
+FusedResponder = Callable[[str, int, str], Awaitable[Response]]  # (storage key, map version, ETag) -> response
+
+
+async def _serve_fused(request: Request, svc: MapService, tenant: str, map_id: str, voxel_size: float,
+                       confidence_percentile: float, respond: FusedResponder) -> Response:
+    """The fused map's response from ``respond``, or 304 for a matching If-None-Match. When a newer version
+    replaced the cached file between assembling and reading it (``respond`` raises FileNotFoundError), the newer
+    one is taken (three tries)."""
+    for attempt in range(3):
+        key, version, etag = await _fused(svc, tenant, map_id, voxel_size, confidence_percentile)
+        if etag_matches(request.headers.get("if-none-match"), etag):
+            return Response(status_code=304, headers={"ETag": etag})
+        try:
+            return await respond(key, version, etag)
+        except FileNotFoundError:
+            if attempt == 2:
+                raise
+    raise AssertionError("unreachable")
+
+
 @router.get("/map.ply", responses=_PLY_DOC, response_class=Response, summary="The fused global map",
             operation_id="get_map_ply")
 async def map_ply(request: Request, map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
                   svc: MapService = Depends(get_service), voxel_size: float = voxel_size_query(),
                   confidence_percentile: float = percentile_query()) -> Response:
-    for attempt in range(3):
-        key, version, etag = await _fused(svc, tenant, map_id, voxel_size, confidence_percentile)
-        if etag_matches(request.headers.get("if-none-match"), etag):
-            return Response(status_code=304, headers={"ETag": etag})
+    async def body(key: str, version: int, etag: str) -> Response:
         path = svc.repo.storage.local_path(key)
-        try:
-            if path is None:  # a storage without local files
-                data = await run_in_threadpool(svc.repo.storage.get_bytes, key)
-                return bytes_download(request, data, etag, PLY, f"{map_id}-v{version}.ply")
-            f = await run_in_threadpool(open, path, "rb")  # held open: a newer version replacing it is not seen
-        except FileNotFoundError:
-            if attempt == 2:
-                raise
-            continue  # a newer version replaced this one between assembling and opening: take that one
+        if path is None:  # a storage without local files
+            data = await run_in_threadpool(svc.repo.storage.get_bytes, key)
+            return bytes_download(request, data, etag, PLY, f"{map_id}-v{version}.ply")
+        f = await run_in_threadpool(open, path, "rb")  # held open: a newer version replacing it is not seen
         return file_download(request, f, etag, PLY, f"{map_id}-v{version}.ply")
-    raise AssertionError("unreachable")
+
+    return await _serve_fused(request, svc, tenant, map_id, voxel_size, confidence_percentile, body)
 
 
 @router.head("/map.ply", responses=_HEAD_DOC, response_class=Response,
@@ -128,19 +142,12 @@ async def map_ply(request: Request, map_id: str = Depends(map_id_param), tenant:
 async def head_map_ply(request: Request, map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
                        svc: MapService = Depends(get_service), voxel_size: float = voxel_size_query(),
                        confidence_percentile: float = percentile_query()) -> Response:
-    for attempt in range(3):
-        key, version, etag = await _fused(svc, tenant, map_id, voxel_size, confidence_percentile)
-        if etag_matches(request.headers.get("if-none-match"), etag):
-            return Response(status_code=304, headers={"ETag": etag})
+    async def headers(key: str, version: int, etag: str) -> Response:
         path = svc.repo.storage.local_path(key)
-        try:
-            if path is None:
-                size = len(await run_in_threadpool(svc.repo.storage.get_bytes, key))
-            else:
-                size = (await run_in_threadpool(os.stat, path)).st_size
-        except FileNotFoundError:
-            if attempt == 2:
-                raise
-            continue
+        if path is None:
+            size = len(await run_in_threadpool(svc.repo.storage.get_bytes, key))
+        else:
+            size = (await run_in_threadpool(os.stat, path)).st_size
         return head_download(request, size, etag, PLY, f"{map_id}-v{version}.ply")
-    raise AssertionError("unreachable")
+
+    return await _serve_fused(request, svc, tenant, map_id, voxel_size, confidence_percentile, headers)
