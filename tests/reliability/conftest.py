@@ -7,15 +7,13 @@ from __future__ import annotations
 
 import os
 import subprocess
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
-import httpx
 import pytest
 
 from tests.conftest import LiveServer, free_port
-from tests.service.test_distributed_support import ROOT, scarf_cmd
+from tests.service.test_distributed_support import ROOT, scarf_cmd, wait_healthy
 
 
 def start_scarf_serve(data_dir: Path, log: Path, **settings: str) -> tuple[LiveServer, subprocess.Popen]:
@@ -28,17 +26,12 @@ def start_scarf_serve(data_dir: Path, log: Path, **settings: str) -> tuple[LiveS
         proc = subprocess.Popen([*scarf_cmd(), "serve", "--host", "127.0.0.1", "--port", str(port)], cwd=ROOT,
                                 env=env, stdout=f, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
-    t_end = time.monotonic() + 60
-    while True:
-        try:
-            if httpx.get(url + "/healthz", timeout=1).status_code == 200:
-                break
-        except httpx.HTTPError:
-            pass
-        if proc.poll() is not None or time.monotonic() > t_end:
-            proc.kill()
-            raise RuntimeError(f"scarf serve did not start:\n{log.read_text(errors='replace')[-3000:]}")
-        time.sleep(0.1)
+    try:
+        wait_healthy(url, lambda: proc.poll() is None,
+                     lambda: f"scarf serve did not start:\n{log.read_text(errors='replace')[-3000:]}")
+    except RuntimeError:
+        proc.kill()
+        raise
     return LiveServer(url=url, app=None, data_dir=data_dir, server=proc), proc
 
 

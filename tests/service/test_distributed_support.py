@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,6 +27,21 @@ SOURCE = "synthetic:room?frames=30&seed=1"
 
 def scarf_cmd() -> list[str]:
     return [str(SCARF)] if SCARF.exists() else [sys.executable, "-m", "scarf_service.cli"]
+
+
+def wait_healthy(url: str, alive: Callable[[], bool], failure: Callable[[], str], timeout: float = 60.0) -> None:
+    """Poll ``url``/healthz until it answers 200; RuntimeError(``failure()``) when the process dies first
+    (``alive()`` false) or ``timeout`` seconds pass."""
+    t_end = time.monotonic() + timeout
+    while True:
+        try:
+            if httpx.get(url + "/healthz", timeout=1).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        if not alive() or time.monotonic() > t_end:
+            raise RuntimeError(failure())
+        time.sleep(0.1)
 
 
 @dataclass
@@ -132,16 +148,7 @@ class Cluster:
         proc = self._spawn("api", ["serve", "--host", "127.0.0.1", "--port", str(port)], env)
         url = f"http://127.0.0.1:{port}"
         if wait:
-            t_end = time.monotonic() + 60
-            while True:
-                try:
-                    if httpx.get(url + "/healthz", timeout=1).status_code == 200:
-                        break
-                except httpx.HTTPError:
-                    pass
-                if not proc.alive() or time.monotonic() > t_end:
-                    raise RuntimeError(f"API did not start:\n{proc.text()[-3000:]}")
-                time.sleep(0.1)
+            wait_healthy(url, proc.alive, lambda: f"API did not start:\n{proc.text()[-3000:]}")
         return proc, url
 
     def start_worker(self, kinds: str | None = None, wait: bool = True) -> Proc:
