@@ -43,6 +43,17 @@ def dataset():  # type: ignore[no-untyped-def]
     return load_dataset(f"synthetic:room?frames={N}&seed=3&drift=0.03&depth=gfm")
 
 
+@pytest.fixture(scope="module")
+def err_truth(dataset, tmp_path_factory: pytest.TempPathFactory) -> float:  # type: ignore[no-untyped-def]
+    """Mean distance to the surface (m) of the map built with the true poses: the reference of both tests
+    below, mapped once for the module (the same frames, config and engine each time)."""
+    data = tmp_path_factory.mktemp("truth") / "data"
+    with embedded(load_settings(data_dir=data, redis_url=None, api_keys=None, api_keys_file=None)) as app:
+        frames = [dataset.frame(i) for i in range(N)]
+        truth = _map(app.service, [dataclasses.replace(f, T_world_cam=f.T_world_cam_gt) for f in frames], "truth")
+        return _map_error(app.service, truth, dataset.world)
+
+
 def _upload(svc: MapService, map_id: str, frame) -> None:  # type: ignore[no-untyped-def]
     import json
 
@@ -72,11 +83,9 @@ def _map(svc: MapService, frames, name: str) -> str:  # type: ignore[no-untyped-
     return rec.map_id
 
 
-def test_drifted_map_is_corrected_by_a_trajectory_update(service: MapService, dataset) -> None:  # type: ignore
+def test_drifted_map_is_corrected_by_a_trajectory_update(service: MapService, dataset,  # type: ignore
+                                                          err_truth: float) -> None:
     frames = [dataset.frame(i) for i in range(N)]
-    truth = _map(service, [dataclasses.replace(f, T_world_cam=f.T_world_cam_gt) for f in frames], "truth")
-    err_truth = _map_error(service, truth, dataset.world)
-
     drifted = _map(service, frames, "drifted")
     err_drifted = _map_error(service, drifted, dataset.world)
     update = TrajectoryUpdate(poses=[_pose(f.keyframe_id, f.T_world_cam_gt) for f in frames],
@@ -97,7 +106,8 @@ def test_drifted_map_is_corrected_by_a_trajectory_update(service: MapService, da
     np.testing.assert_allclose(traj[frames[30].keyframe_id], frames[30].T_world_cam_gt, atol=1e-6)
 
 
-def test_two_sessions_merged_by_an_update_form_one_map(service: MapService, dataset) -> None:  # type: ignore
+def test_two_sessions_merged_by_an_update_form_one_map(service: MapService, dataset,  # type: ignore
+                                                       err_truth: float) -> None:
     frames = [dataset.frame(i) for i in range(N)]
     c, s = np.cos(0.5), np.sin(0.5)
     G = make_pose(np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]), np.array([1.5, 0.0, -2.0]))  # session b's frame
@@ -118,8 +128,6 @@ def test_two_sessions_merged_by_an_update_form_one_map(service: MapService, data
     service.update_trajectory("default", map_id, update)
     err_merged = _map_error(service, map_id, dataset.world)
 
-    truth = _map(service, [dataclasses.replace(f, T_world_cam=f.T_world_cam_gt) for f in frames], "truth")
-    err_truth = _map_error(service, truth, dataset.world)
     assert err_apart > 3 * err_truth
     assert err_merged <= 1.10 * err_truth
     state = service.repo.get_state("default", map_id)
