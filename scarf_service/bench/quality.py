@@ -134,6 +134,20 @@ class MapRun:
                 acc.setdefault(k, []).append(float(v))
         return {k: float(np.mean(v)) for k, v in acc.items()}
 
+    def feature_use(self) -> dict[str, float]:
+        """Mean keyframes per submap whose features were extracted / reused (the records' ``features``)."""
+        use = [(s.get("diagnostics") or {}).get("features") or {} for s in self.submaps]
+        return {k: float(np.mean([u.get(k, 0) for u in use])) if use else 0.0 for k in ("extracted", "reused")}
+
+    def stage_cpu_seconds(self) -> dict[str, float]:
+        """Mean CPU seconds of the building thread per submap of every timed stage (the records'
+        ``diagnostics.cpu_seconds``; ``time.thread_time``)."""
+        acc: dict[str, list[float]] = {}
+        for s in self.submaps:
+            for k, v in ((s.get("diagnostics") or {}).get("cpu_seconds") or {}).items():
+                acc.setdefault(k, []).append(float(v))
+        return {k: float(np.mean(v)) for k, v in acc.items()}
+
 
 def _npy(a: np.ndarray) -> bytes:
     buf = io.BytesIO()
@@ -141,10 +155,12 @@ def _npy(a: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def map_frames(frames: list[FrameRecord], work: Path, config: dict, *, name: str = "bench") -> MapRun:
+def map_frames(frames: list[FrameRecord], work: Path, config: dict, *, name: str = "bench",
+               workers: int | None = None) -> MapRun:
     """Upload ``frames`` in order through ``MapService.add_keyframe`` (JPEG image; depth in metres and
     confidence as float32 .npy parts when the frame has them), flush, wait for every job, read the submaps
-    back (world frame). ``work``: a fresh folder for the data directory. Same job code as ``scarf serve``."""
+    back (world frame). ``work``: a fresh folder for the data directory. Same job code as ``scarf serve``.
+    ``workers``: embedded worker threads (None: the settings' default)."""
     from scarf_service.client import keyframe_parts
     from scarf_service.compose import embedded
     from scarf_service.config import load_settings
@@ -152,7 +168,8 @@ def map_frames(frames: list[FrameRecord], work: Path, config: dict, *, name: str
     from scarf_service.schemas import KeyframeMeta
 
     work.mkdir(parents=True, exist_ok=True)
-    settings = load_settings(data_dir=work / "data", redis_url=None, api_keys=None, api_keys_file=None)
+    extra = {} if workers is None else {"embedded_workers": workers}
+    settings = load_settings(data_dir=work / "data", redis_url=None, api_keys=None, api_keys_file=None, **extra)
     t0 = time.perf_counter()
     index = {f.keyframe_id: k for k, f in enumerate(frames)}
     with embedded(settings) as app:

@@ -115,10 +115,12 @@ def map_benches(assembly_points: int, repeats: int) -> dict:
 
 
 # -- the paper's runtime table from real runs -----------------------------------------------------------------
-def real_run_breakdown(frames: int, resolution: int, with_mvs: bool) -> dict:
+def real_run_breakdown(frames: int, resolution: int, with_mvs: bool, workers: int | None = None) -> dict:
     """Map the first ``frames`` of 7-Scenes (every 6th frame of the 10 Hz subset, 0.6 s apart; every frame a
     keyframe, batch 6) at ``resolution`` through the service's job code with uploaded Kinect depth and, with
-    ``with_mvs``, with MVS depth: mean seconds per submap of each stage (wall clock, this shared machine)."""
+    ``with_mvs``, with MVS depth: mean seconds per submap of each stage (wall clock, this shared machine; and the
+    building thread's CPU seconds), and the feature extractions per submap. ``workers``: embedded worker threads
+    (None: the settings' default)."""
     import dataclasses
 
     from scarf_service.bench.quality import map_frames
@@ -135,15 +137,108 @@ def real_run_breakdown(frames: int, resolution: int, with_mvs: bool) -> dict:
     out: dict = {"source": source, "frames": len(fr), "resolution": resolution}
     cfg = {"batch_size": 6, "keyframe_selection": "all", "processing_resolution": resolution}
     with tempfile.TemporaryDirectory() as d:
-        run = map_frames(fr, Path(d) / "uploaded", {**cfg, "depth_source": "uploaded"}, name="runtime uploaded")
-        out["uploaded"] = {"submaps": len(run.submaps), "stage_seconds": run.stage_seconds(), "wall_s": run.seconds}
+        run = map_frames(fr, Path(d) / "uploaded", {**cfg, "depth_source": "uploaded"}, name="runtime uploaded",
+                         workers=workers)
+        out["uploaded"] = {"submaps": len(run.submaps), "stage_seconds": run.stage_seconds(),
+                           "stage_cpu_seconds": run.stage_cpu_seconds(), "wall_s": run.seconds,
+                           "features": run.feature_use()}
         _log(f"real run uploaded: {out['uploaded']}")
         if with_mvs:
             nd = [dataclasses.replace(f, depth=None) for f in fr]
-            run = map_frames(nd, Path(d) / "mvs", {**cfg, "depth_source": "mvs"}, name="runtime mvs")
+            run = map_frames(nd, Path(d) / "mvs", {**cfg, "depth_source": "mvs"}, name="runtime mvs", workers=workers)
             out["mvs"] = {"submaps": len(run.submaps), "stage_seconds": run.stage_seconds(), "wall_s": run.seconds}
             _log(f"real run mvs: {out['mvs']}")
     return out
+
+
+# -- issue 12: the cost of one submap on one core ------------------------------------------------------------
+#: the stages of a submap that are not depth inference (their sum is the issue-12 cost target, <= 0.45 s)
+NON_DEPTH_STAGES = ("prepare", "filter", "matching", "frame_opt", "depth_correction", "fusion")
+
+
+def _submap_cost_here(frames: int, resolution: int) -> dict:
+    """What ``submap_cost`` measures, in this process (one thread: see there)."""
+    import cv2
+
+    from scarf_service.bench.fusion_bench import make_submap
+    from scarf_service.engine.consistency import dense_correspondences
+    from scarf_service.engine.depth_correction import fit_depth_correction
+    from scarf_service.engine.fusion import fuse_frames
+    from scarf_service.process import tune_allocator
+
+    out: dict = {"allocator_tuned": tune_allocator(), "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+                 "load_avg_start": os.getloadavg()}
+    cv2.setNumThreads(1)
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:
+        pass
+    out["real_run"] = real_run_breakdown(frames, resolution, with_mvs=False, workers=1)
+    sub = make_submap()  # the fusion benchmark's 6-frame 504x378 submap (analytic room, exact poses)
+    args = sub.arrays()
+    n = len(sub.depth)
+    pairs = [(i, j) for i in range(n) for j in range(max(0, i - 5), i)]
+
+    def cpu_ms(fn: Any, repeats: int) -> dict[str, float]:
+        fn()
+        ts = []
+        for _ in range(repeats):
+            c0 = time.thread_time()
+            fn()
+            ts.append(time.thread_time() - c0)
+        return {"cpu_median_ms": 1e3 * float(np.median(ts)), "cpu_min_ms": 1e3 * float(np.min(ts)),
+                "repeats": repeats}
+
+    out["fusion"] = cpu_ms(lambda: fuse_frames(*args), 9)
+    out["dense_all_pairs"] = {"pairs": len(pairs), **cpu_ms(
+        lambda: dense_correspondences(sub.depth, sub.valid, sub.K, sub.T_world_cam, pairs), 5)}
+    out["depth_correction_tilt"] = cpu_ms(
+        lambda: fit_depth_correction(sub.depth, sub.valid, sub.K, sub.T_world_cam, "tilt"), 3)
+    out["load_avg_end"] = os.getloadavg()
+    return out
+
+
+def submap_cost(frames: int = 31, resolution: int = 504) -> dict:
+    """Issue 12's cost: the real-run breakdown (``real_run_breakdown``, uploaded depth, one embedded worker)
+    with each stage's CPU seconds of the building thread (``time.thread_time``) per 6-frame submap and the
+    feature extractions, plus fusion, the dense geometric correspondences of all 15 pairs and the tilt depth
+    correction of one 6-frame 504x378 submap (CPU ms). Runs in a child process on one core
+    (``ONE_CORE_ENV``, one OpenCV / torch thread) with the allocator every ``scarf`` command sets."""
+    if os.environ.get("OMP_NUM_THREADS") == "1":
+        return _submap_cost_here(frames, resolution)
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "cost.json"
+        subprocess.run([sys.executable, "-m", "scarf_service.bench.runtime", "--cost-only", str(path),
+                        "--frames", str(frames), "--resolution", str(resolution), "--quiet"],
+                       env={**os.environ, **ONE_CORE_ENV, "NUMPY_MADVISE_HUGEPAGE": "0"}, check=True)
+        return dict(json.loads(path.read_text()))
+
+
+def cost_markdown(cost: dict) -> str:
+    """The issue-12 cost table: per stage mean wall / thread-CPU seconds per submap, features extracted."""
+    rr = cost["real_run"]
+    up = rr["uploaded"]
+    wall, cpu = up["stage_seconds"], up.get("stage_cpu_seconds", {})
+    L = [f"**Cost per 6-frame submap, one thread** ({rr['source']}, {rr['frames']} frames, {up['submaps']} "
+         f"submaps, processing resolution {rr['resolution']}, uploaded depth; allocator tuned: "
+         f"{cost['allocator_tuned']})", "", "| stage | wall s | CPU s (thread) |", "|---|---|---|"]
+    for k in (*NON_DEPTH_STAGES, "features", "dense_correspondences"):
+        if k in wall or k in cpu:
+            L.append(f"| {k} | {wall.get(k, 0.0):.3f} | {cpu.get(k, 0.0):.3f} |")
+    tw = sum(wall.get(k, 0.0) for k in NON_DEPTH_STAGES)
+    tc = sum(cpu.get(k, 0.0) for k in NON_DEPTH_STAGES)
+    L.append(f"| non-depth total | {tw:.3f} | {tc:.3f} |")
+    fe = up.get("features")
+    if fe and (fe["extracted"] or fe["reused"]):
+        L.append(f"\nFeature extractions per submap: {fe['extracted']:.2f} extracted, {fe['reused']:.2f} reused.")
+    L.append(f"\nOne 6-frame 504x378 submap (CPU ms, median): fusion {cost['fusion']['cpu_median_ms']:.1f}, dense "
+             f"correspondences of all {cost['dense_all_pairs']['pairs']} pairs "
+             f"{cost['dense_all_pairs']['cpu_median_ms']:.1f}, depth correction (tilt) "
+             f"{cost['depth_correction_tilt']['cpu_median_ms']:.1f}. Load average "
+             f"{cost['load_avg_start'][0]:.1f} at the start, {cost['load_avg_end'][0]:.1f} at the end.")
+    return "\n".join(L) + "\n"
 
 
 # -- issue 5: server memory -----------------------------------------------------------------------------------
@@ -245,6 +340,8 @@ def bench_runtime(size: str = "default", out: Path | None = None) -> dict:
     res["map"] = map_benches(p["assembly_points"], p["submap_opt_repeats"])
     _log("real-run breakdown")
     res["real_run"] = real_run_breakdown(p["real_frames"], p["real_resolution"], p["real_mvs"])
+    _log("cost per submap (one core)")
+    res["cost"] = submap_cost(p["real_frames"], p["real_resolution"])
     _log("server memory")
     res["server_memory"] = server_memory(p["server_points"])
     res["load_avg_end"] = os.getloadavg()
@@ -328,6 +425,8 @@ def markdown(res: dict) -> str:
           f"| submap opt | 0.12 | {so['window3_wall_s']:.3f} |"]
     rest = sum(up.get(k, 0.0) for k in ("matching", "frame_opt", "fusion", "prepare", "filter")) + so["window3_wall_s"]
     L.append("| total | 1.5 | " + ", ".join(f"with {k}: {v + rest:.2f}" for k, v in depth_alt.items()) + " |")
+    if "cost" in res:
+        L += ["", cost_markdown(res["cost"])]
     L.append(f"\nLoad average {res['load_avg_start'][0]:.1f} at the start, {res['load_avg_end'][0]:.1f} at the end; "
              f"{res['seconds']:.0f} s in all.")
     return "\n".join(L) + "\n"
@@ -339,7 +438,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--size", choices=sorted(SIZES), default="default")
     ap.add_argument("--out", help="folder for runtime.json / runtime.md")
+    ap.add_argument("--cost-only", help="run only the issue-12 cost part (one core) and write its JSON here")
+    ap.add_argument("--frames", type=int, default=31, help="frames of the cost part's real run")
+    ap.add_argument("--resolution", type=int, default=504, help="processing resolution of the cost part")
+    ap.add_argument("--quiet", action="store_true", help="write the JSON only (the parent prints the table)")
     args = ap.parse_args(argv)
+    if args.cost_only:
+        cost = submap_cost(args.frames, args.resolution)
+        Path(args.cost_only).write_text(json.dumps(cost, default=float))
+        if not args.quiet:
+            print(cost_markdown(cost))
+        return 0
     if args.stages_only:
         Path(args.stages_only).write_text(json.dumps(_stage_benches_here(args.repeats), default=float))
         return 0

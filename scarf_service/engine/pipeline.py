@@ -57,17 +57,20 @@ class PreparedBatch:
 
 @dataclass
 class StageTimer:
-    """Wall-clock seconds per named stage."""
+    """Wall-clock seconds (``timings``) and CPU seconds of the calling thread (``cpu``, ``time.thread_time``:
+    what one core spent, whatever else the machine runs) per named stage."""
 
     timings: dict[str, float] = field(default_factory=dict)
+    cpu: dict[str, float] = field(default_factory=dict)
 
     @contextmanager
     def stage(self, name: str):  # type: ignore[no-untyped-def]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         try:
             yield
         finally:
             self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
+            self.cpu[name] = self.cpu.get(name, 0.0) + time.thread_time() - c0
 
 
 def prepare_batch(frames: Sequence[Frame], processing_resolution: int) -> PreparedBatch:
@@ -133,20 +136,25 @@ def scene_range_limit(d_max: float | None, depth: np.ndarray, config: MapConfig)
 
 
 def dense_pair_matches(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, config: MapConfig,
-                       pairs: list[tuple[int, int]]) -> list[PairMatches]:
+                       pairs: list[tuple[int, int]], timer: StageTimer | None = None) -> list[PairMatches]:
     """Dense geometric correspondences (``engine.consistency.dense_correspondences``) of ``pairs`` as
-    ``PairMatches`` of kind "dense"."""
-    return [PairMatches(i=i, j=j, uv_i=uv_i.astype(np.float32), uv_j=uv_j.astype(np.float32), kind="dense")
-            for i, j, uv_i, uv_j in dense_correspondences(depth, valid, batch.K, batch.T_world_cam, pairs,
-                                                          max_per_pair=config.dense_per_pair)]
+    ``PairMatches`` of kind "dense". With ``timer``, their cost also goes to its "dense_correspondences" stage
+    (part of the "matching" and "frame_opt" stages that call this)."""
+    if timer is None:
+        timer = StageTimer()
+    with timer.stage("dense_correspondences"):
+        return [PairMatches(i=i, j=j, uv_i=uv_i.astype(np.float32), uv_j=uv_j.astype(np.float32), kind="dense")
+                for i, j, uv_i, uv_j in dense_correspondences(depth, valid, batch.K, batch.T_world_cam, pairs,
+                                                              max_per_pair=config.dense_per_pair)]
 
 
 def match_batch(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, matcher: Matcher | None,
-                config: MapConfig) -> tuple[list[PairMatches], dict]:
+                config: MapConfig, timer: StageTimer | None = None) -> tuple[list[PairMatches], dict]:
     """Pairs by frustum overlap; per pair the feature matches (``matcher``; pose-aware verification) and, with
     ``config.dense_correspondences``, geometric correspondences from the depth itself (frame i's depth
     transferred into frame j: no texture needed). -> matches per pair (sparse and dense pairs listed apart),
-    counts."""
+    counts. ``timer``: gets the sub-stages "features" (extraction) and "dense_correspondences"."""
+    timer = timer or StageTimer()
     _, h, w = depth.shape
     masked = np.where(valid, depth, 0.0)
     med = np.array([float(np.median(d[d > 0])) if np.any(d > 0) else 0.0 for d in masked])
@@ -162,7 +170,8 @@ def match_batch(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, matc
     stats["pairs"] = len(pairs)
     sparse_count = dict.fromkeys(pairs, 0)
     if matcher is not None:
-        feats = [matcher.extract(img) for img in batch.images]
+        with timer.stage("features"):
+            feats = [matcher.extract(img) for img in batch.images]
         for i, j in pairs:
             m = matcher.match(feats[i], feats[j])
             stats["raw"] += len(m)
@@ -183,7 +192,7 @@ def match_batch(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, matc
         for (i, j), c in sparse_count.items():
             per_frame[[i, j]] += c
         weak = [(i, j) for i, j in pairs if min(per_frame[i], per_frame[j]) < config.dense_min_sparse]
-        dense = dense_pair_matches(batch, depth, valid, config, weak)
+        dense = dense_pair_matches(batch, depth, valid, config, weak, timer)
         out += dense
         stats["dense"] = sum(len(p.uv_i) for p in dense)
         stats["dense_pairs"] = len(dense)
@@ -205,6 +214,7 @@ def submap_summary(sm: Submap) -> dict:
         "d_max": d.get("d_max"), "confidence_filter": flt.get("mode"),
         "confidence_threshold": flt.get("threshold"), "confidence_cut_share": flt.get("cut_share"),
         "fused_fraction": (d.get("fusion") or {}).get("fused_fraction"),
+        "cpu_seconds": {k: round(v, 4) for k, v in (d.get("cpu_seconds") or {}).items()},
         "depth_correction": _correction_summary(d.get("depth_correction")),
     }
 
@@ -277,7 +287,7 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
     scales = np.ones(n)
     if config.frame_scale_opt and (matcher is not None or config.dense_correspondences):
         with timer.stage("matching"):
-            pair_matches, mstats = match_batch(batch, depth, valid_match, matcher, config)
+            pair_matches, mstats = match_batch(batch, depth, valid_match, matcher, config, timer)
         diagnostics["matching"] = mstats
         with timer.stage("frame_opt"):
             # The depth backends all deliver metric depth (uploaded sensor depth, MVS on the SLAM poses, DA3
@@ -302,7 +312,7 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
                 previous = res.scales
                 rescaled = depth * previous[:, None, None].astype(np.float32)
                 dense_pairs = [(p.i, p.j) for p in pair_matches if p.kind == "dense"]
-                pair_matches = sparse + dense_pair_matches(batch, rescaled, valid_match, config, dense_pairs)
+                pair_matches = sparse + dense_pair_matches(batch, rescaled, valid_match, config, dense_pairs, timer)
                 res = solve(pair_matches)
                 if np.max(np.abs(np.log(res.scales / previous))) < DENSE_SETTLED_LOG:
                     break
@@ -337,6 +347,7 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
                             enabled=config.point_fusion)
     diagnostics["fusion"] = {"n_input": fused.n_input, "n_points": len(fused.points),
                              "fused_fraction": fused.fused_fraction}
+    diagnostics["cpu_seconds"] = dict(timer.cpu)
     anchor = n // 2
     T_world_anchor = batch.T_world_cam[anchor]
     points = transform_points(invert_pose(T_world_anchor), fused.points.astype(np.float64)).astype(np.float32)
