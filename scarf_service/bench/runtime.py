@@ -42,6 +42,9 @@ SIZES: dict[str, dict[str, Any]] = {
                 "real_mvs": False, "server_points": 10_000_000},
 }
 ONE_CORE_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+#: glibc's allocator as every ``scarf`` command sets it (``scarf_service.process.tune_allocator``: 128 KiB mmap
+#: threshold, 2 arenas), through glibc's environment variables: a child process measures what a worker does
+SCARF_ALLOCATOR_ENV = {"MALLOC_MMAP_THRESHOLD_": str(128 * 1024), "MALLOC_ARENA_MAX": "2"}
 #: Points per submap of the server-memory map: a fused 6-frame 504x378 submap (bench.fusion_bench: ~370 k).
 SERVER_POINTS_PER_SUBMAP = 370_000
 
@@ -164,9 +167,9 @@ def _submap_cost_here(frames: int, resolution: int) -> dict:
     from scarf_service.engine.consistency import dense_correspondences
     from scarf_service.engine.depth_correction import fit_depth_correction
     from scarf_service.engine.fusion import fuse_frames
-    from scarf_service.process import tune_allocator
 
-    out: dict = {"allocator_tuned": tune_allocator(), "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+    tuned = all(os.environ.get(k) == v for k, v in SCARF_ALLOCATOR_ENV.items())
+    out: dict = {"allocator_tuned": tuned, "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
                  "load_avg_start": os.getloadavg()}
     cv2.setNumThreads(1)
     try:
@@ -205,14 +208,16 @@ def submap_cost(frames: int = 31, resolution: int = 504) -> dict:
     with each stage's CPU seconds of the building thread (``time.thread_time``) per 6-frame submap and the
     feature extractions, plus fusion, the dense geometric correspondences of all 15 pairs and the tilt depth
     correction of one 6-frame 504x378 submap (CPU ms). Runs in a child process on one core
-    (``ONE_CORE_ENV``, one OpenCV / torch thread) with the allocator every ``scarf`` command sets."""
+    (``ONE_CORE_ENV``, one OpenCV / torch thread) with the allocator every ``scarf`` command sets
+    (``SCARF_ALLOCATOR_ENV``)."""
     if os.environ.get("OMP_NUM_THREADS") == "1":
         return _submap_cost_here(frames, resolution)
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "cost.json"
         subprocess.run([sys.executable, "-m", "scarf_service.bench.runtime", "--cost-only", str(path),
                         "--frames", str(frames), "--resolution", str(resolution), "--quiet"],
-                       env={**os.environ, **ONE_CORE_ENV, "NUMPY_MADVISE_HUGEPAGE": "0"}, check=True)
+                       env={**os.environ, **ONE_CORE_ENV, **SCARF_ALLOCATOR_ENV, "NUMPY_MADVISE_HUGEPAGE": "0"},
+                       check=True)
         return dict(json.loads(path.read_text()))
 
 
