@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from scarf_service.engine.matching.base import Matcher, Matches
+from scarf_service.engine.matching.base import Features, Matcher, Matches
 from scarf_service.engine.matching.verify import verify_matches
 from scarf_service.engine.submap_scale import SubmapLink
 from scarf_service.engine.types import Submap
@@ -57,7 +57,8 @@ def _frame_index(sub: Submap, idx: int, name: str) -> int:
 def loop_link(sub_a: Submap, frame_idx_a: int, sub_b: Submap, frame_idx_b: int, image_a: np.ndarray,
               image_b: np.ndarray, T_world_a: np.ndarray, T_world_b: np.ndarray, matcher: Matcher, *,
               min_inliers: int = MIN_LOOP_INLIERS, epipolar_px: float = 2.0, use_depth: bool = True,
-              scale_a: float | None = None, scale_b: float | None = None) -> tuple[SubmapLink | None, str]:
+              scale_a: float | None = None, scale_b: float | None = None, features_a: Features | None = None,
+              features_b: Features | None = None) -> tuple[SubmapLink | None, str]:
     """A loop edge between the submaps holding the two loop-closure frames, or (None, why).
 
     sub_a / frame_idx_a: the submap and the frame's index in it (likewise b). image_a, image_b: the
@@ -67,7 +68,8 @@ def loop_link(sub_a: Submap, frame_idx_a: int, sub_b: Submap, frame_idx_b: int, 
     ``epipolar_px`` pixels; with ``use_depth``, also the submaps' depth of those frames times their
     scale (default: the submaps' stored scales), within verify_matches' tolerance). Each verified match
     gives the point its pixel produced in each submap; pairs are deduplicated. At least ``min_inliers``
-    are needed.
+    are needed. features_a / features_b: the frames' features already extracted from ``image_a`` / ``image_b``
+    (``engine.features``: a keyframe's stored features); None: extracted here.
     """
     if min_inliers < 1:
         raise InvalidInputError(f"min_inliers must be >= 1, got {min_inliers}")
@@ -80,8 +82,8 @@ def loop_link(sub_a: Submap, frame_idx_a: int, sub_b: Submap, frame_idx_b: int, 
     K_a = np.asarray(sub_a.K[ia], np.float64)
     K_b = np.asarray(sub_b.K[ib], np.float64)
 
-    fa = matcher.extract(image_a)
-    fb = matcher.extract(image_b)
+    fa = matcher.extract(image_a) if features_a is None else features_a
+    fb = matcher.extract(image_b) if features_b is None else features_b
     m = matcher.match(fa, fb)
     n_raw = len(m)
     if n_raw < min_inliers:

@@ -7,6 +7,7 @@ import time
 from collections.abc import Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -14,6 +15,7 @@ from scarf_service.engine.config import MapConfig
 from scarf_service.engine.consistency import dense_correspondences
 from scarf_service.engine.depth.base import DepthModel, DepthPrediction
 from scarf_service.engine.depth_correction import DepthCorrection, fit_depth_correction
+from scarf_service.engine.features import FeatureCache, frame_features
 from scarf_service.engine.filtering import filter_depth
 from scarf_service.engine.frame_scale import FrameScaleOptions, FrameScaleResult, PairMatches, optimize_frame_scales
 from scarf_service.engine.fusion import fuse_frames
@@ -71,6 +73,15 @@ class StageTimer:
         finally:
             self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
             self.cpu[name] = self.cpu.get(name, 0.0) + time.thread_time() - c0
+
+
+def feature_grid(frames: Sequence[Frame], config: MapConfig) -> tuple[int, int]:
+    """The processing grid ``(w, h)`` pixels that ``prepare_batch`` resizes ``frames`` to (the first frame's
+    size at ``config.processing_resolution``): the grid their features are extracted at."""
+    if not frames:
+        raise InvalidInputError("no frames")
+    H0, W0 = frames[0].image.shape[:2]
+    return processing_size(W0, H0, config.processing_resolution)
 
 
 def prepare_batch(frames: Sequence[Frame], processing_resolution: int) -> PreparedBatch:
@@ -149,16 +160,19 @@ def dense_pair_matches(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarra
 
 
 def match_batch(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, matcher: Matcher | None,
-                config: MapConfig, timer: StageTimer | None = None) -> tuple[list[PairMatches], dict]:
+                config: MapConfig, features: FeatureCache | None = None, timer: StageTimer | None = None
+                ) -> tuple[list[PairMatches], dict]:
     """Pairs by frustum overlap; per pair the feature matches (``matcher``; pose-aware verification) and, with
     ``config.dense_correspondences``, geometric correspondences from the depth itself (frame i's depth
-    transferred into frame j: no texture needed). -> matches per pair (sparse and dense pairs listed apart),
-    counts. ``timer``: gets the sub-stages "features" (extraction) and "dense_correspondences"."""
+    transferred into frame j: no texture needed). ``features``: keyframe id -> features at this batch's grid
+    (``engine.features``), reused where present and filled where extracted. -> matches per pair (sparse and
+    dense pairs listed apart), counts (``features``: how many frames were extracted / reused). ``timer``: gets
+    the sub-stages "features" (extraction) and "dense_correspondences"."""
     timer = timer or StageTimer()
     _, h, w = depth.shape
     masked = np.where(valid, depth, 0.0)
     med = np.array([float(np.median(d[d > 0])) if np.any(d > 0) else 0.0 for d in masked])
-    stats = {"pairs": 0, "raw": 0, "verified": 0, "dense": 0}
+    stats: dict[str, Any] = {"pairs": 0, "raw": 0, "verified": 0, "dense": 0}
     has_depth = med > 0
     if has_depth.sum() < 2:
         return [], stats
@@ -171,7 +185,8 @@ def match_batch(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, matc
     sparse_count = dict.fromkeys(pairs, 0)
     if matcher is not None:
         with timer.stage("features"):
-            feats = [matcher.extract(img) for img in batch.images]
+            feats, use = frame_features(batch.keyframe_ids, batch.images, matcher, features)
+        stats["features"] = use.summary()
         for i, j in pairs:
             m = matcher.match(feats[i], feats[j])
             stats["raw"] += len(m)
@@ -215,6 +230,7 @@ def submap_summary(sm: Submap) -> dict:
         "confidence_threshold": flt.get("threshold"), "confidence_cut_share": flt.get("cut_share"),
         "fused_fraction": (d.get("fusion") or {}).get("fused_fraction"),
         "cpu_seconds": {k: round(v, 4) for k, v in (d.get("cpu_seconds") or {}).items()},
+        "features": (d.get("matching") or {}).get("features"),
         "depth_correction": _correction_summary(d.get("depth_correction")),
     }
 
@@ -253,9 +269,11 @@ def apply_depth_correction(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, 
 
 def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, depth_model: DepthModel | None,
                  matcher: Matcher | None, *, d_max: float | None = None,
-                 prediction: DepthPrediction | None = None) -> Submap:
+                 prediction: DepthPrediction | None = None, features: FeatureCache | None = None) -> Submap:
     """Method steps 3-7 for one batch. ``prediction`` skips depth inference (it ran as its own job, or it is
-    a submap's stored depth); without one, ``depth_model`` is required.
+    a submap's stored depth); without one, ``depth_model`` is required. ``features``: keyframe id -> its
+    features at the processing grid (``engine.features.feature_signature`` of ``matcher`` and that grid);
+    frames found there are not extracted again, the others are extracted and added to it.
 
     Returns a Submap whose points are in the anchor (middle) keyframe's camera frame.
     """
@@ -287,7 +305,7 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
     scales = np.ones(n)
     if config.frame_scale_opt and (matcher is not None or config.dense_correspondences):
         with timer.stage("matching"):
-            pair_matches, mstats = match_batch(batch, depth, valid_match, matcher, config, timer)
+            pair_matches, mstats = match_batch(batch, depth, valid_match, matcher, config, features, timer)
         diagnostics["matching"] = mstats
         with timer.stage("frame_opt"):
             # The depth backends all deliver metric depth (uploaded sensor depth, MVS on the SLAM poses, DA3

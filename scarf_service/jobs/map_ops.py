@@ -13,8 +13,10 @@ from collections.abc import Callable
 from typing import Any
 
 from scarf_service.engine.config import MapConfig
+from scarf_service.engine.features import feature_signature, frame_features
 from scarf_service.engine.loops import loop_link
 from scarf_service.engine.matching.base import Matcher
+from scarf_service.engine.resize import resize_image
 from scarf_service.engine.submap_scale import (
     SubmapLink,
     WindowKind,
@@ -24,6 +26,7 @@ from scarf_service.engine.submap_scale import (
     window_ids,
 )
 from scarf_service.engine.types import Submap
+from scarf_service.jobs.features import KeyframeFeatures
 from scarf_service.jobs.reads import MapReader, PoseOverrides
 from scarf_service.storage.records import LoopState, MapState
 from scarf_service.storage.repository import MapRepository
@@ -51,8 +54,10 @@ def _submap_of(state: MapState, keyframe_id: str) -> tuple[str, int] | None:
 
 def _resolve_loops(repo: MapRepository, reader: MapReader, matcher_for: MatcherFactory, tenant: str, map_id: str,
                    state: MapState, subs: dict[str, Submap], overrides: PoseOverrides,
-                   config: MapConfig) -> list[LoopOutcome]:
-    """Turn pending loop-closure pairs into stored loop links. Returns (index, state, link key, reason)."""
+                   config: MapConfig, features: KeyframeFeatures | None = None) -> list[LoopOutcome]:
+    """Turn pending loop-closure pairs into stored loop links. Returns (index, state, link key, reason).
+    The two frames are matched at their submaps' processing grid, with the features their submaps' builds
+    extracted (``features``; extracted and kept there when missing)."""
     out: list[LoopOutcome] = []
     pending = [(i, lc) for i, lc in enumerate(state.loop_closures) if lc.state == "pending"]
     if not pending:
@@ -71,9 +76,21 @@ def _resolve_loops(repo: MapRepository, reader: MapReader, matcher_for: MatcherF
         rec_b = repo.get_keyframe(tenant, map_id, lc.b)
         fr_a = reader.load_frame(tenant, map_id, rec_a, overrides)
         fr_b = reader.load_frame(tenant, map_id, rec_b, overrides)
-        link, why = loop_link(subs[sa], ia, subs[sb], ib, fr_a.image, fr_b.image, fr_a.T_world_cam,
+        feats = []
+        for kf, fr, sub in ((lc.a, fr_a, subs[sa]), (lc.b, fr_b, subs[sb])):
+            h, w = sub.pixel_index.shape[1:]
+            image = resize_image(fr.image, (w, h))
+            sig = feature_signature(matcher, (w, h))
+            cache = features.load(tenant, map_id, [kf], sig) if features is not None else {}
+            known = dict(cache)
+            (f,), _ = frame_features([kf], image[None], matcher, cache)
+            if features is not None:
+                features.save(tenant, map_id, cache, sig, skip=list(known))
+            feats.append((image, f))
+        (img_a, f_a), (img_b, f_b) = feats
+        link, why = loop_link(subs[sa], ia, subs[sb], ib, img_a, img_b, fr_a.T_world_cam,
                               fr_b.T_world_cam, matcher, scale_a=state.submaps[sa].scale,
-                              scale_b=state.submaps[sb].scale)
+                              scale_b=state.submaps[sb].scale, features_a=f_a, features_b=f_b)
         if link is None:
             out.append((i, "rejected", None, why))
             continue
@@ -84,7 +101,7 @@ def _resolve_loops(repo: MapRepository, reader: MapReader, matcher_for: MatcherF
 
 
 def optimize_map(repo: MapRepository, reader: MapReader, matcher_for: MatcherFactory, tenant: str, map_id: str,
-                 window: WindowKind) -> dict[str, Any]:
+                 window: WindowKind, features: KeyframeFeatures | None = None) -> dict[str, Any]:
     """One map job: resolve pending loop closures, then optimize the submap scales of ``window``
     ("latest3" | "latest10" | "all") with overlap links along each session's chain plus all loop links.
     Returns the summary published as the ``map`` event."""
@@ -94,7 +111,7 @@ def optimize_map(repo: MapRepository, reader: MapReader, matcher_for: MatcherFac
         overrides = repo.get_pose_overrides(tenant, map_id)
         done = [s for s in state.submap_order if state.submaps[s].state == "done"]
         subs = {s: reader.submap(tenant, map_id, s, state.submaps[s].version) for s in done}
-        loops = _resolve_loops(repo, reader, matcher_for, tenant, map_id, state, subs, overrides, config)
+        loops = _resolve_loops(repo, reader, matcher_for, tenant, map_id, state, subs, overrides, config, features)
         if loops:
             window = "all"
         links: list[SubmapLink] = []

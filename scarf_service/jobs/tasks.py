@@ -20,10 +20,12 @@ import numpy as np
 from scarf_service.config import Settings
 from scarf_service.engine.config import MapConfig
 from scarf_service.engine.depth.base import DepthModel, DepthPrediction
+from scarf_service.engine.features import feature_signature
 from scarf_service.engine.keyframes import KeyframeSelector
 from scarf_service.engine.matching.base import Matcher
 from scarf_service.engine.pipeline import (
     build_submap,
+    feature_grid,
     needs_rebuild,
     predict_depth,
     prepare_batch,
@@ -34,6 +36,7 @@ from scarf_service.engine.submap_scale import WindowKind, schedule_window
 from scarf_service.engine.types import Frame, Submap
 from scarf_service.errors import NotFoundError, StorageError
 from scarf_service.jobs import backends, map_ops
+from scarf_service.jobs.features import KeyframeFeatures
 from scarf_service.jobs.fused import FusedMaps
 from scarf_service.jobs.kinds import ASSEMBLE, DEPTH, MAP, SUBMAP
 from scarf_service.jobs.payloads import (
@@ -134,12 +137,13 @@ class JobRunner:
     """Dispatches jobs by kind to their handlers. One per process; uses the process backends."""
 
     def __init__(self, repo: MapRepository, queue: JobQueue, settings: Settings, reader: MapReader,
-                 fused: FusedMaps) -> None:
+                 fused: FusedMaps, features: KeyframeFeatures | None = None) -> None:
         self.repo = repo
         self.queue = queue
         self.settings = settings
         self.reader = reader
         self.fused = fused
+        self.features = features or KeyframeFeatures(repo)
         self.listeners: list[EventListener] = []
 
     def emit(self, tenant: str, map_id: str, event: str, data: dict[str, Any]) -> None:
@@ -320,14 +324,21 @@ class JobRunner:
             source = str(previous.diagnostics.get("depth_source") or config.depth_source)
             stored = (stored_prediction(previous), source, previous.keyframe_ids, {})
         matcher = backends.matcher_for(self.settings, config.matcher) if config.frame_scale_opt else None
+        # features once per keyframe: the overlap frame of the previous batch, every frame of a rebuild
+        signature = feature_signature(matcher, feature_grid(frames, config)) if matcher is not None else None
+        known = self.features.load(tenant, map_id, srec.keyframe_ids, signature) if signature else {}
+        features = dict(known)
         if stored is None:
             source, model = self._depth_model(config, frames)
-            sm = build_submap(srec.submap_id, frames, config, model, matcher, d_max=srec.d_max)
+            sm = build_submap(srec.submap_id, frames, config, model, matcher, d_max=srec.d_max, features=features)
         else:
             pred, source, _, depth_timings = stored
             # with a prediction build_submap runs no depth model: none is passed
-            sm = build_submap(srec.submap_id, frames, config, None, matcher, d_max=srec.d_max, prediction=pred)
+            sm = build_submap(srec.submap_id, frames, config, None, matcher, d_max=srec.d_max, prediction=pred,
+                              features=features)
             sm.timings.update(depth_timings)
+        if signature is not None:
+            self.features.save(tenant, map_id, features, signature, skip=list(known))
         sm.diagnostics["depth_source"] = source
         return sm
 
@@ -369,7 +380,8 @@ class JobRunner:
     # -- map-level -------------------------------------------------------------------------------
     def optimize_map(self, tenant: str, map_id: str, window: WindowKind) -> None:
         """Submap-scale optimization over a window, with loop closures (see ``jobs.map_ops``)."""
-        summary = map_ops.optimize_map(self.repo, self.reader, self._matcher, tenant, map_id, window)
+        summary = map_ops.optimize_map(self.repo, self.reader, self._matcher, tenant, map_id, window,
+                                       features=self.features)
         self.emit(tenant, map_id, "map", summary)
 
     def _matcher(self, name: str) -> Matcher:

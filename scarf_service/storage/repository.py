@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import threading
@@ -25,6 +26,14 @@ ORPHAN_S = 60.0
 PARSED_CACHE = 256  # maps whose last parsed map.json / written state.json this process keeps
 DEPTH_BLOB = "depth.bin"  # a keyframe's uploaded depth as sent (16-bit PNG or float32 .npy)
 CONFIDENCE_BLOB = "confidence.bin"  # a keyframe's uploaded confidence as sent (8/16-bit PNG or float32 .npy)
+
+
+FEATURES_PREFIX = "features-"  # a keyframe's extracted image features, one blob per feature signature
+
+
+def features_blob(signature: str) -> str:
+    """The blob name of a keyframe's features for ``signature`` (matcher settings and processing grid)."""
+    return f"{FEATURES_PREFIX}{hashlib.sha256(signature.encode()).hexdigest()[:16]}.npz"
 
 
 def image_blob(ext: str) -> str:
@@ -208,6 +217,9 @@ class MapRepository:
                                (f"{kf}/meta.json", rec.model_dump_json().encode())])
         for name in set(keyframe_blob_names(old)) - set(blobs):
             self.storage.delete_prefix(f"{kf}/{name}")
+        for name in self.storage.list(kf):  # features of the old image
+            if name.startswith(FEATURES_PREFIX):
+                self.storage.delete_prefix(f"{kf}/{name}")
 
     def get_keyframe_blob(self, tenant: str, map_id: str, kf: str, name: str) -> bytes:
         return self.storage.get_bytes(f"{self._kf(tenant, map_id, kf)}/{name}")
@@ -250,6 +262,26 @@ class MapRepository:
         z = np.load(io.BytesIO(raw))
         meta = json.loads(z["meta"].tobytes())
         return {k: z[k] for k in z.files if k != "meta"}, meta
+
+    # -- keyframe features ------------------------------------------------------------------------
+    def put_keyframe_features(self, tenant: str, map_id: str, kf: str, signature: str,
+                              arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+        """A keyframe's extracted features as named arrays plus JSON metadata
+        (``keyframes/{kf}/features-{hash of signature}.npz``; the job layer's ``jobs.features`` converts)."""
+        buf = io.BytesIO()
+        npz: dict[str, Any] = {**arrays, "meta": np.frombuffer(json.dumps(meta).encode(), np.uint8)}
+        np.savez(buf, **npz)
+        self.storage.put_bytes(f"{self._kf(tenant, map_id, kf)}/{features_blob(signature)}", buf.getvalue())
+
+    def get_keyframe_features(self, tenant: str, map_id: str, kf: str, signature: str
+                              ) -> tuple[dict[str, np.ndarray], dict[str, Any]] | None:
+        """The stored features of ``signature`` (arrays, metadata), None when there are none."""
+        try:
+            raw = self.storage.get_bytes(f"{self._kf(tenant, map_id, kf)}/{features_blob(signature)}")
+        except FileNotFoundError:
+            return None
+        z = np.load(io.BytesIO(raw))
+        return {k: z[k] for k in z.files if k != "meta"}, json.loads(z["meta"].tobytes())
 
     # -- loop links -------------------------------------------------------------------------------
     def put_link(self, tenant: str, map_id: str, name: str, a: str, b: str, p_a: np.ndarray, p_b: np.ndarray,

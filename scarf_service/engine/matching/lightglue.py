@@ -143,6 +143,12 @@ class LightGlueMatcher:
         self.max_keypoints = int(max_keypoints)
         self.weights_dir = wd
 
+    @property
+    def signature(self) -> str:
+        """What changes the DISK features: the weights file (path, size, mtime) and the keypoint count."""
+        st = (self.weights_dir / DISK_FILE).stat()
+        return f"disk|{self.weights_dir.resolve()}|{st.st_size}|{int(st.st_mtime)}|n{self.max_keypoints}"
+
     @torch.inference_mode()
     def extract(self, image: np.ndarray) -> SizedFeatures:
         """image (H, W, 3) uint8 RGB -> keypoints (M, 2) float32 pixels (x, y), descriptors (M, 128) float32

@@ -144,6 +144,12 @@ class SiftMatcher:
         self.weak_contrast_threshold = float(weak_contrast_threshold)
         self._local = threading.local()
 
+    @property
+    def signature(self) -> str:
+        """Every setting that changes what ``extract`` returns (the key of stored features)."""
+        return (f"sift|cv{cv2.__version__}|n{self.max_features}|c{self.contrast_threshold:g}|e{self.edge_threshold:g}"
+                f"|root{int(self.rootsift)}|min{self.min_keypoints}|weak{self.weak_contrast_threshold:g}")
+
     def _detector(self, weak: bool = False) -> cv2.SIFT:
         name = "sift_weak" if weak else "sift"
         det = getattr(self._local, name, None)

@@ -1,0 +1,74 @@
+"""Image features as a per-keyframe product: extracted once at the processing grid, then reused.
+
+A keyframe's features depend only on its image, the processing grid ``(w, h)`` it is resized to and the
+matcher's settings, not on the batch it is in, its pose or its depth. So the overlap frame that two
+consecutive submaps share, a rebuild after a trajectory update (same images, new poses) and a loop edge
+between two stored keyframes can all use what one extraction produced. The engine takes and fills a plain
+mapping keyframe id -> ``Features`` (``FeatureCache``) for one ``feature_signature``; where the mapping
+comes from (memory, a stored blob) is the job layer's business.
+"""
+
+from __future__ import annotations
+
+from collections.abc import MutableMapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from scarf_service.engine.matching.base import Features, Matcher
+from scarf_service.errors import InvalidInputError
+
+FeatureCache = MutableMapping[str, Features]
+"""keyframe id -> its features at the processing grid of one ``feature_signature``."""
+FEATURES_FORMAT = 1
+"""Bump when what ``extract`` returns changes for the same settings (stored features become stale)."""
+
+
+def matcher_signature(matcher: Matcher) -> str:
+    """The matcher's name and every setting that changes its features (``matcher.signature`` where it has
+    one, else its name)."""
+    sig = getattr(matcher, "signature", None)
+    return str(sig) if sig else str(matcher.name)
+
+
+def feature_signature(matcher: Matcher, size: tuple[int, int]) -> str:
+    """What a keyframe's stored features are valid for: format, matcher settings and the processing grid
+    ``size = (w, h)`` pixels. Any change (another matcher, more keypoints, another processing resolution)
+    gives another signature, so features of the old one are never used."""
+    w, h = int(size[0]), int(size[1])
+    if w <= 0 or h <= 0:
+        raise InvalidInputError(f"feature grid size must be positive (w, h), got {size}")
+    return f"v{FEATURES_FORMAT}|{matcher_signature(matcher)}|{w}x{h}"
+
+
+@dataclass
+class FeatureUse:
+    """Which keyframes' features were extracted here and which came from the cache."""
+
+    extracted: list[str] = field(default_factory=list)
+    reused: list[str] = field(default_factory=list)
+
+    def summary(self) -> dict[str, int]:
+        return {"extracted": len(self.extracted), "reused": len(self.reused)}
+
+
+def frame_features(keyframe_ids: Sequence[str], images: np.ndarray | Sequence[np.ndarray], matcher: Matcher,
+                   cache: FeatureCache | None = None) -> tuple[list[Features], FeatureUse]:
+    """Features of each frame: from ``cache`` where it has the keyframe, else ``matcher.extract(image)``
+    (then added to ``cache``). images: (N, h, w, 3) uint8 RGB at the grid the cache's signature names.
+    A keyframe id that appears twice is extracted once. Returns (features per frame, what was reused)."""
+    if len(keyframe_ids) != len(images):
+        raise InvalidInputError(f"{len(keyframe_ids)} keyframe ids for {len(images)} images")
+    store: FeatureCache = {} if cache is None else cache
+    use = FeatureUse()
+    out: list[Features] = []
+    for kf, image in zip(keyframe_ids, images, strict=True):
+        f = store.get(kf)
+        if f is None:
+            f = matcher.extract(image)
+            store[kf] = f
+            use.extracted.append(kf)
+        else:
+            use.reused.append(kf)
+        out.append(f)
+    return out, use
