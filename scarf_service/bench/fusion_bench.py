@@ -8,6 +8,15 @@ After the rewrite (per-frame distinct-target adds instead of one scatter-add, in
 no compaction before the scatter-min; bit-identical output), timed interleaved with the previous
 code on the same machine at load average 5-13: best 62-72 ms against 82-91 ms (x0.73-0.79), median
 69-85 ms against 89-109 ms. The 60 ms target is reached only at the low end of that load range.
+
+Issue 12 (2026-12-18): the same code measured 72.8 ms (12-17) and 78-94 ms CPU here at load 12-24; and
+with the allocator every ``scarf`` command has set since 12-18 (``scarf_service.process.tune_allocator``:
+glibc's mmap threshold fixed at 128 KiB) 250-277 ms, 47 500 page faults and 140-156 ms of kernel time per
+call: each of the ~30 image-sized temporaries per frame was a fresh mapping. The temporaries now live in a
+per-thread workspace (``engine.fusion._Workspace``) and ``np.take`` writes into it unbuffered
+(``mode="clip"``): bit-identical output, 78 ms / 106 ms CPU (default / scarf allocator, 420 / 8 200 faults)
+at load ~21 against 94 / 277 ms for the code before. ``bench.runtime.submap_cost`` times it with the scarf
+allocator.
 """
 
 from __future__ import annotations

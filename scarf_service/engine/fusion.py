@@ -32,6 +32,7 @@ Depth is z-depth in metres (already scaled), poses camera-to-world ``T_world_cam
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -130,48 +131,91 @@ def backproject_frames(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_wo
     return pw
 
 
-def _pixel_transform(M: np.ndarray, K: np.ndarray, z: np.ndarray, idx: np.ndarray | None, h: int, w: int
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+class _Workspace:
+    """Scratch arrays of one image size (``hw`` pixels), reused by every frame pair of a fusion and by the next
+    fusion in the same thread.
+
+    Why: fusion makes ~30 temporaries of an image's size per frame. Fresh each time, every one of them is new
+    memory for the kernel to map and zero; with the allocator every ``scarf`` command sets (glibc's mmap
+    threshold fixed at 128 KiB, ``scarf_service.process``) each is its own mapping, given back when freed, so
+    a 6-frame 504x378 submap took ~47 000 page faults per fusion (measured: 256 ms CPU, 140 ms of it in the
+    kernel, against 93 ms with glibc's default). Reused, they are mapped once per thread (~19 MB at 504x378).
+    """
+
+    def __init__(self, hw: int) -> None:
+        self.hw = hw
+        f4 = [np.empty(hw, np.float32) for _ in range(10)]
+        self.grid, self.f_a, self.f_b, self.z, self.c = f4[:5]
+        self.rows = (f4[5], f4[6], f4[7])  # the three rows of a projection, then of the world points
+        self.zp, self.cp = f4[8], f4[9]
+        self.tgt, self.q, self.k2, self.best, self.ids, self.perm = (np.empty(hw, np.int64) for _ in range(6))
+        self.slots = np.arange(hw, dtype=np.int64)
+        self.tp = np.empty(hw, np.int32)
+        self.inside, self.ok, self.tmp = (np.empty(hw, bool) for _ in range(3))
+        self.col = np.empty((hw, 3), np.uint8)
+
+
+_local = threading.local()
+
+
+def _workspace(hw: int) -> _Workspace:
+    """This thread's workspace for images of ``hw`` pixels (made anew only for another size)."""
+    ws: _Workspace | None = getattr(_local, "ws", None)
+    if ws is None or ws.hw != hw:
+        ws = _Workspace(hw)
+        _local.ws = ws
+    return ws
+
+
+def _pixel_transform(M: np.ndarray, K: np.ndarray, z: np.ndarray, idx: np.ndarray | None, h: int, w: int,
+                     ws: _Workspace) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rows of ``M @ [p; 1]`` for the camera points ``p = z * K^-1 [u, v, 1]`` of the flat pixel
     indices ``idx`` (n,) (None: all h * w pixels in order) with z-depths ``z`` (n,) float32; M: (3, 4).
-    Returns three (n,) float32.
+    Returns three (n,) float32 views of ``ws.rows`` (overwritten by the next call).
 
     Uses separability: ``M[r, :3] @ K^-1 [u, v, 1]`` is a column term plus a row term, so one
     broadcast add over the image and one gather per row replace the per-point matrix product
     (no gather at all when every pixel is valid).
     """
+    n = len(z)
     ru = (np.arange(w, dtype=np.float64) - K[0, 2]) / K[0, 0]
     rv = (np.arange(h, dtype=np.float64) - K[1, 2]) / K[1, 1]
+    g = ws.grid[: h * w]
     out = []
     for r in range(3):
-        g = np.add((M[r, 0] * ru).astype(np.float32)[None, :], (M[r, 1] * rv + M[r, 2]).astype(np.float32)[:, None])
-        val = g.reshape(-1) if idx is None else np.take(g.reshape(-1), idx)
-        val *= z
+        np.add((M[r, 0] * ru).astype(np.float32)[None, :], (M[r, 1] * rv + M[r, 2]).astype(np.float32)[:, None],
+               out=g.reshape(h, w))
+        val = ws.rows[r][:n]
+        if idx is None:
+            np.multiply(g, z, out=val)
+        else:
+            np.take(g, idx, out=val, mode="clip")
+            val *= z
         val += np.float32(M[r, 3])
         out.append(val)
     return out[0], out[1], out[2]
 
 
 def _match(proj: tuple[np.ndarray, np.ndarray, np.ndarray], depth_j: np.ndarray, index_j: np.ndarray,
-           h: int, w: int, threshold: float, best: np.ndarray, slots: np.ndarray, taken: np.ndarray | None
+           h: int, w: int, threshold: float, ws: _Workspace, taken: np.ndarray | None
            ) -> tuple[np.ndarray, np.ndarray]:
     """Correspondences in frame j of source points already multiplied by ``K_j [R | t]_{j<-i}``.
 
     proj: (a, b, z_j), each (n,) float32, pixel = (a / z_j, b / z_j); all three are overwritten.
     depth_j / index_j: (h * w,) frame j's depth and point index (-1 where invalid). taken: (P_total,)
-    bool, points frame i already feeds (or None). best: (h * w,) int64 scratch; slots: 0, 1, ... (>= n,)
-    int64. Returns (source slots
+    bool, points frame i already feeds (or None). ws: scratch arrays (``_Workspace``). Returns (source slots
     into ``proj``, target point ids), one source per target pixel (the smallest depth difference, then
     the lowest slot).
     """
     a, b, qz = proj
+    n = len(qz)
+    inside, tmp, ok = ws.inside[:n], ws.tmp[:n], ws.ok[:n]
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        iz = np.divide(np.float32(1.0), qz)
+        iz = np.divide(np.float32(1.0), qz, out=ws.f_a[:n])
         u = np.multiply(a, iz, out=a)
         v = np.multiply(b, iz, out=b)
-        inside = np.greater_equal(u, -0.5)
-        tmp = np.less(u, w - 0.5)
-        inside &= tmp
+        np.greater_equal(u, -0.5, out=inside)
+        inside &= np.less(u, w - 0.5, out=tmp)
         inside &= np.greater_equal(v, -0.5, out=tmp)
         inside &= np.less(v, h - 0.5, out=tmp)
         inside &= np.greater(qz, MIN_PROJECTED_Z, out=tmp)
@@ -180,26 +224,32 @@ def _match(proj: tuple[np.ndarray, np.ndarray, np.ndarray], depth_j: np.ndarray,
         np.rint(v, out=v)
         v *= np.float32(w)
         v += u
-        tgt = np.where(inside, v, np.float32(0.0)).astype(np.int64)
-    tp = np.take(index_j, tgt)
-    diff = np.subtract(qz, np.take(depth_j, tgt), out=qz)
+        np.copyto(v, np.float32(0.0), where=np.logical_not(inside, out=tmp))
+        tgt = ws.tgt[:n]
+        np.copyto(tgt, v, casting="unsafe")
+    tp = np.take(index_j, tgt, out=ws.tp[:n], mode="clip")
+    diff = np.subtract(qz, np.take(depth_j, tgt, out=ws.f_b[:n], mode="clip"), out=qz)
     np.abs(diff, out=diff)
-    ok = np.less_equal(diff, threshold)
+    np.less_equal(diff, threshold, out=ok)
     ok &= inside
-    ok &= tp >= 0
+    ok &= np.greater_equal(tp, 0, out=tmp)
     if taken is not None:
         ok &= ~taken[np.maximum(tp, 0)]
     # key = (quantized depth difference << 32) | source slot; rejected candidates never win
-    q = np.minimum(diff * np.float32(1.0 / _DIFF_QUANTUM), _MAX_Q).astype(np.int64)
+    qf = np.multiply(diff, np.float32(1.0 / _DIFF_QUANTUM), out=iz)
+    np.minimum(qf, _MAX_Q, out=qf)
+    q = ws.q[:n]
+    np.copyto(q, qf, casting="unsafe")
     q <<= 32
-    q |= slots[: len(q)]
-    np.putmask(q, ~ok, _NO_KEY)
+    q |= ws.slots[:n]
+    np.copyto(q, _NO_KEY, where=np.logical_not(ok, out=tmp))
+    best = ws.best
     best.fill(_NO_KEY)
     np.minimum.at(best, tgt, q)
-    win = np.take(best, tgt) == q
+    win = np.equal(np.take(best, tgt, out=ws.k2[:n], mode="clip"), q, out=tmp)
     win &= ok
-    win = np.flatnonzero(win)
-    return win, np.take(tp, win)
+    src = np.flatnonzero(win)
+    return src, np.take(tp, src)
 
 
 def fuse_frames(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, colors: np.ndarray,
@@ -214,11 +264,11 @@ def fuse_frames(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, co
     neighbours: previous frames each frame is fused into (1 = the paper's i -> i-1).
     enabled: False gives :func:`stack_frames` (one point per valid pixel, nothing merged).
 
-    Cost (6 frames at 504x378, one core: ~0.75x the straightforward version, see
-    ``bench.fusion_bench``): per frame pair one separable projection and one scatter-min of packed
-    (depth difference, slot) keys over all candidates; then each frame adds its pixels' weighted
-    values straight into their points. A point holds at most one pixel per frame, so those adds have
-    distinct targets and run in frame order: bit-identical to one scatter-add over all pixels.
+    Cost (6 frames at 504x378, one core; ``bench.fusion_bench``): per frame pair one separable projection
+    and one scatter-min of packed (depth difference, slot) keys over all candidates; then each frame adds its
+    pixels' weighted values straight into their points. A point holds at most one pixel per frame, so those
+    adds have distinct targets and run in frame order: bit-identical to one scatter-add over all pixels. Every
+    temporary of an image's size lives in a per-thread ``_Workspace`` (no fresh memory per frame).
     """
     if not enabled:
         return stack_frames(depth, valid, confidence, colors, K, T_world_cam)
@@ -232,16 +282,17 @@ def fuse_frames(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, co
     hw = h * w
     if hw >= _MAX_PIXELS:
         raise InvalidInputError(f"fusion supports images below {_MAX_PIXELS} pixels, got {h}x{w}")
+    ws = _workspace(hw)
     d_flat = depth.reshape(N, hw)
     c_flat = confidence.reshape(N, hw)
     col_flat = colors.reshape(N, hw, 3)
-    v_idx = [np.flatnonzero(valid[i].reshape(-1)) for i in range(N)]
-    n_input = int(sum(len(x) for x in v_idx))
+    counts = np.count_nonzero(valid.reshape(N, hw), axis=1)
+    n_input = int(counts.sum())
 
     pixel_index = np.full((N, hw), -1, dtype=np.int32)
     # per point: sums of conf * (x, y, z, r, g, b) and conf. A point gets at most one pixel per
-    # frame, so each frame adds into distinct points: plain fancy-index adds (in frame order, as
-    # float32) replace a scatter-add over all pixels.
+    # frame, so each frame adds into distinct points (in frame order, as float32) instead of one
+    # scatter-add over all pixels.
     sums = np.empty((7, n_input), np.float32)
     T_cam_world = invert_pose(T)
     # positions are summed relative to the mean camera centre: float32 keeps sub-mm precision far
@@ -249,19 +300,17 @@ def fuse_frames(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, co
     origin = T[:, :3, 3].mean(axis=0)
     T_local = T.copy()
     T_local[:, :3, 3] -= origin
-    best = np.empty(hw, np.int64)  # per target pixel: (quantized depth difference << 32) | source slot
-    slots = np.arange(hw, dtype=np.int64)
     n_points = 0
     for i in range(N):
-        idx = v_idx[i]
-        n = len(idx)
+        n = int(counts[i])
         if n == 0:
             continue
-        dense = n == hw  # every pixel valid: idx is 0..hw-1
-        z = d_flat[i] if dense else np.take(d_flat[i], idx)
-        ci = c_flat[i] if dense else np.take(c_flat[i], idx)
+        dense = n == hw  # every pixel valid: the pixel indices are 0..hw-1
+        idx = None if dense else np.flatnonzero(valid[i].reshape(-1))
+        z = d_flat[i] if idx is None else np.take(d_flat[i], idx, out=ws.z[:n], mode="clip")
+        ci = np.take(c_flat[i], idx, out=ws.c[:n], mode="clip") if idx is not None else c_flat[i]
         _check_values(z, ci, i)
-        ci = np.maximum(ci, np.float32(CONFIDENCE_FLOOR), out=None if dense else ci)
+        ci = np.maximum(ci, np.float32(CONFIDENCE_FLOOR), out=ws.c[:n])
         free = np.ones(n, bool)  # pixels without a partner yet
         taken: np.ndarray | None = None  # points of earlier frames already fed by frame i
         srcs, tps = [], []
@@ -270,8 +319,8 @@ def fuse_frames(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, co
             if rem is not None and len(rem) == 0:
                 break
             proj = _pixel_transform(K[j] @ (T_cam_world[j] @ T[i])[:3], K[i], z if rem is None else z[rem],
-                                    (None if dense else idx) if rem is None else idx[rem], h, w)
-            src, tp = _match(proj, d_flat[j], pixel_index[j], h, w, threshold, best, slots, taken)
+                                    idx if rem is None else (rem if idx is None else idx[rem]), h, w, ws)
+            src, tp = _match(proj, d_flat[j], pixel_index[j], h, w, threshold, ws, taken)
             if rem is not None:
                 src = rem[src]
             free[src] = False
@@ -282,33 +331,40 @@ def fuse_frames(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, co
                     taken = np.zeros(n_input, bool)
                 taken[tp] = True
         # this frame's pixels reordered: new points first (ids n_points, ...), then the fused ones
-        ids_new = np.arange(n_points, n_points + n, dtype=np.int64)
+        ids = ws.ids[:n]
         if srcs:
             src = np.concatenate(srcs) if len(srcs) > 1 else srcs[0]
             tp = np.concatenate(tps) if len(tps) > 1 else tps[0]
             new = np.flatnonzero(free)
             n_new = len(new)
-            perm = np.concatenate((new, src))
-            ids = np.concatenate((ids_new[:n_new], tp))
-            pix = perm if dense else np.take(idx, perm)
-            zp, cp = np.take(z, perm), np.take(ci, perm)
+            perm = ws.perm[:n]
+            perm[:n_new] = new
+            perm[n_new:] = src
+            np.add(ws.slots[:n_new], n_points, out=ids[:n_new])
+            ids[n_new:] = tp
+            pix = perm if idx is None else np.take(idx, perm, out=ws.k2[:n], mode="clip")
+            zp, cp = np.take(z, perm, out=ws.zp[:n], mode="clip"), np.take(ci, perm, out=ws.cp[:n], mode="clip")
         else:
-            n_new, ids, pix, zp, cp = n, ids_new, idx, z, ci
+            n_new = n
+            np.add(ws.slots[:n], n_points, out=ids)
+            pix, zp, cp = (ws.slots[:n] if idx is None else idx), z, ci
         pixel_index[i][pix] = ids
-        X, Y, Z = _pixel_transform(T_local[i][:3], K[i], zp, None if n_new == hw else pix, h, w)
-        col = np.take(col_flat[i], pix, axis=0)
+        X, Y, Z = _pixel_transform(T_local[i][:3], K[i], zp, None if n_new == hw else pix, h, w, ws)
+        col = np.take(col_flat[i], pix, axis=0, out=ws.col[:n], mode="clip")
         tp = ids[n_new:]
         c_new, c_fused = cp[:n_new], cp[n_new:]
+        prod = ws.f_a[: n - n_new]
         for k, val in enumerate((X, Y, Z, col[:, 0], col[:, 1], col[:, 2])):
             np.multiply(val[:n_new], c_new, out=sums[k, n_points:n_points + n_new])
             if len(tp):  # distinct tp: the same as sums[k, tp] += ..., in frame order
-                np.add.at(sums[k], tp, np.multiply(val[n_new:], c_fused))
+                np.add.at(sums[k], tp, np.multiply(val[n_new:], c_fused, out=prod))
         sums[6, n_points:n_points + n_new] = c_new
         if len(tp):
             np.add.at(sums[6], tp, c_fused)
         n_points += n_new
     sums = sums[:, :n_points]
-    inv = np.float32(1.0) / sums[6]
+    conf_out = sums[6].copy()
+    inv = np.divide(np.float32(1.0), conf_out, out=sums[6])
     points = np.empty((n_points, 3), np.float32)
     colors_out = np.empty((n_points, 3), np.uint8)
     for k in range(3):
@@ -317,7 +373,7 @@ def fuse_frames(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, co
         mean = np.multiply(sums[3 + k], inv, out=sums[3 + k])
         colors_out[:, k] = np.rint(mean, out=mean)  # a weighted mean of values in [0, 255]
     frac = 1.0 - n_points / n_input if n_input else 0.0
-    return FusedPoints(points, colors_out, sums[6].copy(), pixel_index.reshape(N, h, w), n_input, float(frac))
+    return FusedPoints(points, colors_out, conf_out, pixel_index.reshape(N, h, w), n_input, float(frac))
 
 
 def stack_frames(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, colors: np.ndarray,
@@ -333,7 +389,7 @@ def stack_frames(depth: np.ndarray, valid: np.ndarray, confidence: np.ndarray, c
         idx = np.flatnonzero(valid[i].reshape(-1))
         z = np.take(d_flat[i], idx)
         _check_values(z, np.take(c_flat[i], idx), i)
-        X, Y, Z = _pixel_transform(T[i][:3], K[i], z, idx, h, w)
+        X, Y, Z = _pixel_transform(T[i][:3], K[i], z, idx, h, w, _workspace(h * w))
         parts.append(np.stack([X, Y, Z], axis=1))
     points = np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)
     n_input = len(points)

@@ -332,3 +332,21 @@ def test_optimized_fusion_equals_reference_implementation(seed: int) -> None:
         assert np.array_equal(out.colors, col) and np.array_equal(out.confidence, cf)
         np.testing.assert_array_equal(out.points, pts)
         assert out.points.flags.c_contiguous and out.colors.flags.c_contiguous
+
+
+def test_benchmark_submap_fuses_as_the_reference_and_workspaces_do_not_leak() -> None:
+    """The fusion benchmark's 6-frame 504x378 submap: the same points as the pre-optimization code; fusing
+    another size in between (the per-thread workspace is remade) and again changes nothing."""
+    sub = make_submap()
+    args = sub.arrays()
+    first = fuse_frames(*args)
+    pix, pts, col, cf = _reference_fuse(*args)
+    assert np.array_equal(first.pixel_index, pix) and np.array_equal(first.colors, col)
+    np.testing.assert_allclose(first.points, pts, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(first.confidence, cf, rtol=1e-6)
+    small = make_submap(n_frames=3, width=64, height=48)
+    fuse_frames(*small.arrays())
+    again = fuse_frames(*args)
+    for name in ("points", "colors", "confidence", "pixel_index"):
+        assert np.array_equal(getattr(again, name), getattr(first, name)), name
+    assert again.points is not first.points and not np.shares_memory(again.points, first.points)
