@@ -203,21 +203,21 @@ def _submap_cost_here(frames: int, resolution: int) -> dict:
     return out
 
 
-def submap_cost(frames: int = 31, resolution: int = 504) -> dict:
+def submap_cost(frames: int = 31, resolution: int = 504, scarf_allocator: bool = True) -> dict:
     """Issue 12's cost: the real-run breakdown (``real_run_breakdown``, uploaded depth, one embedded worker)
     with each stage's CPU seconds of the building thread (``time.thread_time``) per 6-frame submap and the
     feature extractions, plus fusion, the dense geometric correspondences of all 15 pairs and the tilt depth
     correction of one 6-frame 504x378 submap (CPU ms). Runs in a child process on one core
     (``ONE_CORE_ENV``, one OpenCV / torch thread) with the allocator every ``scarf`` command sets
-    (``SCARF_ALLOCATOR_ENV``)."""
+    (``SCARF_ALLOCATOR_ENV``; ``scarf_allocator=False``: glibc's default)."""
     if os.environ.get("OMP_NUM_THREADS") == "1":
         return _submap_cost_here(frames, resolution)
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "cost.json"
         subprocess.run([sys.executable, "-m", "scarf_service.bench.runtime", "--cost-only", str(path),
                         "--frames", str(frames), "--resolution", str(resolution), "--quiet"],
-                       env={**os.environ, **ONE_CORE_ENV, **SCARF_ALLOCATOR_ENV, "NUMPY_MADVISE_HUGEPAGE": "0"},
-                       check=True)
+                       env={**os.environ, **ONE_CORE_ENV, **(SCARF_ALLOCATOR_ENV if scarf_allocator else {}),
+                            "NUMPY_MADVISE_HUGEPAGE": "0"}, check=True)
         return dict(json.loads(path.read_text()))
 
 
@@ -447,9 +447,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=31, help="frames of the cost part's real run")
     ap.add_argument("--resolution", type=int, default=504, help="processing resolution of the cost part")
     ap.add_argument("--quiet", action="store_true", help="write the JSON only (the parent prints the table)")
+    ap.add_argument("--glibc-allocator", action="store_true",
+                    help="cost part with glibc's default allocator instead of the one scarf commands set")
     args = ap.parse_args(argv)
     if args.cost_only:
-        cost = submap_cost(args.frames, args.resolution)
+        cost = submap_cost(args.frames, args.resolution, scarf_allocator=not args.glibc_allocator)
         Path(args.cost_only).write_text(json.dumps(cost, default=float))
         if not args.quiet:
             print(cost_markdown(cost))
