@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from scarf_service.engine.matching.base import Features
-from scarf_service.errors import NotFoundError
+from scarf_service.errors import NotFoundError, StorageError
 from scarf_service.storage.repository import MapRepository
 
 log = logging.getLogger("scarf.features")
@@ -130,7 +130,7 @@ class KeyframeFeatures:
     def save(self, tenant: str, map_id: str, features: Mapping[str, Features], signature: str,
              skip: Sequence[str] = ()) -> None:
         """Keep ``features`` (keyframe id -> features of ``signature``) in memory and store those not in
-        ``skip`` (the ones ``load`` found)."""
+        ``skip`` (the ones ``load`` found). Best effort: a write that fails (storage full) is logged, not raised."""
         known = set(skip)
         for kf, f in features.items():
             content = self._content(tenant, map_id, kf)
@@ -140,7 +140,11 @@ class KeyframeFeatures:
             if kf in known:
                 continue
             meta: dict[str, Any] = {"signature": signature, "content_hash": content, "keypoints": len(f)}
-            self.repo.put_keyframe_features(tenant, map_id, kf, signature, features_arrays(f), meta)
+            try:
+                self.repo.put_keyframe_features(tenant, map_id, kf, signature, features_arrays(f), meta)
+            except (StorageError, OSError) as e:  # a cache: the job goes on, a later use extracts again
+                log.warning("features of %s not stored (%s)", kf, e)
+                continue
             self.stats.saved += 1
 
     def clear(self) -> None:

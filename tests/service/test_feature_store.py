@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from scarf_service.engine.matching.base import Features
+from scarf_service.errors import StorageError
 from scarf_service.jobs.features import KeyframeFeatures
 from scarf_service.storage.local import LocalStorage
 from scarf_service.storage.records import CameraRecord, KeyframeRecord, MapRecord
@@ -69,3 +70,14 @@ def test_a_replaced_keyframe_never_gets_the_old_images_features(repo: MapReposit
     store.save(T, M, {KF: _features(1)}, SIG)
     repo.put_keyframe(T, M, _record("hash-c"))
     assert KeyframeFeatures(repo).load(T, M, [KF], SIG) == {}
+
+
+def test_a_failed_write_does_not_fail_the_job(repo: MapRepository, monkeypatch: pytest.MonkeyPatch) -> None:
+    def full(*args: object) -> None:
+        raise StorageError("no space left on device")
+
+    store = KeyframeFeatures(repo)
+    monkeypatch.setattr(repo, "put_keyframe_features", full)
+    f = _features()
+    store.save(T, M, {KF: f}, SIG)  # logged, not raised
+    assert store.stats.saved == 0 and store.load(T, M, [KF], SIG)[KF] is f  # still in memory
