@@ -18,6 +18,7 @@ from scarf_service.engine.types import Frame, Submap
 W, H = 320, 240
 K = np.array([[260.0, 0, (W - 1) / 2], [0, 260.0, (H - 1) / 2], [0, 0, 1]])
 CONFIG = MapConfig(processing_resolution=322)
+pytestmark = pytest.mark.slow  # 11 rendered frames and six submap builds: 10-40 s on the shared box
 
 
 @pytest.fixture(scope="module")

@@ -334,6 +334,7 @@ def test_optimized_fusion_equals_reference_implementation(seed: int) -> None:
         assert out.points.flags.c_contiguous and out.colors.flags.c_contiguous
 
 
+@pytest.mark.slow  # the reference at 504x378: 2-5 s
 def test_benchmark_submap_fuses_as_the_reference_and_workspaces_do_not_leak() -> None:
     """The fusion benchmark's 6-frame 504x378 submap: the same points as the pre-optimization code; fusing
     another size in between (the per-thread workspace is remade) and again changes nothing."""
