@@ -7,6 +7,7 @@ import time
 from collections.abc import Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -14,6 +15,7 @@ from scarf_service.engine.config import MapConfig
 from scarf_service.engine.consistency import dense_correspondences
 from scarf_service.engine.depth.base import DepthModel, DepthPrediction
 from scarf_service.engine.depth_correction import DepthCorrection, fit_depth_correction
+from scarf_service.engine.features import FeatureCache, frame_features
 from scarf_service.engine.filtering import filter_depth
 from scarf_service.engine.frame_scale import FrameScaleOptions, FrameScaleResult, PairMatches, optimize_frame_scales
 from scarf_service.engine.fusion import fuse_frames
@@ -57,17 +59,29 @@ class PreparedBatch:
 
 @dataclass
 class StageTimer:
-    """Wall-clock seconds per named stage."""
+    """Wall-clock seconds (``timings``) and CPU seconds of the calling thread (``cpu``, ``time.thread_time``:
+    what one core spent, whatever else the machine runs) per named stage."""
 
     timings: dict[str, float] = field(default_factory=dict)
+    cpu: dict[str, float] = field(default_factory=dict)
 
     @contextmanager
     def stage(self, name: str):  # type: ignore[no-untyped-def]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         try:
             yield
         finally:
             self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
+            self.cpu[name] = self.cpu.get(name, 0.0) + time.thread_time() - c0
+
+
+def feature_grid(frames: Sequence[Frame], config: MapConfig) -> tuple[int, int]:
+    """The processing grid ``(w, h)`` pixels that ``prepare_batch`` resizes ``frames`` to (the first frame's
+    size at ``config.processing_resolution``): the grid their features are extracted at."""
+    if not frames:
+        raise InvalidInputError("no frames")
+    H0, W0 = frames[0].image.shape[:2]
+    return processing_size(W0, H0, config.processing_resolution)
 
 
 def prepare_batch(frames: Sequence[Frame], processing_resolution: int) -> PreparedBatch:
@@ -133,24 +147,32 @@ def scene_range_limit(d_max: float | None, depth: np.ndarray, config: MapConfig)
 
 
 def dense_pair_matches(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, config: MapConfig,
-                       pairs: list[tuple[int, int]]) -> list[PairMatches]:
+                       pairs: list[tuple[int, int]], timer: StageTimer | None = None) -> list[PairMatches]:
     """Dense geometric correspondences (``engine.consistency.dense_correspondences``) of ``pairs`` as
-    ``PairMatches`` of kind "dense"."""
-    return [PairMatches(i=i, j=j, uv_i=uv_i.astype(np.float32), uv_j=uv_j.astype(np.float32), kind="dense")
-            for i, j, uv_i, uv_j in dense_correspondences(depth, valid, batch.K, batch.T_world_cam, pairs,
-                                                          max_per_pair=config.dense_per_pair)]
+    ``PairMatches`` of kind "dense". With ``timer``, their cost also goes to its "dense_correspondences" stage
+    (part of the "matching" and "frame_opt" stages that call this)."""
+    if timer is None:
+        timer = StageTimer()
+    with timer.stage("dense_correspondences"):
+        return [PairMatches(i=i, j=j, uv_i=uv_i.astype(np.float32), uv_j=uv_j.astype(np.float32), kind="dense")
+                for i, j, uv_i, uv_j in dense_correspondences(depth, valid, batch.K, batch.T_world_cam, pairs,
+                                                              max_per_pair=config.dense_per_pair)]
 
 
 def match_batch(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, matcher: Matcher | None,
-                config: MapConfig) -> tuple[list[PairMatches], dict]:
+                config: MapConfig, features: FeatureCache | None = None, timer: StageTimer | None = None
+                ) -> tuple[list[PairMatches], dict]:
     """Pairs by frustum overlap; per pair the feature matches (``matcher``; pose-aware verification) and, with
     ``config.dense_correspondences``, geometric correspondences from the depth itself (frame i's depth
-    transferred into frame j: no texture needed). -> matches per pair (sparse and dense pairs listed apart),
-    counts."""
+    transferred into frame j: no texture needed). ``features``: keyframe id -> features at this batch's grid
+    (``engine.features``), reused where present and filled where extracted. -> matches per pair (sparse and
+    dense pairs listed apart), counts (``features``: how many frames were extracted / reused). ``timer``: gets
+    the sub-stages "features" (extraction) and "dense_correspondences"."""
+    timer = timer or StageTimer()
     _, h, w = depth.shape
     masked = np.where(valid, depth, 0.0)
     med = np.array([float(np.median(d[d > 0])) if np.any(d > 0) else 0.0 for d in masked])
-    stats = {"pairs": 0, "raw": 0, "verified": 0, "dense": 0}
+    stats: dict[str, Any] = {"pairs": 0, "raw": 0, "verified": 0, "dense": 0}
     has_depth = med > 0
     if has_depth.sum() < 2:
         return [], stats
@@ -162,7 +184,9 @@ def match_batch(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, matc
     stats["pairs"] = len(pairs)
     sparse_count = dict.fromkeys(pairs, 0)
     if matcher is not None:
-        feats = [matcher.extract(img) for img in batch.images]
+        with timer.stage("features"):
+            feats, use = frame_features(batch.keyframe_ids, batch.images, matcher, features)
+        stats["features"] = use.summary()
         for i, j in pairs:
             m = matcher.match(feats[i], feats[j])
             stats["raw"] += len(m)
@@ -183,7 +207,7 @@ def match_batch(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, matc
         for (i, j), c in sparse_count.items():
             per_frame[[i, j]] += c
         weak = [(i, j) for i, j in pairs if min(per_frame[i], per_frame[j]) < config.dense_min_sparse]
-        dense = dense_pair_matches(batch, depth, valid, config, weak)
+        dense = dense_pair_matches(batch, depth, valid, config, weak, timer)
         out += dense
         stats["dense"] = sum(len(p.uv_i) for p in dense)
         stats["dense_pairs"] = len(dense)
@@ -205,6 +229,8 @@ def submap_summary(sm: Submap) -> dict:
         "d_max": d.get("d_max"), "confidence_filter": flt.get("mode"),
         "confidence_threshold": flt.get("threshold"), "confidence_cut_share": flt.get("cut_share"),
         "fused_fraction": (d.get("fusion") or {}).get("fused_fraction"),
+        "cpu_seconds": {k: round(v, 4) for k, v in (d.get("cpu_seconds") or {}).items()},
+        "features": (d.get("matching") or {}).get("features"),
         "depth_correction": _correction_summary(d.get("depth_correction")),
     }
 
@@ -243,9 +269,11 @@ def apply_depth_correction(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, 
 
 def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, depth_model: DepthModel | None,
                  matcher: Matcher | None, *, d_max: float | None = None,
-                 prediction: DepthPrediction | None = None) -> Submap:
+                 prediction: DepthPrediction | None = None, features: FeatureCache | None = None) -> Submap:
     """Method steps 3-7 for one batch. ``prediction`` skips depth inference (it ran as its own job, or it is
-    a submap's stored depth); without one, ``depth_model`` is required.
+    a submap's stored depth); without one, ``depth_model`` is required. ``features``: keyframe id -> its
+    features at the processing grid (``engine.features.feature_signature`` of ``matcher`` and that grid);
+    frames found there are not extracted again, the others are extracted and added to it.
 
     Returns a Submap whose points are in the anchor (middle) keyframe's camera frame.
     """
@@ -277,7 +305,7 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
     scales = np.ones(n)
     if config.frame_scale_opt and (matcher is not None or config.dense_correspondences):
         with timer.stage("matching"):
-            pair_matches, mstats = match_batch(batch, depth, valid_match, matcher, config)
+            pair_matches, mstats = match_batch(batch, depth, valid_match, matcher, config, features, timer)
         diagnostics["matching"] = mstats
         with timer.stage("frame_opt"):
             # The depth backends all deliver metric depth (uploaded sensor depth, MVS on the SLAM poses, DA3
@@ -302,7 +330,7 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
                 previous = res.scales
                 rescaled = depth * previous[:, None, None].astype(np.float32)
                 dense_pairs = [(p.i, p.j) for p in pair_matches if p.kind == "dense"]
-                pair_matches = sparse + dense_pair_matches(batch, rescaled, valid_match, config, dense_pairs)
+                pair_matches = sparse + dense_pair_matches(batch, rescaled, valid_match, config, dense_pairs, timer)
                 res = solve(pair_matches)
                 if np.max(np.abs(np.log(res.scales / previous))) < DENSE_SETTLED_LOG:
                     break
@@ -337,6 +365,7 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
                             enabled=config.point_fusion)
     diagnostics["fusion"] = {"n_input": fused.n_input, "n_points": len(fused.points),
                              "fused_fraction": fused.fused_fraction}
+    diagnostics["cpu_seconds"] = dict(timer.cpu)
     anchor = n // 2
     T_world_anchor = batch.T_world_cam[anchor]
     points = transform_points(invert_pose(T_world_anchor), fused.points.astype(np.float64)).astype(np.float32)
