@@ -39,6 +39,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
     setup_logging(settings.log_format, settings.log_level)
     warn_unknown_env()
     check_bind(settings)
+    from scarf_service.process import start_trimming
+
+    start_trimming()
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_config=None,
                 access_log=False, timeout_graceful_shutdown=10)
     return 0
@@ -55,8 +58,10 @@ def cmd_worker(args: argparse.Namespace) -> int:
         print("scarf worker: SCARF_REDIS_URL is not set. In the embedded mode `scarf serve` runs its own "
               "workers; set SCARF_REDIS_URL to run separate workers.", file=sys.stderr)
         return 2
+    from scarf_service.process import start_trimming
     from scarf_service.worker import run_worker
 
+    start_trimming()
     return run_worker(settings, args.kinds or settings.worker_kinds)
 
 

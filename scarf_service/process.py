@@ -5,28 +5,70 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import os
+import threading
+from typing import Any
 
-M_MMAP_THRESHOLD = -3  # glibc mallopt parameters (malloc.h)
-M_ARENA_MAX = -8
-MMAP_THRESHOLD_BYTES = 128 * 1024  # allocations at least this big get their own mapping, returned on free
+M_ARENA_MAX = -8  # glibc mallopt parameter (malloc.h)
 ARENA_MAX = 2  # malloc arenas (glibc's default is 8 per core)
+TRIM_INTERVAL_S = 5.0  # how often a long-running process hands its free heap pages back (malloc_trim)
+
+
+def _libc() -> Any | None:
+    name = ctypes.util.find_library("c")
+    if not name:
+        return None
+    try:
+        libc = ctypes.CDLL(name)
+        libc.mallopt  # noqa: B018 - glibc only
+        libc.malloc_trim  # noqa: B018
+    except (OSError, AttributeError):
+        return None
+    return libc
 
 
 def tune_allocator() -> bool:
-    """Keep a long-running server's memory from creeping up under load (glibc only; a no-op elsewhere, or when
-    ``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_ARENA_MAX`` are set, which then win). glibc raises its mmap threshold
-    each time a large block is freed, so the uploads' image buffers (100 KB - 1 MB) and arrays end up in the
-    heap, which fragments and is not returned; a fixed threshold keeps them in their own mappings, and fewer
-    arenas waste less between threads. Measured: 50 robots x 3 Hz for 60 s on one map, server RSS 189 -> 531 MiB
-    under load without, 157 -> 310 MiB (level from 40 s on) with (docs/reliability.md). True when applied."""
-    if os.environ.get("MALLOC_MMAP_THRESHOLD_") or os.environ.get("MALLOC_ARENA_MAX"):
+    """Fewer malloc arenas, so that threads waste less memory between them (glibc only; a no-op elsewhere or
+    when ``MALLOC_ARENA_MAX`` is set, which then wins). glibc's sliding mmap threshold is kept: a fixed one
+    (128 KiB, used from 12-18 04:39 to 08:00) makes every image-sized temporary of the engine a fresh mapping,
+    and page faults doubled the CPU of a submap (fusion 70 -> 100 ms, the tilt depth correction 195 -> 540 ms,
+    minor faults 19 k -> 513 k per run; docs/benchmarks.md, "Cost per 6-frame submap"). The heap's free
+    pages go back to the system through ``start_trimming`` instead. True when applied."""
+    if os.environ.get("MALLOC_ARENA_MAX"):
         return False
-    name = ctypes.util.find_library("c")
-    if not name:
-        return False
-    try:
-        libc = ctypes.CDLL(name)
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
-        return False
-    return bool(mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)) and bool(mallopt(M_ARENA_MAX, ARENA_MAX))
+    libc = _libc()
+    return bool(libc is not None and libc.mallopt(M_ARENA_MAX, ARENA_MAX))
+
+
+def trim_heap() -> bool:
+    """Return the free pages inside the heap to the system now (``malloc_trim(0)``); True if any were."""
+    libc = _libc()
+    return bool(libc is not None and libc.malloc_trim(0))
+
+
+class Trimmer:
+    """The background thread of ``start_trimming``; ``stop()`` ends it."""
+
+    def __init__(self, libc: Any, interval_s: float) -> None:
+        self._stop = threading.Event()
+        self.passes = 0
+        self.thread = threading.Thread(target=self._loop, args=(libc, interval_s), name="scarf-malloc-trim",
+                                       daemon=True)
+        self.thread.start()
+
+    def _loop(self, libc: Any, interval_s: float) -> None:
+        while not self._stop.wait(interval_s):
+            libc.malloc_trim(0)
+            self.passes += 1
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.thread.join(timeout=5)
+
+
+def start_trimming(interval_s: float = TRIM_INTERVAL_S) -> Trimmer | None:
+    """A daemon thread that calls ``malloc_trim(0)`` every ``interval_s`` seconds, for long-running servers
+    and workers: the uploads' image buffers (100 KB - 1 MB) and the engine's arrays free holes in the heap
+    that glibc would otherwise keep, so a server's memory crept up under load (50 robots x 3 Hz for 60 s:
+    189 -> 531 MiB without any tuning, docs/reliability.md). None where glibc is not the allocator."""
+    libc = _libc()
+    return None if libc is None else Trimmer(libc, interval_s)

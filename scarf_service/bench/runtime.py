@@ -42,9 +42,10 @@ SIZES: dict[str, dict[str, Any]] = {
                 "real_mvs": False, "server_points": 10_000_000},
 }
 ONE_CORE_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-#: glibc's allocator as every ``scarf`` command sets it (``scarf_service.process.tune_allocator``: 128 KiB mmap
-#: threshold, 2 arenas), through glibc's environment variables: a child process measures what a worker does
-SCARF_ALLOCATOR_ENV = {"MALLOC_MMAP_THRESHOLD_": str(128 * 1024), "MALLOC_ARENA_MAX": "2"}
+#: glibc's allocator as every ``scarf`` command sets it (``scarf_service.process.tune_allocator``: 2 arenas,
+#: glibc's sliding mmap threshold), through glibc's environment variables: a child process measures what a
+#: worker does
+SCARF_ALLOCATOR_ENV = {"MALLOC_ARENA_MAX": "2"}
 #: Points per submap of the server-memory map: a fused 6-frame 504x378 submap (bench.fusion_bench: ~370 k).
 SERVER_POINTS_PER_SUBMAP = 370_000
 
