@@ -6,7 +6,8 @@ Source forms:
   ``synthetic:room?frames=60&seed=0&width=320&height=240&depth=gt`` (``depth`` in gt | gfm | none;
   also ``rate``, ``drift``, ``batch_size`` and ``sim.gfm`` levels such as ``scale_sigma``).
 - a 7-Scenes folder (``frame-000000.color.jpg`` + ``camera-intrinsics.txt``), options ``start``,
-  ``stride``, ``frames``, ``depth`` (sensor | none), ``drift``, ``seed``; e.g. ``/data/redkitchen?stride=2``.
+  ``stride``, ``frames``, ``depth`` (sensor | none), ``drift``, ``seed``, ``color_focal``,
+  ``color_extrinsic`` (measured | none); e.g. ``/data/redkitchen?stride=2``.
 - a TUM RGB-D folder (``rgb.txt``, ``depth.txt``, ``groundtruth.txt``), the same options plus ``max_dt``.
 - a posed-keyframe folder (``rgb/<n>.jpg``, optional ``depth/<n>.png``, ``poses.tum``, ``camera.json``: the
   robot-side format of the README), options ``start``, ``stride``, ``frames``, ``depth``, ``session``,
@@ -80,7 +81,7 @@ def load_dataset(source: str, **options: Any) -> Dataset:
     from scarf_service.datasets.tum import TUMDataset, is_tum_folder
 
     if is_7scenes_folder(path):
-        _check_options("7-Scenes", opts, _FOLDER_OPTIONS | {"color_focal"})
+        _check_options("7-Scenes", opts, _FOLDER_OPTIONS | {"color_focal", "color_extrinsic"})
         return SevenScenesDataset(path, **opts)
     if is_tum_folder(path):
         _check_options("TUM", opts, _TUM_OPTIONS)

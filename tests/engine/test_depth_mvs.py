@@ -9,9 +9,12 @@ from scarf_service.datasets.analytic import AnalyticScene, Box, default_room, or
 from scarf_service.engine.depth.base import DepthModel
 from scarf_service.engine.depth.mvs import (
     CONFIDENCE_FLOOR,
+    DISPARITY_PRECISION_PX,
+    MAX_DEPTH_SIGMA_REL,
     MVSDepth,
     consistency_counts,
     consistency_filter,
+    log_depth_parallax,
     select_neighbours,
 )
 from scarf_service.errors import ConfigError, InvalidInputError
@@ -232,3 +235,67 @@ def test_box_filter_matches_avg_pool() -> None:
             torch.testing.assert_close(out, ref)
         else:  # window larger than the image: every pixel averages its whole clipped neighbourhood
             torch.testing.assert_close(out[..., 8, 11], x.mean(dim=(-2, -1)))
+
+
+def test_log_depth_parallax_is_focal_times_baseline_over_depth() -> None:
+    """A source camera moved b sideways: the centre pixel of a plane at depth z shifts by f b / z pixels per
+    unit of log-depth; twice the depth halves it, a longer baseline among the sources wins, and a source that
+    does not see the point does not count."""
+    import torch
+
+    T_src_ref = np.eye(4)
+    T_src_ref[0, 3] = -0.1  # the source sits 0.1 m to the right (+x) of the reference
+    wide = np.eye(4)
+    wide[0, 3] = -0.3
+    behind = np.eye(4)
+    behind[:3, :3] = np.diag([-1.0, 1.0, -1.0])  # looks backwards: sees nothing of the plane
+    behind[0, 3] = -5.0
+    c = (H // 2, W // 2)
+    for z in (1.0, 2.0):
+        depth = torch.full((H, W), z)
+        par = log_depth_parallax(depth, K1, [K1], [T_src_ref]).numpy()
+        assert par.shape == (H, W) and par.dtype == np.float32
+        assert par[c] == pytest.approx(180.0 * 0.1 / z, rel=1e-3)
+        both = log_depth_parallax(depth, K1, [K1, K1, K1], [T_src_ref, wide, behind]).numpy()
+        assert both[c] == pytest.approx(180.0 * 0.3 / z, rel=1e-3)
+        assert (log_depth_parallax(depth, K1, [K1], [behind]).numpy() == 0).all()
+    assert (log_depth_parallax(torch.zeros(H, W), K1, [K1], [T_src_ref]).numpy() == 0).all()
+
+
+@pytest.mark.slow
+def test_far_surface_behind_short_baselines_is_marked_not_kept() -> None:
+    """A textured near box (1 m, left half) before a textured far wall (25 m), five frames 0.2 m apart in all:
+    at 25 m the widest pair shifts a 1 % depth change by ~0.014 px, so the far wall's depth cannot be checked
+    at 2 %. The parallax limit drops it (its expected error is far above ``MAX_DEPTH_SIGMA_REL``) and says so
+    in the diagnostics, the near box keeps its depth and a confidence scaled by its parallax; without the
+    limit the far pixels that survive are much worse than the near ones."""
+    boxes = [Box((-3.0, -3.0, 1.0), (0.0, 3.0, 1.5)), Box((-80.0, -80.0, 25.0), (80.0, 80.0, 26.0))]
+    scene = AnalyticScene(boxes=boxes, seed=5, texture_scales=(0.3, 0.08, 0.02))
+    poses = np.stack([np.eye(4)] * 5)
+    poses[:, 0, 3] = [0.0, 0.05, 0.1, 0.15, 0.2]
+    renders = [scene.render(K1, W, H, T) for T in poses]
+    images = np.stack([r[0] for r in renders])
+    gt = np.stack([r[1] for r in renders])
+    K = np.stack([K1] * 5)
+    far, near = gt > 20.0, gt < 2.0
+    assert far[2].mean() > 0.3 and near[2].mean() > 0.3
+    pred = MVSDepth(max_depth=60.0).predict(images, K, poses)
+    assert pred.diagnostics["max_depth_sigma_rel"] == MAX_DEPTH_SIGMA_REL
+    assert pred.diagnostics["parallax_removed_fraction"] > 0.01  # the far matches it removed
+    kept = pred.depth > 0
+    assert kept[far].mean() < 0.01  # the far wall is not claimed
+    assert kept[near].mean() > 0.4
+    rel = np.abs(pred.depth - gt) / gt
+    assert np.median(rel[kept & near]) < 0.02
+    # the middle frame's widest neighbour is 0.1 m away: at the box (z >= 1 m) its parallax is at most
+    # f b / z = 18 px, so its confidence is at most CONSISTENCY_REL_TOL * 18 / DISPARITY_PRECISION_PX (< 1)
+    bound = 0.02 * 180.0 * 0.1 / DISPARITY_PRECISION_PX
+    assert bound < 1 and pred.confidence[2][kept[2] & near[2]].max() <= 1.05 * bound  # depths a bit under 1 m
+    off = MVSDepth(max_depth=60.0, max_depth_sigma_rel=0.0).predict(images, K, poses)
+    assert off.diagnostics["parallax_removed_fraction"] == 0.0
+    k_off = off.depth > 0
+    rel_off = np.abs(off.depth - gt) / gt
+    if (k_off & far).sum() > 50:  # what the consistency check lets through on the far wall is not 2 %-right
+        assert np.mean(rel_off[k_off & far] <= 0.02) < np.mean(rel_off[k_off & near] <= 0.02)
+    with pytest.raises(ConfigError):
+        MVSDepth(max_depth_sigma_rel=-0.1)

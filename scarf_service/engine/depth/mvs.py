@@ -30,12 +30,16 @@ by running sums) over the neighbours that see the point; winner-take-all with a 
 three scores around the peak.
 
 **Confidence** in [0, 1], higher = more likely correct: ``max(final peak ZNCC, 0) * sharpness *
-agreement``: sharpness is the softmax mass (temperature ``SOFTMAX_TEMPERATURE``) of the coarse peak
-and its two neighbouring planes (uniqueness over the whole range), agreement the share of the
-checkable views that agree in the consistency check. 0 where invalid: no neighbour sees the pixel,
-textureless patch, peak ZNCC <= ``MIN_PEAK_ZNCC``, coarse peak at the first or last plane, final
-peak at the edge of its window, matching confidence below ``CONFIDENCE_FLOOR``, or rejected by the
-multi-view consistency check (``consistency_filter``; rule in ``MVSDepth``).
+precision * agreement``: sharpness is the softmax mass (temperature ``SOFTMAX_TEMPERATURE``) of the
+coarse peak and its two neighbouring planes (uniqueness over the whole range), precision
+``min(1, CONSISTENCY_REL_TOL / sigma)`` with ``sigma = DISPARITY_PRECISION_PX / parallax`` the
+expected relative depth error from the pixel's best triangulating neighbour (``log_depth_parallax``:
+far surfaces and short baselines score low), agreement the share of the checkable views that agree in
+the consistency check. 0 where invalid: no neighbour sees the pixel, textureless patch, peak ZNCC <=
+``MIN_PEAK_ZNCC``, coarse peak at the first or last plane, final peak at the edge of its window,
+matching confidence below ``CONFIDENCE_FLOOR``, ``sigma`` above ``MAX_DEPTH_SIGMA_REL`` (the
+baselines are too short for that depth), or rejected by the multi-view consistency check
+(``consistency_filter``; rule in ``MVSDepth``).
 """
 
 from __future__ import annotations
@@ -79,6 +83,16 @@ CONSISTENCY_REL_TOL = 0.02
 #: A view whose own depth at the projection is smaller than (1 - this) x the projected depth sees a
 #: surface in front of the point: it is occluding (cannot confirm or refute), not disagreeing.
 OCCLUSION_MARGIN = 0.1
+#: Precision of a match along the epipolar line (pixels of the processing grid): what ZNCC with the
+#: parabola fit resolves on real images (blur, JPEG, exposure); the synthetic scenes do better.
+DISPARITY_PRECISION_PX = 0.5
+#: Parallax limit: the expected relative depth error of a pixel is ``DISPARITY_PRECISION_PX / s`` with ``s``
+#: the largest shift (pixels per unit of log-depth) of its projection into a neighbour that sees it
+#: (``log_depth_parallax``). Above this limit the baselines are too short for the pixel's depth (a far
+#: surface, or neighbours that barely moved): it is dropped, as the 2 % consistency check cannot tell a
+#: right depth from a wrong one there; below it the confidence is scaled by
+#: ``min(1, CONSISTENCY_REL_TOL / expected error)``.
+MAX_DEPTH_SIGMA_REL = 0.04
 #: Output pixels x planes processed at once: small on CPU (cache-resident temporaries; measured
 #: 2.3x faster than whole-volume chunks at 252 px), large on GPU (~20 floats each).
 CHUNK_ELEMENTS = {"cpu": 100_000, "cuda": 8_000_000}
@@ -119,6 +133,38 @@ def select_neighbours(T_world_cam: np.ndarray, count: int, max_angle_deg: float 
         chosen = (close + rest)[:count]
         out.append(sorted(chosen, key=lambda j: base[i, j]))
     return out
+
+
+def log_depth_parallax(depth: torch.Tensor, K_ref: np.ndarray, K_srcs: list[np.ndarray],
+                       T_src_ref: list[np.ndarray]) -> torch.Tensor:
+    """Parallax of each pixel of a reference depth map (h, w) (pose units, 0 = invalid): the largest image
+    shift, in pixels per unit of log-depth (``|d p_k / d ln z|``), of the point's projection into a source
+    camera k (intrinsics ``K_srcs`` (3, 3), ``T_src_ref`` (4, 4) reference-to-source) that sees it in front
+    and inside its image (sources share the reference's size). A depth change of x % moves the match by
+    ``x / 100 * parallax`` pixels, so the expected relative depth error is
+    ``DISPARITY_PRECISION_PX / parallax``. Returns (h, w) float32 (0 where invalid or seen by no source).
+    Far surfaces and short baselines give small values."""
+    h, w = depth.shape
+    dev = depth.device
+    v, u = torch.meshgrid(torch.arange(h, device=dev, dtype=torch.float32),
+                          torch.arange(w, device=dev, dtype=torch.float32), indexing="ij")
+    pix = torch.stack([u, v, torch.ones_like(u)], 0).reshape(3, -1)
+    rays = torch.from_numpy(np.linalg.inv(K_ref)).float().to(dev) @ pix  # (3, hw), z = 1
+    z = depth.reshape(1, -1)
+    best = torch.zeros(h * w, device=dev)
+    for K_s, T_sr in zip(K_srcs, T_src_ref, strict=True):
+        a = torch.from_numpy(K_s @ T_sr[:3, :3]).float().to(dev) @ rays  # d p / d z
+        p = z * a + torch.from_numpy(K_s @ T_sr[:3, 3]).float().to(dev)[:, None]
+        zs = p[2]
+        front = zs > 1e-6
+        zs = torch.where(front, zs, torch.ones_like(zs))
+        us, vs = p[0] / zs, p[1] / zs
+        inside = front & (us >= -0.5) & (us <= w - 0.5) & (vs >= -0.5) & (vs <= h - 0.5)
+        du = (a[0] * zs - p[0] * a[2]) / (zs * zs)  # d u / d z
+        dv = (a[1] * zs - p[1] * a[2]) / (zs * zs)
+        shift = z[0] * torch.sqrt(du * du + dv * dv)
+        best = torch.where(inside & (z[0] > 0), torch.maximum(best, shift), best)
+    return best.reshape(h, w)
 
 
 def _sample_depth(depth: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -247,6 +293,9 @@ class MVSDepth:
     ``refine_depths`` per-pixel hypotheses; ``neighbours`` source frames per reference, ZNCC ``window``
     (odd, pixels), ``device`` cpu|cuda|auto, ``max_view_angle_deg`` the largest optical axis angle of a
     preferred source frame. ``confidence_floor``: matching confidences below it become 0.
+    ``max_depth_sigma_rel``: the parallax limit (``MAX_DEPTH_SIGMA_REL``; 0 = off): a pixel whose expected
+    relative depth error ``DISPARITY_PRECISION_PX / log_depth_parallax`` exceeds it is dropped (its baselines
+    are too short for its depth), the others' confidence is scaled by ``min(1, CONSISTENCY_REL_TOL / error)``.
 
     Consistency check (``consistency_views`` >= 1; 0 = off), on the floored depth maps of the whole
     batch (``consistency_counts``): a pixel with ``agree`` agreeing and ``checkable`` checkable other
@@ -273,6 +322,7 @@ class MVSDepth:
         refine_levels: int = 2,
         consistency_views: int = 2,
         confidence_floor: float = CONFIDENCE_FLOOR,
+        max_depth_sigma_rel: float = MAX_DEPTH_SIGMA_REL,
     ) -> None:
         if num_depths < 3:
             raise ConfigError(f"num_depths must be >= 3, got {num_depths}")
@@ -286,6 +336,8 @@ class MVSDepth:
             raise ConfigError(f"consistency_views must be >= 0, got {consistency_views}")
         if not 0 <= confidence_floor < 1:
             raise ConfigError(f"confidence_floor must be in [0, 1), got {confidence_floor}")
+        if not max_depth_sigma_rel >= 0:
+            raise ConfigError(f"max_depth_sigma_rel must be >= 0 (0 = no parallax limit), got {max_depth_sigma_rel}")
         if min_depth is not None and max_depth is not None and not 0 < min_depth < max_depth:
             raise ConfigError(f"need 0 < min_depth < max_depth, got {min_depth}, {max_depth}")
         if device == "auto":
@@ -300,6 +352,7 @@ class MVSDepth:
         self.refine_levels = int(refine_levels)
         self.consistency_views = int(consistency_views)
         self.confidence_floor = float(confidence_floor)
+        self.max_depth_sigma_rel = float(max_depth_sigma_rel)
         self.device = torch.device(device)
 
     def depth_range(self, K: np.ndarray, width: int, baselines: Sequence[float]) -> tuple[float, float]:
@@ -407,10 +460,11 @@ class MVSDepth:
 
     def _match_frame(self, gray: torch.Tensor, i: int, nbrs: list[int], baselines: list[float], K: np.ndarray,
                      T_src_ref: list[np.ndarray], lo: float, hi: float
-                     ) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[int]]:
         """Coarse-to-fine sweep of reference ``i`` against ``nbrs`` (baselines in pose units, ascending)
-        over [``lo``, ``hi``]: depth (h, w) (0 = no valid match) and matching confidence (h, w) in [0, 1]
-        (before floor and consistency check), and the neighbours of the coarse level."""
+        over [``lo``, ``hi``]: depth (h, w) (0 = no valid match), matching confidence (h, w) in [0, 1]
+        (before floor and consistency check), parallax (h, w) (``log_depth_parallax`` over all ``nbrs``) and
+        the neighbours of the coarse level."""
         h, w = gray.shape[-2:]
         f = 0.5 * float(K[i, 0, 0] + K[i, 1, 1])
         srcs = [gray[j:j + 1] for j in nbrs]
@@ -443,7 +497,8 @@ class MVSDepth:
         valid &= inv >= 0.5 / hi
         depth = torch.where(valid, 1.0 / inv.clamp_min(1e-12), 0.0)
         conf = torch.where(valid, best.clamp(0, 1) * mass, 0.0)
-        return depth, conf, [nbrs[k] for k in coarse_sel]
+        parallax = log_depth_parallax(depth, K[i], K_srcs, T_src_ref)
+        return depth, conf, parallax, [nbrs[k] for k in coarse_sel]
 
     def predict(
         self,
@@ -458,9 +513,10 @@ class MVSDepth:
 
         Diagnostics: ``neighbours`` and ``coarse_neighbours`` (per frame, batch indices),
         ``depth_range`` ([near, far] per frame, pose units, None without a neighbour), ``matched_fraction``
-        (share of all pixels with a valid match), ``floor_removed_fraction`` / ``consistency_removed_fraction``
-        (share of all pixels removed by the confidence floor / by the consistency check; per frame in
-        ``floor_removed`` / ``consistency_removed``), ``valid_fraction`` (share with a depth in the end)."""
+        (share of all pixels with a valid match), ``floor_removed_fraction`` / ``parallax_removed_fraction`` /
+        ``consistency_removed_fraction`` (share of all pixels removed by the confidence floor / by the parallax
+        limit / by the consistency check; per frame in ``floor_removed`` / ``parallax_removed`` /
+        ``consistency_removed``), ``valid_fraction`` (share with a depth in the end)."""
         images = np.asarray(images)
         if images.ndim != 4 or images.shape[-1] != 3:
             raise InvalidInputError(f"images must be (N, h, w, 3), got shape {images.shape}")
@@ -481,6 +537,7 @@ class MVSDepth:
         T_cam_world = np.linalg.inv(T)
         out_d = np.zeros((n, h, w), np.float32)
         out_c = np.zeros((n, h, w), np.float32)
+        out_p = np.zeros((n, h, w), np.float32)
         ranges: list[list[float] | None] = []
         coarse: list[list[int]] = []
         with torch.inference_mode():
@@ -492,15 +549,23 @@ class MVSDepth:
                 baselines = [float(np.linalg.norm(T[j, :3, 3] - T[i, :3, 3])) for j in nbrs[i]]
                 lo, hi = self.depth_range(K[i], w, baselines)
                 ranges.append([lo, hi])
-                d, c, cs = self._match_frame(gray, i, nbrs[i], baselines, K, [T_cam_world[j] @ T[i] for j in nbrs[i]],
-                                             lo, hi)
+                d, c, par, cs = self._match_frame(gray, i, nbrs[i], baselines, K,
+                                                  [T_cam_world[j] @ T[i] for j in nbrs[i]], lo, hi)
                 coarse.append(cs)
                 out_d[i] = d.cpu().numpy()
                 out_c[i] = c.cpu().numpy()
+                out_p[i] = par.cpu().numpy()
         matched = out_d > 0
         floored = matched & (out_c < self.confidence_floor)
         out_d[floored] = 0.0
         out_c[floored] = 0.0
+        short = np.zeros_like(matched)
+        if self.max_depth_sigma_rel > 0:
+            sigma = np.where(out_p > 0, DISPARITY_PRECISION_PX / np.maximum(out_p, 1e-12), np.inf)
+            short = (out_d > 0) & (sigma > self.max_depth_sigma_rel)
+            out_d[short] = 0.0
+            out_c[short] = 0.0
+            out_c *= np.minimum(1.0, CONSISTENCY_REL_TOL / np.maximum(sigma, 1e-12)).astype(np.float32)
         inconsistent = np.zeros_like(matched)
         if self.consistency_views > 0:
             keep, agreement = consistency_filter(out_d, K, T, self.consistency_views)
@@ -520,6 +585,9 @@ class MVSDepth:
             "consistency_views": self.consistency_views,
             "matched_fraction": float(matched.mean()),
             "floor_removed_fraction": float(floored.mean()),
+            "max_depth_sigma_rel": self.max_depth_sigma_rel,
+            "parallax_removed_fraction": float(short.mean()),
+            "parallax_removed": [float(x) / pix for x in short.sum(axis=(1, 2))],
             "consistency_removed_fraction": float(inconsistent.mean()),
             "floor_removed": [float(x) / pix for x in floored.sum(axis=(1, 2))],
             "consistency_removed": [float(x) / pix for x in inconsistent.sum(axis=(1, 2))],
