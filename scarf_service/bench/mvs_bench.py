@@ -11,6 +11,14 @@ confidence cut (``*_p25``). Scenes: the synthetic room and corridor (several see
 batch (``closeup``: the room's back wall 0.2-0.6 m in front of a camera that moves 0.64 m), and
 7-Scenes (every 7th frame of the 10 Hz subset, colour focal 525 px).
 
+Registration (``--registration``; why 7-Scenes needed a loader fix, not an MVS fix): with the Kinect depth as
+the reference, (a) ``edge_registration_score``: the near side of each frame's depth edges projected into
+its own colour image under a depth-to-colour transform should land on colour edges (mean colour gradient
+there / image mean); (b) ``pair_photometric_score``: the depth of frame a moved into the colour images of
+a and a + 21 (0.7 s later, the bench's stride) with the poses: the correlation of the two high-passed
+colour samples, for the colour camera at the depth camera's centre and orientation or at the measured
+``SEVENSCENES_T_DEPTH_COLOR``, and with the colour images' time shifted against the poses.
+
 Pipeline: ``bench.quality.map_frames`` with MVS depth, GT poses, every frame a keyframe, batches of
 6 at 252; ``eval.recon.recon_metrics`` against the GT depth back-projected with the GT poses (3 cm,
 2 cm voxels, 25th-percentile confidence filter), as ``bench quality`` does.
@@ -86,6 +94,132 @@ def load_frames(source: str, n: int | None = None) -> list[FrameRecord]:
         f = ds.frame(i)
         assert f.depth_gt is not None and f.T_world_cam_gt is not None
         out.append(dataclasses.replace(f, T_world_cam=f.T_world_cam_gt.copy(), depth=None, confidence=None))
+    return out
+
+
+def _sample(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a float32 image (H, W) at pixel coordinates ``u``, ``v`` (M,)."""
+    import cv2
+
+    m = len(u)
+    cols = 1024
+    pad = (-m) % cols  # cv2.remap wants 2-D maps below 32767 on a side
+    mu = np.pad(u.astype(np.float32), (0, pad)).reshape(-1, cols)
+    mv = np.pad(v.astype(np.float32), (0, pad)).reshape(-1, cols)
+    return np.asarray(cv2.remap(img, mu, mv, cv2.INTER_LINEAR)).ravel()[:m]
+
+
+def _raw_7scenes(root: Path, num: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Frame ``num`` of a 7-Scenes folder: grey image (H, W) float32 in [0, 1], depth camera depth (H, W)
+    metres (0 invalid), depth camera pose T_world_depth (4, 4)."""
+    import cv2
+
+    from scarf_service.datasets.sevenscenes import SEVENSCENES_DEPTH_INVALID, read_depth_png
+
+    img = cv2.imread(str(root / f"frame-{num:06d}.color.jpg"), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise FileNotFoundError(root / f"frame-{num:06d}.color.jpg")
+    g = img.astype(np.float32) / 255.0
+    d = read_depth_png(root / f"frame-{num:06d}.depth.png", 1000.0, SEVENSCENES_DEPTH_INVALID)
+    return g, d, np.loadtxt(root / f"frame-{num:06d}.pose.txt")
+
+
+def edge_registration_score(root: Path, nums: list[int], T_depth_color: np.ndarray, K_color: np.ndarray) -> float:
+    """Mean colour gradient magnitude (relative to each image's mean) at the near side of the Kinect depth
+    edges (a pixel whose neighbour 4 px away is > 10 % farther), projected into the same frame's colour image
+    with ``T_depth_color`` (4, 4) and ``K_color`` (3, 3). Higher = depth and colour better registered."""
+    import cv2
+
+    K_d = np.loadtxt(root / "camera-intrinsics.txt")
+    T_cd = np.linalg.inv(T_depth_color)
+    total, count = 0.0, 0
+    for n in nums:
+        g, d, _ = _raw_7scenes(root, n)
+        g = cv2.GaussianBlur(g, (0, 0), 1.0)
+        mag = np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1))
+        mag /= mag.mean()
+        edge = np.zeros(d.shape, bool)
+        for shift in ((0, 4), (0, -4), (4, 0), (-4, 0)):
+            edge |= (d > 0) & (np.roll(d, shift, (0, 1)) > 1.1 * d)
+        v, u = np.nonzero(edge)
+        X = np.linalg.inv(K_d) @ np.stack([u, v, np.ones_like(u)]).astype(np.float64) * d[v, u]
+        p = K_color @ (T_cd[:3, :3] @ X + T_cd[:3, 3:4])
+        uc, vc = p[0] / p[2], p[1] / p[2]
+        ok = (uc > 1) & (uc < g.shape[1] - 2) & (vc > 1) & (vc < g.shape[0] - 2)
+        total += float(_sample(mag, uc[ok], vc[ok]).sum())
+        count += int(ok.sum())
+    return total / max(count, 1)
+
+
+def pair_photometric_score(root: Path, pairs: list[tuple[int, int]], T_depth_color: np.ndarray,
+                           K_color: np.ndarray, time_shift: float = 0.0) -> float:
+    """Correlation of the high-passed colour (grey minus a 4 px Gaussian blur) of frames a and b at the
+    projections of a's Kinect depth (every 2nd pixel), moved with the poses: the colour camera of frame n sits
+    at the depth camera pose of time n / 30 + ``time_shift`` s (interpolated over the folder's frames) times
+    ``T_depth_color``. 1 = the two colour images agree exactly where the depth and poses say they should."""
+    import cv2
+    from scipy.spatial.transform import Rotation, Slerp
+
+    from scarf_service.datasets.sevenscenes import SEVENSCENES_FPS
+
+    K_d = np.loadtxt(root / "camera-intrinsics.txt")
+    nums = np.array(sorted(int(f.name.split(".")[0].split("-")[1]) for f in root.glob("frame-*.pose.txt")))
+    P = np.stack([np.loadtxt(root / f"frame-{n:06d}.pose.txt") for n in nums])
+    t = nums / SEVENSCENES_FPS
+    slerp = Slerp(t, Rotation.from_matrix(P[:, :3, :3]))
+
+    def colour_pose(n: int) -> np.ndarray:
+        tq = float(np.clip(n / SEVENSCENES_FPS + time_shift, t[0], t[-1]))
+        T = np.eye(4)
+        T[:3, :3] = slerp([tq]).as_matrix()[0]
+        T[:3, 3] = [np.interp(tq, t, P[:, k, 3]) for k in range(3)]
+        return T @ T_depth_color
+
+    num = den_a = den_b = 0.0
+    for a, b in pairs:
+        _, d, T_wd = _raw_7scenes(root, a)
+        v, u = np.mgrid[0:d.shape[0]:2, 0:d.shape[1]:2]
+        z = d[v, u]
+        m = z > 0
+        Xd = np.linalg.inv(K_d) @ np.stack([u[m], v[m], np.ones(int(m.sum()))]) * z[m]
+        Xw = T_wd[:3, :3] @ Xd + T_wd[:3, 3:4]
+        samples, inside = [], np.ones(Xw.shape[1], bool)
+        for n in (a, b):
+            g = _raw_7scenes(root, n)[0]
+            g = g - cv2.GaussianBlur(g, (0, 0), 4.0)
+            T_cw = np.linalg.inv(colour_pose(n))
+            p = K_color @ (T_cw[:3, :3] @ Xw + T_cw[:3, 3:4])
+            zc = np.where(p[2] > 1e-6, p[2], 1.0)
+            uc, vc = p[0] / zc, p[1] / zc
+            inside &= (p[2] > 1e-6) & (uc > 1) & (uc < g.shape[1] - 2) & (vc > 1) & (vc < g.shape[0] - 2)
+            samples.append(_sample(g, uc, vc))
+        x, y = samples[0][inside], samples[1][inside]
+        num += float(x @ y)
+        den_a += float(x @ x)
+        den_b += float(y @ y)
+    return num / float(np.sqrt(den_a * den_b))
+
+
+def registration_check(root: Path) -> dict[str, Any]:
+    """Both registration scores on 7-Scenes (``root``) for the colour camera at the depth camera's centre and
+    orientation (``identity``) and at the measured ``sevenscenes_T_depth_color()`` (``measured``), focal 525
+    at the image centre; the pair score also with the colour images shifted by +-8 and +-33 ms."""
+    from scarf_service.datasets.sevenscenes import SEVENSCENES_COLOR_FOCAL, sevenscenes_T_depth_color
+
+    f = SEVENSCENES_COLOR_FOCAL
+    K = np.array([[f, 0, 320.0], [0, f, 240.0], [0, 0, 1]])
+    measured = sevenscenes_T_depth_color()
+    out: dict[str, Any] = {}
+    for off in (0, 12, 21):
+        nums = list(range(off, 1000, 45))
+        out[f"edge_from_{off}"] = {"identity": edge_registration_score(root, nums, np.eye(4), K),
+                                   "measured": edge_registration_score(root, nums, measured, K)}
+    pairs = [(a, a + 21) for a in range(27, 960, 60)]
+    out["pairs_0.7s"] = {"identity": pair_photometric_score(root, pairs, np.eye(4), K),
+                         "measured": pair_photometric_score(root, pairs, measured, K)}
+    shifts = (-0.033, -0.008, 0.008, 0.033)
+    out["pairs_0.7s_time_shift_measured"] = {
+        f"{dt * 1000:+.0f} ms": pair_photometric_score(root, pairs, measured, K, dt) for dt in shifts}
     return out
 
 
@@ -246,6 +380,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--scenes", default=None, help="comma list: room,corridor,closeup,7scenes (default all)")
     ap.add_argument("--frames", type=int, default=21, help="leading frames of the room and corridor")
     ap.add_argument("--frames-7scenes", type=int, default=26, help="leading frames of 7-Scenes")
+    ap.add_argument("--registration", action="store_true",
+                    help="only the 7-Scenes depth-to-colour registration check (registration_check)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--compare", nargs="+", type=Path, default=None, metavar="JSON",
                     help="print the before/after tables: BEFORE.json[,MORE] AFTER.json[,MORE] (no run)")
@@ -259,6 +395,15 @@ def main(argv: list[str] | None = None) -> None:
             return out
 
         print(markdown_table(merged(args.compare[0]), merged(args.compare[1])))
+        return
+    if args.registration:
+        from scarf_service.bench.quality import SEVEN_SCENES_DIR
+
+        reg = registration_check(Path(SEVEN_SCENES_DIR))
+        print(json.dumps(reg, indent=1))
+        if args.out:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(json.dumps(reg, indent=1))
         return
     from scarf_service.engine.depth.mvs import MVSDepth
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from scarf_service.datasets.loader import load_dataset
-from scarf_service.datasets.sevenscenes import SevenScenesDataset
+from scarf_service.datasets.sevenscenes import SevenScenesDataset, register_depth, sevenscenes_T_depth_color
 from scarf_service.datasets.synthetic import SyntheticDataset
 from scarf_service.datasets.tum import TUMDataset, associate_nearest, tum_camera
 from scarf_service.errors import InvalidInputError
@@ -31,21 +31,35 @@ def test_7scenes_redkitchen() -> None:
     f = ds.frame(1)
     assert f.keyframe_id == "frame-000003"
     assert f.image.shape == (480, 640, 3) and f.image.dtype == np.uint8
-    # the colour camera's focal length; the shipped K (585) is the depth camera's, whose depth is resampled
+    # the colour camera's focal length; the shipped K (585) is the depth camera's, whose depth is registered
     assert (f.camera.fx, f.camera.fy, f.camera.cx, f.camera.cy) == (525.0, 525.0, 320.0, 240.0)
     assert ds.depth_camera.fx == 585.0
     raw_depth = cv2.imread(str(REDKITCHEN / "frame-000003.depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32)
-    assert f.depth[240, 320] == pytest.approx(raw_depth[240, 320] / 1000.0)  # the centre ray is shared
-    u = 320 + 100  # 100 px right of the centre in colour = 100 * 585 / 525 px in the depth image
-    assert f.depth[240, u] == pytest.approx(raw_depth[240, round(320 + 100 * 585 / 525)] / 1000.0)
-    same = load_dataset(f"{REDKITCHEN}?frames=2&color_focal=585").frame(1)
-    np.testing.assert_array_equal(same.depth, np.where(raw_depth == 65535, 0, raw_depth) / 1000.0)
+    raw_m = np.where(raw_depth == 65535, 0, raw_depth) / 1000.0
+    # the pose is the colour camera's: the shipped (depth camera) pose times the measured T_depth_color
+    raw = np.loadtxt(REDKITCHEN / "frame-000003.pose.txt")
+    T_dc = sevenscenes_T_depth_color()
+    np.testing.assert_allclose(f.T_world_cam, raw @ T_dc, atol=1e-12)
+    np.testing.assert_allclose(ds.poses_depth_camera[1], raw)
+    assert np.linalg.norm(f.T_world_cam[:3, 3] - raw[:3, 3]) == pytest.approx(0.025, abs=1e-5)
+    np.testing.assert_allclose(f.T_world_cam @ np.linalg.inv(f.T_world_cam_gt), np.eye(4), atol=1e-12)
+    # the registered depth is the depth camera's surface seen from the colour camera: same coverage and scale
     assert f.depth is not None and f.depth.dtype == np.float32
     v = f.depth[f.depth > 0]
     assert 0.3 < np.median(v) < 4.5 and v.max() < 10.0  # metres, 65535 removed
-    np.testing.assert_allclose(f.T_world_cam @ np.linalg.inv(f.T_world_cam_gt), np.eye(4), atol=1e-12)
-    raw = np.loadtxt(REDKITCHEN / "frame-000003.pose.txt")
-    np.testing.assert_allclose(f.T_world_cam, raw)
+    # "none": the colour camera at the depth camera's centre and orientation (the shipped poses, resampled depth)
+    old = load_dataset(f"{REDKITCHEN}?frames=2&color_extrinsic=none").frame(1)
+    assert old.depth is not None
+    assert abs((f.depth > 0).mean() - (old.depth > 0).mean()) < 0.03  # the colour view's share the depth sees
+    assert np.median(v) == pytest.approx(np.median(raw_m[raw_m > 0]), rel=0.02)
+    np.testing.assert_allclose(old.T_world_cam, raw)
+    assert old.depth[240, 320] == pytest.approx(raw_m[240, 320])  # the centre ray is shared
+    u = 320 + 100  # 100 px right of the centre in colour = 100 * 585 / 525 px in the depth image
+    assert old.depth[240, u] == pytest.approx(raw_m[240, round(320 + 100 * 585 / 525)])
+    same = load_dataset(f"{REDKITCHEN}?frames=2&color_focal=585&color_extrinsic=none").frame(1)
+    np.testing.assert_array_equal(same.depth, raw_m)
+    with pytest.raises(InvalidInputError, match="color_extrinsic"):
+        load_dataset(f"{REDKITCHEN}?frames=2&color_extrinsic=factory")
     sub = load_dataset(f"{REDKITCHEN}?start=2&stride=5&frames=4&depth=none")
     assert len(sub) == 4
     np.testing.assert_allclose(sub.timestamps, np.array([6, 21, 36, 51]) / 30.0)
@@ -102,3 +116,28 @@ def test_neither_format(tmp_path: Path) -> None:
     (tmp_path / "readme.txt").write_text("nothing here")
     with pytest.raises(InvalidInputError, match="neither 7-Scenes"):
         load_dataset(str(tmp_path))
+
+
+def test_register_depth_matches_a_render_from_the_colour_camera() -> None:
+    """Depth rendered from a depth camera (f = 585 at 640 x 480 scaled down), registered onto a colour camera
+    2.5 cm to its right, rolled and tilted (f = 525), equals the depth rendered from the colour camera."""
+    from scarf_service.datasets.analytic import default_room, look_at
+
+    scene = default_room(1)
+    w, h = 160, 120
+    K_d = np.array([[585 / 4, 0, 80.0], [0, 585 / 4, 60.0], [0, 0, 1]])
+    K_c = np.array([[525 / 4, 0, 80.0], [0, 525 / 4, 60.0], [0, 0, 1]])
+    T_world_depth = look_at(np.array([0.3, -0.2, -0.5]), np.array([0.0, 0.0, 1.5]))
+    T_dc = sevenscenes_T_depth_color()
+    _, d_depth = scene.render(K_d, w, h, T_world_depth)
+    _, d_color = scene.render(K_c, w, h, T_world_depth @ T_dc)
+    reg = register_depth(d_depth.astype(np.float32), K_d, K_c, T_dc, (h, w))
+    both = (reg > 0) & (d_color > 0)
+    # f 585 -> 525: the depth camera sees ~90 % of the colour view's width and height; inside it every pixel
+    # gets a depth (the finer depth grid plus hole filling), outside none
+    assert both[15:-15, 15:-15].mean() > 0.99 and (reg[:, :4] == 0).all()
+    rel = np.abs(reg[both] - d_color[both]) / d_color[both]
+    assert np.mean(rel < 0.01) > 0.97  # all but the pixels at depth edges
+    ident = register_depth(d_depth.astype(np.float32), K_d, K_d, np.eye(4), (h, w))
+    ok = d_depth > 0
+    np.testing.assert_allclose(ident[ok], d_depth[ok], rtol=1e-5)  # the identity leaves it unchanged
