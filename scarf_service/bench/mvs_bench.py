@@ -251,27 +251,31 @@ def _frame_metrics(d: np.ndarray, c: np.ndarray, gt: np.ndarray) -> dict[str, fl
 def raw_quality(model: DepthModel, frames: list[FrameRecord], resolution: int = RESOLUTION,
                 batch: int = BATCH) -> dict[str, Any]:
     """Per-frame raw metrics (``_frame_metrics``) of ``model`` over the pipeline's batches of ``frames``,
-    the batch times (s) and the per-batch diagnostics (minus per-frame lists)."""
+    the batch times (wall and process CPU, s) and the per-batch diagnostics (minus per-frame lists)."""
     W0, H0 = frames[0].image.shape[1], frames[0].image.shape[0]
     w, h = processing_size(W0, H0, resolution)
     per_frame: list[dict[str, float]] = []
-    times, diags = [], []
+    times: list[float] = []
+    cpu: list[float] = []
+    diags = []
     for s in batch_starts(len(frames), batch):
         fs = frames[s:s + batch]
         images = np.stack([resize_image(f.image, (w, h)) for f in fs])
         K = np.stack([resize_intrinsics(f.camera.K, (W0, H0), (w, h)) for f in fs])
         T = np.stack([f.T_world_cam for f in fs])
         gt = np.stack([resize_depth(f.depth_gt, (w, h)) for f in fs])  # type: ignore[arg-type]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         pred = model.predict(images, K, T)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         diags.append({k: v for k, v in pred.diagnostics.items() if isinstance(v, (int, float, str))})
         for j in range(len(fs)):
             m = _frame_metrics(pred.depth[j], pred.confidence[j], gt[j])
             m["batch_start"] = float(s)
             m["frame"] = float(s + j)
             per_frame.append(m)
-    return {"grid": [w, h], "frames": per_frame, "batch_seconds": times, "diagnostics": diags}
+    return {"grid": [w, h], "frames": per_frame, "batch_seconds": times, "batch_cpu_seconds": cpu,
+            "diagnostics": diags}
 
 
 def summarize(per_frame: list[dict[str, float]]) -> dict[str, float]:
@@ -323,10 +327,13 @@ def bench_mvs(model_factory: Callable[[], DepthModel], *, raw: bool = True, pipe
             entry["raw"] = summarize(r["frames"])
             entry["raw_frames"] = r["frames"]
             entry["batch_seconds"] = r["batch_seconds"]
+            entry["batch_cpu_seconds"] = r["batch_cpu_seconds"]
             entry["grid"] = r["grid"]
             entry["diagnostics"] = r["diagnostics"]
-            print(f"[mvs bench] {name} raw {json.dumps({k: round(v, 3) for k, v in entry['raw'].items()})} "
-                  f"median batch {np.median(r['batch_seconds']):.2f} s", flush=True)
+            rounded = {k: round(v, 3) for k, v in entry["raw"].items()}
+            print(f"[mvs bench] {name} raw {json.dumps(rounded)} "
+                  f"median batch {np.median(r['batch_seconds']):.2f} s wall, {np.median(r['batch_cpu_seconds']):.2f} s CPU",
+                  flush=True)
         if pipeline and kind != "closeup" and (kind == "7scenes" or name.endswith("-0") or pipeline_all_seeds):
             with tempfile.TemporaryDirectory() as d:
                 entry["pipeline"] = pipeline_quality(frames, Path(d), gt_stride=4 if kind == "7scenes" else 2)
