@@ -331,8 +331,8 @@ def bench_mvs(model_factory: Callable[[], DepthModel], *, raw: bool = True, pipe
             entry["grid"] = r["grid"]
             entry["diagnostics"] = r["diagnostics"]
             rounded = {k: round(v, 3) for k, v in entry["raw"].items()}
-            print(f"[mvs bench] {name} raw {json.dumps(rounded)} "
-                  f"median batch {np.median(r['batch_seconds']):.2f} s wall, {np.median(r['batch_cpu_seconds']):.2f} s CPU",
+            wall, cpu = np.median(r["batch_seconds"]), np.median(r["batch_cpu_seconds"])
+            print(f"[mvs bench] {name} raw {json.dumps(rounded)} median batch {wall:.2f} s wall, {cpu:.2f} s CPU",
                   flush=True)
         if pipeline and kind != "closeup" and (kind == "7scenes" or name.endswith("-0") or pipeline_all_seeds):
             with tempfile.TemporaryDirectory() as d:
