@@ -74,8 +74,10 @@ def test_diagnostics_say_what_was_cut(room_prediction) -> None:
     assert len(d["floor_removed"]) == 6 and len(d["consistency_removed"]) == 6
     assert d["confidence_floor"] == CONFIDENCE_FLOOR and d["consistency_views"] == 2
     assert d["consistency_removed_fraction"] > 0  # some matches are always inconsistent
-    # every matched pixel is either cut by the floor, cut by the check, or kept
-    total = d["floor_removed_fraction"] + d["consistency_removed_fraction"] + d["valid_fraction"]
+    assert len(d["parallax_removed"]) == 6
+    # every matched pixel is either cut by the floor, by the parallax limit, by the check, or kept
+    total = (d["floor_removed_fraction"] + d["parallax_removed_fraction"] + d["consistency_removed_fraction"]
+             + d["valid_fraction"])
     assert total == pytest.approx(d["matched_fraction"], abs=1e-6)
     assert np.mean(d["consistency_removed"]) == pytest.approx(d["consistency_removed_fraction"], abs=1e-6)
     assert all(set(cs) <= set(nb) for cs, nb in zip(d["coarse_neighbours"], d["neighbours"], strict=True))
@@ -158,10 +160,11 @@ def test_occluder_does_not_remove_occluded_pixels() -> None:
 @pytest.mark.slow
 def test_confidence_floor_zeroes_low_confidence(scene_batch) -> None:
     images, K, poses, _ = scene_batch
-    raw = MVSDepth(num_depths=32, refine_levels=1, consistency_views=0, confidence_floor=0.0).predict(
-        images[:3], K[:3], poses[:3])
-    floored = MVSDepth(num_depths=32, refine_levels=1, consistency_views=0, confidence_floor=0.5).predict(
-        images[:3], K[:3], poses[:3])
+    # the floor alone (it reads the matching confidence; the parallax scaling comes after it)
+    raw = MVSDepth(num_depths=32, refine_levels=1, consistency_views=0, confidence_floor=0.0,
+                   max_depth_sigma_rel=0.0).predict(images[:3], K[:3], poses[:3])
+    floored = MVSDepth(num_depths=32, refine_levels=1, consistency_views=0, confidence_floor=0.5,
+                       max_depth_sigma_rel=0.0).predict(images[:3], K[:3], poses[:3])
     c0 = raw.confidence
     low = (c0 > 0) & (c0 < 0.5)
     assert low.any() and (c0 >= 0.5).any()
