@@ -16,7 +16,7 @@ call: each of the ~30 image-sized temporaries per frame was a fresh mapping. The
 per-thread workspace (``engine.fusion._Workspace``) and ``np.take`` writes into it unbuffered
 (``mode="clip"``): bit-identical output, 78 ms / 106 ms CPU (default / scarf allocator, 420 / 8 200 faults)
 at load ~21 against 94 / 277 ms for the code before. ``bench.runtime.submap_cost`` times it with the scarf
-allocator.
+allocator (since 12-18 07:00 2 arenas and glibc's sliding threshold: ``process.tune_allocator``).
 """
 
 from __future__ import annotations
