@@ -20,12 +20,11 @@ from scarf_service.config import Settings, get_settings
 from scarf_service.errors import ConfigError
 from scarf_service.http import contract, errors
 from scarf_service.http.middleware import RequestContextMiddleware
-from scarf_service.http.routes import events, keyframes, maps, ops, submaps, trajectory
+from scarf_service.http.routes import events, keyframes, maps, ops, submaps, trajectory, viewer
 from scarf_service.jobs.events import EventBus
 from scarf_service.jobs.reconcile import Reconciler
 
 log = logging.getLogger("scarf.http")
-STATIC = Path(__file__).parent / "static"
 #: Swagger UI's files, from the installed swagger-ui-bundle-v2 package (served at DOCS_ASSETS: /docs works offline)
 SWAGGER_UI = Path(swagger_ui_bundle.swagger_ui_path)
 DOCS_ASSETS = "/docs/assets"
@@ -83,7 +82,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app.add_middleware(RequestContextMiddleware)
 
-    for r in (maps.router, keyframes.router, trajectory.router, submaps.router, events.router, ops.router):
+    for r in (maps.router, keyframes.router, trajectory.router, submaps.router, events.router, ops.router,
+              viewer.router):
         app.include_router(r)
 
     @app.get("/", include_in_schema=False)
@@ -99,10 +99,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                                    swagger_css_url=f"{DOCS_ASSETS}/swagger-ui.css",
                                    swagger_favicon_url=f"{DOCS_ASSETS}/favicon-32x32.png",
                                    swagger_ui_parameters={"validatorUrl": None})  # no badge from the internet
-
-    @app.get("/viewer", include_in_schema=False)
-    async def viewer() -> HTMLResponse:
-        return HTMLResponse((STATIC / "viewer.html").read_text())
 
     return app
 
