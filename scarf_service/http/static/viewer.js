@@ -14,6 +14,7 @@ const ORBIT_RAD_PER_PX = 0.006;
 const ZOOM_PER_WHEEL_UNIT = 0.0015;
 const COARSE_VOXEL_M = 0.08; // the first load of a map: a quick overview, then the chosen detail
 const MOVING_POINTS = 1500000; // while the view moves, every k-th point so that at most this many are drawn
+const MOVING_FRAME_MS = [15, 40]; // ... and k doubles while frames come slower than 40 ms apart, halves below 15
 const SETTLE_MS = 200; // the full cloud is drawn again this long after the last input
 const REFETCH_DEBOUNCE_MS = 250; // events within this long share one re-fetch
 const MAP_LIST_REFRESH_MS = 10000;
@@ -126,11 +127,26 @@ class OrbitCamera {
 let renderer = null;
 const camera = new OrbitCamera();
 let renderQueued = false, lastInput = 0, settleTimer = null;
+let adaptiveStep = 1, lastMovingFrameAt = 0;
 
 function requestRender() {
   if (renderQueued || !renderer) return;
   renderQueued = true;
-  requestAnimationFrame(() => { renderQueued = false; render(); });
+  requestAnimationFrame((now) => {
+    renderQueued = false;
+    adaptStep(now);
+    render();
+  });
+}
+
+/** While the view moves, frames that come slowly thin the cloud further (up to the stride limit). */
+function adaptStep(now) {
+  const moving = performance.now() - lastInput < SETTLE_MS;
+  if (!moving) { lastMovingFrameAt = 0; return; }
+  const interval = lastMovingFrameAt ? now - lastMovingFrameAt : 0;
+  lastMovingFrameAt = now;
+  if (interval > MOVING_FRAME_MS[1]) adaptiveStep = Math.min(64, adaptiveStep * 2);
+  else if (interval && interval < MOVING_FRAME_MS[0]) adaptiveStep = Math.max(1, adaptiveStep / 2);
 }
 
 function inputHappened() {
@@ -163,7 +179,7 @@ function render(forceStep) {
   const draws = $("showPoints").checked ? pointDraws() : [];
   const total = draws.reduce((n, d) => n + d.buffer.count, 0);
   const moving = performance.now() - lastInput < SETTLE_MS;
-  const step = forceStep || (moving ? Math.max(1, Math.ceil(total / MOVING_POINTS)) : 1);
+  const step = forceStep || (moving ? Math.max(adaptiveStep, Math.ceil(total / MOVING_POINTS)) : 1);
   const mode = { rgb: 0, confidence: 1, height: 2, submap: 0 }[$("color").value];
   const style = { mode, up: state.up, confRange: state.confRange, heightRange: state.heightRange,
     size: Number($("pointSize").value) * (window.devicePixelRatio || 1) };
@@ -310,16 +326,17 @@ async function fetchFused(voxel, version) {
   state.counters.plyRequests += 1;
   const r = await fetch(mapPath(`/map.ply?voxel_size=${voxel}`), { headers: h, cache: "no-store" });
   if (id !== state.mapId) return;
+  const etag = r.headers.get("ETag");
+  const served = /-v(\d+)-vox/.exec(etag || ""); // the ETag names the version the server has
   if (r.status === 304) {
     state.counters.plyNotModified += 1;
-    state.cloud.version = Math.max(state.cloud.version, version);
+    state.cloud.version = Math.max(state.cloud.version, served ? Number(served[1]) : version);
+    renderStatus();
     return;
   }
   if (!r.ok) throw new Error(`map.ply: HTTP ${r.status}`);
-  const etag = r.headers.get("ETag");
   const cloud = parsePly(await r.arrayBuffer());
   if (id !== state.mapId) return;
-  const served = /-v(\d+)-vox/.exec(etag || "");
   state.counters.plyDownloads += 1;
   if (state.cloud) state.cloud.buffer.dispose();
   state.cloud = { buffer: new PointBuffer(renderer.gl, cloud), sample: cloud.sample, center: cloud.center,
@@ -327,6 +344,7 @@ async function fetchFused(voxel, version) {
   updateRanges();
   if (!state.fitted || !state.userMoved) { fitView(); state.fitted = true; }
   buildLines(); // the frusta's size follows the scene's
+  renderStatus();
   requestRender();
 }
 
@@ -414,6 +432,8 @@ function onStatus(st) {
   refreshFused();
 }
 
+const refreshMapList = debounced(async function refreshMapList() { await loadMapList(); });
+
 function onEvent(type, data, id) {
   state.counters.events += 1;
   state.counters.eventTypes[type] = (state.counters.eventTypes[type] || 0) + 1;
@@ -428,7 +448,9 @@ function onEvent(type, data, id) {
     }
     if (st && typeof data.map_version === "number") st.map_version = Math.max(st.map_version, data.map_version);
     refreshFused();
+    refreshMapList();
   } else if (type === "submap") {
+    refreshMapList();
     const s = state.submaps.find((x) => x.submap_id === data.submap_id);
     if (s) { s.state = data.state; countSubmaps(); buildLines(); renderSubmapList(); }
     refreshSubmaps();
