@@ -1,6 +1,8 @@
 // WebGL2 drawing for the viewer: small vector and 4x4 matrix helpers (column-major, as GL reads them), one
 // program for point clouds (the PLY records as uploaded, decoded in the vertex shader) and one for lines.
 
+import { RECORD_BYTES } from "/viewer/ply.js";
+
 export const vec3 = {
   add: (a, b) => [a[0] + b[0], a[1] + b[1], a[2] + b[2]],
   sub: (a, b) => [a[0] - b[0], a[1] - b[1], a[2] - b[2]],
@@ -47,14 +49,11 @@ export function quatToRows(q) {
   ];
 }
 
-// The point shader decodes float32 fields from the records' bytes (a WebGL float attribute must sit at a
-// 4-byte-aligned offset and stride; the PLY's 19-byte records are not), so the file is uploaded as it is.
+// Point records as ply.js repacks them (RECORD_BYTES = 20): x y z float32, r g b a uint8, confidence float32.
 const POINT_VS = `#version 300 es
-layout(location = 0) in uvec4 aX;
-layout(location = 1) in uvec4 aY;
-layout(location = 2) in uvec4 aZ;
-layout(location = 3) in vec3 aRgb;
-layout(location = 4) in uvec4 aConf;
+layout(location = 0) in vec3 aPos;
+layout(location = 1) in vec3 aRgb;
+layout(location = 2) in float aConf;
 uniform mat4 uMvp;
 uniform int uMode;      // 0 rgb, 1 confidence, 2 height, 3 flat colour
 uniform vec3 uFlat;
@@ -63,7 +62,6 @@ uniform vec2 uConfRange;
 uniform vec2 uHeightRange;
 uniform float uSize;
 out vec3 vColor;
-float f32(uvec4 b) { return uintBitsToFloat(b.x | (b.y << 8) | (b.z << 16) | (b.w << 24)); }
 vec3 ramp(float t) {  // dark blue - cyan - yellow - red
   t = clamp(t, 0.0, 1.0);
   vec3 a = mix(vec3(0.15, 0.1, 0.55), vec3(0.1, 0.75, 0.85), smoothstep(0.0, 0.4, t));
@@ -71,12 +69,11 @@ vec3 ramp(float t) {  // dark blue - cyan - yellow - red
   return mix(a, b, smoothstep(0.35, 0.7, t));
 }
 void main() {
-  vec3 p = vec3(f32(aX), f32(aY), f32(aZ));
-  gl_Position = uMvp * vec4(p, 1.0);
+  gl_Position = uMvp * vec4(aPos, 1.0);
   gl_PointSize = uSize;
   if (uMode == 0) vColor = aRgb;
-  else if (uMode == 1) vColor = ramp((f32(aConf) - uConfRange.x) / max(uConfRange.y - uConfRange.x, 1e-9));
-  else if (uMode == 2) vColor = ramp((dot(p, uUp) - uHeightRange.x) / max(uHeightRange.y - uHeightRange.x, 1e-9));
+  else if (uMode == 1) vColor = ramp((aConf - uConfRange.x) / max(uConfRange.y - uConfRange.x, 1e-9));
+  else if (uMode == 2) vColor = ramp((dot(aPos, uUp) - uHeightRange.x) / max(uHeightRange.y - uHeightRange.x, 1e-9));
   else vColor = uFlat;
 }`;
 const POINT_FS = `#version 300 es
@@ -93,6 +90,15 @@ void main() { gl_Position = uMvp * vec4(aPos, 1.0); vColor = aColor; }`;
 
 export const COLOR_MODES = { rgb: 0, confidence: 1, height: 2, flat: 3 };
 const MAX_STRIDE_BYTES = 255; // WebGL's largest vertex attribute stride
+const PROXY_POINTS = 200000; // a cloud too large to thin enough by striding gets a copy of every k-th point
+
+/** Every ``step``-th record of ``cloud`` copied into a new cloud (at load, over the copy's records only). */
+function everyNth(cloud, step) {
+  const n = Math.floor(cloud.count / step), s = RECORD_BYTES;
+  const records = new Uint8Array(n * s);
+  for (let j = 0; j < n; j++) records.set(cloud.records.subarray(j * step * s, j * step * s + s), j * s);
+  return { ...cloud, count: n, records };
+}
 
 function compile(gl, vs, fs) {
   const prog = gl.createProgram();
@@ -113,50 +119,54 @@ function compile(gl, vs, fs) {
   return { prog, uniforms };
 }
 
-/** One uploaded point cloud: a GPU buffer holding the PLY's vertex records unchanged. */
+/** One uploaded point cloud: a GPU buffer of ply.js's repacked records. */
 export class PointBuffer {
   constructor(gl, cloud) {
     this.gl = gl;
     this.count = cloud.count;
-    this.stride = cloud.stride;
-    this.offsets = cloud.offsets;
     this.buffer = gl.createBuffer();
     this.vao = gl.createVertexArray();
     gl.bindBuffer(gl.ARRAY_BUFFER, this.buffer);
     gl.bufferData(gl.ARRAY_BUFFER, cloud.records, gl.STATIC_DRAW);
     gl.bindBuffer(gl.ARRAY_BUFFER, null);
+    this.boundStep = 0;
+    const factor = Math.ceil(cloud.count / PROXY_POINTS);
+    this.proxy = factor > this.maxStep() ? new PointBuffer(gl, everyNth(cloud, factor)) : null;
+    this.proxyFactor = factor;
+  }
+
+  /** The buffer and its stride step that draw about every ``step``-th point (the proxy past the stride limit). */
+  choose(step) {
+    if (step <= this.maxStep() || !this.proxy) return [this, Math.min(step, this.maxStep())];
+    return [this.proxy, Math.max(1, Math.min(this.proxy.maxStep(), Math.round(step / this.proxyFactor)))];
   }
 
   /** The largest ``step`` for drawing every step-th point (bounded by WebGL's stride limit). */
-  maxStep() { return Math.max(1, Math.floor(MAX_STRIDE_BYTES / this.stride)); }
+  maxStep() { return Math.max(1, Math.floor(MAX_STRIDE_BYTES / RECORD_BYTES)); }
 
-  /** Point the vertex attributes at every ``step``-th record; returns how many points that draws. */
+  /** Bind the vertex array reading every ``step``-th record; returns how many points that draws. */
   bind(step) {
-    const gl = this.gl, s = this.stride * step, o = this.offsets;
+    const gl = this.gl;
     gl.bindVertexArray(this.vao);
-    gl.bindBuffer(gl.ARRAY_BUFFER, this.buffer);
-    [o.x, o.y, o.z].forEach((off, loc) => {
-      gl.enableVertexAttribArray(loc);
-      gl.vertexAttribIPointer(loc, 4, gl.UNSIGNED_BYTE, s, off);
-    });
-    if (o.rgb >= 0) {
-      gl.enableVertexAttribArray(3);
-      gl.vertexAttribPointer(3, 3, gl.UNSIGNED_BYTE, true, s, o.rgb);
-    } else {
-      gl.disableVertexAttribArray(3);
-      gl.vertexAttrib3f(3, 0.8, 0.8, 0.8);
-    }
-    if (o.confidence >= 0) {
-      gl.enableVertexAttribArray(4);
-      gl.vertexAttribIPointer(4, 4, gl.UNSIGNED_BYTE, s, o.confidence);
-    } else {
-      gl.disableVertexAttribArray(4);
-      gl.vertexAttribI4ui(4, 0, 0, 128, 63); // the bytes of 1.0f
+    if (this.boundStep !== step) { // the attribute layout changes only when the step does
+      const s = RECORD_BYTES * step;
+      gl.bindBuffer(gl.ARRAY_BUFFER, this.buffer);
+      gl.enableVertexAttribArray(0);
+      gl.vertexAttribPointer(0, 3, gl.FLOAT, false, s, 0);
+      gl.enableVertexAttribArray(1);
+      gl.vertexAttribPointer(1, 3, gl.UNSIGNED_BYTE, true, s, 12);
+      gl.enableVertexAttribArray(2);
+      gl.vertexAttribPointer(2, 1, gl.FLOAT, false, s, 16);
+      this.boundStep = step;
     }
     return Math.floor((this.count + step - 1) / step);
   }
 
-  dispose() { this.gl.deleteBuffer(this.buffer); this.gl.deleteVertexArray(this.vao); }
+  dispose() {
+    this.gl.deleteBuffer(this.buffer);
+    this.gl.deleteVertexArray(this.vao);
+    if (this.proxy) this.proxy.dispose();
+  }
 }
 
 /** Line segments (trajectory, frusta): positions and colours interleaved, float32 x y z r g b per vertex. */
@@ -220,7 +230,8 @@ export class Renderer {
     gl.uniform1f(u.uSize, style.size);
     let drawn = 0;
     for (const d of draws) {
-      const n = d.buffer.bind(Math.min(step, d.buffer.maxStep()));
+      const [buffer, k] = d.buffer.choose(step);
+      const n = buffer.bind(k);
       gl.uniform1i(u.uMode, d.flat ? COLOR_MODES.flat : style.mode);
       gl.uniform3fv(u.uFlat, d.flat || [1, 1, 1]);
       gl.drawArrays(gl.POINTS, 0, n);

@@ -1,6 +1,7 @@
-// Binary little-endian PLY point clouds, read without a loop over points: the vertex records stay as the
-// server wrote them (19 bytes: x y z float32, red green blue uchar, confidence float32) and the GPU reads
-// their fields (gl.js). Only a sample of points is read here, for the bounds and the colour ranges.
+// Binary little-endian PLY point clouds as GPU-ready vertex records: the file's records (ours: 19 bytes, x y z
+// float32, red green blue uchar, confidence float32) are repacked once at load into 4-byte-aligned 20-byte records
+// (x y z float32, r g b a uint8, confidence float32), so that WebGL reads them without conversion and each frame
+// is one draw call over the buffer (no JavaScript per point per frame).
 
 const TYPE_BYTES = {
   char: 1, int8: 1, uchar: 1, uint8: 1, short: 2, int16: 2, ushort: 2, uint16: 2,
@@ -48,19 +49,36 @@ function parseHeader(bytes) {
   };
 }
 
-/** Every ``step``-th point of the records (at most SAMPLE_POINTS): positions (3 per point) and confidences. */
-function samplePoints(records, header) {
-  const { count, stride, offsets } = header;
+export const RECORD_BYTES = 20; // the repacked record: x y z float32 (0), r g b a uint8 (12), confidence float32 (16)
+
+/** The file's records repacked into RECORD_BYTES-byte aligned records (a loop at load, not per frame). */
+function repack(bytes, header) {
+  const { count, stride, offsets, dataStart } = header;
+  const out = new ArrayBuffer(count * RECORD_BYTES);
+  const u32 = new Uint32Array(out);
+  const dv = new DataView(bytes.buffer, bytes.byteOffset + dataStart, count * stride);
+  const { x, y, z, rgb, confidence } = offsets;
+  const ONE = 0x3f800000; // the bits of 1.0f: the confidence of a file without one
+  for (let i = 0, o = 0, w = 0; i < count; i++, o += stride, w += 5) {
+    u32[w] = dv.getUint32(o + x, true);
+    u32[w + 1] = dv.getUint32(o + y, true);
+    u32[w + 2] = dv.getUint32(o + z, true);
+    u32[w + 3] = rgb >= 0 ? (dv.getUint16(o + rgb, true) | (dv.getUint8(o + rgb + 2) << 16) | 0xff000000) >>> 0 : 0xffcccccc;
+    u32[w + 4] = confidence >= 0 ? dv.getUint32(o + confidence, true) : ONE;
+  }
+  return new Uint8Array(out);
+}
+
+/** Every ``step``-th point (at most SAMPLE_POINTS) of repacked records: positions (3 per point), confidences. */
+function samplePoints(records, count) {
+  const f32 = new Float32Array(records.buffer, records.byteOffset, records.byteLength / 4);
   const step = Math.max(1, Math.ceil(count / SAMPLE_POINTS));
   const n = Math.ceil(count / step);
   const xyz = new Float32Array(3 * n), conf = new Float32Array(n);
-  const dv = new DataView(records.buffer, records.byteOffset, records.byteLength);
   for (let j = 0; j < n; j++) {
-    const o = j * step * stride;
-    xyz[3 * j] = dv.getFloat32(o + offsets.x, true);
-    xyz[3 * j + 1] = dv.getFloat32(o + offsets.y, true);
-    xyz[3 * j + 2] = dv.getFloat32(o + offsets.z, true);
-    conf[j] = offsets.confidence >= 0 ? dv.getFloat32(o + offsets.confidence, true) : 1;
+    const w = 5 * j * step;
+    xyz[3 * j] = f32[w]; xyz[3 * j + 1] = f32[w + 1]; xyz[3 * j + 2] = f32[w + 2];
+    conf[j] = f32[w + 4];
   }
   return { xyz, conf };
 }
@@ -73,8 +91,8 @@ export function quantile(values, q) {
 }
 
 /**
- * A PLY file (ArrayBuffer) as a cloud: {count, stride, offsets, records (Uint8Array view, no copy), sample,
- * center, radius}. Center and radius are of the 2nd..98th percentile box of the sample (outliers left out).
+ * A PLY file (ArrayBuffer) as a cloud: {count, records (Uint8Array of RECORD_BYTES-byte records), sample, center,
+ * radius}. Center and radius are of the 2nd..98th percentile box of the sample (outliers left out).
  */
 export function parsePly(buffer) {
   const bytes = new Uint8Array(buffer);
@@ -83,8 +101,8 @@ export function parsePly(buffer) {
   if (header.dataStart + size > bytes.length) {
     throw new Error(`PLY file is truncated: ${bytes.length - header.dataStart} of ${size} data bytes`);
   }
-  const records = new Uint8Array(buffer, header.dataStart, size);
-  const sample = samplePoints(records, header);
+  const records = repack(bytes, header);
+  const sample = samplePoints(records, header.count);
   const center = [0, 0, 0];
   let r2 = 0;
   if (header.count) {
@@ -95,5 +113,5 @@ export function parsePly(buffer) {
       r2 += (0.5 * (hi - lo)) ** 2;
     }
   }
-  return { ...header, records, sample, center, radius: Math.max(Math.sqrt(r2), 1e-3) };
+  return { count: header.count, records, sample, center, radius: Math.max(Math.sqrt(r2), 1e-3) };
 }

@@ -14,6 +14,7 @@ const ORBIT_RAD_PER_PX = 0.006;
 const ZOOM_PER_WHEEL_UNIT = 0.0015;
 const COARSE_VOXEL_M = 0.08; // the first load of a map: a quick overview, then the chosen detail
 const MOVING_POINTS = 1500000; // while the view moves, every k-th point so that at most this many are drawn
+const MAX_MOVING_STEP = 1024;
 const MOVING_FRAME_MS = [15, 40]; // ... and k doubles while frames come slower than 40 ms apart, halves below 15
 const SETTLE_MS = 200; // the full cloud is drawn again this long after the last input
 const REFETCH_DEBOUNCE_MS = 250; // events within this long share one re-fetch
@@ -145,7 +146,7 @@ function adaptStep(now) {
   if (!moving) { lastMovingFrameAt = 0; return; }
   const interval = lastMovingFrameAt ? now - lastMovingFrameAt : 0;
   lastMovingFrameAt = now;
-  if (interval > MOVING_FRAME_MS[1]) adaptiveStep = Math.min(64, adaptiveStep * 2);
+  if (interval > MOVING_FRAME_MS[1]) adaptiveStep = Math.min(MAX_MOVING_STEP, adaptiveStep * 2);
   else if (interval && interval < MOVING_FRAME_MS[0]) adaptiveStep = Math.max(1, adaptiveStep / 2);
 }
 
