@@ -39,6 +39,12 @@ def wait_state(page: Page, condition: str, what: str, timeout: float = WAIT_S) -
     return state
 
 
+def choose_colour(page: Page, mode: str) -> None:
+    """Pick a colour mode in the page's select, as a person would (a change event)."""
+    page.evaluate(f"const c = document.getElementById('color'); c.value = '{mode}'; "
+                  "c.dispatchEvent(new Event('change'))")
+
+
 def drawn(img: np.ndarray) -> np.ndarray:
     """Canvas pixels (H, W) bool that are not the background."""
     return np.abs(img[:, SIDEBAR_PX + 10:].astype(int) - BACKGROUND).sum(axis=2) > 30
@@ -79,6 +85,10 @@ def test_viewer_follows_a_mapping_run(live_server, tmp_path: Path) -> None:  # t
                                 "Object.values(s.submaps).every(x => x === 'done')",
                           "the finished map")
 
+        # the map list has refreshed too (it was drawn when the map had no submap)
+        counts = f"{final['submaps']['done']}/{final['submaps']['total']} submaps"
+        page.wait_for(f"document.getElementById('maps').textContent.includes('{counts}')", 30, "the map list")
+
         # an unchanged map is not downloaded again: the conditional GET is answered 304
         downloads = done["counters"]["plyDownloads"]
         page.evaluate("window.scarfViewer.revalidate()")
@@ -108,9 +118,15 @@ def test_viewer_follows_a_mapping_run(live_server, tmp_path: Path) -> None:  # t
         assert drawn(lines_only).mean() < drawn(img).mean()  # the points are hidden, the lines remain
         page.evaluate("document.getElementById('showPoints').click()")
 
+        # colour by height: the same points in other colours
+        choose_colour(page, "height")
+        page.evaluate("window.scarfViewer.render()")
+        height_img = page.screenshot()
+        assert drawn(height_img).mean() > 0.02
+        assert np.abs(height_img.astype(int) - img.astype(int)).sum(axis=2).mean() > 1
+
         # colour by submap: each done submap's points in its own buffer (one draw call each)
-        page.evaluate("const c = document.getElementById('color'); c.value = 'submap'; "
-                      "c.dispatchEvent(new Event('change'))")
+        choose_colour(page, "submap")
         by_submap = wait_state(page, f"s.submapBuffers === {n_with_points}", "every submap's points")
         page.evaluate("window.scarfViewer.render()")
         assert viewer_state(page)["lastFrame"]["pointsDrawn"] > 0
