@@ -41,8 +41,8 @@ def wait_state(page: Page, condition: str, what: str, timeout: float = WAIT_S) -
 
 def choose_colour(page: Page, mode: str) -> None:
     """Pick a colour mode in the page's select, as a person would (a change event)."""
-    page.evaluate(f"const c = document.getElementById('color'); c.value = '{mode}'; "
-                  "c.dispatchEvent(new Event('change'))")
+    page.evaluate(f"{{ const c = document.getElementById('color'); c.value = '{mode}'; "
+                  "c.dispatchEvent(new Event('change')); }")
 
 
 def drawn(img: np.ndarray) -> np.ndarray:
