@@ -140,9 +140,10 @@ def test_viewer_follows_a_mapping_run(live_server, tmp_path: Path) -> None:  # t
         assert viewer_state(page)["errors"] == []
 
 
-# A deterministic cloud made in the page: a 200 x 200 grid on a plane, coloured by position, as a binary PLY.
-GRID_PLY_JS = """(() => {
-  const side = 200, n = side * side;
+# A deterministic cloud made in the page: a side x side grid on a wavy plane, coloured by position, as a binary
+# PLY given to the page as a dropped file would be.
+GRID_PLY_JS = """((side) => {
+  const n = side * side;
   const head = new TextEncoder().encode(`ply\\nformat binary_little_endian 1.0\\nelement vertex ${n}\\n` +
     "property float x\\nproperty float y\\nproperty float z\\nproperty uchar red\\nproperty uchar green\\n" +
     "property uchar blue\\nproperty float confidence\\nend_header\\n");
@@ -157,7 +158,7 @@ GRID_PLY_JS = """(() => {
     dv.setFloat32(o + 15, u, true);
   }
   return window.scarfViewer.showPly(buf);
-})()"""
+})"""
 
 
 def centroid_x(img: np.ndarray) -> float:
@@ -170,7 +171,7 @@ def test_viewer_camera_pans_orbits_and_zooms(live_server, tmp_path: Path) -> Non
         page.navigate(f"{live_server.url}/viewer")
         page.wait_for("window.scarfViewer && window.scarfViewer.state().counters.mapListLoads >= 1", 30,
                       "the viewer to start")
-        assert page.evaluate(GRID_PLY_JS) == 200 * 200
+        assert page.evaluate(f"{GRID_PLY_JS}(200)") == 200 * 200
         page.evaluate("window.scarfViewer.render()")
         before, img0 = viewer_state(page), page.screenshot()
         assert drawn(img0).mean() > 0.02
@@ -205,6 +206,10 @@ def test_viewer_camera_pans_orbits_and_zooms(live_server, tmp_path: Path) -> Non
         # level of detail: while the view moves a strided subset is drawn (one draw call, every k-th record)
         step = page.evaluate("window.scarfViewer.benchmark(1, 4) >= 0 && window.scarfViewer.state().lastFrame")
         assert step["step"] == 4 and step["pointsDrawn"] == 200 * 200 // 4
+        # past what the stride reaches (every 12th record of 20 bytes), a decimated copy is drawn instead
+        assert page.evaluate(f"{GRID_PLY_JS}(1700)") == 1700 * 1700
+        big = page.evaluate("window.scarfViewer.benchmark(1, 1000) >= 0 && window.scarfViewer.state().lastFrame")
+        assert 0 < big["pointsDrawn"] <= 200_000 // 12 + 1
 
         assert page.errors == []
         assert viewer_state(page)["errors"] == []
