@@ -85,7 +85,7 @@ class OrbitCamera {
 
   eye() { return vec3.add(this.target, vec3.scale(this.back(), this.distance)); }
 
-  /** Look from behind a camera at ``position`` with viewing direction ``forward``, framing ``radius``. */
+  /** Look at ``center`` from far enough to frame ``radius``, from behind a camera looking along ``forward``. */
   frame(center, radius, forward) {
     this.target = center.slice();
     this.distance = 1.2 * radius / Math.sin(FOV_Y / 2);
