@@ -154,7 +154,7 @@ export class PointBuffer {
       gl.enableVertexAttribArray(0);
       gl.vertexAttribPointer(0, 3, gl.FLOAT, false, s, 0);
       gl.enableVertexAttribArray(1);
-      gl.vertexAttribPointer(1, 3, gl.UNSIGNED_BYTE, true, s, 12);
+      gl.vertexAttribPointer(1, 4, gl.UNSIGNED_BYTE, true, s, 12); // RGBA8: a vertex format every backend has
       gl.enableVertexAttribArray(2);
       gl.vertexAttribPointer(2, 1, gl.FLOAT, false, s, 16);
       this.boundStep = step;
