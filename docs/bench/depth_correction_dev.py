@@ -136,6 +136,11 @@ def run(kind: str, seed: int, model: str, modes: list[str], res: int = 252) -> d
                       f"{dc.get('residual_after'):.4f} accepted {sum(dc.get('accepted'))} gain "
                       f"{np.round(dc.get('per_frame_gain') or [], 2).tolist()} tilt err {100 * np.mean(te):.2f} "
                       f"sigma {dc.get('sigma')} -->")
+                cm = dc.get("common")
+                if cm:
+                    print(f"<!--   common: {cm.get('reason')} theta {np.round(cm.get('theta') or [], 4).tolist()} std "
+                          f"{np.round(cm.get('std') or [], 4).tolist()} gain {cm.get('gain')} ends {cm.get('ends')} "
+                          f"px {cm.get('pixel_sigma')} -->")
         E, R = np.array(errs), np.array(raw)
         out[mode] = {"scale": float(E[:, 0].mean()), "scale_worst": float(E[:, 0].max()),
                      "tilt": float(E[:, 1].mean()), "tilt_worst": float(E[:, 1].max()), "warp": float(E[:, 2].mean()),

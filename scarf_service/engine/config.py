@@ -62,7 +62,7 @@ class MapConfig(BaseModel):
     frame_scale_min_gain: float = Field(
         0.15, ge=0, lt=1, description="keep s = 1 unless the solved scales lower the median match residual by "
                                       "at least this fraction (consistent depth needs no correction)")
-    depth_correction: Literal["off", "tilt", "tilt_shift", "quadratic", "quadratic_shift"] = Field(
+    depth_correction: Literal["off", "tilt", "tilt_metric", "tilt_shift", "quadratic", "quadratic_shift"] = Field(
         "tilt", description="after frame opt, a per-frame low-order depth field (engine.depth_correction): 'tilt' "
                             "exp(c + a x + b y), 'quadratic' adds x^2, y^2, xy, '*_shift' adds a depth shift; fitted "
                             "from dense depth transfers with the poses, kept only where it explains the held-out "

@@ -41,16 +41,19 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from collections.abc import Sequence
 from functools import lru_cache
 from typing import Literal
 
+import cv2
 import numpy as np
 
 from scarf_service.engine.consistency import MIN_Z, OCCLUSION_LOG, sample_stride
+from scarf_service.engine.frame_scale import PairMatches
 from scarf_service.errors import InvalidInputError
 
-Mode = Literal["off", "tilt", "tilt_shift", "quadratic", "quadratic_shift"]
-MODES: tuple[str, ...] = ("off", "tilt", "tilt_shift", "quadratic", "quadratic_shift")
+Mode = Literal["off", "tilt", "tilt_metric", "tilt_shift", "quadratic", "quadratic_shift"]
+MODES: tuple[str, ...] = ("off", "tilt", "tilt_metric", "tilt_shift", "quadratic", "quadratic_shift")
 
 SAMPLES_PER_TRANSFER = 3000
 """About this many pixels of a frame are transferred per pair (``consistency.sample_stride``)."""
@@ -446,10 +449,11 @@ def _median(xs: list[np.ndarray]) -> float:
     return float(np.median(v)) if len(v) else float("nan")
 
 
-def fit_depth_correction(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
-                         mode: str = "tilt", *, pairs: list[tuple[int, int]] | None = None,
-                         min_gain: float = DEFAULT_MIN_GAIN) -> DepthCorrection:
-    """Fit and gate the per-frame correction of a submap's depth.
+def _fit_relative(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
+                  mode: str = "tilt", *, pairs: list[tuple[int, int]] | None = None,
+                  min_gain: float = DEFAULT_MIN_GAIN) -> DepthCorrection:
+    """Fit and gate the per-frame correction of a submap's depth from the dense transfers (relative: the mean over
+    the frames of every parameter held at 0).
 
     depth ``(N, h, w)`` z-depth in metres (frame scales applied; 0 = invalid), valid ``(N, h, w)`` bool (the
     pixels fit to), K ``(N, 3, 3)``, T_world_cam ``(N, 4, 4)`` camera-to-world, ``mode`` one of ``MODES[1:]``,
@@ -571,3 +575,342 @@ def fit_depth_correction(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_
         return done(ident, f"held-out residual {cost0:.4f} -> {cost1:.4f}, a field common to all frames "
                            f"{cost_sh:.4f}: not a per-frame error")
     return done(final, "ok")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The common mode from the sparse feature matches, triangulated with the known poses (mode ``tilt_metric``)
+# ---------------------------------------------------------------------------------------------------------------
+
+METRIC_SUFFIX = "_metric"
+"""A mode ending in this (``tilt_metric``) also fits the field common to the submap's frames from the sparse
+matches (``fit_common_mode``)."""
+COMMON_PIXEL_SIGMA_MIN = 0.3
+"""Floor (pixels) of a feature match's localization noise, which is estimated from the matches' distances to
+their epipolar planes."""
+COMMON_DEPTH_SIGMA = 0.005
+"""Floor (log units) of a match end's own depth noise, added to its triangulation uncertainty."""
+COMMON_MAX_SIGMA = 0.2
+"""A match end whose triangulated depth is more uncertain than this (log units: a short baseline) is not used."""
+COMMON_EDGE_RADIUS = 3
+"""A match end is used only where the depth is smooth (within 5 %, all valid) over the square of this radius
+(pixels) around it: a keypoint's support straddling a depth edge (a silhouette corner) is not one surface point,
+and its triangulation is biased."""
+COMMON_EFFECTIVE = 300.0
+"""The match ends of a submap count as at most this many independent samples (their depth errors are spatially
+correlated), for the posterior uncertainty of the common field."""
+COMMON_PRIOR_SIGMA = {"c": 0.05, "lin": 0.03, "quad": 0.02}
+"""Priors of the common field toward no correction (log units at the image border)."""
+COMMON_MAX_STD = 0.004
+"""The common field is corrected only where the matches fix each of its coefficients to within this posterior
+standard deviation (log units): with short baselines the triangulation says too little (a rotating camera)."""
+COMMON_MIN_GAIN = 0.02
+"""The common field, fitted on one fold of the match pairs, must lower the other fold's robust cost by at least
+this fraction (both folds pooled)."""
+COMMON_QUAD_MARGIN = 0.10
+"""The common tilt is rejected when a common quadratic field lowers the held-out robust cost by more than this
+fraction below it: the common error is of another form (a lens-like radial warp), and a tilt fitted to the
+matches' part of the image would be its projection there, not the frames' error."""
+COMMON_MIN_ENDS = 40
+"""Fewer usable match ends than this (per fold: half of it): no common correction."""
+COMMON_HUBER_K = 2.0
+"""Huber threshold of the common fit, in units of each end's sigma."""
+COMMON_REJECT = 5.0
+"""Ends beyond this many sigmas (after the robust rescaling) are rejected as outliers."""
+COMMON_ITERATIONS = 6
+"""IRLS iterations of the common fit."""
+
+
+@dataclass
+class SparseEnds:
+    """Both ends of every usable sparse match as absolute depth observations (frame i's depth at u_i against the
+    depth of the point triangulated from (u_i, u_j) with the poses): frame ``(E,)``, basis ``(E, 5)`` (quadratic
+    basis at the pixel, ``basis``), r ``(E,)`` log(d(u) / z_triangulated) at the current depth, sigma ``(E,)`` its
+    uncertainty (triangulation geometry and ``COMMON_DEPTH_SIGMA``, log units), pair ``(E,)`` index into
+    ``pairs``, the unordered frame pairs (for the folds); pixel_sigma: the matches' localization noise (px)."""
+
+    frame: np.ndarray
+    basis: np.ndarray
+    r: np.ndarray
+    sigma: np.ndarray
+    pair: np.ndarray
+    pairs: list[tuple[int, int]]
+    pixel_sigma: float
+
+    def take(self, m: np.ndarray) -> SparseEnds:
+        """The ends selected by ``m`` (bool or index array)."""
+        return SparseEnds(self.frame[m], self.basis[m], self.r[m], self.sigma[m], self.pair[m], self.pairs,
+                          self.pixel_sigma)
+
+    def __len__(self) -> int:
+        return len(self.r)
+
+
+def _lookup_smooth(depth: np.ndarray, valid: np.ndarray, frame: np.ndarray, uv: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear depth of ``depth`` ``(N, h, w)`` at pixels ``uv`` ``(M, 2)`` of frames ``frame`` ``(M,)`` where the
+    4 neighbours are valid and within 5 % of each other (no depth edge) -> (depth (M,) metres, ok (M,))."""
+    n, h, w = depth.shape
+    u, v = uv[:, 0], uv[:, 1]
+    ok = np.isfinite(u) & np.isfinite(v) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+    u0 = np.clip(np.floor(np.where(ok, u, 0)).astype(np.int64), 0, w - 2)
+    v0 = np.clip(np.floor(np.where(ok, v, 0)).astype(np.int64), 0, h - 2)
+    fu, fv = np.clip(u - u0, 0, 1), np.clip(v - v0, 0, 1)
+    base = frame * (h * w) + v0 * w + u0
+    D, V = depth.reshape(-1), valid.reshape(-1)
+    idx = np.stack([base, base + 1, base + w, base + w + 1])
+    q = D[idx].astype(np.float64)
+    ok &= np.all(V[idx], axis=0) & np.all(q > 0, axis=0)
+    ok &= q.max(0) <= 1.05 * np.maximum(q.min(0), 1e-12)
+    d = (q[0] * (1 - fu) + q[1] * fu) * (1 - fv) + (q[2] * (1 - fu) + q[3] * fu) * fv
+    return np.where(ok, d, 0.0), ok
+
+
+def _smooth_mask(depth: np.ndarray, valid: np.ndarray, radius: int) -> np.ndarray:
+    """``(N, h, w)`` bool: every pixel of the ``(2 radius + 1)`` square around is valid and within 5 % of the
+    others (min and max filters of the depth, invalid as 0)."""
+    d = np.where(valid, depth, 0.0).astype(np.float32)
+    kernel = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    mx = np.stack([cv2.dilate(x, kernel) for x in d])
+    mn = np.stack([cv2.erode(x, kernel) for x in d])
+    return (mn > 0) & (mx <= 1.05 * mn)
+
+
+def sparse_ends(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
+                matches: Sequence[PairMatches]) -> SparseEnds:
+    """Triangulate every sparse match with the poses and compare with the depth at both ends.
+
+    depth ``(N, h, w)`` metres, valid ``(N, h, w)``, K ``(N, 3, 3)``, T_world_cam ``(N, 4, 4)`` camera-to-world;
+    matches: feature matches (kind "sparse"; dense ones carry no independent geometry and are skipped). Midpoint
+    triangulation of the two rays; per end the log-depth uncertainty ``sigma_ang * sqrt((rho_o / rho)^2 +
+    cos^2 theta) / sin theta`` (rho the ranges, theta the parallax; ``sigma_ang`` the matches' angular noise,
+    estimated robustly from their distances to the epipolar planes, floor ``COMMON_PIXEL_SIGMA_MIN`` px), plus
+    ``COMMON_DEPTH_SIGMA``. Ends behind a camera, at a depth edge or beyond ``COMMON_MAX_SIGMA`` are dropped."""
+    sp = [p for p in matches if p.kind == "sparse" and len(p.uv_i)]
+    n, h, w = depth.shape
+    empty = SparseEnds(np.zeros(0, np.int64), np.zeros((0, 5)), np.zeros(0), np.zeros(0), np.zeros(0, np.int64),
+                       [], COMMON_PIXEL_SIGMA_MIN)
+    if not sp:
+        return empty
+    und = sorted({(min(p.i, p.j), max(p.i, p.j)) for p in sp})
+    pid = {q: k for k, q in enumerate(und)}
+    sizes = np.array([len(p.uv_i) for p in sp])
+    fi = np.repeat([int(p.i) for p in sp], sizes)
+    fj = np.repeat([int(p.j) for p in sp], sizes)
+    pair = np.repeat([pid[(min(p.i, p.j), max(p.i, p.j))] for p in sp], sizes)
+    uvi = np.concatenate([np.asarray(p.uv_i, np.float64) for p in sp])
+    uvj = np.concatenate([np.asarray(p.uv_j, np.float64) for p in sp])
+
+    def ray(f: np.ndarray, uv: np.ndarray) -> np.ndarray:  # world direction with camera-z component 1, (M, 3)
+        Kf = K[f]
+        c = np.stack([(uv[:, 0] - Kf[:, 0, 2]) / Kf[:, 0, 0], (uv[:, 1] - Kf[:, 1, 2]) / Kf[:, 1, 1],
+                      np.ones(len(f))], axis=1)
+        return np.einsum("mab,mb->ma", T[f, :3, :3], c)
+
+    T = np.asarray(T_world_cam, np.float64)
+    ri, rj = ray(fi, uvi), ray(fj, uvj)
+    w0 = T[fi, :3, 3] - T[fj, :3, 3]
+    a, b, c = (ri * ri).sum(1), (ri * rj).sum(1), (rj * rj).sum(1)
+    d, e = (ri * w0).sum(1), (rj * w0).sum(1)
+    det = a * c - b * b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam_i = (b * e - c * d) / det  # z-depth in camera i (its ray has camera-z 1)
+        lam_j = (a * e - b * d) / det
+        cos_t = np.clip(b / np.sqrt(a * c), -1.0, 1.0)
+        sin_t = np.sqrt(1.0 - cos_t ** 2)
+        # angle of ray j out of the epipolar plane of ray i: the matches' localization noise (both rays)
+        nrm = np.cross(-w0, ri)
+        out = np.abs((rj * nrm).sum(1)) / (np.linalg.norm(nrm, axis=1) * np.sqrt(c))
+    base_ok = (np.linalg.norm(w0, axis=1) > 1e-6) & np.isfinite(out)
+    f_mean = float(np.mean(K[:, 0, 0] + K[:, 1, 1]) / 2.0)
+    sig_px = COMMON_PIXEL_SIGMA_MIN
+    if base_ok.sum() >= 10:
+        sig_px = max(COMMON_PIXEL_SIGMA_MIN, 1.4826 * float(np.median(out[base_ok])) * f_mean / np.sqrt(2.0))
+    s_ang = sig_px / f_mean
+    rho_i, rho_j = lam_i * np.sqrt(a), lam_j * np.sqrt(c)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s_i = s_ang * np.sqrt((rho_j / rho_i) ** 2 + cos_t ** 2) / sin_t
+        s_j = s_ang * np.sqrt((rho_i / rho_j) ** 2 + cos_t ** 2) / sin_t
+    di, oki = _lookup_smooth(depth, valid, fi, uvi)
+    dj, okj = _lookup_smooth(depth, valid, fj, uvj)
+    if COMMON_EDGE_RADIUS > 0:
+        smooth = _smooth_mask(depth, valid, COMMON_EDGE_RADIUS).reshape(-1)
+        oki &= smooth[fi * h * w + np.clip(np.rint(uvi[:, 1]), 0, h - 1).astype(np.int64) * w
+                      + np.clip(np.rint(uvi[:, 0]), 0, w - 1).astype(np.int64)]
+        okj &= smooth[fj * h * w + np.clip(np.rint(uvj[:, 1]), 0, h - 1).astype(np.int64) * w
+                      + np.clip(np.rint(uvj[:, 0]), 0, w - 1).astype(np.int64)]
+    geo = base_ok & (lam_i > MIN_Z) & (lam_j > MIN_Z) & (sin_t > 1e-6)
+    frames = np.concatenate([fi, fj])
+    uv = np.concatenate([uvi, uvj])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.concatenate([np.log(di / lam_i), np.log(dj / lam_j)])
+    sig = np.sqrt(np.concatenate([s_i, s_j]) ** 2 + COMMON_DEPTH_SIGMA ** 2)
+    ok = np.concatenate([geo & oki, geo & okj]) & np.isfinite(r) & np.isfinite(sig) & (sig <= COMMON_MAX_SIGMA)
+    if not ok.any():
+        return empty
+    return SparseEnds(frames[ok], basis(uv[ok], h, w, "quadratic"), r[ok], sig[ok],
+                      np.concatenate([pair, pair])[ok], und, sig_px)
+
+
+@dataclass
+class CommonFit:
+    """A field common to all frames fitted to sparse ends: theta ``(1 + K,)`` (log-scale, then the basis
+    coefficients), std ``(1 + K,)`` posterior standard deviations (the effective count capped), scale the robust
+    rescaling of the ends' sigmas, used ``(E,)`` bool the inliers."""
+
+    theta: np.ndarray
+    std: np.ndarray
+    scale: float
+    used: np.ndarray
+
+
+def _common_design(ends: SparseEnds, k: int) -> np.ndarray:
+    return np.concatenate([np.ones((len(ends), 1)), ends.basis[:, :k]], axis=1)
+
+
+def _fit_common(ends: SparseEnds, k: int) -> CommonFit:
+    """IRLS of ``r + theta . (1, B_1..B_k) ~ 0`` over the ends (Huber ``COMMON_HUBER_K`` in units of each end's
+    sigma times a robust rescaling of all of them, rejection beyond ``COMMON_REJECT``), priors
+    ``COMMON_PRIOR_SIGMA``."""
+    X = _common_design(ends, k)
+    prior = np.array([COMMON_PRIOR_SIGMA["c"]] + [COMMON_PRIOR_SIGMA["lin"]] * min(k, 2)
+                     + [COMMON_PRIOR_SIGMA["quad"]] * max(k - 2, 0)) ** -2.0
+    theta = np.zeros(k + 1)
+    theta[0] = -float(np.median(ends.r))
+    scale = 1.0
+    used = np.ones(len(ends), bool)
+    cap = min(1.0, COMMON_EFFECTIVE / max(len(ends), 1))
+    H = np.diag(prior)
+    for _ in range(COMMON_ITERATIONS):
+        z = (ends.r + X @ theta) / ends.sigma
+        scale = max(1.0, 1.4826 * float(np.median(np.abs(z))))
+        a = np.abs(z) / scale
+        used = a < COMMON_REJECT
+        wgt = np.where(a <= COMMON_HUBER_K, 1.0, COMMON_HUBER_K / np.maximum(a, 1e-12))
+        wgt = np.where(used, wgt, 0.0) / (ends.sigma * scale) ** 2
+        H = (X * wgt[:, None]).T @ X + np.diag(prior)
+        new = np.linalg.solve(H, -(X * wgt[:, None]).T @ ends.r)
+        done_ = np.max(np.abs(new - theta)) < 1e-5
+        theta = new
+        if done_:
+            break
+    Hc = (X * (np.where(used, 1.0, 0.0) / (ends.sigma * scale) ** 2 * cap)[:, None]).T @ X + np.diag(prior)
+    std = np.sqrt(np.diag(np.linalg.inv(Hc)))
+    return CommonFit(theta, std, scale, used)
+
+
+def _common_cost(ends: SparseEnds, theta: np.ndarray, scale: float) -> float:
+    """Mean Huber cost of the ends at the common field ``theta`` (sigmas rescaled by ``scale``; rejected ends
+    count as the rejection bound)."""
+    k = len(theta) - 1
+    a = np.abs(ends.r + _common_design(ends, k) @ theta) / (ends.sigma * scale)
+    a = np.minimum(a, COMMON_REJECT)
+    rho = np.where(a <= COMMON_HUBER_K, 0.5 * a * a, COMMON_HUBER_K * (a - 0.5 * COMMON_HUBER_K))
+    return float(np.mean(rho))
+
+
+def fit_common_mode(ends: SparseEnds, mode: str = "tilt") -> tuple[np.ndarray | None, dict]:
+    """The field common to a submap's frames (``exp(C + A x + B y)`` for ``tilt``) from the sparse ends, gated:
+    enough ends; cross-validation over two folds of the match pairs (``pair_folds``): the field fitted on one fold
+    must lower the other's robust cost by ``COMMON_MIN_GAIN``; each coefficient fixed to ``COMMON_MAX_STD``
+    (posterior); none beyond ``MAX_COEFF``; a common quadratic field not better on the held-out folds by
+    ``COMMON_QUAD_MARGIN``. -> (theta ``(1 + K,)`` log units to add to every frame's log-scale and coefficients,
+    or None where a gate failed; the record with the reason)."""
+    k = len(basis_names(mode))
+    info: dict = {"ends": len(ends), "pixel_sigma": ends.pixel_sigma}
+    if len(ends) < COMMON_MIN_ENDS:
+        info["reason"] = f"{len(ends)} usable sparse match ends < {COMMON_MIN_ENDS}"
+        return None, info
+    full = _fit_common(ends, k)
+    info.update(theta=full.theta.tolist(), std=full.std.tolist(), scale=full.scale,
+                inliers=int(full.used.sum()), median_sigma=float(np.median(ends.sigma)))
+    n = 1 + max(max(p) for p in ends.pairs)
+    _, second = pair_folds(ends.pairs, n)
+    fold = np.array([int(p in set(second)) for p in ends.pairs], np.int64)
+    costs = {"none": 0.0, "tilt": 0.0, "quadratic": 0.0}
+    folds_used = 0
+    for f in (0, 1):
+        tr, te = ends.take(fold[ends.pair] != f), ends.take(fold[ends.pair] == f)
+        if len(tr) < COMMON_MIN_ENDS // 2 or len(te) < COMMON_MIN_ENDS // 2:
+            continue
+        folds_used += 1
+        ft, fq = _fit_common(tr, k), _fit_common(tr, 5)
+        costs["none"] += _common_cost(te, np.zeros(k + 1), full.scale)
+        costs["tilt"] += _common_cost(te, ft.theta, full.scale)
+        costs["quadratic"] += _common_cost(te, fq.theta, full.scale)
+    info["heldout_cost"] = costs
+    if folds_used == 0:
+        info["reason"] = "too few match pairs for held-out folds"
+        return None, info
+    gain = 1.0 - costs["tilt"] / costs["none"] if costs["none"] > 0 else 0.0
+    info["gain"] = gain
+    if gain < COMMON_MIN_GAIN:
+        info["reason"] = f"held-out gain {gain:.3f} < {COMMON_MIN_GAIN}"
+        return None, info
+    if np.max(full.std) > COMMON_MAX_STD:
+        info["reason"] = f"posterior std {np.max(full.std):.4f} > {COMMON_MAX_STD}: the baselines say too little"
+        return None, info
+    if np.max(np.abs(full.theta)) > MAX_COEFF:
+        info["reason"] = f"common field {np.round(full.theta, 3).tolist()} beyond {MAX_COEFF}"
+        return None, info
+    if costs["quadratic"] < (1.0 - COMMON_QUAD_MARGIN) * costs["tilt"]:
+        info["reason"] = (f"a common quadratic field explains the matches better (held-out cost "
+                          f"{costs['quadratic']:.3f} vs {costs['tilt']:.3f}): not a common tilt")
+        return None, info
+    info["reason"] = "ok"
+    return full.theta, info
+
+
+COMMON_APPLY_TILT = True
+"""Whether the common tilt (A, B) is applied, or only the common log-scale C (the tilt still fitted with it, so that
+matches on one side of a tilted image do not bias C)."""
+COMMON_AFTER_RELATIVE_ONLY = True
+"""The common field is fitted only where the relative stage accepted a correction of the model's form in the
+submap: where it abstained the error is not a tilt (a warp, a shift, none at all), and a common tilt fitted to
+the matches would be the projection of another error onto the matched part of the image."""
+
+
+def fit_depth_correction(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
+                         mode: str = "tilt", *, pairs: list[tuple[int, int]] | None = None,
+                         min_gain: float = DEFAULT_MIN_GAIN,
+                         matches: Sequence[PairMatches] | None = None) -> DepthCorrection:
+    """Fit and gate the per-frame correction of a submap's depth.
+
+    depth ``(N, h, w)`` z-depth in metres (frame scales applied; 0 = invalid), valid ``(N, h, w)`` bool (the
+    pixels fit to), K ``(N, 3, 3)``, T_world_cam ``(N, 4, 4)`` camera-to-world, ``mode`` one of ``MODES[1:]``,
+    ``pairs`` ordered frame pairs for the transfers (default: every ordered pair), ``matches`` the submap's
+    feature matches (pixels of ``depth``'s grid; used by ``*_metric`` modes). -> DepthCorrection (identity, with
+    its reason, where nothing passed the gates).
+
+    1. Relative (every mode): the per-frame fields from the dense transfers, their mean over the frames held at 0
+       (``_fit_relative``; gates (1)-(4) of the module docstring).
+    2. Absolute (``tilt_metric``): the field common to all frames (log-scale C and the tilt A, B, which the gauge
+       of 1. leaves as frame opt had them) from the sparse matches triangulated with the poses, each end weighted
+       by its triangulation uncertainty (``sparse_ends``, ``fit_common_mode``: cross-validated on held-out match
+       pairs, posterior std, plausibility, no common field of another form); added to every frame with depth.
+       Where it fails the record says why (``diagnostics["common"]["reason"]``) and 1. stands alone.
+    """
+    corr = _fit_relative(depth, valid, K, T_world_cam, mode, pairs=pairs, min_gain=min_gain)
+    if not mode.endswith(METRIC_SUFFIX):
+        return corr
+    t0 = time.perf_counter()
+    depth = np.asarray(depth, np.float32)
+    valid = np.asarray(valid, bool) & (depth > 0)
+    info: dict
+    theta = None
+    if COMMON_AFTER_RELATIVE_ONLY and not corr.applied:
+        info = {"reason": "the relative stage accepted nothing: no common tilt fitted"}
+    else:
+        ends = sparse_ends(corr.apply(depth), valid, np.asarray(K, np.float64), np.asarray(T_world_cam, np.float64),
+                           matches or [])
+        theta, info = fit_common_mode(ends, mode)
+    info["relative_accepted"] = corr.accepted.tolist()
+    corr.diagnostics["common"] = info
+    if theta is not None:
+        on = valid.reshape(len(depth), -1).any(axis=1)
+        corr.log_scale[on] += theta[0]
+        if COMMON_APPLY_TILT:
+            corr.coeffs[on] += theta[1:]
+        corr.accepted = corr.accepted | on
+        corr.reason = "ok" if corr.reason == "ok" else f"{corr.reason}; the common field alone applied"
+    corr.seconds += time.perf_counter() - t0
+    return corr

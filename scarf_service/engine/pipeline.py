@@ -214,7 +214,7 @@ def _correction_summary(dc: dict | None) -> dict | None:
     if not dc:
         return None
     keys = ("mode", "reason", "applied", "basis", "coeffs", "log_scale", "shift", "median_depth", "accepted",
-            "per_frame_gain", "residual_before", "residual_after", "seconds")
+            "per_frame_gain", "residual_before", "residual_after", "seconds", "common")
     return {k: dc.get(k) for k in keys}
 
 
@@ -229,12 +229,14 @@ def _frame_match_counts(pairs: Sequence[PairMatches], n: int) -> dict[str, list[
 
 
 def apply_depth_correction(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
-                           scales: np.ndarray, config: MapConfig, diagnostics: dict) -> tuple[np.ndarray, np.ndarray]:
+                           scales: np.ndarray, config: MapConfig, diagnostics: dict,
+                           matches: Sequence[PairMatches] = ()) -> tuple[np.ndarray, np.ndarray]:
     """The per-frame low-order depth correction (``engine.depth_correction``, ``config.depth_correction``) of depth
     ``(N, h, w)`` metres with the frame ``scales`` ``(N,)`` applied: -> (corrected depth, scales with each frame's
     accepted log-scale refinement folded in). The fit and what was accepted go to ``diagnostics["depth_correction"]``;
-    the field without the scale is what ``stored_prediction`` undoes."""
-    corr = fit_depth_correction(depth, valid, K, T_world_cam, config.depth_correction)
+    the field without the scale is what ``stored_prediction`` undoes; ``matches`` the feature matches (``*_metric``
+    modes fit the field common to the frames from them)."""
+    corr = fit_depth_correction(depth, valid, K, T_world_cam, config.depth_correction, matches=matches)
     diagnostics["depth_correction"] = corr.summary()
     if not corr.applied:
         return depth, scales
@@ -328,7 +330,7 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
         if config.depth_correction != "off":
             with timer.stage("depth_correction"):
                 depth, scales = apply_depth_correction(depth, valid_match, K, batch.T_world_cam, scales, config,
-                                                       diagnostics)
+                                                       diagnostics, sparse)
                 valid = valid & (depth > 0)
     conf = np.where(valid, prediction.confidence, 0.0).astype(np.float32)
     with timer.stage("fusion"):

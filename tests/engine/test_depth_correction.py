@@ -10,7 +10,15 @@ import pytest
 from scarf_service.datasets.analytic import default_room, orbit_trajectory
 from scarf_service.engine.config import MapConfig
 from scarf_service.engine.depth.uploaded import UploadedDepth
-from scarf_service.engine.depth_correction import DepthCorrection, fit_depth_correction, pair_folds
+from scarf_service.engine.depth_correction import (
+    COMMON_MIN_GAIN,
+    DepthCorrection,
+    fit_common_mode,
+    fit_depth_correction,
+    pair_folds,
+    sparse_ends,
+)
+from scarf_service.engine.frame_scale import PairMatches
 from scarf_service.engine.pipeline import build_submap, stored_prediction, submap_summary
 from scarf_service.engine.types import Frame
 
@@ -141,3 +149,114 @@ def test_the_pipeline_records_applies_and_undoes_it(views: tuple) -> None:
     ok = (pred.depth > 0) & (off.depth > 0)
     base = off.depth / off.frame_scales[:, None, None]
     assert np.median(np.abs(np.log(pred.depth[ok] / base[ok]))) < 2e-3
+
+
+# --- the common field from the sparse matches (mode tilt_metric) ---------------------------------------------------
+
+COMMON = np.array([0.012, -0.01])  # a tilt shared by all six frames (log units at the border)
+
+
+def _exact_matches(D: np.ndarray, K: np.ndarray, T: np.ndarray, seed: int = 0, px: float = 0.3,
+                   step: int = 9) -> list[PairMatches]:
+    """Feature-like matches between every pair of frames up to 3 apart: frame i's pixels on a grid, moved into j
+    with the EXACT depth and the poses, both ends perturbed by ``px`` pixels of noise."""
+    rng = np.random.default_rng(seed)
+    n, h, w = D.shape
+    v, u = np.mgrid[step // 2:h:step, step // 2:w:step]
+    out = []
+    for i in range(n):
+        for j in range(i + 1, min(n, i + 4)):
+            z = D[i][v, u].ravel()
+            ok = z > 0
+            uv = np.stack([u.ravel(), v.ravel()], 1)[ok].astype(np.float64)
+            X = np.stack([(uv[:, 0] - K[i, 0, 2]) / K[i, 0, 0], (uv[:, 1] - K[i, 1, 2]) / K[i, 1, 1],
+                          np.ones(len(uv))]) * z[ok]
+            Tji = np.linalg.inv(T[j]) @ T[i]
+            P = Tji[:3, :3] @ X + Tji[:3, 3:4]
+            uvj = np.stack([K[j, 0, 0] * P[0] / P[2] + K[j, 0, 2], K[j, 1, 1] * P[1] / P[2] + K[j, 1, 2]], 1)
+            inb = (P[2] > 0) & (uvj[:, 0] > 1) & (uvj[:, 0] < w - 2) & (uvj[:, 1] > 1) & (uvj[:, 1] < h - 2)
+            # keep only matches whose end in j sees the same surface (no occlusion)
+            zj = D[j][np.rint(uvj[inb, 1]).astype(int), np.rint(uvj[inb, 0]).astype(int)]
+            vis = np.abs(zj / P[2][inb] - 1) < 0.02
+            a, b = uv[inb][vis], uvj[inb][vis]
+            out.append(PairMatches(i=i, j=j, uv_i=(a + px * rng.normal(size=a.shape)).astype(np.float32),
+                                   uv_j=(b + px * rng.normal(size=b.shape)).astype(np.float32)))
+    return out
+
+
+def _tilt_error(d: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """Per frame (N, 3): least-squares (c, a, b) of log(d / D) ~ c + a x + b y."""
+    x, y = _xy()
+    out = []
+    for i in range(len(d)):
+        ok = (d[i] > 0) & (D[i] > 0)
+        A = np.stack([np.ones(ok.sum()), x[ok], y[ok]], 1)
+        out.append(np.linalg.lstsq(A, np.log(d[i][ok] / D[i][ok]), rcond=None)[0])
+    return np.array(out)
+
+
+def test_sparse_ends_triangulate_exact_depth(views: tuple) -> None:
+    """With exact depth the triangulated depth agrees with it (r about 0), and the uncertainty grows as the
+    baseline shrinks."""
+    _, D, K, T = views
+    ends = sparse_ends(D, D > 0, K, T, _exact_matches(D, K, T))
+    assert len(ends) > 1000
+    assert abs(float(np.median(ends.r))) < 2e-3
+    assert float(np.median(np.abs(ends.r))) < 3 * float(np.median(ends.sigma))
+    near = np.array([ends.pairs[p][1] - ends.pairs[p][0] == 1 for p in ends.pair])
+    assert np.median(ends.sigma[near]) > 1.5 * np.median(ends.sigma[~near])
+
+
+def test_a_common_tilt_and_scale_are_corrected_from_the_matches(views: tuple) -> None:
+    """Per-frame tilts plus a tilt and a scale error common to all frames: the relative mode removes the per-frame
+    part only (its gauge keeps the common part); tilt_metric also removes the common part, from the matches
+    triangulated with the poses."""
+    _, D, K, T = views
+    d = _noisy(D, _tilted(D, TILT + COMMON) * 1.015)
+    matches = _exact_matches(D, K, T)
+    rel = fit_depth_correction(d, d > 0, K, T, "tilt", matches=matches)
+    met = fit_depth_correction(d, d > 0, K, T, "tilt_metric", matches=matches)
+    assert rel.applied and met.applied and met.diagnostics["common"]["reason"] == "ok", met.diagnostics["common"]
+    e_rel, e_met = _tilt_error(rel.apply(d), D), _tilt_error(met.apply(d), D)
+    # the common part (mean over the frames) left by the relative mode, removed by the metric one
+    assert np.abs(e_rel.mean(0)[1:] - COMMON).max() < 0.004 and abs(e_rel.mean(0)[0]) > 0.01
+    assert np.abs(e_met.mean(0)).max() < 0.003
+    assert np.abs(e_met).max() < 0.006  # every frame: scale and tilt within 0.6 %
+    assert np.abs(e_met).mean() < 0.5 * np.abs(e_rel).mean()
+
+
+def test_exact_depth_is_left_alone_by_the_metric_mode(views: tuple) -> None:
+    _, D, K, T = views
+    matches = _exact_matches(D, K, T)
+    c = fit_depth_correction(D, D > 0, K, T, "tilt_metric", matches=matches)
+    assert not c.applied and not np.any(c.coeffs) and not np.any(c.log_scale)
+    # the common stage on its own finds nothing worth correcting either
+    theta, info = fit_common_mode(sparse_ends(D, D > 0, K, T, matches))
+    assert theta is None, info
+    assert info["gain"] < COMMON_MIN_GAIN
+
+
+def test_a_common_radial_warp_is_not_taken_for_a_common_tilt(views: tuple) -> None:
+    """The same radial warp in every frame (a lens-like bias): the matches see it, and a common quadratic field
+    explains them better than a tilt, so the common stage abstains (and so does the relative one)."""
+    _, D, K, T = views
+    x, y = _xy()
+    d = _noisy(D, np.broadcast_to(1.0 + 0.04 * (x * x + y * y - 2.0 / 3.0), D.shape), seed=4)
+    matches = _exact_matches(D, K, T)
+    theta, info = fit_common_mode(sparse_ends(d, d > 0, K, T, matches))
+    assert theta is None and "quadratic" in info["reason"], info
+    c = fit_depth_correction(d, d > 0, K, T, "tilt_metric", matches=matches)
+    assert not c.applied
+
+
+def test_short_baselines_do_not_fix_the_common_field(views: tuple) -> None:
+    """Frames 2 mm apart (a camera rotating in place): the triangulated depths are too uncertain to say anything
+    about the common scale and tilt, so nothing common is corrected however the depth is off."""
+    _, D, K, T = views
+    T_short = T.copy()
+    T_short[:, :3, 3] = T[0, :3, 3] + 0.002 * (T[:, :3, 3] - T[0, :3, 3]) / max(
+        float(np.linalg.norm(T[-1, :3, 3] - T[0, :3, 3])), 1e-9)
+    d = D * np.float32(1.03)
+    ends = sparse_ends(d, d > 0, K, T_short, _exact_matches(D, K, T_short))
+    theta, info = fit_common_mode(ends)
+    assert theta is None, info
