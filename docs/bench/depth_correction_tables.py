@@ -3,6 +3,7 @@
 default config again: the rerun noise of the service's asynchronous map jobs).
 
     .venv/bin/python docs/bench/depth_correction_tables.py docs/bench/depth_correction_generalization.json
+    .venv/bin/python docs/bench/depth_correction_tables.py RUNS --before tilt --after tilt_metric   # other modes
 """
 
 from __future__ import annotations
@@ -23,7 +24,12 @@ def load(src: str) -> list[dict]:
     return [json.loads(line) for line in open(src) if line.strip()]
 
 
-def main(src: str) -> None:
+def main(src: str, before: str | None = None, after: str | None = None) -> None:
+    global BEFORE, AFTER
+    if before:
+        BEFORE = f"full, depth correction {before}"
+    if after:
+        AFTER = f"full, depth correction {after}"
     runs = load(src)
     kinds = list(dict.fromkeys(r["kind"] for r in runs))
     models = list(dict.fromkeys(r["model"] for r in runs))
@@ -87,4 +93,6 @@ def main(src: str) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1])
+    args = sys.argv[1:]
+    opt = {args[k].lstrip("-"): args[k + 1] for k in range(1, len(args) - 1, 2)}
+    main(args[0], opt.get("before"), opt.get("after"))

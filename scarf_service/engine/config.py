@@ -67,6 +67,8 @@ class MapConfig(BaseModel):
                             "exp(c + a x + b y), 'quadratic' adds x^2, y^2, xy, '*_shift' adds a depth shift; fitted "
                             "from dense depth transfers with the poses, kept only where it explains the held-out "
                             "transfer residual (per frame, on held-out pairs; not a field common to all frames); "
+                            "'tilt_metric' also corrects the field common to the frames (scale and tilt) from the "
+                            "feature matches triangulated with the poses (gated on held-out match pairs); "
                             "'off' keeps one scale per frame (measured in docs/benchmarks.md: the shift and "
                             "quadratic modes are not better)")
     submap_scale_opt: bool = True

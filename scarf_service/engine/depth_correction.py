@@ -33,6 +33,17 @@ rejected frames held at no correction, the correction must remove at least half 
 (4) a field common to all frames (``SHARED_MODE``, with per-frame scales) must not explain the residual about as
 well (``SHARED_MARGIN``). A frame or submap that fails keeps its depth as it was and the result says why.
 
+Absolute part (mode ``tilt_metric``): the gauge above leaves the field common to the submap's frames (its mean
+log-scale C and mean tilt A, B) as frame opt left it, and frame opt's scales are biased where the matches sit on
+one side of a tilted frame. ``fit_common_mode`` fits ``exp(C + A x + B y)``, shared by all frames, to the sparse
+feature matches: each match triangulated with the poses (midpoint), both ends compared with the corrected depth
+there, each end weighted by its triangulation uncertainty (parallax and range ratio, the matches' own
+localization noise read from their epipolar distances: short baselines weigh little), Huber, outliers rejected.
+It runs only where the relative part accepted a tilt, and is gated like it: cross-validation over two folds of
+the match pairs, a posterior standard deviation of every coefficient (``COMMON_MAX_STD``), plausibility, and no
+common quadratic field that explains the matches better (a lens-like radial warp). The record says why it was or
+was not applied (``diagnostics["common"]``).
+
 Cost (6 frames; about 330 transfers of ~3000 samples when accepted): 0.4-0.5 s of one core at 252x189, 0.6-0.7 s
 at 504x378 measured on a loaded box; 0.12-0.26 s when gate (1) already rejects. numpy only, no loop per pixel.
 """
@@ -40,8 +51,8 @@ at 504x378 measured on a loaded box; 0.12-0.26 s when gate (1) already rejects. 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Literal
 
@@ -649,7 +660,7 @@ def _lookup_smooth(depth: np.ndarray, valid: np.ndarray, frame: np.ndarray, uv: 
                    ) -> tuple[np.ndarray, np.ndarray]:
     """Bilinear depth of ``depth`` ``(N, h, w)`` at pixels ``uv`` ``(M, 2)`` of frames ``frame`` ``(M,)`` where the
     4 neighbours are valid and within 5 % of each other (no depth edge) -> (depth (M,) metres, ok (M,))."""
-    n, h, w = depth.shape
+    _, h, w = depth.shape
     u, v = uv[:, 0], uv[:, 1]
     ok = np.isfinite(u) & np.isfinite(v) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
     u0 = np.clip(np.floor(np.where(ok, u, 0)).astype(np.int64), 0, w - 2)
@@ -686,7 +697,7 @@ def sparse_ends(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_cam
     estimated robustly from their distances to the epipolar planes, floor ``COMMON_PIXEL_SIGMA_MIN`` px), plus
     ``COMMON_DEPTH_SIGMA``. Ends behind a camera, at a depth edge or beyond ``COMMON_MAX_SIGMA`` are dropped."""
     sp = [p for p in matches if p.kind == "sparse" and len(p.uv_i)]
-    n, h, w = depth.shape
+    _, h, w = depth.shape
     empty = SparseEnds(np.zeros(0, np.int64), np.zeros((0, 5)), np.zeros(0), np.zeros(0), np.zeros(0, np.int64),
                        [], COMMON_PIXEL_SIGMA_MIN)
     if not sp:

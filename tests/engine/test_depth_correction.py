@@ -156,16 +156,26 @@ def test_the_pipeline_records_applies_and_undoes_it(views: tuple) -> None:
 COMMON = np.array([0.012, -0.01])  # a tilt shared by all six frames (log units at the border)
 
 
+@pytest.fixture(scope="module")
+def wide_views() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Like ``views`` on a 60-degree orbit (baselines of 0.25 m between neighbours: the matches triangulate)."""
+    scene = default_room(seed=4)
+    T = np.stack(orbit_trajectory(6, radius=1.2, arc_deg=60.0))
+    rendered = [scene.render(K1, W, H, t) for t in T]
+    return (np.stack([r[0] for r in rendered]), np.stack([r[1] for r in rendered]).astype(np.float32),
+            np.repeat(K1[None], 6, axis=0), T)
+
+
 def _exact_matches(D: np.ndarray, K: np.ndarray, T: np.ndarray, seed: int = 0, px: float = 0.3,
                    step: int = 9) -> list[PairMatches]:
-    """Feature-like matches between every pair of frames up to 3 apart: frame i's pixels on a grid, moved into j
+    """Feature-like matches between every pair of frames: frame i's pixels on a grid, moved into j
     with the EXACT depth and the poses, both ends perturbed by ``px`` pixels of noise."""
     rng = np.random.default_rng(seed)
     n, h, w = D.shape
     v, u = np.mgrid[step // 2:h:step, step // 2:w:step]
     out = []
     for i in range(n):
-        for j in range(i + 1, min(n, i + 4)):
+        for j in range(i + 1, n):
             z = D[i][v, u].ravel()
             ok = z > 0
             uv = np.stack([u.ravel(), v.ravel()], 1)[ok].astype(np.float64)
@@ -195,10 +205,10 @@ def _tilt_error(d: np.ndarray, D: np.ndarray) -> np.ndarray:
     return np.array(out)
 
 
-def test_sparse_ends_triangulate_exact_depth(views: tuple) -> None:
+def test_sparse_ends_triangulate_exact_depth(wide_views: tuple) -> None:
     """With exact depth the triangulated depth agrees with it (r about 0), and the uncertainty grows as the
     baseline shrinks."""
-    _, D, K, T = views
+    _, D, K, T = wide_views
     ends = sparse_ends(D, D > 0, K, T, _exact_matches(D, K, T))
     assert len(ends) > 1000
     assert abs(float(np.median(ends.r))) < 2e-3
@@ -207,11 +217,11 @@ def test_sparse_ends_triangulate_exact_depth(views: tuple) -> None:
     assert np.median(ends.sigma[near]) > 1.5 * np.median(ends.sigma[~near])
 
 
-def test_a_common_tilt_and_scale_are_corrected_from_the_matches(views: tuple) -> None:
+def test_a_common_tilt_and_scale_are_corrected_from_the_matches(wide_views: tuple) -> None:
     """Per-frame tilts plus a tilt and a scale error common to all frames: the relative mode removes the per-frame
     part only (its gauge keeps the common part); tilt_metric also removes the common part, from the matches
     triangulated with the poses."""
-    _, D, K, T = views
+    _, D, K, T = wide_views
     d = _noisy(D, _tilted(D, TILT + COMMON) * 1.015)
     matches = _exact_matches(D, K, T)
     rel = fit_depth_correction(d, d > 0, K, T, "tilt", matches=matches)
@@ -225,8 +235,8 @@ def test_a_common_tilt_and_scale_are_corrected_from_the_matches(views: tuple) ->
     assert np.abs(e_met).mean() < 0.5 * np.abs(e_rel).mean()
 
 
-def test_exact_depth_is_left_alone_by_the_metric_mode(views: tuple) -> None:
-    _, D, K, T = views
+def test_exact_depth_is_left_alone_by_the_metric_mode(wide_views: tuple) -> None:
+    _, D, K, T = wide_views
     matches = _exact_matches(D, K, T)
     c = fit_depth_correction(D, D > 0, K, T, "tilt_metric", matches=matches)
     assert not c.applied and not np.any(c.coeffs) and not np.any(c.log_scale)
@@ -236,10 +246,10 @@ def test_exact_depth_is_left_alone_by_the_metric_mode(views: tuple) -> None:
     assert info["gain"] < COMMON_MIN_GAIN
 
 
-def test_a_common_radial_warp_is_not_taken_for_a_common_tilt(views: tuple) -> None:
+def test_a_common_radial_warp_is_not_taken_for_a_common_tilt(wide_views: tuple) -> None:
     """The same radial warp in every frame (a lens-like bias): the matches see it, and a common quadratic field
     explains them better than a tilt, so the common stage abstains (and so does the relative one)."""
-    _, D, K, T = views
+    _, D, K, T = wide_views
     x, y = _xy()
     d = _noisy(D, np.broadcast_to(1.0 + 0.04 * (x * x + y * y - 2.0 / 3.0), D.shape), seed=4)
     matches = _exact_matches(D, K, T)
@@ -249,10 +259,10 @@ def test_a_common_radial_warp_is_not_taken_for_a_common_tilt(views: tuple) -> No
     assert not c.applied
 
 
-def test_short_baselines_do_not_fix_the_common_field(views: tuple) -> None:
+def test_short_baselines_do_not_fix_the_common_field(wide_views: tuple) -> None:
     """Frames 2 mm apart (a camera rotating in place): the triangulated depths are too uncertain to say anything
     about the common scale and tilt, so nothing common is corrected however the depth is off."""
-    _, D, K, T = views
+    _, D, K, T = wide_views
     T_short = T.copy()
     T_short[:, :3, 3] = T[0, :3, 3] + 0.002 * (T[:, :3, 3] - T[0, :3, 3]) / max(
         float(np.linalg.norm(T[-1, :3, 3] - T[0, :3, 3])), 1e-9)
