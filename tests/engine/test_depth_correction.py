@@ -270,3 +270,27 @@ def test_short_baselines_do_not_fix_the_common_field(wide_views: tuple) -> None:
     ends = sparse_ends(d, d > 0, K, T_short, _exact_matches(D, K, T_short))
     theta, info = fit_common_mode(ends)
     assert theta is None, info
+
+
+@pytest.mark.slow  # SIFT and a whole submap build
+def test_the_pipeline_records_the_common_field_and_undoes_it(wide_views: tuple) -> None:
+    """Through build_submap with SIFT matches: the record says what the common stage did, and a rebuild starts
+    from the depth as it came in (the frame scales, with the common log-scale folded in, and the field undone)."""
+    from scarf_service.engine.matching.sift import SiftMatcher
+    from scarf_service.engine.resize import resize_depth
+
+    images, D, _, T = wide_views
+    d = _noisy(D, _tilted(D, TILT + COMMON) * 1.015, seed=6)
+    frames = [Frame(f"k{i}", 0.5 * i, images[i], K1, T[i], d[i], np.ones_like(d[i])) for i in range(6)]
+    cfg = MapConfig(batch_size=6, processing_resolution=196, keyframe_selection="all", depth_source="uploaded",
+                    depth_correction="tilt_metric")
+    sm = build_submap("s", frames, cfg, UploadedDepth(), SiftMatcher())
+    s = submap_summary(sm)["depth_correction"]
+    assert s["mode"] == "tilt_metric" and s["applied"]
+    common = s["common"]
+    assert isinstance(common["reason"], str) and common["ends"] > 0 and len(common["relative_accepted"]) == 6
+    pred = stored_prediction(sm)
+    size = sm.depth.shape[1:][::-1]
+    raw = np.stack([resize_depth(x, size) for x in d])
+    ok = (pred.depth > 0) & (raw > 0)
+    assert np.median(np.abs(np.log(pred.depth[ok] / raw[ok]))) < 2e-3
