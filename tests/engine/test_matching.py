@@ -306,3 +306,24 @@ def test_select_pairs_input_errors() -> None:
     with pytest.raises(InvalidInputError):
         select_pairs(np.eye(2), T, (H, W), np.ones(3))
     assert select_pairs(K, T[:1], (H, W), np.ones(1)) == []
+
+
+def test_sift_keypoints_sit_at_the_blob_centres_in_the_pixel_convention_of_k() -> None:
+    """Gaussian blobs drawn at known sub-pixel centres (pixel centres at integer coordinates, as K has them)
+    come back where they were drawn: no quarter-pixel offset of OpenCV's doubled first octave."""
+    rng = np.random.default_rng(0)
+    sift = SiftMatcher(min_keypoints=0)
+    yy, xx = np.mgrid[0:160, 0:160].astype(np.float64)
+    off = []
+    for _ in range(20):
+        c = rng.uniform(60, 100, 2)
+        s = rng.uniform(2.5, 6.0)
+        img = 40 + 180 * np.exp(-((xx - c[0]) ** 2 + (yy - c[1]) ** 2) / (2 * s * s))
+        g = np.clip(img, 0, 255).astype(np.uint8)
+        f = sift.extract(np.repeat(g[..., None], 3, axis=2))
+        d = np.linalg.norm(f.keypoints - c, axis=1)
+        if len(d) and d.min() < 1.5:
+            off.append(f.keypoints[d.argmin()] - c)
+    assert len(off) >= 15
+    mean = np.mean(off, axis=0)
+    assert np.all(np.abs(mean) < 0.06), mean  # it was +0.25 px in x and y

@@ -33,6 +33,12 @@ from scarf_service.engine.matching.base import Features, Matches
 from scarf_service.errors import ConfigError, InvalidInputError
 
 SIFT_DIM = 128
+#: OpenCV's SIFT reports keypoints a quarter pixel right of and below where they are, in the convention of K
+#: (pixel centres at integer coordinates): it doubles the image for its first octave without the half-pixel
+#: shift. Measured: Gaussian blobs at known sub-pixel centres, sigma 2.5-20 px, come back at +0.25 px in x
+#: and y (std 0.02-0.08 px; tests/engine/test_matching.py). Left in, it gave SIFT matches on exact depth a
+#: false common scale of +0.3-0.4 % and a false vertical tilt of 0.3-0.4 % against the SLAM poses.
+OPENCV_SIFT_OFFSET_PX = 0.25
 
 
 def check_rgb_image(image: np.ndarray) -> np.ndarray:
@@ -148,7 +154,8 @@ class SiftMatcher:
     def signature(self) -> str:
         """Every setting that changes what ``extract`` returns (the key of stored features)."""
         return (f"sift|cv{cv2.__version__}|n{self.max_features}|c{self.contrast_threshold:g}|e{self.edge_threshold:g}"
-                f"|root{int(self.rootsift)}|min{self.min_keypoints}|weak{self.weak_contrast_threshold:g}")
+                f"|root{int(self.rootsift)}|min{self.min_keypoints}|weak{self.weak_contrast_threshold:g}"
+                f"|off{OPENCV_SIFT_OFFSET_PX:g}")
 
     def _detector(self, weak: bool = False) -> cv2.SIFT:
         name = "sift_weak" if weak else "sift"
@@ -175,6 +182,7 @@ class SiftMatcher:
         if desc is None or len(kps) == 0:
             return Features(np.zeros((0, 2), np.float32), np.zeros((0, SIFT_DIM), np.float32))
         xy = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)  # one tuple per keypoint: unavoidable
+        xy -= OPENCV_SIFT_OFFSET_PX  # into K's pixel convention
         if len(xy) > self.max_features:  # OpenCV may return a few extra on ties
             resp = np.array([k.response for k in kps], np.float32)
             keep = np.argsort(-resp, kind="stable")[: self.max_features]
