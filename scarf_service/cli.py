@@ -91,9 +91,18 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise ConfigError("give --map-id or --resume, not both")
     if args.rate is not None and args.rate <= 0:
         raise ConfigError(f"--rate must be above 0 Hz, got {args.rate}")
+    if args.loop and not args.trajectory_update:
+        raise ConfigError("--loop needs --trajectory-update FILE (the corrected poses that go with it)")
+    loops = []
+    for pair in args.loop or []:
+        a, sep, b = pair.partition(",")
+        if not sep or not a.strip() or not b.strip():
+            raise ConfigError(f"--loop takes two keyframe ids as A,B; got {pair!r}")
+        loops.append((a.strip(), b.strip()))
     report = replay(args.source, url=args.url, api_key=args.api_key or os.environ.get("SCARF_API_KEY"),
                     out=args.out, name=args.name, config=config, with_depth=not args.no_depth, limit=args.limit,
-                    map_id=args.map_id, resume=args.resume, rate=args.rate)
+                    map_id=args.map_id, resume=args.resume, rate=args.rate, concurrency=args.concurrency,
+                    trajectory_update=args.trajectory_update, update_at=args.at, loops=loops)
     print(summary(report, Path(args.out).resolve()))
     return 0 if report["submaps"]["failed"] == 0 else 1
 
@@ -218,7 +227,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     def dataset_args(s: argparse.ArgumentParser) -> None:
         s.add_argument("source", nargs="?", default="synthetic:room",
-                       help="dataset: synthetic:room|corridor|open[?frames=N&seed=S], a 7-Scenes or TUM folder")
+                       help="dataset: synthetic:room|corridor|open[?frames=N&seed=S], a 7-Scenes, TUM or posed "
+                            "folder, a ROS 1 .bag or a ROS 2 bag folder[?image=TOPIC&pose=TOPIC|tf...]")
         s.add_argument("--config", help="map config as JSON (or, for `map`, a JSON file)")
         s.add_argument("--no-depth", action="store_true", help="do not upload sensor depth (use a depth model)")
         s.add_argument("--limit", type=int, help="use only the first N frames")
@@ -237,6 +247,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--resume", action="store_true",
                    help="continue into the newest map called --name (or the default name); a new map if none")
     s.add_argument("--rate", type=float, metavar="HZ", help="upload at most HZ keyframes per second")
+    s.add_argument("--concurrency", type=int, default=1, metavar="N",
+                   help="uploads in flight at most (a session's new keyframes still go in order, as the server "
+                        "batches them in arrival order; default 1)")
+    s.add_argument("--trajectory-update", metavar="FILE",
+                   help="corrected poses to send (TUM lines matched by timestamp, or .json with keyframe ids and "
+                        "loop_closures), restricted to the keyframes uploaded by then")
+    s.add_argument("--at", type=int, metavar="FRAME", help="send --trajectory-update after FRAME frames were "
+                                                          "uploaded (default: after all)")
+    s.add_argument("--loop", action="append", metavar="A,B",
+                   help="a loop-closure pair of keyframe ids sent with --trajectory-update (repeatable)")
     s.set_defaults(func=cmd_replay)
 
     s = sub.add_parser("status", help="print a map's status")

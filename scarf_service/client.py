@@ -1,22 +1,39 @@
-"""A small HTTP client for the scarf API (used by `scarf replay`, `scarf demo` and the tests)."""
+"""The Python client of the scarf API (used by `scarf replay`, `scarf demo`, the tests, and robots' uploaders).
+
+It needs only httpx, numpy, pydantic and Pillow (``pip install 'scarf-service[client]'``): nothing here imports
+torch, OpenCV, Open3D, GTSAM or the server (``tests/service/test_client_light.py`` checks it).
+
+Requests are retried with exponential back-off and jitter (``RetryPolicy``): connection failures (a request that
+never reached the server) for every method, 429 and 503 as ``Retry-After`` says, other transport errors and 5xx
+answers for idempotent requests only (GET, HEAD, DELETE, and the keyframe PUT, whose re-send is answered 200).
+"""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import random
 import re
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import httpx
 import numpy as np
 
-from scarf_service.datasets.base import FrameRecord
 from scarf_service.errors import ScarfError
 from scarf_service.geometry.se3 import pose_to_quat_t
 from scarf_service.io.images import encode_depth_png, encode_jpeg, encode_png
+from scarf_service.schemas import FlushAccepted, KeyframeOut, MapStatus, SubmapOut, Trajectory
+
+if TYPE_CHECKING:
+    from scarf_service.datasets.base import FrameRecord
+
+IDEMPOTENT_METHODS = frozenset({"GET", "HEAD", "OPTIONS", "DELETE"})
 
 
 class ApiError(ScarfError):
@@ -30,9 +47,131 @@ class ApiError(ScarfError):
         super().__init__(f"{response.request.method} {response.request.url.path} -> {response.status_code}: {detail}")
         self.status_code = response.status_code
         self.detail = str(detail) if detail is not None else response.reason_phrase
+        self.retry_after = _retry_after(response, None)
 
 
 _NEXT_LINK = re.compile(r'<([^>]*)>\s*;\s*rel="?next"?')
+
+
+@dataclass(frozen=True)
+class RetryPolicy:
+    """How often and how long to retry. Delays grow as ``backoff * 2**k`` up to ``max_backoff`` seconds, each
+    drawn uniformly from its upper half (jitter: a fleet that lost the server together does not come back in
+    step). ``Retry-After`` of a 429/503 is waited exactly as given."""
+
+    attempts: int = 4            # tries of one request in all, for connection errors and 5xx
+    throttle_attempts: int = 20  # tries while the server answers 429/503 (backpressure: worth waiting out)
+    backoff: float = 0.25        # s, the first delay
+    max_backoff: float = 8.0     # s, the longest delay without Retry-After
+
+    def delay(self, retry: int, rng: random.Random) -> float:
+        """Seconds before retry number ``retry`` (0 = the first)."""
+        top = min(self.max_backoff, self.backoff * 2.0 ** retry)
+        return top / 2 + rng.uniform(0.0, top / 2)
+
+
+NO_RETRY = RetryPolicy(attempts=1, throttle_attempts=1)
+
+
+@dataclass(frozen=True)
+class Event:
+    """One server-sent event: ``id`` (``None`` for the snapshot sent on connect), its name and its JSON data."""
+
+    event: str
+    data: dict[str, Any]
+    id: str | None = None
+
+
+@dataclass
+class EventSubscription:
+    """The events of one map, reconnecting after a dropped stream with ``Last-Event-ID`` (the server then sends
+    only newer events, after a fresh ``map`` snapshot). Iterate it; ``close()`` (from any thread) ends it."""
+
+    client: ScarfClient
+    map_id: str
+    last_event_id: str | None = None
+    reconnect: bool = True
+    read_timeout: float = 60.0
+    reconnects: int = 0
+    _closed: threading.Event = field(default_factory=threading.Event)
+    _response: httpx.Response | None = None
+
+    def close(self) -> None:
+        self._closed.set()
+        r = self._response
+        if r is not None:
+            with contextlib.suppress(Exception):  # closing from another thread while it reads: it ends either way
+                r.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed.is_set()
+
+    def __iter__(self) -> Iterator[Event]:
+        retry = 0
+        rng = random.Random()
+        while not self.closed:
+            headers = {"Accept": "text/event-stream"}
+            if self.last_event_id is not None:
+                headers["Last-Event-ID"] = self.last_event_id
+            try:
+                timeout = httpx.Timeout(self.client.http.timeout.connect, read=self.read_timeout)
+                with self.client.http.stream("GET", f"/v1/maps/{self.map_id}/events", headers=headers,
+                                             timeout=timeout) as r:
+                    if r.status_code >= 400:
+                        r.read()
+                        raise ApiError(r)
+                    self._response = r
+                    retry = 0
+                    for ev in parse_sse(r.iter_lines()):
+                        if ev.id is not None:
+                            self.last_event_id = ev.id
+                        yield ev
+                        if self.closed:
+                            return
+            except httpx.TransportError:
+                if self.closed or not self.reconnect:
+                    if self.closed:
+                        return
+                    raise
+            except httpx.StreamClosed:
+                return
+            finally:
+                self._response = None
+            if self.closed or not self.reconnect:
+                return
+            self.reconnects += 1
+            self._closed.wait(self.client.retry.delay(retry, rng))
+            retry += 1
+
+
+def parse_sse(lines: Iterator[str]) -> Iterator[Event]:
+    """Events of a ``text/event-stream`` (the WHATWG rules: ``event:``, ``data:`` lines joined by newlines,
+    ``id:``, comments, a blank line ends an event); data that is not a JSON object is given as ``{"text": ...}``."""
+    name: str = "message"
+    ev_id: str | None = None
+    data: list[str] = []
+    for line in lines:
+        if not line:
+            if data:
+                text = "\n".join(data)
+                try:
+                    body = json.loads(text)
+                except ValueError:
+                    body = None
+                yield Event(name, body if isinstance(body, dict) else {"text": text}, ev_id)
+            name, data, ev_id = "message", [], None
+            continue
+        if line.startswith(":"):
+            continue
+        key, _, value = line.partition(":")
+        value = value[1:] if value.startswith(" ") else value
+        if key == "event":
+            name = value
+        elif key == "data":
+            data.append(value)
+        elif key == "id" and "\0" not in value:
+            ev_id = value
 
 
 def keyframe_parts(frame: FrameRecord, *, jpeg: bool = True, with_depth: bool = True,
@@ -52,19 +191,62 @@ def keyframe_parts(frame: FrameRecord, *, jpeg: bool = True, with_depth: bool = 
 
 
 class ScarfClient:
-    """Thin wrapper over httpx with problem+json errors raised as ApiError."""
+    """The scarf API over httpx: problem+json errors raised as ApiError, requests retried by ``retry``.
+
+    ``on_throttle(status, seconds)`` is called before waiting out a 429/503 (``scarf replay`` prints it);
+    ``on_retry(reason, seconds)`` before any other retry. Methods return JSON as dicts; those named ``get_*``
+    return the schemas' models (``scarf_service.schemas``)."""
 
     def __init__(self, base_url: str, api_key: str | None = None, timeout: float = 60.0,
-                 on_throttle: Callable[[int, float], None] | None = None) -> None:
+                 on_throttle: Callable[[int, float], None] | None = None, retry: RetryPolicy | None = None,
+                 on_retry: Callable[[str, float], None] | None = None, seed: int | None = None) -> None:
         headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
         self.base_url = base_url.rstrip("/")
         self.http = httpx.Client(base_url=self.base_url, headers=headers, timeout=timeout)
-        self.on_throttle = on_throttle  # called with (status, seconds) before waiting out a 503/429
+        self.on_throttle = on_throttle
+        self.on_retry = on_retry
+        self.retry = retry or RetryPolicy()
+        self._rng = random.Random(seed)
 
-    def _send(self, method: str, url: str, **kw: Any) -> httpx.Response:
-        """One request. Transport failures stay httpx errors (callers such as the reliability tests retry on
-        ``httpx.TransportError``); the CLI turns them into one-line messages."""
-        return self.http.request(method, url, **kw)
+    def _send(self, method: str, url: str, *, idempotent: bool | None = None, policy: RetryPolicy | None = None,
+              **kw: Any) -> httpx.Response:
+        """One request with retries (see the module docstring). ``idempotent`` defaults to the method's
+        semantics; after the last try the transport error is raised or the last answer returned."""
+        policy = policy or self.retry
+        idem = method.upper() in IDEMPOTENT_METHODS if idempotent is None else idempotent
+        failures = throttles = 0
+        while True:
+            try:
+                r = self.http.request(method, url, **kw)
+            except httpx.TransportError as e:
+                never_sent = isinstance(e, httpx.ConnectError | httpx.ConnectTimeout)
+                failures += 1
+                if not (never_sent or idem) or failures >= policy.attempts:
+                    raise
+                self._pause(f"{type(e).__name__}", policy.delay(failures - 1, self._rng))
+                continue
+            if r.status_code in (429, 503):
+                throttles += 1
+                if throttles >= policy.throttle_attempts:
+                    return r
+                hinted = _retry_after(r, None)
+                wait = hinted if hinted is not None else policy.delay(throttles - 1, self._rng)
+                if self.on_throttle:
+                    self.on_throttle(r.status_code, wait)
+                time.sleep(wait)
+                continue
+            if r.status_code >= 500 and idem:
+                failures += 1
+                if failures >= policy.attempts:
+                    return r
+                self._pause(f"{r.status_code}", policy.delay(failures - 1, self._rng))
+                continue
+            return r
+
+    def _pause(self, reason: str, seconds: float) -> None:
+        if self.on_retry:
+            self.on_retry(reason, seconds)
+        time.sleep(seconds)
 
     def close(self) -> None:
         self.http.close()
@@ -91,20 +273,24 @@ class ScarfClient:
         return self.put_keyframe(map_id, frame.keyframe_id, parts)[1]
 
     def put_keyframe(self, map_id: str, keyframe_id: str, parts: dict[str, tuple[str, bytes, str]],
-                     max_attempts: int = 20) -> tuple[int, dict[str, Any]]:
+                     max_attempts: int | None = None) -> tuple[int, dict[str, Any]]:
         """PUT one keyframe: (status, body), 201 new or 200 already there with the same content. A 503 or 429
-        with Retry-After (backpressure) is waited out as told and sent again: a keyframe is never dropped."""
-        for attempt in range(max_attempts):
-            r = self._send("PUT", f"/v1/maps/{map_id}/keyframes/{keyframe_id}", files=parts)
-            if r.status_code == 503 or (r.status_code == 429 and "Retry-After" in r.headers):
-                wait = _retry_after(r) * (1 if attempt < 5 else 2)
-                if self.on_throttle:
-                    self.on_throttle(r.status_code, wait)
-                time.sleep(wait)
-                continue
-            out: dict[str, Any] = self._json(r)
-            return r.status_code, out
-        raise ApiError(r)
+        (backpressure) is waited out as Retry-After says and sent again (``max_attempts`` times at most, default
+        the policy's ``throttle_attempts``): a keyframe is never dropped. The PUT is idempotent, so connection
+        errors and 5xx are retried too."""
+        policy = self.retry if max_attempts is None else RetryPolicy(
+            attempts=self.retry.attempts, throttle_attempts=max_attempts, backoff=self.retry.backoff,
+            max_backoff=self.retry.max_backoff)
+        r = self._send("PUT", f"/v1/maps/{map_id}/keyframes/{keyframe_id}", files=parts, idempotent=True,
+                       policy=policy)
+        out: dict[str, Any] = self._json(r)
+        return r.status_code, out
+
+    def get_keyframe_put(self, map_id: str, keyframe_id: str, parts: dict[str, tuple[str, bytes, str]]
+                         ) -> tuple[bool, KeyframeOut]:
+        """``put_keyframe`` typed: (created, the answer)."""
+        code, body = self.put_keyframe(map_id, keyframe_id, parts)
+        return code == 201, KeyframeOut.model_validate(body)
 
     def list_maps(self, page_size: int = 100) -> Iterator[dict[str, Any]]:
         """Every map of the tenant, following the ``Link: <...>; rel="next"`` pages."""
@@ -121,7 +307,8 @@ class ScarfClient:
         return max(found, key=lambda m: m.get("created_at", 0.0)) if found else None
 
     def flush(self, map_id: str) -> dict[str, Any]:
-        out: dict[str, Any] = self._json(self._send("POST", f"/v1/maps/{map_id}/flush"))
+        """Batch the keyframes still waiting for a full batch (a repeat finds nothing left: safe to retry)."""
+        out: dict[str, Any] = self._json(self._send("POST", f"/v1/maps/{map_id}/flush", idempotent=True))
         return out
 
     def wait_idle(self, map_id: str, timeout: float = 600.0, poll: float = 0.5,
@@ -148,8 +335,26 @@ class ScarfClient:
         """Stream ``url`` into ``path.part`` and rename it to ``path`` when complete (a reader never sees half a
         file). A ``.part`` left by an interrupted download is continued with ``Range`` + ``If-Range`` (its ETag is
         kept in ``path.part.etag``); the server answers 200 instead of 206 when the file changed meanwhile, and
-        the download starts over. Returns the size of the file."""
-        path = Path(path)
+        the download starts over. A dropped connection, a 429/503 or a 5xx is retried by the policy, continuing
+        the ``.part``. Returns the size of the file."""
+        failures = 0
+        while True:
+            try:
+                return self._download_once(url, Path(path), params, progress)
+            except httpx.TransportError as e:
+                failures += 1
+                if failures >= self.retry.attempts:
+                    raise
+                self._pause(type(e).__name__, self.retry.delay(failures - 1, self._rng))
+            except ApiError as e:
+                failures += 1
+                if (e.status_code < 500 and e.status_code != 429) or failures >= self.retry.attempts:
+                    raise
+                wait = e.retry_after if e.retry_after is not None else self.retry.delay(failures - 1, self._rng)
+                self._pause(str(e.status_code), wait)
+
+    def _download_once(self, url: str, path: Path, params: dict[str, Any] | None,
+                       progress: Callable[[int, int], None] | None) -> int:
         part = path.with_name(path.name + ".part")
         etag_file = path.with_name(path.name + ".part.etag")
         have = part.stat().st_size if part.exists() else 0
@@ -189,6 +394,44 @@ class ScarfClient:
         etag_file.unlink(missing_ok=True)
         return done
 
+    def download_submap(self, map_id: str, submap_id: str, path: Path,
+                        progress: Callable[[int, int], None] | None = None) -> int:
+        """Stream one submap's ``points.ply`` (world frame) to ``path`` (see ``download``)."""
+        return self.download(f"/v1/maps/{map_id}/submaps/{submap_id}/points.ply", path, progress=progress)
+
+    def delete_map(self, map_id: str) -> None:
+        """Delete a map and all its data (204; a 404 when there is no such map)."""
+        self._ok(self._send("DELETE", f"/v1/maps/{map_id}"))
+
+    def get_map(self, map_id: str) -> MapStatus:
+        """A map's status, typed."""
+        return MapStatus.model_validate(self.map_status(map_id))
+
+    def get_maps(self, page_size: int = 100) -> Iterator[MapStatus]:
+        """Every map of the tenant, typed (all pages)."""
+        for m in self.list_maps(page_size):
+            yield MapStatus.model_validate(m)
+
+    def get_submaps(self, map_id: str) -> list[SubmapOut]:
+        """A map's submaps, typed."""
+        return [SubmapOut.model_validate(s) for s in self.submaps(map_id)]
+
+    def get_trajectory(self, map_id: str) -> Trajectory:
+        """The current poses (one per keyframe, by timestamp) and the trajectory version, typed."""
+        return Trajectory.model_validate(self._json(self._send("GET", f"/v1/maps/{map_id}/trajectory")))
+
+    def get_flush(self, map_id: str) -> FlushAccepted:
+        """``flush`` typed: the submaps it started."""
+        return FlushAccepted.model_validate(self.flush(map_id))
+
+    def subscribe(self, map_id: str, last_event_id: str | None = None, reconnect: bool = True,
+                  read_timeout: float = 60.0) -> EventSubscription:
+        """The map's live events (``Event``): a ``map`` snapshot first, then ``keyframe``, ``submap``, ``map``,
+        ``trajectory`` and ``error`` events; a dropped stream is reopened with ``Last-Event-ID`` so that no event
+        is seen twice. ``read_timeout`` (s) must exceed the server's keep-alive interval (15 s)."""
+        return EventSubscription(self, map_id, last_event_id=last_event_id, reconnect=reconnect,
+                                 read_timeout=read_timeout)
+
     def trajectory_tum(self, map_id: str) -> str:
         return self._ok(self._send("GET", f"/v1/maps/{map_id}/trajectory", headers={"Accept": "text/plain"})).text
 
@@ -198,11 +441,20 @@ class ScarfClient:
 
     def put_trajectory(self, map_id: str, poses: dict[str, np.ndarray],
                        loops: Sequence[tuple[str, str]] = ()) -> int:
+        """Corrected poses ``T_world_cam`` (4, 4) by keyframe id and loop-closure pairs; the new trajectory
+        version. Not retried after it may have reached the server (each accepted update bumps the version)."""
         body: dict[str, list[dict[str, Any]]] = {"poses": [], "loop_closures": [{"a": a, "b": b} for a, b in loops]}
         for kf, T in poses.items():
             q, t = pose_to_quat_t(T)
             body["poses"].append({"keyframe_id": kf, "position": t.tolist(), "orientation_xyzw": q.tolist()})
-        return int(self._json(self._send("PUT", f"/v1/maps/{map_id}/trajectory", json=body))["trajectory_version"])
+        return int(self._json(self._send("PUT", f"/v1/maps/{map_id}/trajectory", json=body,
+                                         idempotent=False))["trajectory_version"])
+
+    def put_trajectory_json(self, map_id: str, body: dict[str, Any]) -> int:
+        """Send a ``TrajectoryUpdate`` body (``{"poses": [...], "loop_closures": [{"a": .., "b": ..}]}``) as it is;
+        the new trajectory version."""
+        r = self._send("PUT", f"/v1/maps/{map_id}/trajectory", json=body, idempotent=False)
+        return int(self._json(r)["trajectory_version"])
 
     def put_trajectory_file(self, map_id: str, path: Path) -> int:
         """Send a trajectory file as it is: ``.json`` as JSON (``{"poses": [...], "loop_closures": [...]}``),
@@ -210,13 +462,16 @@ class ScarfClient:
         path = Path(path)
         ctype = "application/json" if path.suffix.lower() == ".json" else "text/plain"
         r = self._send("PUT", f"/v1/maps/{map_id}/trajectory", content=path.read_bytes(),
-                       headers={"Content-Type": ctype})
+                       headers={"Content-Type": ctype}, idempotent=False)
         return int(self._json(r)["trajectory_version"])
 
 
-def _retry_after(r: httpx.Response, default: float = 1.0) -> float:
+def _retry_after(r: httpx.Response, default: float | None = 1.0) -> float | None:
     """Seconds from a Retry-After header (delta-seconds; an HTTP date or garbage falls back to ``default``)."""
+    value = r.headers.get("Retry-After")
+    if value is None:
+        return default
     try:
-        return max(0.0, float(r.headers.get("Retry-After", default)))
+        return max(0.0, float(value))
     except ValueError:
         return default

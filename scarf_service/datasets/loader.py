@@ -11,6 +11,9 @@ Source forms:
 - a posed-keyframe folder (``rgb/<n>.jpg``, optional ``depth/<n>.png``, ``poses.tum``, ``camera.json``: the
   robot-side format of the README), options ``start``, ``stride``, ``frames``, ``depth``, ``session``,
   ``depth_scale``.
+- a ROS 1 bag (``run.bag``) or a ROS 2 bag folder (rosbag2: sqlite3 or MCAP), options ``image``, ``depth``,
+  ``info``, ``pose`` (a topic or ``tf``), ``world_frame``, ``axes``, ``tolerance``, ``max_gap``, ``start``,
+  ``stride``, ``frames``, ``session`` (``datasets/rosbag.py``).
 
 Keyword options override query-string options. Values in the query string are parsed as int, then
 float, else kept as strings. A bad source raises ``InvalidInputError`` saying what was expected.
@@ -27,6 +30,7 @@ from scarf_service.errors import InvalidInputError
 
 _FOLDER_OPTIONS = {"start", "stride", "frames", "depth", "drift", "seed", "session"}
 _TUM_OPTIONS = _FOLDER_OPTIONS | {"max_dt"}
+_ROSBAG_TEXT = {"image", "depth", "info", "pose", "world_frame", "session"}  # kept as text even when numeric
 
 
 def _parse_value(v: str) -> Any:
@@ -75,7 +79,7 @@ def load_dataset(source: str, **options: Any) -> Dataset:
     path = Path(base).expanduser()
     if not path.exists():
         raise InvalidInputError(
-            f"dataset source {source!r}: not 'synthetic:room|corridor|open' and no such folder {str(path)!r}")
+            f"dataset source {source!r}: not 'synthetic:room|corridor|open' and no such folder or bag {str(path)!r}")
     from scarf_service.datasets.sevenscenes import SevenScenesDataset, is_7scenes_folder
     from scarf_service.datasets.tum import TUMDataset, is_tum_folder
 
@@ -85,6 +89,12 @@ def load_dataset(source: str, **options: Any) -> Dataset:
     if is_tum_folder(path):
         _check_options("TUM", opts, _TUM_OPTIONS)
         return TUMDataset(path, **opts)
+    from scarf_service.datasets.rosbag import ROSBAG_OPTIONS, RosBagDataset, is_rosbag
+
+    if is_rosbag(path):
+        _check_options("ROS bag", opts, ROSBAG_OPTIONS)
+        bag_opts: dict[str, Any] = {k: (str(v) if k in _ROSBAG_TEXT else v) for k, v in opts.items()}
+        return RosBagDataset(path, **bag_opts)
     from scarf_service.datasets.posed_folder import POSED_FOLDER_OPTIONS, PosedFolderDataset, is_posed_folder
 
     if is_posed_folder(path):

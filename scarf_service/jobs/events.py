@@ -3,6 +3,11 @@
 Embedded mode: an in-process publish/subscribe. Distributed mode (``redis_url``): every process (API
 or worker) publishes to one Redis pub/sub channel and every API process relays that channel to its own
 subscribers, so an SSE client sees the events of all workers and all API processes.
+
+Each process numbers the events it delivers (SSE ``id``) and keeps the latest ``HISTORY`` of each map, so that a
+client reconnecting with ``Last-Event-ID`` gets the events it missed and nothing twice. Ids start at the
+process's start time in microseconds: a client that reconnects to a restarted (or another) API process with an
+older id gets that process's whole history rather than nothing.
 """
 
 from __future__ import annotations
@@ -13,12 +18,14 @@ import json
 import logging
 import threading
 import time
-from collections import defaultdict
+from collections import OrderedDict, defaultdict, deque
 from typing import Any
 
 log = logging.getLogger("scarf.events")
 CHANNEL = "scarf:events"
 EventQueue = asyncio.Queue[dict[str, Any]]  # one SSE subscriber's messages
+HISTORY = 512  # events kept per map for reconnecting subscribers
+HISTORY_MAPS = 256  # maps whose events are kept (the least recently active are dropped first)
 
 
 class EventBus:
@@ -27,7 +34,8 @@ class EventBus:
     def __init__(self, redis_url: str | None = None) -> None:
         self._subs: dict[tuple[str, str], set[tuple[asyncio.AbstractEventLoop, EventQueue]]] = defaultdict(set)
         self._lock = threading.Lock()
-        self._ids = itertools.count(1)
+        self._ids = itertools.count(int(time.time() * 1e6))
+        self._history: OrderedDict[tuple[str, str], deque[dict[str, Any]]] = OrderedDict()
         self._redis = None
         self._relay: threading.Thread | None = None
         self._stop = threading.Event()
@@ -48,9 +56,14 @@ class EventBus:
 
     def _dispatch(self, event: dict[str, Any]) -> None:
         key = (event["tenant"], event["map_id"])
-        msg = {"id": next(self._ids), "event": event["event"],
-               "data": {**event["data"], "map_id": key[1], "ts": time.time()}}
         with self._lock:
+            msg = {"id": next(self._ids), "event": event["event"],
+                   "data": {**event["data"], "map_id": key[1], "ts": time.time()}}
+            kept = self._history.pop(key, None) or deque(maxlen=HISTORY)
+            kept.append(msg)
+            self._history[key] = kept  # now the most recent
+            while len(self._history) > HISTORY_MAPS:
+                self._history.popitem(last=False)
             subs = list(self._subs.get(key, ()))
         for loop, q in subs:
             try:
@@ -90,11 +103,14 @@ class EventBus:
         if q.qsize() < 1000:  # a slow client loses events rather than growing memory
             q.put_nowait(msg)
 
-    def subscribe(self, tenant: str, map_id: str) -> EventQueue:
+    def subscribe(self, tenant: str, map_id: str, after: int | None = None) -> tuple[EventQueue, list[dict[str, Any]]]:
+        """A queue of the map's coming events and, with ``after`` (a Last-Event-ID), the kept events newer than
+        it, taken under the same lock: none is missed or given twice."""
         q: EventQueue = asyncio.Queue()
         with self._lock:
             self._subs[(tenant, map_id)].add((asyncio.get_running_loop(), q))
-        return q
+            missed = [] if after is None else [m for m in self._history.get((tenant, map_id), ()) if m["id"] > after]
+        return q, missed
 
     def unsubscribe(self, tenant: str, map_id: str, q: EventQueue) -> None:
         with self._lock:

@@ -124,7 +124,9 @@ def test_server_down_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[s
     url = f"http://127.0.0.1:{free_port()}"  # nothing listens there
     code, _, err = _run(capsys, "replay", SOURCE, "--url", url, "--out", str(tmp_path), "--limit", "2")
     assert code == 1
-    assert err.startswith(f"scarf: cannot reach the scarf server at {url}") and err.count("\n") == 1
+    *retries, last = err.splitlines()  # the client retries a refused connection (with back-off), then gives up
+    assert retries and all(x.startswith("no answer (ConnectError), retrying in ") for x in retries)
+    assert last.startswith(f"scarf: cannot reach the scarf server at {url}") and "Traceback" not in err
     for cmd in (["status", "m-000000000000"], ["download", "m-000000000000", "--out", str(tmp_path / "m.ply")],
                 ["trajectory", "m-000000000000"]):
         code, _, err = _run(capsys, *cmd, "--url", url)
