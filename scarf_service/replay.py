@@ -66,18 +66,20 @@ def write_report(out: Path, status: dict[str, Any], submaps: list[dict[str, Any]
     return report
 
 
-def quality_vs_ground_truth(ds: Sized, points: np.ndarray, n_frames: int) -> dict[str, Any]:
-    """Precision / recall / error (3 cm, the paper's protocol) against the dataset's true surface, when it
-    has one (synthetic worlds); {} otherwise."""
-    gt = getattr(ds, "gt_surface", lambda: None)()
-    if gt is None or not len(points):
+def quality_vs_ground_truth(ds: Sized, source: str, out: Path, n_frames: int) -> dict[str, Any]:
+    """The report's quality: ``scarf eval --gt SOURCE --map map.ply --trajectory trajectory.txt`` itself
+    (``eval.cli.evaluate``: the same alignment, filter, voxel and threshold, so the two agree), when the dataset
+    has a true surface (synthetic worlds); {} otherwise."""
+    if getattr(ds, "gt_surface", lambda: None)() is None:
         return {}
-    from scarf_service.eval.recon import recon_metrics
+    from scarf_service.eval.cli import evaluate
 
-    res = recon_metrics(points, gt, threshold=0.03)
-    return {"quality": {k: v for k, v in res.to_dict().items() if isinstance(v, float | int)},
-            "quality_note": f"fused map vs the true surface seen by all {len(ds)} frames "
-                            f"({n_frames} uploaded), threshold 3 cm"}
+    res = evaluate(source, map_ply=str(out / "map.ply"), trajectory=str(out / "trajectory.txt"))
+    return {"quality": {k: v for k, v in res["map"].items() if isinstance(v, float | int)},
+            "quality_note": f"as `scarf eval --gt '{source}' --map map.ply --trajectory trajectory.txt`: the fused "
+                            f"map vs the true surface of the {len(ds)} frames ({n_frames} uploaded), threshold "
+                            f"{100 * res['map']['threshold']:g} cm",
+            "quality_warnings": res["warnings"]}
 
 
 class Pacer:
@@ -204,27 +206,34 @@ def trajectory_update_body(path: Path, frames: dict[str, float], loops: Sequence
 
 
 class EventProgress:
-    """Follows the map's event stream in a thread (``ScarfClient.subscribe``, reconnecting): counts keyframe,
-    submap and map events and hands each to ``on_event``; ``changed`` is set on every event."""
+    """Follows the map's event stream in a thread (``ScarfClient.subscribe``, reconnecting): counts the events by
+    name and hands each to ``on_event``; ``changed`` is set on every event. The constructor returns once the
+    stream is open (or after ``connect_timeout`` s: progress falls back to reading the status)."""
 
-    def __init__(self, client: ScarfClient, map_id: str, on_event: Callable[[Event], None]) -> None:
+    def __init__(self, client: ScarfClient, map_id: str, on_event: Callable[[Event], None],
+                 connect_timeout: float = 10.0) -> None:
         self.sub = client.subscribe(map_id)
         self.on_event = on_event
         self.counts: dict[str, int] = {}
         self.changed = threading.Event()
         self.error: str | None = None
+        self.connected = threading.Event()
         self.thread = threading.Thread(target=self._run, name="scarf-events", daemon=True)
         self.thread.start()
+        self.connected.wait(connect_timeout)  # the snapshot came: the server now relays every event of the map
 
     def _run(self) -> None:
         try:
             for ev in self.sub:
+                self.connected.set()
                 self.counts[ev.event] = self.counts.get(ev.event, 0) + 1
                 self.on_event(ev)
                 self.changed.set()
         except Exception as e:  # progress only: the replay goes on without it
             if not self.sub.closed:
                 self.error = f"{type(e).__name__}: {e}"
+        finally:
+            self.connected.set()
 
     def close(self) -> None:
         self.sub.close()
@@ -341,7 +350,9 @@ def replay(source: str, *, url: str, api_key: str | None, out: str | Path, name:
                  "upload_seconds": upload_seconds, "url": url, "name": name, "concurrency": concurrency,
                  "uploaded": {"new": uploader.new, "already_there": uploader.again, "frames": n},
                  "throttled": throttles, "trajectory_updates": traj_versions,
-                 "events": dict(events.counts), **quality_vs_ground_truth(ds, pts, n)}
+                 "events": dict(events.counts)}
+        if npts:
+            extra.update(quality_vs_ground_truth(ds, source, out, n))
         report = write_report(out, status, submaps, extra)
     finally:
         if uploader is not None:

@@ -8,7 +8,13 @@ EuRoC ``.csv``, 7-Scenes folder of pose files: ATE only).
 - ATE: the estimate (TUM) associated to GT by timestamp (``ASSOC_MAX_DT``), SE(3) or Sim(3) (``--sim3``).
 - Map: with a trajectory, the map moves with the trajectory's alignment to GT (Sim(3) with ``--sim3``,
   else SE(3)); without one it is assumed to be in the GT frame; then ICP (5 cm) and ``recon_metrics``
-  (25th-percentile confidence filter when the PLY confidences vary, ``--voxel`` on both sides).
+  (25th-percentile confidence filter when the PLY confidences vary, ``--voxel`` on both sides). ``score_map``
+  is that computation; `scarf replay` / `scarf demo` write their report's quality with ``evaluate`` itself, so
+  the report and ``scarf eval --gt SOURCE --map map.ply --trajectory trajectory.txt`` give the same numbers.
+- Mismatch warnings (``check_match``): a ground truth that is not the sequence the map was made from (a 60-frame
+  run scored against the default 178-frame scene samples its path elsewhere) is named: the ``report.json`` next
+  to the map (its ``source`` and frame count), the trajectory's poses that match no GT timestamp or a GT of
+  another length, a trajectory far from the GT after alignment, a map that hardly overlaps the GT surface.
 """
 
 from __future__ import annotations
@@ -66,9 +72,70 @@ def _is_dataset_folder(p: Path) -> bool:
     return is_7scenes_folder(p) or is_tum_folder(p)
 
 
+#: A trajectory whose RMSE after alignment exceeds this share of the GT path length is "not this sequence".
+ATE_MISMATCH_SHARE = 0.2
+#: A map of which fewer points than this lie within the threshold of the GT surface is "not this scene".
+PRECISION_MISMATCH = 0.2
+
+
+def score_map(points: np.ndarray, confidence: np.ndarray, surface: np.ndarray, T_est: np.ndarray, T_gt: np.ndarray,
+              *, threshold: float = DEFAULT_THRESHOLD, voxel: float | None = VOXEL_INDOOR,
+              sim3: bool = False) -> dict:
+    """The map metrics of ``scarf eval`` and of the replay report: the map (N, 3) moved by the alignment of the
+    estimated poses (K, 4, 4) to their GT (K, 4, 4), the 25th-percentile confidence filter when the confidences
+    (N,) vary, ICP (5 cm), ``voxel`` on both sides, ``recon_metrics`` at ``threshold`` (m)."""
+    varying = confidence.size > 0 and float(confidence.max()) > float(confidence.min())
+    m, S = evaluate_global(np.asarray(points, np.float64), T_est, T_gt, surface,
+                           confidence=confidence if varying else None, threshold=threshold, voxel=voxel,
+                           with_scale=sim3)
+    return {**m.to_dict(), "alignment_scale": S.s, "confidence_filter": varying}
+
+
+def _path_length(T: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1).sum()) if len(T) > 1 else 0.0
+
+
+def check_match(gt: str, *, n_gt: int, map_ply: str | None, trajectory: dict | None,
+                map_metrics: dict | None) -> list[str]:
+    """Warnings that the ground truth ``gt`` (``n_gt`` poses) is not what the map or trajectory was made from
+    (see the module docstring); empty when nothing points that way."""
+    warnings: list[str] = []
+    if map_ply is not None:
+        report = Path(map_ply).with_name("report.json")
+        if report.is_file():
+            try:
+                made = json.loads(report.read_text())
+            except ValueError:
+                made = {}
+            src = made.get("source")
+            frames = (made.get("uploaded") or {}).get("frames")
+            if isinstance(src, str) and src.strip() != gt.strip():
+                warnings.append(f"{report} says the map was made from {src!r} ({frames} frames), but --gt is "
+                                f"{gt!r} ({n_gt} frames): score it with --gt {src!r}")
+    other_length = ""
+    if trajectory is not None and trajectory["estimated"] != n_gt:
+        other_length = (f"; the trajectory has {trajectory['estimated']} poses, the ground truth {n_gt} (a sequence "
+                        "with other frame options, e.g. ?frames=N, samples its path differently)")
+    if trajectory is not None:
+        est, matched = trajectory["estimated"], trajectory["matched"]
+        if matched < est:
+            warnings.append(f"only {matched} of the {est} poses of the trajectory match a GT timestamp within "
+                            f"{ASSOC_MAX_DT} s: the ground truth is another sequence{other_length}")
+        if trajectory["path_length"] > 0 and trajectory["rmse"] > ATE_MISMATCH_SHARE * trajectory["path_length"]:
+            warnings.append(f"the trajectory is {trajectory['rmse']:.2f} m RMSE from the GT after alignment "
+                            f"({100 * trajectory['rmse'] / trajectory['path_length']:.0f} % of the GT path "
+                            f"length): not the same sequence{other_length}")
+    if map_metrics is not None and map_metrics["precision"] < PRECISION_MISMATCH:
+        hint = "" if trajectory is not None else " (no --trajectory: the map is taken to be in the GT frame)"
+        warnings.append(f"only {100 * map_metrics['precision']:.1f} % of the map lies within "
+                        f"{100 * map_metrics['threshold']:g} cm of the GT surface{hint}: wrong --gt, or the map "
+                        f"is of another sequence{other_length}")
+    return warnings
+
+
 def evaluate(gt: str, *, map_ply: str | None = None, trajectory: str | None = None,
              threshold: float = DEFAULT_THRESHOLD, voxel: float | None = VOXEL_INDOOR, sim3: bool = False) -> dict:
-    """The metrics as a JSON-ready dict with ``ate`` and/or ``map`` entries."""
+    """The metrics as a JSON-ready dict with ``ate`` and/or ``map`` entries and ``warnings`` (``check_match``)."""
     from scarf_service.io.trajectory import read_trajectory
 
     if map_ply is None and trajectory is None:
@@ -81,22 +148,21 @@ def evaluate(gt: str, *, map_ply: str | None = None, trajectory: str | None = No
         ie, ig = associate_by_time(ts_e, ts_gt, ASSOC_MAX_DT)
         if len(ie) < 3:
             raise InvalidInputError(f"only {len(ie)} poses of {trajectory} match GT timestamps within "
-                                    f"{ASSOC_MAX_DT} s; need >= 3")
+                                    f"{ASSOC_MAX_DT} s; need >= 3 (is --gt the sequence the trajectory is of?)")
         T_e, T_g = T_est[ie], T_gt[ig]
         res = ate(T_e, T_g, with_scale=sim3)
-        out["ate"] = {**res.to_dict(), "matched": len(ie), "estimated": len(ts_e)}
+        out["ate"] = {**res.to_dict(), "matched": len(ie), "estimated": len(ts_e), "gt_poses": len(ts_gt)}
     if map_ply is not None:
         from scarf_service.io.ply import read_ply
 
         if surface is None:
             raise InvalidInputError(f"ground truth {gt!r} has no surface (a trajectory file): cannot score a map")
         pts, _, conf = read_ply(map_ply)
-        varying = conf.size > 0 and float(conf.max()) > float(conf.min())
         if T_e is None or T_g is None:
             T_e = T_g = T_gt  # map assumed in the GT frame: identity alignment
-        m, S = evaluate_global(pts.astype(np.float64), T_e, T_g, surface, confidence=conf if varying else None,
-                               threshold=threshold, voxel=voxel, with_scale=sim3)
-        out["map"] = {**m.to_dict(), "alignment_scale": S.s, "confidence_filter": varying}
+        out["map"] = score_map(pts, conf, surface, T_e, T_g, threshold=threshold, voxel=voxel, sim3=sim3)
+    traj = None if "ate" not in out else {**out["ate"], "path_length": _path_length(T_g if T_g is not None else T_gt)}
+    out["warnings"] = check_match(gt, n_gt=len(ts_gt), map_ply=map_ply, trajectory=traj, map_metrics=out.get("map"))
     return out
 
 
@@ -128,4 +194,6 @@ def run_eval(args: argparse.Namespace) -> int:
         Path(args.json_out).write_text(text + "\n")
     sys.stdout.write(text + "\n")
     sys.stderr.write(metrics_table(result))
+    for w in result["warnings"]:
+        sys.stderr.write(f"scarf eval: WARNING: {w}\n")
     return 0
