@@ -300,6 +300,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--threshold", type=float, default=0.03, help="precision/recall threshold (m)")
     s.add_argument("--voxel", type=float, default=0.02, help="voxel size before evaluation (m)")
     s.add_argument("--sim3", action="store_true", help="ATE with Sim(3) alignment (default SE(3))")
+    s.add_argument("--confidence-percentile", type=float, metavar="P",
+                   help="leave out map points below this confidence percentile first (default: none; the "
+                        "service's map.ply is filtered already)")
     s.add_argument("--json", dest="json_out", help="write the metrics JSON here")
     s.set_defaults(func=cmd_eval)
 

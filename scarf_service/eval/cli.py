@@ -8,9 +8,13 @@ EuRoC ``.csv``, 7-Scenes folder of pose files: ATE only).
 - ATE: the estimate (TUM) associated to GT by timestamp (``ASSOC_MAX_DT``), SE(3) or Sim(3) (``--sim3``).
 - Map: with a trajectory, the map moves with the trajectory's alignment to GT (Sim(3) with ``--sim3``,
   else SE(3)); without one it is assumed to be in the GT frame; then ICP (5 cm) and ``recon_metrics``
-  (25th-percentile confidence filter when the PLY confidences vary, ``--voxel`` on both sides). ``score_map``
-  is that computation; `scarf replay` / `scarf demo` write their report's quality with ``evaluate`` itself, so
-  the report and ``scarf eval --gt SOURCE --map map.ply --trajectory trajectory.txt`` give the same numbers.
+  (``--voxel`` on both sides). The map is scored as given: the service's ``map.ply`` and `scarf map`'s output are
+  already confidence-filtered (the 25th percentile at assembly); ``--confidence-percentile P`` filters again (for
+  an unfiltered cloud). Filtering by default was why the demo report and `scarf eval` disagreed on one map (a
+  second 25th-percentile cut: recall 15.1 % vs 9.6 % on a 40-frame room at 160x120; ICP and the GT voxel moved it
+  by 0.3 points). ``score_map`` is the computation; `scarf replay` / `scarf demo` write their report's quality
+  with ``evaluate`` itself, so the report and ``scarf eval --gt SOURCE --map map.ply --trajectory trajectory.txt``
+  give the same numbers.
 - Mismatch warnings (``check_match``): a ground truth that is not the sequence the map was made from (a 60-frame
   run scored against the default 178-frame scene samples its path elsewhere) is named: the ``report.json`` next
   to the map (its ``source`` and frame count), the trajectory's poses that match no GT timestamp or a GT of
@@ -79,16 +83,17 @@ PRECISION_MISMATCH = 0.2
 
 
 def score_map(points: np.ndarray, confidence: np.ndarray, surface: np.ndarray, T_est: np.ndarray, T_gt: np.ndarray,
-              *, threshold: float = DEFAULT_THRESHOLD, voxel: float | None = VOXEL_INDOOR,
-              sim3: bool = False) -> dict:
+              *, threshold: float = DEFAULT_THRESHOLD, voxel: float | None = VOXEL_INDOOR, sim3: bool = False,
+              percentile: float | None = None) -> dict:
     """The map metrics of ``scarf eval`` and of the replay report: the map (N, 3) moved by the alignment of the
-    estimated poses (K, 4, 4) to their GT (K, 4, 4), the 25th-percentile confidence filter when the confidences
-    (N,) vary, ICP (5 cm), ``voxel`` on both sides, ``recon_metrics`` at ``threshold`` (m)."""
-    varying = confidence.size > 0 and float(confidence.max()) > float(confidence.min())
+    estimated poses (K, 4, 4) to their GT (K, 4, 4), with ``percentile`` a confidence filter when the confidences
+    (N,) vary (None: the map as given), ICP (5 cm), ``voxel`` on both sides, ``recon_metrics`` at ``threshold``
+    (m)."""
+    varying = percentile is not None and confidence.size > 0 and float(confidence.max()) > float(confidence.min())
     m, S = evaluate_global(np.asarray(points, np.float64), T_est, T_gt, surface,
-                           confidence=confidence if varying else None, threshold=threshold, voxel=voxel,
-                           with_scale=sim3)
-    return {**m.to_dict(), "alignment_scale": S.s, "confidence_filter": varying}
+                           confidence=confidence if varying else None, percentile=percentile, threshold=threshold,
+                           voxel=voxel, with_scale=sim3)
+    return {**m.to_dict(), "alignment_scale": S.s, "confidence_filter": percentile if varying else None}
 
 
 def _path_length(T: np.ndarray) -> float:
@@ -134,7 +139,8 @@ def check_match(gt: str, *, n_gt: int, map_ply: str | None, trajectory: dict | N
 
 
 def evaluate(gt: str, *, map_ply: str | None = None, trajectory: str | None = None,
-             threshold: float = DEFAULT_THRESHOLD, voxel: float | None = VOXEL_INDOOR, sim3: bool = False) -> dict:
+             threshold: float = DEFAULT_THRESHOLD, voxel: float | None = VOXEL_INDOOR, sim3: bool = False,
+             confidence_percentile: float | None = None) -> dict:
     """The metrics as a JSON-ready dict with ``ate`` and/or ``map`` entries and ``warnings`` (``check_match``)."""
     from scarf_service.io.trajectory import read_trajectory
 
@@ -160,7 +166,8 @@ def evaluate(gt: str, *, map_ply: str | None = None, trajectory: str | None = No
         pts, _, conf = read_ply(map_ply)
         if T_e is None or T_g is None:
             T_e = T_g = T_gt  # map assumed in the GT frame: identity alignment
-        out["map"] = score_map(pts, conf, surface, T_e, T_g, threshold=threshold, voxel=voxel, sim3=sim3)
+        out["map"] = score_map(pts, conf, surface, T_e, T_g, threshold=threshold, voxel=voxel, sim3=sim3,
+                               percentile=confidence_percentile)
     traj = None if "ate" not in out else {**out["ate"], "path_length": _path_length(T_g if T_g is not None else T_gt)}
     out["warnings"] = check_match(gt, n_gt=len(ts_gt), map_ply=map_ply, trajectory=traj, map_metrics=out.get("map"))
     return out
@@ -188,7 +195,8 @@ def run_eval(args: argparse.Namespace) -> int:
     """Entry point of ``scarf eval`` (arguments from ``scarf_service.cli``): the JSON on stdout (and in
     ``--json``), the table on stderr."""
     result = evaluate(args.gt, map_ply=args.map_ply, trajectory=args.trajectory, threshold=args.threshold,
-                      voxel=args.voxel if args.voxel and args.voxel > 0 else None, sim3=args.sim3)
+                      voxel=args.voxel if args.voxel and args.voxel > 0 else None, sim3=args.sim3,
+                      confidence_percentile=args.confidence_percentile)
     text = json.dumps(result, indent=2)
     if args.json_out:
         Path(args.json_out).write_text(text + "\n")

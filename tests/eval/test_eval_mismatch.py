@@ -36,6 +36,9 @@ def test_eval_warns_when_the_ground_truth_is_another_sequence(tmp_path: Path,
     ply, traj = _outputs(tmp_path)
     right = evaluate(RUN, map_ply=str(ply), trajectory=str(traj))
     assert right["warnings"] == [] and right["map"]["precision"] > 0.9
+    assert right["map"]["confidence_filter"] is None  # the map as given (the service filtered it already)
+    cut = evaluate(RUN, map_ply=str(ply), trajectory=str(traj), confidence_percentile=25)
+    assert cut["map"]["confidence_filter"] == 25 and cut["map"]["n_recon"] < right["map"]["n_recon"]
 
     wrong = evaluate(OTHER, map_ply=str(ply), trajectory=str(traj))
     text = " ".join(wrong["warnings"])
