@@ -30,8 +30,9 @@ KEEPALIVE_S = 15.0
                              "content": {"text/event-stream": {"schema": {"type": "string"}}}}})
 async def events(request: Request, map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
                  svc: MapService = Depends(get_service), bus: EventBus = Depends(get_events),
-                 last_event_id: str | None = Header(None, description="the `id` of the last event received: the "
-                                                    "stream resumes after it")) -> StreamingResponse:
+                 last_event_id: str | None = Header(None, alias="Last-Event-ID", examples=["1766040000000042"],
+                                                    description="the `id` of the last event received: the "
+                                                                "stream resumes after it")) -> StreamingResponse:
     status = await run_in_threadpool(svc.status, tenant, map_id)  # 404 before the stream starts
     after = _event_id(last_event_id)
     q, missed = bus.subscribe(tenant, map_id, after)
