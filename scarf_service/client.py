@@ -4,7 +4,8 @@ It needs only httpx, numpy, pydantic and Pillow (``pip install 'scarf-service[cl
 torch, OpenCV, Open3D, GTSAM or the server (``tests/service/test_client_light.py`` checks it).
 
 Requests are retried with exponential back-off and jitter (``RetryPolicy``): connection failures (a request that
-never reached the server) for every method, 429 and 503 as ``Retry-After`` says, other transport errors and 5xx
+never reached the server) and 429/503 answers (not processed) for every method — as ``Retry-After`` says when
+given (backpressure, up to ``throttle_attempts``), else with the back-off — and other transport errors and 5xx
 answers for idempotent requests only (GET, HEAD, DELETE, and the keyframe PUT, whose re-send is answered 200).
 """
 
@@ -225,12 +226,20 @@ class ScarfClient:
                     raise
                 self._pause(f"{type(e).__name__}", policy.delay(failures - 1, self._rng))
                 continue
-            if r.status_code in (429, 503):
+            hinted = _retry_after(r, None)
+            if r.status_code in (429, 503) and hinted is not None:  # backpressure: the server says when
                 throttles += 1
                 if throttles >= policy.throttle_attempts:
                     return r
-                hinted = _retry_after(r, None)
-                wait = hinted if hinted is not None else policy.delay(throttles - 1, self._rng)
+                if self.on_throttle:
+                    self.on_throttle(r.status_code, hinted)
+                time.sleep(hinted)
+                continue
+            if r.status_code in (429, 503):  # not processed, but no hint: the back-off, a few times
+                failures += 1
+                if failures >= policy.attempts:
+                    return r
+                wait = policy.delay(failures - 1, self._rng)
                 if self.on_throttle:
                     self.on_throttle(r.status_code, wait)
                 time.sleep(wait)
@@ -383,7 +392,7 @@ class ScarfClient:
         if r.headers.get("ETag"):
             etag_file.write_text(r.headers["ETag"])
         with open(part, "ab" if resumed else "wb") as f:
-            for chunk in r.iter_bytes(1 << 20):
+            for chunk in r.iter_bytes():  # as it arrives: a dropped connection keeps what came
                 f.write(chunk)
                 done += len(chunk)
                 if progress:

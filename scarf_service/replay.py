@@ -285,6 +285,10 @@ def replay(source: str, *, url: str, api_key: str | None, out: str | Path, name:
     try:
         map_id, how = _target_map(client, name, config or {}, map_id, resume)
         say(f"map {map_id} ({how})")
+        pose_source, skipped = getattr(ds, "pose_source", None), int(getattr(ds, "skipped", 0))
+        if pose_source:  # a ROS bag: where the poses come from, and the images left without one
+            say(f"{ds.name}: {n} frames, poses from {pose_source}"
+                f"{f', {skipped} images without a pose skipped' if skipped else ''}")
         if config and how != "new map":
             say("note: --config applies to new maps only; the existing map keeps its configuration")
         existing = {p.keyframe_id for p in client.get_trajectory(map_id).poses} if how != "new map" else set()

@@ -6,8 +6,9 @@ subscribers, so an SSE client sees the events of all workers and all API process
 
 Each process numbers the events it delivers (SSE ``id``) and keeps the latest ``HISTORY`` of each map, so that a
 client reconnecting with ``Last-Event-ID`` gets the events it missed and nothing twice. Ids start at the
-process's start time in microseconds: a client that reconnects to a restarted (or another) API process with an
-older id gets that process's whole history rather than nothing.
+process's start time in microseconds: a client that reconnects to a restarted API process with an older id gets
+that process's whole history rather than nothing. Ids are per process: behind several API processes, a map's
+stream should be routed to one of them (or a reconnect may miss or repeat events).
 """
 
 from __future__ import annotations

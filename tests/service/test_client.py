@@ -92,10 +92,16 @@ def test_5xx_is_retried_for_idempotent_requests_only(scripted: str) -> None:
     assert code == 200 and body["selected"]
     assert [m for m, _ in _Scripted.seen[-3:]] == ["PUT", "PUT", "PUT"]
 
-    _Scripted.script = [(503, {})] * 10  # always busy: the last answer after the policy's attempts
+    _Scripted.script = [(503, {})] * 10  # unavailable without a hint: the last answer after the policy's attempts
+    n = len(_Scripted.seen)
     with pytest.raises(ApiError) as e:
         c.map_status("m-000000000001")
-    assert e.value.status_code == 503
+    assert e.value.status_code == 503 and len(_Scripted.seen) - n == FAST.attempts
+    _Scripted.script = [(503, {"Retry-After": "0"})] * 10  # backpressure: waited out up to throttle_attempts
+    n = len(_Scripted.seen)
+    with pytest.raises(ApiError):
+        c.map_status("m-000000000001")
+    assert len(_Scripted.seen) - n == FAST.throttle_attempts
     c.close()
 
 
@@ -135,6 +141,57 @@ def test_connection_refused_is_retried_until_the_server_is_up() -> None:
     with pytest.raises(httpx.ConnectError):  # nobody there at all: the error after the policy's attempts
         c.map_status("m-000000000001")
     c.close()
+
+
+class _Dropping(BaseHTTPRequestHandler):
+    """Serves ``BODY`` with an ETag; the first GET sends half of it and drops the connection, a later one with
+    Range + If-Range sends the rest (206). Records the Range headers it got."""
+
+    BODY = bytes(range(256)) * 400
+    ranges: ClassVar[list[str | None]] = []
+    protocol_version = "HTTP/1.1"
+
+    def do_GET(self) -> None:
+        self.ranges.append(self.headers.get("Range"))
+        start = 0
+        if self.headers.get("Range") and self.headers.get("If-Range") == '"v1"':
+            start = int(self.headers["Range"].split("=")[1].rstrip("-"))
+        self.send_response(206 if start else 200)
+        self.send_header("ETag", '"v1"')
+        self.send_header("Content-Length", str(len(self.BODY) - start))
+        if start:
+            self.send_header("Content-Range", f"bytes {start}-{len(self.BODY) - 1}/{len(self.BODY)}")
+        self.end_headers()
+        if len(self.ranges) == 1:
+            self.wfile.write(self.BODY[: len(self.BODY) // 2])
+            self.wfile.flush()
+            self.close_connection = True
+            self.connection.shutdown(2)
+            return
+        self.wfile.write(self.BODY[start:])
+
+    def log_message(self, format: str, *args: Any) -> None:
+        pass
+
+
+def test_a_dropped_download_is_retried_and_continued_with_range(tmp_path: Path) -> None:
+    _Dropping.ranges = []
+    httpd = ThreadingHTTPServer(("127.0.0.1", 0), _Dropping)
+    th = threading.Thread(target=httpd.serve_forever, daemon=True)
+    th.start()
+    retries: list[str] = []
+    c = ScarfClient(f"http://127.0.0.1:{httpd.server_address[1]}", retry=FAST,
+                    on_retry=lambda why, s: retries.append(why))
+    try:
+        n = c.download("/v1/maps/m-000000000001/map.ply", tmp_path / "map.ply")
+    finally:
+        c.close()
+        httpd.shutdown()
+        httpd.server_close()
+    assert n == len(_Dropping.BODY) and (tmp_path / "map.ply").read_bytes() == _Dropping.BODY
+    half = len(_Dropping.BODY) // 2
+    assert _Dropping.ranges == [None, f"bytes={half}-"] and len(retries) == 1  # only the missing half again
+    assert not list(tmp_path.glob("*.part*"))
 
 
 def test_parse_sse_follows_the_event_stream_rules() -> None:
