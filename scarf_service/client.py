@@ -85,8 +85,9 @@ class Event:
 
 @dataclass
 class EventSubscription:
-    """The events of one map, reconnecting after a dropped stream with ``Last-Event-ID`` (the server then sends
-    only newer events, after a fresh ``map`` snapshot). Iterate it; ``close()`` (from any thread) ends it."""
+    """The events of one map, reconnecting after a dropped stream or a 5xx/429 (with the client's back-off, for as
+    long as it takes) with ``Last-Event-ID``: the server then sends a fresh ``map`` snapshot and only the newer
+    events. A 4xx ends it with ApiError. Iterate it; ``close()`` (from any thread) ends it."""
 
     client: ScarfClient
     map_id: str
@@ -130,13 +131,16 @@ class EventSubscription:
                         yield ev
                         if self.closed:
                             return
-            except httpx.TransportError:
-                if self.closed or not self.reconnect:
-                    if self.closed:
-                        return
+            except (httpx.TransportError, httpx.StreamError):  # dropped (or closed by close())
+                if self.closed:
+                    return
+                if not self.reconnect:
                     raise
-            except httpx.StreamClosed:
-                return
+            except ApiError as e:  # 4xx (no such map, a bad key) ends it; an unavailable server is waited for
+                if self.closed:
+                    return
+                if not self.reconnect or (e.status_code < 500 and e.status_code != 429):
+                    raise
             finally:
                 self._response = None
             if self.closed or not self.reconnect:
