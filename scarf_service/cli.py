@@ -91,6 +91,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise ConfigError("give --map-id or --resume, not both")
     if args.rate is not None and args.rate <= 0:
         raise ConfigError(f"--rate must be above 0 Hz, got {args.rate}")
+    if args.concurrency < 1:
+        raise ConfigError(f"--concurrency must be at least 1, got {args.concurrency}")
     if args.loop and not args.trajectory_update:
         raise ConfigError("--loop needs --trajectory-update FILE (the corrected poses that go with it)")
     loops = []

@@ -144,14 +144,13 @@ class Uploader:
                 code, _ = self.client.put_keyframe(self.map_id, keyframe_id, parts)
             finally:
                 self.slots.release()
-            with self._lock:
+            with self._lock:  # the counts and the progress line in order
                 if code == 201:
                     self.new += 1
                 else:
                     self.again += 1
-                done = self.new + self.again
-            if self.on_done:
-                self.on_done(done)
+                if self.on_done:
+                    self.on_done(self.new + self.again)
             return code
 
         fut = self.pool.submit(run)
@@ -260,6 +259,8 @@ def replay(source: str, *, url: str, api_key: str | None, out: str | Path, name:
         raise ConfigError(f"--at must be between 0 and the {n} frames uploaded, got {update_at}")
     if update_at is not None and trajectory_update is None:
         raise ConfigError("--at needs --trajectory-update FILE")
+    if trajectory_update is not None and not Path(trajectory_update).is_file():
+        raise ConfigError(f"--trajectory-update {trajectory_update}: no such file")
     t0 = time.perf_counter()
     throttles = 0
 
@@ -292,12 +293,8 @@ def replay(source: str, *, url: str, api_key: str | None, out: str | Path, name:
         if config and how != "new map":
             say("note: --config applies to new maps only; the existing map keeps its configuration")
         existing = {p.keyframe_id for p in client.get_trajectory(map_id).poses} if how != "new map" else set()
-        submaps_seen: dict[str, str] = {}
-
         def on_event(ev: Event) -> None:
-            if ev.event == "submap" and "submap_id" in ev.data:
-                submaps_seen[str(ev.data["submap_id"])] = str(ev.data.get("state"))
-            elif ev.event == "error":
+            if ev.event == "error":
                 say(f"\nserver error event: {ev.data.get('error')}")
 
         events = EventProgress(client, map_id, on_event)
@@ -332,7 +329,7 @@ def replay(source: str, *, url: str, api_key: str | None, out: str | Path, name:
             send_update()
         upload_seconds = time.perf_counter() - t0
         client.flush(map_id)
-        status = _wait_mapped(client, map_id, events, submaps_seen, quiet)
+        status = _wait_mapped(client, map_id, events, quiet)
         status = _wait_assembled(client, map_id, events, status, say)
 
         def dl_progress(done: int, total: int) -> None:
@@ -373,7 +370,7 @@ def _progress_bytes(done: int, total: int, label: str) -> None:
     _progress(min(done // mb + (done == total), total // mb + 1), total // mb + 1, label + " MB")
 
 
-def _wait_mapped(client: ScarfClient, map_id: str, events: EventProgress, seen: dict[str, str], quiet: bool,
+def _wait_mapped(client: ScarfClient, map_id: str, events: EventProgress, quiet: bool,
                  timeout: float = 1800.0) -> dict[str, Any]:
     """Until the map is idle: the submap bar moves on the stream's submap events; the status is read again on
     each event (and every 5 s without one)."""

@@ -197,3 +197,10 @@ def test_replay_option_errors_are_one_line(tmp_path: Path, capsys: pytest.Captur
     code, _, err = _run(capsys, "replay", SOURCE, "--out", str(tmp_path), "--trajectory-update", "x.tum",
                         "--loop", "ab")
     assert code == 2 and "two keyframe ids as A,B" in err
+    code, _, err = _run(capsys, "replay", SOURCE, "--out", str(tmp_path), "--trajectory-update",
+                        str(tmp_path / "nope.tum"), "--at", "3")
+    assert code == 2 and "no such file" in err  # before anything is uploaded
+    code, _, err = _run(capsys, "replay", SOURCE, "--out", str(tmp_path), "--at", "3")
+    assert code == 2 and "--at needs --trajectory-update" in err
+    code, _, err = _run(capsys, "replay", SOURCE, "--out", str(tmp_path), "--concurrency", "0")
+    assert code == 2 and "--concurrency must be at least 1" in err
