@@ -63,11 +63,11 @@ def _image(ts: Any, f: FrameRecord, t: float, ros1: bool) -> Any:
                                              data=bgr.reshape(-1))
 
 
-def _jpeg(ts: Any, f: FrameRecord, t: float, ros1: bool) -> Any:
+def _jpeg(ts: Any, f: FrameRecord, t: float, ros1: bool, fmt: str = "JPEG") -> Any:
     buf = io.BytesIO()
-    Image.fromarray(f.image).save(buf, format="JPEG", quality=95)
+    Image.fromarray(f.image).save(buf, format=fmt, **({"quality": 95} if fmt == "JPEG" else {}))
     return ts.types["sensor_msgs/msg/CompressedImage"](header=_header(ts, t, "camera_optical", ros1),
-                                                       format="jpeg",
+                                                       format=fmt.lower(),
                                                        data=np.frombuffer(buf.getvalue(), np.uint8))
 
 
@@ -84,17 +84,22 @@ def _depth(ts: Any, f: FrameRecord, t: float, ros1: bool, encoding: str) -> Any:
                                              encoding=encoding, is_bigendian=0, step=step, data=data)
 
 
-def write_ros2_bag(path: Path, recs: list[FrameRecord], storage: str = "mcap") -> Path:
-    """A rosbag2 folder (MCAP or sqlite3): raw bgr8 images, 16UC1 depth, CameraInfo, and the poses as TF:
-    ``world -> odom`` on /tf_static, ``odom -> camera_optical`` on /tf at the image stamps."""
+def write_ros2_bag(path: Path, recs: list[FrameRecord], storage: str = "mcap", poses: str = "tf") -> Path:
+    """A rosbag2 folder (MCAP or sqlite3): 16UC1 depth, CameraInfo, and either raw bgr8 images with the poses as
+    TF (``poses="tf"``: ``world -> odom`` on /tf_static, ``odom -> camera_optical`` on /tf at the image stamps),
+    or PNG CompressedImages with a PoseStamped topic (``poses="topic"``: /slam/pose, the optical frame)."""
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS2_HUMBLE)
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-    types = {"/camera/image_raw": "sensor_msgs/msg/Image", "/camera/depth": "sensor_msgs/msg/Image",
-             "/camera/camera_info": "sensor_msgs/msg/CameraInfo", "/tf": "tf2_msgs/msg/TFMessage",
-             "/tf_static": "tf2_msgs/msg/TFMessage"}
+    types = {"/camera/depth": "sensor_msgs/msg/Image", "/camera/camera_info": "sensor_msgs/msg/CameraInfo"}
+    if poses == "tf":
+        types |= {"/camera/image_raw": "sensor_msgs/msg/Image", "/tf": "tf2_msgs/msg/TFMessage",
+                  "/tf_static": "tf2_msgs/msg/TFMessage"}
+    else:
+        types |= {"/camera/image/compressed": "sensor_msgs/msg/CompressedImage",
+                  "/slam/pose": "geometry_msgs/msg/PoseStamped"}
     TS = ts.types["geometry_msgs/msg/TransformStamped"]
 
     def transform(t: float, parent: str, child: str, T: np.ndarray) -> Any:
@@ -112,13 +117,21 @@ def write_ros2_bag(path: Path, recs: list[FrameRecord], storage: str = "mcap") -
         def put(topic: str, t: float, msg: Any) -> None:
             w.write(conns[topic], round(t * 1e9), ts.serialize_cdr(msg, types[topic]))
 
-        put("/tf_static", T0, TF(transforms=[transform(T0, "world", "odom", T_WORLD_ODOM)]))
+        if poses == "tf":
+            put("/tf_static", T0, TF(transforms=[transform(T0, "world", "odom", T_WORLD_ODOM)]))
         for f in recs:
             t = T0 + f.timestamp
-            put("/tf", t, TF(transforms=[transform(t, "odom", "camera_optical",
-                                                   invert_pose(T_WORLD_ODOM) @ f.T_world_cam)]))
+            if poses == "tf":
+                put("/tf", t, TF(transforms=[transform(t, "odom", "camera_optical",
+                                                       invert_pose(T_WORLD_ODOM) @ f.T_world_cam)]))
+                put("/camera/image_raw", t, _image(ts, f, t, False))
+            else:
+                point, quat = _pose_msgs(ts, f.T_world_cam)
+                put("/slam/pose", t, ts.types["geometry_msgs/msg/PoseStamped"](
+                    header=_header(ts, t, "map", False),
+                    pose=ts.types["geometry_msgs/msg/Pose"](position=point, orientation=quat)))
+                put("/camera/image/compressed", t, _jpeg(ts, f, t, False, "PNG"))
             put("/camera/camera_info", t, _camera_info(ts, f, t, False))
-            put("/camera/image_raw", t, _image(ts, f, t, False))
             put("/camera/depth", t, _depth(ts, f, t, False, "16UC1"))
     return path
 

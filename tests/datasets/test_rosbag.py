@@ -40,6 +40,18 @@ def test_ros2_bag_with_tf_poses_reads_back_the_frames(tmp_path: Path, storage: s
     assert np.allclose(ds.frame(0).T_world_cam[:3, 3], recs[0].T_world_cam[:3, 3] - [0.5, -0.25, 0.1], atol=1e-6)
 
 
+def test_ros2_sqlite_bag_with_a_pose_topic_and_png_images(tmp_path: Path) -> None:
+    recs = frames(SMALL)
+    bag = write_ros2_bag(tmp_path / "run", recs, "sqlite3", poses="topic")
+    assert (bag / "run.db3").is_file()
+    ds = load_dataset(str(bag / "run.db3"))  # the storage file names its bag folder too
+    assert len(ds) == len(recs) and ds.pose_source == "topic /slam/pose"  # type: ignore[attr-defined]
+    for i, ref in enumerate(recs):
+        f = ds.frame(i)
+        assert np.allclose(f.T_world_cam, ref.T_world_cam, atol=1e-6) and np.array_equal(f.image, ref.image)
+        assert f.depth is not None  # the depth topic found by its encoding, next to the colour one
+
+
 def test_ros1_bag_with_odometry_in_ros_axes(tmp_path: Path) -> None:
     recs = frames(SMALL)
     bag = write_ros1_bag(tmp_path / "run.bag", recs)
