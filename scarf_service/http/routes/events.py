@@ -38,7 +38,6 @@ async def events(request: Request, map_id: str = Depends(map_id_param), tenant: 
     q, missed = bus.subscribe(tenant, map_id, after)
 
     async def stream() -> AsyncIterator[bytes]:
-        seen = max((m["id"] for m in missed), default=0)
         try:
             yield f"event: map\ndata: {json.dumps(status.model_dump())}\n\n".encode()
             for msg in missed:
@@ -51,9 +50,7 @@ async def events(request: Request, map_id: str = Depends(map_id_param), tenant: 
                 except TimeoutError:
                     yield b": keep-alive\n\n"
                     continue
-                if msg["id"] <= seen:  # already sent from the history (never, as subscribe takes both at once)
-                    continue
-                yield _frame(msg)
+                yield _frame(msg)  # newer than ``missed``: subscribe took both under one lock
         finally:
             bus.unsubscribe(tenant, map_id, q)
 
