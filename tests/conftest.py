@@ -17,6 +17,22 @@ import pytest
 SEVEN_SCENES = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "7scenes-redkitchen"
 
 
+@pytest.fixture(autouse=True)
+def _restore_logging() -> Iterator[None]:
+    """A test that runs a command which sets up logging (``scarf serve``, ``scarf demo``) leaves a root handler on
+    its own captured stderr and the root level at INFO: later tests in the process would get other loggers' lines
+    (httpx's requests) or "Logging error" tracebacks (the stream closed) in their stderr. Undone after each test."""
+    import logging
+
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    yield
+    for h in list(root.handlers):
+        if h not in handlers:
+            root.removeHandler(h)
+    root.setLevel(level)
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
