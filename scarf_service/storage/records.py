@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, PrivateAttr
 
 SubmapStateName = Literal["pending", "processing", "done", "failed"]
 FailureKind = Literal["transient", "permanent"]
@@ -80,10 +80,14 @@ class SessionState(BaseModel):
     batcher: dict[str, Any] = Field(default_factory=dict)
     submap_ids: list[str] = Field(default_factory=list)
     flushed: bool = False
+    #: storage only: on disk, this many of the first ``submap_ids`` are left out (those in sealed segments of the map
+    #: state, re-derived from their records' ``session`` when read); in memory ``submap_ids`` holds them all
+    sealed_submap_ids: int = 0
 
 
 class MapState(BaseModel):
-    """Mapping state of one map (small: no per-keyframe data)."""
+    """Mapping state of one map (no per-keyframe data). On disk ``state.json`` holds the most recent submaps and
+    names the sealed segment files that hold the others (``MapRepository``: the file does not grow with the map)."""
 
     map_version: int = 0
     trajectory_version: int = 0
@@ -100,6 +104,11 @@ class MapState(BaseModel):
     #: the last few accepted keyframes: state.json is written before their meta.json, so an upload that
     #: crashed between the two is completed from here when it is retried (never counted twice, never lost)
     recent_keyframes: dict[str, KeyframeRecord] = Field(default_factory=dict)
+    #: storage only: the sealed segment files (``state-submaps/``) that hold the first submaps of ``submap_order``
+    #: on disk; in memory ``submaps`` and ``submap_order`` always hold every submap (``MapRepository``)
+    submap_segments: list[str] = Field(default_factory=list)
+    #: the sealed segments as last read or written (``repository.Segment``): unchanged ones are not written again
+    _sealed: list[Any] = PrivateAttr(default_factory=list)
 
 
 class LoopRecord(BaseModel):

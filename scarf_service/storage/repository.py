@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import threading
@@ -9,13 +10,15 @@ import time
 from collections import OrderedDict
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from pydantic import TypeAdapter
 
-from scarf_service.errors import NotFoundError
+from scarf_service.errors import NotFoundError, StorageError
 from scarf_service.storage.base import Staged, Storage
-from scarf_service.storage.records import KeyframeRecord, MapRecord, MapState
+from scarf_service.storage.records import KeyframeRecord, MapRecord, MapState, SubmapRecord
 
 #: accepted keyframes kept in ``MapState.recent_keyframes`` (more while some of them have no meta.json yet)
 RECENT_KEYFRAMES = 8
@@ -25,6 +28,36 @@ ORPHAN_S = 60.0
 PARSED_CACHE = 256  # maps whose last parsed map.json / written state.json this process keeps
 DEPTH_BLOB = "depth.bin"  # a keyframe's uploaded depth as sent (16-bit PNG or float32 .npy)
 CONFIDENCE_BLOB = "confidence.bin"  # a keyframe's uploaded confidence as sent (8/16-bit PNG or float32 .npy)
+#: submap records per sealed segment of the map state: ``state.json`` keeps fewer than this many submaps inline
+SEGMENT_SUBMAPS = 128
+SEGMENT_DIR = "state-submaps"  # beside state.json: ``submaps-{index}-{content hash}.json``, never changed in place
+STATE_READ_TRIES = 20  # a reader that finds a segment gone (replaced by a writer meanwhile) reads state.json again
+_SEGMENT = TypeAdapter(list[SubmapRecord])
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A sealed segment of a map state: its file name, its submap ids in order, and those ids by session."""
+
+    name: str
+    ids: tuple[str, ...]
+    by_session: dict[str, list[str]]
+
+    @staticmethod
+    def of(name: str, records: list[SubmapRecord]) -> Segment:
+        by_session: dict[str, list[str]] = {}
+        for r in records:
+            by_session.setdefault(r.session, []).append(r.submap_id)
+        return Segment(name, tuple(r.submap_id for r in records), by_session)
+
+
+def _by_session(sealed: list[Segment]) -> dict[str, list[str]]:
+    """Every session's submap ids in the sealed segments, in order."""
+    out: dict[str, list[str]] = {}
+    for seg in sealed:
+        for name, ids in seg.by_session.items():
+            out.setdefault(name, []).extend(ids)
+    return out
 
 
 def image_blob(ext: str) -> str:
@@ -50,6 +83,8 @@ class MapRepository:
         # a job) no longer matches and is parsed again
         self._maps: OrderedDict[tuple[str, str], tuple[bytes, MapRecord]] = OrderedDict()
         self._states: OrderedDict[tuple[str, str], tuple[bytes, MapState]] = OrderedDict()
+        # the upload path's parsed sealed segments per map (by file name: a segment never changes in place)
+        self._segments: OrderedDict[tuple[str, str], dict[str, list[SubmapRecord]]] = OrderedDict()
         self._cache_guard = threading.Lock()
 
     def _remember(self, cache: OrderedDict[tuple[str, str], Any], key: tuple[str, str], value: Any) -> None:
@@ -103,26 +138,121 @@ class MapRepository:
             yield
 
     def get_state(self, tenant: str, map_id: str) -> MapState:
-        try:
-            return MapState.model_validate_json(self.storage.get_bytes(f"{_map_prefix(tenant, map_id)}/state.json"))
-        except FileNotFoundError:
-            return MapState()
+        """The map's state, parsed from storage (the caller may change and store it)."""
+        return self._read_state(tenant, map_id, shared=False)[1]
 
     def get_state_for_update(self, tenant: str, map_id: str) -> MapState:
-        """Under the map lock: the state to change and store with :meth:`put_keyframe_with_state`. When the file
-        holds exactly what this process's last such store wrote, that object is returned (no parsing)."""
-        try:
-            raw = self.storage.get_bytes(f"{_map_prefix(tenant, map_id)}/state.json")
-        except FileNotFoundError:
-            return MapState()
+        """Under the map lock, for the upload path (:meth:`commit_keyframes`): when state.json holds exactly what
+        this process's last store wrote, that object is returned (no parsing); otherwise only state.json and the
+        segments this process has not parsed yet are parsed. The sealed submap records are shared with this
+        process's cache: the caller may add submaps and change everything else, never an existing submap."""
+        return self._read_state(tenant, map_id, shared=True)[1]
+
+    def _read_state(self, tenant: str, map_id: str, shared: bool) -> tuple[bytes, MapState]:
+        """(state.json's bytes, the full state): its inline submaps after those of its sealed segments. A segment
+        that a writer replaced between the two reads sends the reader back to state.json."""
+        key = (tenant, map_id)
+        for _ in range(STATE_READ_TRIES):
+            try:
+                raw = self.storage.get_bytes(f"{_map_prefix(tenant, map_id)}/state.json")
+            except FileNotFoundError:
+                return b"", MapState()
+            if shared:
+                with self._cache_guard:
+                    hit = self._states.pop(key, None)  # the caller owns the object now
+                if hit is not None and hit[0] == raw:
+                    return raw, hit[1]
+            state = MapState.model_validate_json(raw)
+            if not state.submap_segments:  # a small map, or a data directory of before the segments
+                return raw, state
+            try:
+                return raw, self._with_segments(tenant, map_id, state, shared)
+            except FileNotFoundError:
+                continue
+        raise StorageError(f"the state of map {map_id!r} keeps changing under this reader; try again")
+
+    def _with_segments(self, tenant: str, map_id: str, state: MapState, shared: bool) -> MapState:
         with self._cache_guard:
-            hit = self._states.pop((tenant, map_id), None)  # the caller owns the object now
-        if hit is not None and hit[0] == raw:
-            return hit[1]
-        return MapState.model_validate_json(raw)
+            cached = self._segments.get((tenant, map_id), {}) if shared else {}
+        submaps: dict[str, SubmapRecord] = {}
+        sealed: list[Segment] = []
+        parsed: dict[str, list[SubmapRecord]] = {}
+        for name in state.submap_segments:
+            recs = cached.get(name)
+            if recs is None:
+                recs = _SEGMENT.validate_json(self.storage.get_bytes(f"{self._segment_prefix(tenant, map_id)}/{name}"))
+            parsed[name] = recs
+            sealed.append(Segment.of(name, recs))
+            for r in recs:
+                submaps[r.submap_id] = r
+        by_session = _by_session(sealed)
+        for name, sess in state.sessions.items():
+            if sess.sealed_submap_ids:
+                sess.submap_ids = by_session.get(name, [])[:sess.sealed_submap_ids] + sess.submap_ids
+                sess.sealed_submap_ids = 0
+        state.submap_order = [sid for seg in sealed for sid in seg.ids] + state.submap_order
+        submaps.update(state.submaps)
+        state.submaps = submaps
+        state._sealed = sealed
+        if shared:
+            self._remember(self._segments, (tenant, map_id), parsed)
+        return state
+
+    def _segment_prefix(self, tenant: str, map_id: str) -> str:
+        return f"{_map_prefix(tenant, map_id)}/{SEGMENT_DIR}"
 
     def put_state(self, tenant: str, map_id: str, state: MapState) -> None:
-        self.storage.put_bytes(f"{_map_prefix(tenant, map_id)}/state.json", state.model_dump_json().encode())
+        """Store the state (under the map lock, except for a new map): the sealed segments whose content changed,
+        then state.json. Every sealed segment is serialized to find out which changed."""
+        self._store_state(tenant, map_id, state, trust_sealed=False)
+
+    def _store_state(self, tenant: str, map_id: str, state: MapState, trust_sealed: bool) -> bytes:
+        """Write ``state``: its submaps in ``submap_order`` cut into sealed segments of ``SEGMENT_SUBMAPS`` (content-
+        named files, new ones written first) and a tail kept inline in state.json, written last (atomic: a crash
+        leaves the old state.json and its segments, or the new ones). ``trust_sealed``: a segment with the same
+        ids as when read is unchanged (the upload path never changes an existing submap) and is not serialized.
+        Segments no longer named are removed (readers that still wanted one read state.json again).
+        Returns state.json's bytes."""
+        order = state.submap_order
+        n_sealed = len(order) // SEGMENT_SUBMAPS
+        known: list[Segment] = state._sealed
+        old_names = {seg.name for seg in known}
+        sealed: list[Segment] = []
+        files: list[tuple[str, bytes]] = []
+        segs = self._segment_prefix(tenant, map_id)
+        for i in range(n_sealed):
+            ids = tuple(order[i * SEGMENT_SUBMAPS:(i + 1) * SEGMENT_SUBMAPS])
+            if trust_sealed and i < len(known) and known[i].ids == ids:
+                sealed.append(known[i])
+                continue
+            recs = [state.submaps[sid] for sid in ids]
+            raw_seg = _SEGMENT.dump_json(recs)
+            name = f"submaps-{i:06d}-{hashlib.sha256(raw_seg).hexdigest()[:16]}.json"
+            if name not in old_names:
+                files.append((f"{segs}/{name}", raw_seg))
+            sealed.append(Segment.of(name, recs))
+        tail = order[n_sealed * SEGMENT_SUBMAPS:]
+        by_session = _by_session(sealed)
+        sessions = {}
+        for name, sess in state.sessions.items():
+            mine = by_session.get(name)
+            # left out on disk only when the read re-derives exactly them (always, unless edited by hand)
+            if mine and sess.submap_ids[:len(mine)] == mine:
+                sess = sess.model_copy(update={"submap_ids": sess.submap_ids[len(mine):],
+                                               "sealed_submap_ids": len(mine)})
+            sessions[name] = sess
+        head = state.model_copy(update={"submaps": {sid: state.submaps[sid] for sid in tail}, "submap_order": tail,
+                                        "submap_segments": [seg.name for seg in sealed], "sessions": sessions})
+        raw = head.model_dump_json().encode()
+        self.storage.put_many([*files, (f"{_map_prefix(tenant, map_id)}/state.json", raw)])
+        state.submap_segments = head.submap_segments
+        state._sealed = sealed
+        names = {seg.name for seg in sealed}
+        if files or not old_names <= names:  # something was replaced (or a crash may have left a segment behind)
+            for name in self.storage.list(segs):
+                if name not in names:
+                    self.storage.delete_prefix(f"{segs}/{name}")
+        return raw
 
     # -- keyframes --------------------------------------------------------------------------------
     def _kf(self, tenant: str, map_id: str, kf: str) -> str:
@@ -194,9 +324,14 @@ class MapRepository:
             elif time.time() - rec.received_at > ORPHAN_S:  # its upload died after the state: completed here
                 self.put_keyframe(tenant, map_id, rec)
                 state.recent_keyframes.pop(kf)
-        raw = state.model_dump_json().encode()
-        self.storage.put_bytes(f"{_map_prefix(tenant, map_id)}/state.json", raw)
+        raw = self._store_state(tenant, map_id, state, trust_sealed=True)
         self._remember(self._states, (tenant, map_id), (raw, state))
+        if state.submap_segments:  # what the next group of this process needs not parse again
+            with self._cache_guard:
+                cached = self._segments.get((tenant, map_id), {})
+            parsed = {seg.name: cached.get(seg.name) or [state.submaps[sid] for sid in seg.ids]
+                      for seg in state._sealed}
+            self._remember(self._segments, (tenant, map_id), parsed)
 
     def replace_keyframe(self, tenant: str, map_id: str, old: KeyframeRecord, rec: KeyframeRecord,
                          blobs: dict[str, bytes]) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 from typing import Any
@@ -14,6 +13,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from scarf_service import __version__
 from scarf_service.compose import Components
+from scarf_service.errors import ScarfError
 from scarf_service.jobs.backends import weights_problems
 from scarf_service.jobs.kinds import JOB_KINDS
 from scarf_service.jobs.reconcile import Reconciler
@@ -113,14 +113,12 @@ def submap_counts(repo: MapRepository, ttl_s: float = SUBMAP_COUNTS_TTL_S) -> di
         storage = repo.storage
         for tenant in repo.list_tenants():
             for map_id in storage.list(f"tenants/{tenant}/maps"):
-                try:
-                    raw = storage.get_bytes(f"{repo.map_prefix(tenant, map_id)}/state.json")
-                    submaps = json.loads(raw).get("submaps", {})
-                except (OSError, ValueError, AttributeError):  # gone, being deleted, or not written yet
+                try:  # (state.json and its sealed segments: MapRepository)
+                    submaps = repo.get_state(tenant, map_id).submaps
+                except (OSError, ValueError, ScarfError):  # gone, being deleted, or not written yet
                     continue
                 for sm in submaps.values():
-                    state = sm.get("state", "pending") if isinstance(sm, dict) else None
-                    if state in counts:
-                        counts[state] += 1
+                    if sm.state in counts:
+                        counts[sm.state] += 1
         _counts_cache[id(repo)] = (time.monotonic(), counts)
         return counts
