@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Coroutine
 from typing import Any
 
 from fastapi import APIRouter, Depends, Path, Request
 from fastapi.concurrency import run_in_threadpool
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
+from fastapi.routing import APIRoute
+from fastapi.security import HTTPBearer
 from pydantic import ValidationError
 
 from scarf_service.config import Settings
@@ -22,11 +24,13 @@ from scarf_service.io.images import (
     header_size,
     sniff_format,
 )
+from scarf_service.jobs.events import EventBus
 from scarf_service.jobs.service import MapService
 from scarf_service.metrics import UPLOADS
 from scarf_service.schemas import KeyframeDetail, KeyframeMeta, KeyframeOut, check_id
 
 router = APIRouter(prefix="/v1/maps/{map_id}/keyframes", tags=["keyframes"])
+_bearer = HTTPBearer(auto_error=False)  # the API key, as ``deps.get_tenant`` takes it
 
 def _inlined(schema: dict[str, Any]) -> dict[str, Any]:
     """A pydantic JSON schema with its ``$defs`` references replaced by the definitions: the schema of a multipart
@@ -123,11 +127,17 @@ def keyframe_id_path() -> Any:
                 examples=["kf-000006"])
 
 
-@router.put("/{keyframe_id}", status_code=201, response_model=KeyframeOut, openapi_extra=_UPLOAD_DOC,
-            summary="Upload one posed keyframe", operation_id="put_keyframe")
-async def put_keyframe(request: Request, keyframe_id: str = keyframe_id_path(), map_id: str = Depends(map_id_param),
-                       tenant: str = Depends(get_tenant), svc: MapService = Depends(get_service),
-                       settings: Settings = Depends(get_settings)) -> JSONResponse:
+async def upload(request: Request) -> Response:
+    """PUT keyframe, served without FastAPI's per-request machinery (dependency resolution, parameter models,
+    response encoding): the same checks in the same order as the declared route below (the map id, the API key,
+    the keyframe id, then the body), one thread hand-off for the service call and the event, the answer's JSON
+    written by pydantic. This is every robot's upload; ``UploadRoute`` serves the route with it."""
+    state = request.app.state
+    map_id = await map_id_param(request.path_params["map_id"])
+    tenant = await get_tenant(request, await _bearer(request))
+    svc: MapService = state.service
+    settings: Settings = state.settings
+    keyframe_id = request.path_params["keyframe_id"]
     try:
         check_id(keyframe_id, "keyframe_id")
     except ValueError as e:
@@ -146,19 +156,47 @@ async def put_keyframe(request: Request, keyframe_id: str = keyframe_id_path(), 
         raise InvalidInputError(validation_message(e.errors(), lambda loc: dotted(loc, "meta"))) from None
     opt = {k: bytes(parts[k].data) if k in parts else None for k in ("depth", "confidence")}
     if_match = request.headers.get("if-match")
-    if if_match:  # a documented overwrite of a keyframe whose submaps failed
-        res = await run_in_threadpool(svc.replace_keyframe, tenant, map_id, keyframe_id, if_match, meta,
-                                      bytes(parts["image"].data), opt["depth"], opt["confidence"])
-    else:
-        res = await run_in_threadpool(svc.add_keyframe, tenant, map_id, keyframe_id, meta,
-                                      bytes(parts["image"].data), opt["depth"], opt["confidence"])
-    if res.created:
-        UPLOADS.labels(selected=str(res.out.selected).lower()).inc()
-        request.app.state.events.publish({"tenant": tenant, "map_id": map_id, "event": "keyframe",
-                                          "data": res.out.model_dump()})
-    status = 200 if if_match or not res.created else 201
-    return JSONResponse(res.out.model_dump(), status_code=status,
-                        headers={"Location": f"/v1/maps/{map_id}/keyframes/{keyframe_id}"})
+    events: EventBus = state.events
+
+    def store() -> tuple[bytes, bool]:
+        """In a worker thread: the service call, then the event of a new keyframe (a Redis publish in the
+        distributed mode: not on the event loop). Returns (the answer's JSON, created)."""
+        if if_match:  # a documented overwrite of a keyframe whose submaps failed
+            res = svc.replace_keyframe(tenant, map_id, keyframe_id, if_match, meta, bytes(parts["image"].data),
+                                       opt["depth"], opt["confidence"])
+        else:
+            res = svc.add_keyframe(tenant, map_id, keyframe_id, meta, bytes(parts["image"].data), opt["depth"],
+                                   opt["confidence"])
+        if res.created:
+            UPLOADS.labels(selected=str(res.out.selected).lower()).inc()
+            events.publish({"tenant": tenant, "map_id": map_id, "event": "keyframe", "data": res.out.model_dump()})
+        return res.out.model_dump_json().encode(), res.created
+
+    body, created = await run_in_threadpool(store)
+    status = 200 if if_match or not created else 201
+    return Response(body, status_code=status, media_type="application/json",
+                    headers={"Location": f"/v1/maps/{map_id}/keyframes/{keyframe_id}"})
+
+
+class UploadRoute(APIRoute):
+    """The declared PUT route (its signature and ``openapi_extra`` make the published contract) served by
+    :func:`upload`."""
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        return upload
+
+
+async def put_keyframe(request: Request, keyframe_id: str = keyframe_id_path(), map_id: str = Depends(map_id_param),
+                       tenant: str = Depends(get_tenant), svc: MapService = Depends(get_service),
+                       settings: Settings = Depends(get_settings)) -> Response:
+    # the contract of PUT keyframe (parameters, security, answers; a docstring would become its description):
+    # requests are served by ``upload``
+    return await upload(request)
+
+
+router.add_api_route("/{keyframe_id}", put_keyframe, methods=["PUT"], status_code=201, response_model=KeyframeOut,
+                     openapi_extra=_UPLOAD_DOC, summary="Upload one posed keyframe", operation_id="put_keyframe",
+                     route_class_override=UploadRoute)
 
 
 @router.get("/{keyframe_id}", response_model=KeyframeDetail, summary="A keyframe's metadata and selection",
