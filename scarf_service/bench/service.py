@@ -553,11 +553,19 @@ FLEET_CELLS = [  # (mode, one shared map, API processes, closed loop too)
 ]
 
 
+def cell_name(mode: str, shared: bool, apis: int) -> str:
+    """A cell's short name for ``--cells``: ``embedded-50maps``, ``embedded-1map``, ``distributed-1map-2apis``."""
+    return f"{mode}-{'1map' if shared else '50maps'}" + (f"-{apis}apis" if apis > 1 else "")
+
+
 def bench_fleet(size: str = "default", server_src: str | None = None, busy: int = 0,
-                out: Path | None = None, duration_s: float | None = None) -> dict:
+                out: Path | None = None, duration_s: float | None = None, cells: list[str] | None = None) -> dict:
     """The fleet matrix (``FLEET_CELLS``) with ``busy`` CPU-bound processes running beside the server(s);
     ``server_src``: a checkout whose ``scarf_service`` the servers run (a before/after comparison);
-    ``duration_s``: the open loop's length instead of the size's."""
+    ``duration_s``: the open loop's length instead of the size's; ``cells``: only these (``cell_name``)."""
+    chosen = [c for c in FLEET_CELLS if cells is None or cell_name(c[0], c[1], c[2]) in cells]
+    if not chosen:
+        raise ValueError(f"no such cells {cells}; known: {[cell_name(c[0], c[1], c[2]) for c in FLEET_CELLS]}")
     p = FLEET_SIZES[size]
     if duration_s:
         p = FleetSize(p.robots, p.rate_hz, duration_s, p.closed_s, p.clients)
@@ -567,17 +575,17 @@ def bench_fleet(size: str = "default", server_src: str | None = None, busy: int 
     for h in hogs:
         h.start()
     try:
-        cells = [_fleet_cell(p, *cell, env=env) for cell in FLEET_CELLS]
+        results = [_fleet_cell(p, *cell, env=env) for cell in chosen]
     finally:
         for h in hogs:
             h.terminate()
             h.join(5)
     res = {"size": size, "robots": p.robots, "rate_hz": p.rate_hz, "duration_s": p.duration_s, "busy": busy,
-           "server_src": server_src or "this checkout", "cpus": os.cpu_count(), "cells": cells}
+           "server_src": server_src or "this checkout", "cpus": os.cpu_count(), "cells": results}
     if out is not None:
         from scarf_service.bench.plots import latency_timeline
 
-        for c in cells:
+        for c in results:
             if c["maps"] == 1 and c["apis"] == 1:
                 latency_timeline(Path(out) / f"fleet_{c['mode']}_one_map_busy{busy}.png", c["open_loop"]["timeline"],
                                  targets={"p50 target": 20.0, "p99 target": 100.0},
@@ -613,10 +621,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--server-src", help="fleet: run the servers from this checkout (PYTHONPATH), e.g. a baseline")
     ap.add_argument("--out", help="fleet: folder for the latency plots")
     ap.add_argument("--duration", type=float, help="fleet: open-loop seconds per cell (default: the size's)")
+    ap.add_argument("--cells", help="fleet: only these cells, comma-separated: " +
+                    ", ".join(cell_name(c[0], c[1], c[2]) for c in FLEET_CELLS))
     args = ap.parse_args(argv)
     if args.fleet:
         fres = bench_fleet(args.size, args.server_src, args.busy, Path(args.out) if args.out else None,
-                           args.duration)
+                           args.duration, args.cells.split(",") if args.cells else None)
         print(json.dumps(fres, indent=2))
         print(fleet_markdown(fres))
         if args.json:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import time
 import uuid
+from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -17,6 +18,8 @@ from scarf_service.metrics import HTTP_LATENCY, HTTP_REQUESTS
 
 log = logging.getLogger("scarf.http")
 QUIET_PATHS = ("/healthz", "/metrics")
+#: (method, route, status) -> the request counter's and latency histogram's series: bounded by the app's routes
+_series: dict[tuple[str, str, int], tuple[Any, Any]] = {}
 
 
 class RequestContextMiddleware:
@@ -49,8 +52,13 @@ class RequestContextMiddleware:
         finally:
             dt = time.perf_counter() - t0
             route = getattr(scope.get("route"), "path", "unmatched")
-            HTTP_REQUESTS.labels(scope["method"], route, str(status)).inc()
-            HTTP_LATENCY.labels(scope["method"], route).observe(dt)
+            key = (scope["method"], route, status)
+            series = _series.get(key)
+            if series is None:  # (labels() validates and locks: once per method, route and status)
+                series = _series[key] = (HTTP_REQUESTS.labels(key[0], route, str(status)),
+                                         HTTP_LATENCY.labels(key[0], route))
+            series[0].inc()
+            series[1].observe(dt)
             if route not in QUIET_PATHS:
                 log.info("%s %s %d %.1f ms", scope["method"], scope["path"], status, dt * 1e3)
             request_id_var.reset(token)

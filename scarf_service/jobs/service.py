@@ -8,6 +8,7 @@ import errno
 import hashlib
 import json
 import logging
+import threading
 import time
 import uuid
 from dataclasses import dataclass
@@ -76,6 +77,7 @@ BACKPRESSURE_RETRY_S = 5  # Retry-After of a 503 when the work queue is full
 QUEUE_DEPTH_MAX_AGE_S = 0.25
 DEFAULT_PAGE = 100  # maps per page of the map list
 MAX_PAGE = 1000
+MAX_CACHED_SELECTORS = 4096  # keyframe selectors kept between uploads (one per robot session)
 
 
 def encode_cursor(created_at: float, map_id: str) -> str:
@@ -139,6 +141,10 @@ class MapService:
         self.fused = fused
         self._configs: dict[tuple[str, str], tuple[MapRecord, MapConfig]] = {}
         self._commits = GroupCommitter()
+        # per (tenant, map, session): (config, selector, the state_dict it produced); valid only while the session's
+        # state holds that very dict (a state read from storage, or a failed group, rebuilds the selector)
+        self._selectors: dict[tuple[str, str, str], tuple[MapConfig, KeyframeSelector, dict[str, Any]]] = {}
+        self._selector_guard = threading.Lock()
         self.quotas = TenantQuotas(repo, Limits(settings.tenant_max_maps, settings.tenant_max_keyframes,
                                                 settings.tenant_max_bytes))
 
@@ -393,7 +399,13 @@ class MapService:
         )
         jobs: list[Job] = []
         sess = state.sessions.setdefault(meta.session, SessionState())
-        selector = KeyframeSelector.from_state(config, sess.selector) if sess.selector else KeyframeSelector(config)
+        key = (tenant, map_id, meta.session)
+        with self._selector_guard:
+            hit = self._selectors.pop(key, None)
+        if hit is not None and hit[0] is config and hit[2] is sess.selector:
+            selector = hit[1]  # the selector whose state_dict this session's state holds: not rebuilt
+        else:
+            selector = KeyframeSelector.from_state(config, sess.selector) if sess.selector else KeyframeSelector(config)
         T = pose_from_quat_t(np.asarray(rec.orientation_xyzw), np.asarray(rec.position))
         decision = selector.decide(rec.timestamp, T)
         rec.selected = decision.selected
@@ -409,6 +421,10 @@ class MapService:
                 submap_id = self._new_submap(state, meta.session, batch, selector.d_max, jobs, tenant, map_id)
                 rec.submap_ids.append(submap_id)
         sess.selector = selector.state_dict()
+        with self._selector_guard:
+            self._selectors[key] = (config, selector, sess.selector)
+            if len(self._selectors) > MAX_CACHED_SELECTORS:
+                self._selectors.pop(next(iter(self._selectors)))
         sess.flushed = False
         state.keyframes_received += 1
         u.rec, u.jobs = rec, jobs

@@ -29,7 +29,7 @@ PARSED_CACHE = 256  # maps whose last parsed map.json / written state.json this 
 DEPTH_BLOB = "depth.bin"  # a keyframe's uploaded depth as sent (16-bit PNG or float32 .npy)
 CONFIDENCE_BLOB = "confidence.bin"  # a keyframe's uploaded confidence as sent (8/16-bit PNG or float32 .npy)
 #: submap records per sealed segment of the map state: ``state.json`` keeps fewer than this many submaps inline
-SEGMENT_SUBMAPS = 128
+SEGMENT_SUBMAPS = 32
 SEGMENT_DIR = "state-submaps"  # beside state.json: ``submaps-{index}-{content hash}.json``, never changed in place
 STATE_READ_TRIES = 20  # a reader that finds a segment gone (replaced by a writer meanwhile) reads state.json again
 _SEGMENT = TypeAdapter(list[SubmapRecord])
@@ -232,6 +232,10 @@ class MapRepository:
                 files.append((f"{segs}/{name}", raw_seg))
             sealed.append(Segment.of(name, recs))
         tail = order[n_sealed * SEGMENT_SUBMAPS:]
+        inline = {sid: state.submaps[sid] for sid in tail}
+        if len(state.submaps) != len(order):  # records outside submap_order (not made by the service): kept inline
+            listed = set(order)
+            inline.update((sid, rec) for sid, rec in state.submaps.items() if sid not in listed)
         by_session = _by_session(sealed)
         sessions = {}
         for name, sess in state.sessions.items():
@@ -241,7 +245,7 @@ class MapRepository:
                 sess = sess.model_copy(update={"submap_ids": sess.submap_ids[len(mine):],
                                                "sealed_submap_ids": len(mine)})
             sessions[name] = sess
-        head = state.model_copy(update={"submaps": {sid: state.submaps[sid] for sid in tail}, "submap_order": tail,
+        head = state.model_copy(update={"submaps": inline, "submap_order": tail,
                                         "submap_segments": [seg.name for seg in sealed], "sessions": sessions})
         raw = head.model_dump_json().encode()
         self.storage.put_many([*files, (f"{_map_prefix(tenant, map_id)}/state.json", raw)])

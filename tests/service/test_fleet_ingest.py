@@ -168,11 +168,13 @@ def test_concurrent_uploads_into_one_map_equal_a_sequential_run(tmp_path: Path) 
     assert fingerprint(data, map_id) == ref
 
 
-def test_api_sigkilled_during_concurrent_uploads_loses_no_acknowledged_keyframe(tmp_path: Path) -> None:
+def _sigkill_during_concurrent_uploads(tmp_path: Path, **env: str) -> dict[str, Any]:
+    """A fleet into one map, the API SIGKILLed a third of the way, restarted, the fleet finishing: every
+    acknowledged keyframe complete right after the kill, and in the end exactly the sequential run's state."""
     ref = sequential_reference(tmp_path)
     data, port = tmp_path / "data", free_port()
     url = f"http://127.0.0.1:{port}"
-    proc = start_server(data, port)
+    proc = start_server(data, port, **env)
     try:
         map_id = _create_map(url)
         fleet = Fleet(lambda s: [url], map_id)
@@ -181,7 +183,7 @@ def test_api_sigkilled_during_concurrent_uploads_loses_no_acknowledged_keyframe(
         proc.kill()  # SIGKILL while about a dozen uploads are in flight
         proc.wait(10)
         before = _assert_acked_durable(data, map_id, acked)
-        proc = start_server(data, port)
+        proc = start_server(data, port, **env)
         fleet.join()  # every session re-sends what was not answered, and goes on
         assert fleet.codes.get(0), fleet.codes  # uploads were cut off by the kill
     finally:
@@ -189,6 +191,26 @@ def test_api_sigkilled_during_concurrent_uploads_loses_no_acknowledged_keyframe(
     after = fingerprint(data, map_id)
     assert after == ref  # nothing lost, nothing counted twice, the same selection and batches
     assert all(after["keyframes"][k] == before["keyframes"][k] for k in acked)
+    return {"data": data, "map_id": map_id}
+
+
+def test_api_sigkilled_during_concurrent_uploads_loses_no_acknowledged_keyframe(tmp_path: Path) -> None:
+    _sigkill_during_concurrent_uploads(tmp_path)
+
+
+@pytest.mark.slow
+def test_api_sigkilled_while_state_segments_are_sealed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The same with two submaps per sealed segment of the map state (``SEGMENT_SUBMAPS``, set in the server
+    process by a ``sitecustomize`` of this test's own): the kill falls among groups that write segments."""
+    from scarf_service.storage import repository
+
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text("import scarf_service.storage.repository as r\nr.SEGMENT_SUBMAPS = 2\n")
+    monkeypatch.setattr(repository, "SEGMENT_SUBMAPS", 2)  # the sequential reference and the checks too
+    run = _sigkill_during_concurrent_uploads(tmp_path, PYTHONPATH=str(site))
+    st = MapRepository(LocalStorage(run["data"])).get_state("default", run["map_id"])
+    assert len(st.submap_segments) == len(st.submaps) // 2 >= SESSIONS  # the state was in segments throughout
 
 
 @pytest.mark.redis
