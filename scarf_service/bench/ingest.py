@@ -66,9 +66,12 @@ def bench_ingest(threads: int = 50, per_thread: int = 10, grow: int = 30) -> dic
         res = {"threads": threads, "loadavg_1m": round(os.getloadavg()[0], 2),
                "empty_map": _round(threads, per_thread, svc, m, metas, images, 0)}
         _round(threads, grow, svc, m, metas, images, per_thread)
-        st = Path(tmp, "tenants/default/maps", m, "state.json").stat().st_size
+        folder = Path(tmp, "tenants/default/maps", m)
+        st = (folder / "state.json").stat().st_size
+        segs = folder / "state-submaps"  # sealed segments (docs/decisions/0003-state-segments.md; absent before)
+        seg_bytes = sum(f.stat().st_size for f in segs.iterdir()) if segs.is_dir() else 0
         res["grown_map"] = {**_round(threads, per_thread, svc, m, metas, images, per_thread + grow),
-                            "state_json_bytes": st}
+                            "state_json_bytes": st, "segment_bytes": seg_bytes}
         svc.queue.stop()
     return res
 

@@ -3,7 +3,8 @@
 Layout (per tenant and map; documented in the README):
 
     tenants/{tenant}/maps/{map_id}/map.json                 map record (name, config, created_at)
-    tenants/{tenant}/maps/{map_id}/state.json               mapping state (selection, batching, submaps, versions)
+    tenants/{tenant}/maps/{map_id}/state.json               mapping state (selection, batching, last submaps, versions)
+    tenants/{tenant}/maps/{map_id}/state-submaps/submaps-{n}-{hash}.json   the other submaps, sealed segments
     tenants/{tenant}/maps/{map_id}/keyframes/{kf}/meta.json keyframe metadata and selection decision
     tenants/{tenant}/maps/{map_id}/keyframes/{kf}/image.*   the uploaded image bytes (png / jpg)
     tenants/{tenant}/maps/{map_id}/keyframes/{kf}/depth.bin / confidence.bin   optional, as uploaded (PNG or .npy)
