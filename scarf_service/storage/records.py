@@ -109,6 +109,8 @@ class MapState(BaseModel):
     submap_segments: list[str] = Field(default_factory=list)
     #: the sealed segments as last read or written (``repository.Segment``): unchanged ones are not written again
     _sealed: list[Any] = PrivateAttr(default_factory=list)
+    #: per session, how many of its first ``submap_ids`` those segments hold (None: not derivable, stored in full)
+    _stripped: dict[str, int | None] = PrivateAttr(default_factory=dict)
 
 
 class LoopRecord(BaseModel):

@@ -51,6 +51,16 @@ class Segment:
         return Segment(name, tuple(r.submap_id for r in records), by_session)
 
 
+@dataclass(frozen=True)
+class _Assembled:
+    """The sealed part of a map state as this process last read or wrote it (never handed out: copied)."""
+
+    segments: list[Segment]
+    submaps: dict[str, SubmapRecord]
+    order: list[str]
+    by_session: dict[str, list[str]]
+
+
 def _by_session(sealed: list[Segment]) -> dict[str, list[str]]:
     """Every session's submap ids in the sealed segments, in order."""
     out: dict[str, list[str]] = {}
@@ -58,6 +68,19 @@ def _by_session(sealed: list[Segment]) -> dict[str, list[str]]:
         for name, ids in seg.by_session.items():
             out.setdefault(name, []).extend(ids)
     return out
+
+
+def _strippable(state: MapState, segments: list[Segment], counts: dict[str, int | None]) -> dict[str, int | None]:
+    """``counts`` (per session: how many of its first ``submap_ids`` earlier segments hold) carried over
+    ``segments``: a session's ids in a segment must be the next ones of its ``submap_ids`` (None otherwise)."""
+    for seg in segments:
+        for name, ids in seg.by_session.items():
+            c = counts.get(name, 0)
+            if c is None:
+                continue
+            sess = state.sessions.get(name)
+            counts[name] = c + len(ids) if sess is not None and sess.submap_ids[c:c + len(ids)] == ids else None
+    return counts
 
 
 def image_blob(ext: str) -> str:
@@ -83,8 +106,8 @@ class MapRepository:
         # a job) no longer matches and is parsed again
         self._maps: OrderedDict[tuple[str, str], tuple[bytes, MapRecord]] = OrderedDict()
         self._states: OrderedDict[tuple[str, str], tuple[bytes, MapState]] = OrderedDict()
-        # the upload path's parsed sealed segments per map (by file name: a segment never changes in place)
-        self._segments: OrderedDict[tuple[str, str], dict[str, list[SubmapRecord]]] = OrderedDict()
+        # the upload path's sealed segments per map, as last read or written (a segment never changes in place)
+        self._assembled: OrderedDict[tuple[str, str], _Assembled] = OrderedDict()
         self._cache_guard = threading.Lock()
 
     def _remember(self, cache: OrderedDict[tuple[str, str], Any], key: tuple[str, str], value: Any) -> None:
@@ -172,30 +195,43 @@ class MapRepository:
         raise StorageError(f"the state of map {map_id!r} keeps changing under this reader; try again")
 
     def _with_segments(self, tenant: str, map_id: str, state: MapState, shared: bool) -> MapState:
+        """``state`` (parsed from state.json) completed with the submaps of its sealed segments. ``shared``: segments
+        this process assembled before for this map are taken from its cache, only the newer ones are read."""
+        key = (tenant, map_id)
         with self._cache_guard:
-            cached = self._segments.get((tenant, map_id), {}) if shared else {}
-        submaps: dict[str, SubmapRecord] = {}
-        sealed: list[Segment] = []
-        parsed: dict[str, list[SubmapRecord]] = {}
-        for name in state.submap_segments:
-            recs = cached.get(name)
-            if recs is None:
-                recs = _SEGMENT.validate_json(self.storage.get_bytes(f"{self._segment_prefix(tenant, map_id)}/{name}"))
-            parsed[name] = recs
-            sealed.append(Segment.of(name, recs))
+            prev = self._assembled.get(key) if shared else None
+        names = state.submap_segments
+        if prev is not None and len(prev.segments) <= len(names) and \
+                all(seg.name == n for seg, n in zip(prev.segments, names, strict=False)):
+            sealed, submaps = list(prev.segments), dict(prev.submaps)
+            order, by_session = list(prev.order), dict(prev.by_session)
+        else:
+            sealed, submaps, order, by_session = [], {}, [], {}
+        for name in names[len(sealed):]:
+            recs = _SEGMENT.validate_json(self.storage.get_bytes(f"{self._segment_prefix(tenant, map_id)}/{name}"))
+            seg = Segment.of(name, recs)
+            sealed.append(seg)
             for r in recs:
                 submaps[r.submap_id] = r
-        by_session = _by_session(sealed)
+            order.extend(seg.ids)
+            for sess_name, ids in seg.by_session.items():
+                by_session[sess_name] = by_session.get(sess_name, []) + ids
+        if shared:
+            self._remember(self._assembled, key, _Assembled(list(sealed), dict(submaps), list(order), by_session))
+        stripped: dict[str, int | None] = {}
         for name, sess in state.sessions.items():
-            if sess.sealed_submap_ids:
-                sess.submap_ids = by_session.get(name, [])[:sess.sealed_submap_ids] + sess.submap_ids
+            mine = by_session.get(name)
+            k = sess.sealed_submap_ids
+            if k:
+                sess.submap_ids = (mine or [])[:k] + sess.submap_ids
                 sess.sealed_submap_ids = 0
-        state.submap_order = [sid for seg in sealed for sid in seg.ids] + state.submap_order
+            if mine:
+                stripped[name] = len(mine) if k == len(mine) or sess.submap_ids[:len(mine)] == mine else None
+        state.submap_order = order + state.submap_order
         submaps.update(state.submaps)
         state.submaps = submaps
         state._sealed = sealed
-        if shared:
-            self._remember(self._segments, (tenant, map_id), parsed)
+        state._stripped = stripped
         return state
 
     def _segment_prefix(self, tenant: str, map_id: str) -> str:
@@ -220,12 +256,16 @@ class MapRepository:
         sealed: list[Segment] = []
         files: list[tuple[str, bytes]] = []
         segs = self._segment_prefix(tenant, map_id)
+        kept = 0  # leading segments known to be unchanged
         for i in range(n_sealed):
-            ids = tuple(order[i * SEGMENT_SUBMAPS:(i + 1) * SEGMENT_SUBMAPS])
-            if trust_sealed and i < len(known) and known[i].ids == ids:
+            lo, hi = i * SEGMENT_SUBMAPS, (i + 1) * SEGMENT_SUBMAPS
+            # the upload path only appends: a segment that starts and ends with the ids it had is the same
+            if trust_sealed and i == kept < len(known) and known[i].ids[0] == order[lo] \
+                    and known[i].ids[-1] == order[hi - 1]:
                 sealed.append(known[i])
+                kept += 1
                 continue
-            recs = [state.submaps[sid] for sid in ids]
+            recs = [state.submaps[sid] for sid in order[lo:hi]]
             raw_seg = _SEGMENT.dump_json(recs)
             name = f"submaps-{i:06d}-{hashlib.sha256(raw_seg).hexdigest()[:16]}.json"
             if name not in old_names:
@@ -236,14 +276,16 @@ class MapRepository:
         if len(state.submaps) != len(order):  # records outside submap_order (not made by the service): kept inline
             listed = set(order)
             inline.update((sid, rec) for sid, rec in state.submaps.items() if sid not in listed)
-        by_session = _by_session(sealed)
+        # each session's ids that the segments hold are left out on disk, where the read re-derives exactly them
+        if kept == len(known):
+            stripped = _strippable(state, sealed[kept:], dict(state._stripped))
+        else:
+            stripped = _strippable(state, sealed, {})
         sessions = {}
         for name, sess in state.sessions.items():
-            mine = by_session.get(name)
-            # left out on disk only when the read re-derives exactly them (always, unless edited by hand)
-            if mine and sess.submap_ids[:len(mine)] == mine:
-                sess = sess.model_copy(update={"submap_ids": sess.submap_ids[len(mine):],
-                                               "sealed_submap_ids": len(mine)})
+            k = stripped.get(name)
+            if k:
+                sess = sess.model_copy(update={"submap_ids": sess.submap_ids[k:], "sealed_submap_ids": k})
             sessions[name] = sess
         head = state.model_copy(update={"submaps": inline, "submap_order": tail,
                                         "submap_segments": [seg.name for seg in sealed], "sessions": sessions})
@@ -251,6 +293,7 @@ class MapRepository:
         self.storage.put_many([*files, (f"{_map_prefix(tenant, map_id)}/state.json", raw)])
         state.submap_segments = head.submap_segments
         state._sealed = sealed
+        state._stripped = stripped
         names = {seg.name for seg in sealed}
         if files or not old_names <= names:  # something was replaced (or a crash may have left a segment behind)
             for name in self.storage.list(segs):
@@ -330,12 +373,23 @@ class MapRepository:
                 state.recent_keyframes.pop(kf)
         raw = self._store_state(tenant, map_id, state, trust_sealed=True)
         self._remember(self._states, (tenant, map_id), (raw, state))
-        if state.submap_segments:  # what the next group of this process needs not parse again
+        if state.submap_segments:  # what the next group of this process needs not read again
+            key = (tenant, map_id)
             with self._cache_guard:
-                cached = self._segments.get((tenant, map_id), {})
-            parsed = {seg.name: cached.get(seg.name) or [state.submaps[sid] for sid in seg.ids]
-                      for seg in state._sealed}
-            self._remember(self._segments, (tenant, map_id), parsed)
+                prev = self._assembled.get(key)
+            sealed: list[Segment] = state._sealed
+            if prev is not None and len(prev.segments) == len(sealed) and prev.segments[-1] is sealed[-1]:
+                return  # (the segments of the last group)
+            if prev is None or len(prev.segments) > len(sealed) or \
+                    any(a is not b for a, b in zip(prev.segments, sealed, strict=False)):
+                prev = _Assembled([], {}, [], {})
+            submaps, order, by_session = dict(prev.submaps), list(prev.order), dict(prev.by_session)
+            for seg in sealed[len(prev.segments):]:
+                submaps.update((sid, state.submaps[sid]) for sid in seg.ids)
+                order.extend(seg.ids)
+                for sess_name, ids in seg.by_session.items():
+                    by_session[sess_name] = by_session.get(sess_name, []) + ids
+            self._remember(self._assembled, key, _Assembled(list(sealed), submaps, order, by_session))
 
     def replace_keyframe(self, tenant: str, map_id: str, old: KeyframeRecord, rec: KeyframeRecord,
                          blobs: dict[str, bytes]) -> None:

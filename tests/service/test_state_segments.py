@@ -154,11 +154,47 @@ def test_the_upload_path_keeps_sealed_segments_it_did_not_change(tmp_path: Path,
     for n in range(1, 4 * size + 2):
         st = repo.get_state_for_update(T, M)
         sid = f"sm-{n:06d}"
-        st.submaps[sid] = SubmapRecord(submap_id=sid, session="s", keyframe_ids=["a"], anchor_keyframe_id="a")
+        session = f"robot-{n % 3}"
+        st.submaps[sid] = SubmapRecord(submap_id=sid, session=session, keyframe_ids=["a"], anchor_keyframe_id="a")
         st.submap_order.append(sid)
+        st.sessions.setdefault(session, SessionState()).submap_ids.append(sid)
         repo.commit_keyframes(T, M, [], [], st)
         assert st.submap_segments[:len(names)] == names  # earlier segments kept, by name
         names = list(st.submap_segments)
         assert len(names) == n // size
     fresh = MapRepository(LocalStorage(tmp_path)).get_state(T, M)
     assert fresh.submap_order == [f"sm-{n:06d}" for n in range(1, 4 * size + 2)]
+    for k in range(3):
+        assert fresh.sessions[f"robot-{k}"].submap_ids == [f"sm-{n:06d}" for n in range(1, 4 * size + 2) if n % 3 == k]
+    assert _full(fresh) == _full(repo.get_state_for_update(T, M))
+
+
+def test_two_processes_take_turns_and_see_each_others_changes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two repositories on one data directory (two API processes) add submaps in turns through the upload path,
+    and a job changes a sealed submap in between: each sees every change of the other, and a fresh reader
+    the same state as both."""
+    monkeypatch.setattr(repository, "SEGMENT_SUBMAPS", 3)
+    a, b = MapRepository(LocalStorage(tmp_path)), MapRepository(LocalStorage(tmp_path))
+    a.put_state(T, M, MapState())
+    for n in range(40):
+        repo = (a, b)[n % 2 if n < 20 else (n // 3) % 2]
+        st = repo.get_state_for_update(T, M)
+        assert len(st.submaps) == n and st.submap_order == [f"sm-{i:06d}" for i in range(n)]
+        if n == 25:
+            assert st.submaps["sm-000001"].state == "done"  # the job's change, seen by the upload path
+        sid, session = f"sm-{n:06d}", f"robot-{n % 2}"
+        st.submaps[sid] = SubmapRecord(submap_id=sid, session=session, keyframe_ids=["k"], anchor_keyframe_id="k")
+        st.submap_order.append(sid)
+        st.sessions.setdefault(session, SessionState()).submap_ids.append(sid)
+        st.keyframes_received += 1
+        repo.commit_keyframes(T, M, [], [], st)
+        if n == 20:  # a job (another reader) changes a submap of the first segment
+            job = MapRepository(LocalStorage(tmp_path))
+            js = job.get_state(T, M)
+            js.submaps["sm-000001"].state = "done"
+            job.put_state(T, M, js)
+    fresh = MapRepository(LocalStorage(tmp_path)).get_state(T, M)
+    assert fresh.keyframes_received == 40 and fresh.submaps["sm-000001"].state == "done"
+    for k in range(2):
+        assert fresh.sessions[f"robot-{k}"].submap_ids == [f"sm-{i:06d}" for i in range(40) if i % 2 == k]
+    assert _full(a.get_state_for_update(T, M)) == _full(fresh) == _full(b.get_state_for_update(T, M))
