@@ -28,7 +28,10 @@ def start_server(data_dir: Path, port: int, timeout_s: float = 90, **env: str) -
     for k in ("SCARF_API_KEYS", "SCARF_API_KEYS_FILE", "SCARF_REDIS_URL"):
         full.pop(k, None)
     full.update(env)  # (``SCARF_REDIS_URL`` here: distributed mode; ``PYTHONPATH``: another checkout's server)
-    proc = subprocess.Popen([sys.executable, "-m", "scarf_service.cli", "serve"], env=full)
+    # ``python -m`` puts the working directory first on sys.path: with another checkout on PYTHONPATH, start in
+    # it, or the checkout the benchmark runs from would shadow it
+    cwd = env["PYTHONPATH"].split(os.pathsep)[0] if env.get("PYTHONPATH") else None
+    proc = subprocess.Popen([sys.executable, "-m", "scarf_service.cli", "serve"], env=full, cwd=cwd)
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
         with contextlib.suppress(httpx.HTTPError):
