@@ -2,7 +2,8 @@
 into ONE map through ``MapService.add_keyframe`` (issue 15; decision record docs/decisions/0002-upload-path.md).
 
 Reports uploads/s, per-upload latency and the process's CPU per upload, first into an empty map and then into
-the same map after ``grow`` more uploads (the map state grows with the map). Uses only the service API that
+the same map after ``grow`` more uploads (the map state grows with the map); with ``--state 300,1800`` what the
+map state alone costs one upload group at those sizes (``bench_state``). Uses only the service API that
 every version has, so that another checkout can be measured the same way:
 ``PYTHONPATH=<checkout> .venv/bin/python scarf_service/bench/ingest.py``.
 """
@@ -17,6 +18,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -76,12 +78,75 @@ def bench_ingest(threads: int = 50, per_thread: int = 10, grow: int = 30) -> dic
     return res
 
 
+def _grown_state(submaps: int, sessions: int = 50) -> Any:
+    """A map state as ``sessions`` robots leave it after ``submaps`` submaps of 6 keyframes (pending)."""
+    from scarf_service.storage.records import MapState, SessionState, SubmapRecord
+
+    st = MapState(keyframes_received=5 * submaps, keyframes_selected=5 * submaps, next_submap=submaps)
+    for s in range(sessions):
+        st.sessions[f"robot-{s:02d}"] = SessionState(selector={"last_pose": [0.0] * 16, "spacings": [0.05] * 10},
+                                                    batcher={"pending": ["a", "b"]})
+    for i in range(submaps):
+        sid, session = f"sm-{i:06d}", f"robot-{i % sessions:02d}"
+        st.submaps[sid] = SubmapRecord(submap_id=sid, session=session, keyframe_ids=[f"r-{i}-{k}" for k in range(6)],
+                                       anchor_keyframe_id=f"r-{i}-3", d_max=4.2, queued_at=time.time())
+        st.submap_order.append(sid)
+        st.sessions[session].submap_ids.append(sid)
+    return st
+
+
+def bench_state(submaps: list[int], repeats: int = 15) -> list[dict]:
+    """What the map state costs one upload group as the map grows: CPU (user + system, median of ``repeats``) of
+    the group's state write (``get_state_for_update`` + ``commit_keyframes``, durable) and of the other API
+    process's read after it (``get_state_for_update`` in a second repository), and state.json's size."""
+    from scarf_service.storage.local import LocalStorage
+    from scarf_service.storage.repository import MapRepository
+
+    def cpu_ms(fn: Any) -> float:
+        out = []
+        for _ in range(repeats):
+            t = time.process_time()
+            fn()
+            out.append(time.process_time() - t)
+        return float(np.median(out)) * 1e3
+
+    def one_size(n: int, tmp: str) -> dict:
+        one, other = MapRepository(LocalStorage(tmp)), MapRepository(LocalStorage(tmp))
+        one.put_state("t", "m", _grown_state(n))
+        other.get_state_for_update("t", "m")
+
+        def group() -> None:
+            st = one.get_state_for_update("t", "m")
+            st.keyframes_received += 1
+            one.commit_keyframes("t", "m", [], [], st)
+
+        def group_then_other() -> None:
+            group()
+            other.get_state_for_update("t", "m")
+
+        write = cpu_ms(group)
+        read = cpu_ms(group_then_other) - write
+        return {"submaps": n, "state_json_bytes": Path(tmp, "tenants/t/maps/m/state.json").stat().st_size,
+                "group_write_cpu_ms": round(write, 2), "other_process_read_cpu_ms": round(read, 2)}
+
+    rows = []
+    for n in submaps:
+        with tempfile.TemporaryDirectory(prefix="scarf-bench-state-") as tmp:
+            rows.append(one_size(n, tmp))
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=50)
     ap.add_argument("--per-thread", type=int, default=10)
     ap.add_argument("--grow", type=int, default=30)
+    ap.add_argument("--state", help="instead: the map state's cost per upload group at these submap counts "
+                                    "(comma-separated, e.g. 300,1800)")
     args = ap.parse_args(argv)
+    if args.state:
+        print(json.dumps(bench_state([int(x) for x in args.state.split(",")])))
+        return 0
     print(json.dumps(bench_ingest(args.threads, args.per_thread, args.grow)))
     return 0
 
