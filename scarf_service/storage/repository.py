@@ -10,13 +10,15 @@ import time
 from collections import OrderedDict
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from pydantic import TypeAdapter
 
-from scarf_service.errors import NotFoundError
+from scarf_service.errors import NotFoundError, StorageError
 from scarf_service.storage.base import Staged, Storage
-from scarf_service.storage.records import KeyframeRecord, MapRecord, MapState
+from scarf_service.storage.records import KeyframeRecord, MapRecord, MapState, SubmapRecord
 
 #: accepted keyframes kept in ``MapState.recent_keyframes`` (more while some of them have no meta.json yet)
 RECENT_KEYFRAMES = 8
@@ -26,6 +28,59 @@ ORPHAN_S = 60.0
 PARSED_CACHE = 256  # maps whose last parsed map.json / written state.json this process keeps
 DEPTH_BLOB = "depth.bin"  # a keyframe's uploaded depth as sent (16-bit PNG or float32 .npy)
 CONFIDENCE_BLOB = "confidence.bin"  # a keyframe's uploaded confidence as sent (8/16-bit PNG or float32 .npy)
+#: submap records per sealed segment of the map state: ``state.json`` keeps fewer than this many submaps inline
+SEGMENT_SUBMAPS = 32
+SEGMENT_DIR = "state-submaps"  # beside state.json: ``submaps-{index}-{content hash}.json``, never changed in place
+STATE_READ_TRIES = 20  # a reader that finds a segment gone (replaced by a writer meanwhile) reads state.json again
+_SEGMENT = TypeAdapter(list[SubmapRecord])
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A sealed segment of a map state: its file name, its submap ids in order, and those ids by session."""
+
+    name: str
+    ids: tuple[str, ...]
+    by_session: dict[str, list[str]]
+
+    @staticmethod
+    def of(name: str, records: list[SubmapRecord]) -> Segment:
+        by_session: dict[str, list[str]] = {}
+        for r in records:
+            by_session.setdefault(r.session, []).append(r.submap_id)
+        return Segment(name, tuple(r.submap_id for r in records), by_session)
+
+
+@dataclass(frozen=True)
+class _Assembled:
+    """The sealed part of a map state as this process last read or wrote it (never handed out: copied)."""
+
+    segments: list[Segment]
+    submaps: dict[str, SubmapRecord]
+    order: list[str]
+    by_session: dict[str, list[str]]
+
+
+def _by_session(sealed: list[Segment]) -> dict[str, list[str]]:
+    """Every session's submap ids in the sealed segments, in order."""
+    out: dict[str, list[str]] = {}
+    for seg in sealed:
+        for name, ids in seg.by_session.items():
+            out.setdefault(name, []).extend(ids)
+    return out
+
+
+def _strippable(state: MapState, segments: list[Segment], counts: dict[str, int | None]) -> dict[str, int | None]:
+    """``counts`` (per session: how many of its first ``submap_ids`` earlier segments hold) carried over
+    ``segments``: a session's ids in a segment must be the next ones of its ``submap_ids`` (None otherwise)."""
+    for seg in segments:
+        for name, ids in seg.by_session.items():
+            c = counts.get(name, 0)
+            if c is None:
+                continue
+            sess = state.sessions.get(name)
+            counts[name] = c + len(ids) if sess is not None and sess.submap_ids[c:c + len(ids)] == ids else None
+    return counts
 
 
 FEATURES_PREFIX = "features-"  # a keyframe's extracted image features, one blob per feature signature
@@ -59,6 +114,8 @@ class MapRepository:
         # a job) no longer matches and is parsed again
         self._maps: OrderedDict[tuple[str, str], tuple[bytes, MapRecord]] = OrderedDict()
         self._states: OrderedDict[tuple[str, str], tuple[bytes, MapState]] = OrderedDict()
+        # the upload path's sealed segments per map, as last read or written (a segment never changes in place)
+        self._assembled: OrderedDict[tuple[str, str], _Assembled] = OrderedDict()
         self._cache_guard = threading.Lock()
 
     def _remember(self, cache: OrderedDict[tuple[str, str], Any], key: tuple[str, str], value: Any) -> None:
@@ -112,26 +169,145 @@ class MapRepository:
             yield
 
     def get_state(self, tenant: str, map_id: str) -> MapState:
-        try:
-            return MapState.model_validate_json(self.storage.get_bytes(f"{_map_prefix(tenant, map_id)}/state.json"))
-        except FileNotFoundError:
-            return MapState()
+        """The map's state, parsed from storage (the caller may change and store it)."""
+        return self._read_state(tenant, map_id, shared=False)[1]
 
     def get_state_for_update(self, tenant: str, map_id: str) -> MapState:
-        """Under the map lock: the state to change and store with :meth:`put_keyframe_with_state`. When the file
-        holds exactly what this process's last such store wrote, that object is returned (no parsing)."""
-        try:
-            raw = self.storage.get_bytes(f"{_map_prefix(tenant, map_id)}/state.json")
-        except FileNotFoundError:
-            return MapState()
+        """Under the map lock, for the upload path (:meth:`commit_keyframes`): when state.json holds exactly what
+        this process's last store wrote, that object is returned (no parsing); otherwise only state.json and the
+        segments this process has not parsed yet are parsed. The sealed submap records are shared with this
+        process's cache: the caller may add submaps and change everything else, never an existing submap."""
+        return self._read_state(tenant, map_id, shared=True)[1]
+
+    def _read_state(self, tenant: str, map_id: str, shared: bool) -> tuple[bytes, MapState]:
+        """(state.json's bytes, the full state): its inline submaps after those of its sealed segments. A segment
+        that a writer replaced between the two reads sends the reader back to state.json."""
+        key = (tenant, map_id)
+        for _ in range(STATE_READ_TRIES):
+            try:
+                raw = self.storage.get_bytes(f"{_map_prefix(tenant, map_id)}/state.json")
+            except FileNotFoundError:
+                return b"", MapState()
+            if shared:
+                with self._cache_guard:
+                    hit = self._states.pop(key, None)  # the caller owns the object now
+                if hit is not None and hit[0] == raw:
+                    return raw, hit[1]
+            state = MapState.model_validate_json(raw)
+            if not state.submap_segments:  # a small map, or a data directory of before the segments
+                return raw, state
+            try:
+                return raw, self._with_segments(tenant, map_id, state, shared)
+            except FileNotFoundError:
+                continue
+        raise StorageError(f"the state of map {map_id!r} keeps changing under this reader; try again")
+
+    def _with_segments(self, tenant: str, map_id: str, state: MapState, shared: bool) -> MapState:
+        """``state`` (parsed from state.json) completed with the submaps of its sealed segments. ``shared``: segments
+        this process assembled before for this map are taken from its cache, only the newer ones are read."""
+        key = (tenant, map_id)
         with self._cache_guard:
-            hit = self._states.pop((tenant, map_id), None)  # the caller owns the object now
-        if hit is not None and hit[0] == raw:
-            return hit[1]
-        return MapState.model_validate_json(raw)
+            prev = self._assembled.get(key) if shared else None
+        names = state.submap_segments
+        if prev is not None and len(prev.segments) <= len(names) and \
+                all(seg.name == n for seg, n in zip(prev.segments, names, strict=False)):
+            sealed, submaps = list(prev.segments), dict(prev.submaps)
+            order, by_session = list(prev.order), dict(prev.by_session)
+        else:
+            sealed, submaps, order, by_session = [], {}, [], {}
+        for name in names[len(sealed):]:
+            recs = _SEGMENT.validate_json(self.storage.get_bytes(f"{self._segment_prefix(tenant, map_id)}/{name}"))
+            seg = Segment.of(name, recs)
+            sealed.append(seg)
+            for r in recs:
+                submaps[r.submap_id] = r
+            order.extend(seg.ids)
+            for sess_name, ids in seg.by_session.items():
+                by_session[sess_name] = by_session.get(sess_name, []) + ids
+        if shared:
+            self._remember(self._assembled, key, _Assembled(list(sealed), dict(submaps), list(order), by_session))
+        stripped: dict[str, int | None] = {}
+        for name, sess in state.sessions.items():
+            mine = by_session.get(name)
+            k = sess.sealed_submap_ids
+            if k:
+                sess.submap_ids = (mine or [])[:k] + sess.submap_ids
+                sess.sealed_submap_ids = 0
+            if mine:
+                stripped[name] = len(mine) if k == len(mine) or sess.submap_ids[:len(mine)] == mine else None
+        state.submap_order = order + state.submap_order
+        submaps.update(state.submaps)
+        state.submaps = submaps
+        state._sealed = sealed
+        state._stripped = stripped
+        return state
+
+    def _segment_prefix(self, tenant: str, map_id: str) -> str:
+        return f"{_map_prefix(tenant, map_id)}/{SEGMENT_DIR}"
 
     def put_state(self, tenant: str, map_id: str, state: MapState) -> None:
-        self.storage.put_bytes(f"{_map_prefix(tenant, map_id)}/state.json", state.model_dump_json().encode())
+        """Store the state (under the map lock, except for a new map): the sealed segments whose content changed,
+        then state.json. Every sealed segment is serialized to find out which changed."""
+        self._store_state(tenant, map_id, state, trust_sealed=False)
+
+    def _store_state(self, tenant: str, map_id: str, state: MapState, trust_sealed: bool) -> bytes:
+        """Write ``state``: its submaps in ``submap_order`` cut into sealed segments of ``SEGMENT_SUBMAPS`` (content-
+        named files, new ones written first) and a tail kept inline in state.json, written last (atomic: a crash
+        leaves the old state.json and its segments, or the new ones). ``trust_sealed``: a segment with the same
+        ids as when read is unchanged (the upload path never changes an existing submap) and is not serialized.
+        Segments no longer named are removed (readers that still wanted one read state.json again).
+        Returns state.json's bytes."""
+        order = state.submap_order
+        n_sealed = len(order) // SEGMENT_SUBMAPS
+        known: list[Segment] = state._sealed
+        old_names = {seg.name for seg in known}
+        sealed: list[Segment] = []
+        files: list[tuple[str, bytes]] = []
+        segs = self._segment_prefix(tenant, map_id)
+        kept = 0  # leading segments known to be unchanged
+        for i in range(n_sealed):
+            lo, hi = i * SEGMENT_SUBMAPS, (i + 1) * SEGMENT_SUBMAPS
+            # the upload path only appends: a segment that starts and ends with the ids it had is the same
+            if trust_sealed and i == kept < len(known) and known[i].ids[0] == order[lo] \
+                    and known[i].ids[-1] == order[hi - 1]:
+                sealed.append(known[i])
+                kept += 1
+                continue
+            recs = [state.submaps[sid] for sid in order[lo:hi]]
+            raw_seg = _SEGMENT.dump_json(recs)
+            name = f"submaps-{i:06d}-{hashlib.sha256(raw_seg).hexdigest()[:16]}.json"
+            if name not in old_names:
+                files.append((f"{segs}/{name}", raw_seg))
+            sealed.append(Segment.of(name, recs))
+        tail = order[n_sealed * SEGMENT_SUBMAPS:]
+        inline = {sid: state.submaps[sid] for sid in tail}
+        if len(state.submaps) != len(order):  # records outside submap_order (not made by the service): kept inline
+            listed = set(order)
+            inline.update((sid, rec) for sid, rec in state.submaps.items() if sid not in listed)
+        # each session's ids that the segments hold are left out on disk, where the read re-derives exactly them
+        if kept == len(known):
+            stripped = _strippable(state, sealed[kept:], dict(state._stripped))
+        else:
+            stripped = _strippable(state, sealed, {})
+        sessions = {}
+        for name, sess in state.sessions.items():
+            k = stripped.get(name)
+            if k:
+                sess = sess.model_copy(update={"submap_ids": sess.submap_ids[k:], "sealed_submap_ids": k})
+            sessions[name] = sess
+        head = state.model_copy(update={"submaps": inline, "submap_order": tail,
+                                        "submap_segments": [seg.name for seg in sealed], "sessions": sessions})
+        raw = head.model_dump_json().encode()
+        self.storage.put_many([*files, (f"{_map_prefix(tenant, map_id)}/state.json", raw)])
+        state.submap_segments = head.submap_segments
+        state._sealed = sealed
+        state._stripped = stripped
+        names = {seg.name for seg in sealed}
+        if files or not old_names <= names:  # something was replaced (or a crash may have left a segment behind)
+            for name in self.storage.list(segs):
+                if name not in names:
+                    self.storage.delete_prefix(f"{segs}/{name}")
+        return raw
 
     # -- keyframes --------------------------------------------------------------------------------
     def _kf(self, tenant: str, map_id: str, kf: str) -> str:
@@ -203,9 +379,25 @@ class MapRepository:
             elif time.time() - rec.received_at > ORPHAN_S:  # its upload died after the state: completed here
                 self.put_keyframe(tenant, map_id, rec)
                 state.recent_keyframes.pop(kf)
-        raw = state.model_dump_json().encode()
-        self.storage.put_bytes(f"{_map_prefix(tenant, map_id)}/state.json", raw)
+        raw = self._store_state(tenant, map_id, state, trust_sealed=True)
         self._remember(self._states, (tenant, map_id), (raw, state))
+        if state.submap_segments:  # what the next group of this process needs not read again
+            key = (tenant, map_id)
+            with self._cache_guard:
+                prev = self._assembled.get(key)
+            sealed: list[Segment] = state._sealed
+            if prev is not None and len(prev.segments) == len(sealed) and prev.segments[-1] is sealed[-1]:
+                return  # (the segments of the last group)
+            if prev is None or len(prev.segments) > len(sealed) or \
+                    any(a is not b for a, b in zip(prev.segments, sealed, strict=False)):
+                prev = _Assembled([], {}, [], {})
+            submaps, order, by_session = dict(prev.submaps), list(prev.order), dict(prev.by_session)
+            for seg in sealed[len(prev.segments):]:
+                submaps.update((sid, state.submaps[sid]) for sid in seg.ids)
+                order.extend(seg.ids)
+                for sess_name, ids in seg.by_session.items():
+                    by_session[sess_name] = by_session.get(sess_name, []) + ids
+            self._remember(self._assembled, key, _Assembled(list(sealed), submaps, order, by_session))
 
     def replace_keyframe(self, tenant: str, map_id: str, old: KeyframeRecord, rec: KeyframeRecord,
                          blobs: dict[str, bytes]) -> None:
