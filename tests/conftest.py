@@ -129,17 +129,3 @@ def tmpfs(tmp_path: Path) -> Iterator[Callable[[str], Path]]:
     for mnt in mounted:
         subprocess.run(["umount", "-l", str(mnt)], check=False)
 
-
-@pytest.fixture(autouse=True)
-def _root_logging_restored() -> Iterator[None]:
-    """A test that runs a `scarf` command in this process (cmd_worker, cmd_serve) installs our log handler on
-    the test's captured stderr, which is closed after it; later tests' in-process servers then logged into a
-    closed file (and logging's error report landed in another test's captured stderr). Each test gets the
-    root logger's handlers and level back as they were."""
-    import logging
-
-    root = logging.getLogger()
-    handlers, level = list(root.handlers), root.level
-    yield
-    root.handlers[:] = handlers
-    root.setLevel(level)

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import logging
 import subprocess
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -16,17 +14,6 @@ from scarf_service.cli import build_parser, main
 ROOT = Path(__file__).resolve().parents[2]
 SUBCOMMANDS = {"serve", "worker", "replay", "status", "download", "trajectory", "demo", "map", "eval", "bench",
                "openapi", "version"}
-
-
-@pytest.fixture(autouse=True)
-def _root_logging_restored() -> Iterator[None]:
-    """A command run in this process configures the root logger (INFO, a handler on this test's captured
-    stderr): put it back, or later tests in the process log into a closed stream."""
-    root = logging.getLogger()
-    handlers, level = list(root.handlers), root.level
-    yield
-    root.handlers[:] = handlers
-    root.setLevel(level)
 
 
 def test_entry_point_is_installed() -> None:
