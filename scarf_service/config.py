@@ -21,6 +21,11 @@ from scarf_service.errors import ConfigError, Loc, validation_message
 from scarf_service.jobs.kinds import parse_kinds
 
 
+def cors_origin_list(text: str) -> list[str]:
+    """``"a, b,"`` -> ``["a", "b"]`` (a trailing slash of an origin dropped: browsers send none)."""
+    return [o.strip().rstrip("/") for o in text.split(",") if o.strip()]
+
+
 class Settings(BaseSettings):
     """Service configuration. Sizes in bytes, times in seconds."""
 
@@ -42,7 +47,9 @@ class Settings(BaseSettings):
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field("INFO", description="log level")
     max_image_pixels: int = Field(4096 * 4096, ge=1, description="largest image or depth (pixels)")
     max_part_bytes: int = Field(25 * 1024 * 1024, ge=1, description="largest upload part (bytes)")
-    max_queue_depth: int = Field(64, ge=1, description="pending depth jobs before uploads get 503")
+    max_queue_depth: int = Field(64, ge=1, description="depth + submap jobs queued and not started (all maps of "
+                                 "the server) at which keyframe uploads are refused with 503 and Retry-After; "
+                                 "distributed mode: counted from Redis at most every 0.25 s")
     job_timeout_s: float = Field(600.0, gt=0, description="a job running longer is considered lost")
     visibility_timeout_s: float = Field(60.0, gt=0, description="redelivery delay for unacknowledged jobs")
     job_retries: int = Field(3, ge=0, le=20, description="retries of a failing job before it is failed")
@@ -55,6 +62,10 @@ class Settings(BaseSettings):
     tenant_max_bytes: int = Field(0, ge=0, description="stored bytes per tenant (507 beyond); 0 = no limit")
     worker_stale_s: float = Field(60.0, gt=0, description="distributed mode: readiness needs a worker heartbeat "
                                   "younger than this")
+    cors_origins: str | None = Field(None, description="comma list of origins allowed by CORS (`*` = any, "
+                                     "`https://a.example,https://b.example`); unset = no CORS headers")
+    gzip_min_bytes: int = Field(1024, ge=0, description="JSON and text responses of at least this many bytes are "
+                                "gzip-compressed for clients that accept it (never the file downloads); 0 = off")
     worker_metrics_port: int = Field(0, ge=0, le=65535, description="port of the Prometheus `/metrics` that `scarf "
                                      "worker` serves on SCARF_HOST; 0 = none")
 
@@ -65,6 +76,16 @@ class Settings(BaseSettings):
             return None
         if not v.startswith(("redis://", "rediss://", "unix://")):
             raise ValueError("must start with redis://, rediss:// or unix://")
+        return v
+
+    @field_validator("cors_origins")
+    @classmethod
+    def _check_origins(cls, v: str | None) -> str | None:
+        if v is None or not v.strip():
+            return None
+        for origin in cors_origin_list(v):
+            if origin != "*" and not origin.startswith(("http://", "https://")):
+                raise ValueError(f"{origin!r} is not an origin (`*` or scheme://host[:port])")
         return v
 
     @field_validator("worker_kinds")
@@ -89,6 +110,10 @@ class Settings(BaseSettings):
     def kinds(self) -> set[str]:
         """The job kinds a worker takes (``worker_kinds`` parsed)."""
         return parse_kinds(self.worker_kinds)
+
+    def cors_list(self) -> list[str]:
+        """The CORS origins (``cors_origins`` parsed); empty = CORS off."""
+        return cors_origin_list(self.cors_origins or "")
 
     def tenant_keys(self) -> dict[str, str]:
         """API key -> tenant, from SCARF_API_KEYS and SCARF_API_KEYS_FILE."""

@@ -257,9 +257,10 @@ class MapStatus(BaseModel):
 
     map_id: str = Field(..., description="the map's id (server-assigned)", examples=["m-3f2a9c1b7d4e"])
     name: str | None = Field(..., description="the name given at creation", examples=["lab"])
-    config: dict[str, Any] = Field(..., description="the map's full engine configuration as stored (every "
-                                                    "MapConfig key, defaults filled in)",
-                                    examples=[{"batch_size": 6, "overlap": 1, "depth_source": "auto"}])
+    config: dict[str, Any] | None = Field(
+        None, description="the map's full engine configuration as stored (every MapConfig key, defaults filled "
+                          "in); in the map list only with `?include=config`",
+        examples=[{"batch_size": 6, "overlap": 1, "depth_source": "auto"}])
     created_at: float = Field(..., description="creation time (Unix time, seconds)", examples=[1718000000.0])
     keyframes: KeyframeCounts = Field(..., description="keyframes received and selected")
     submaps: SubmapCounts = Field(..., description="submaps by state")

@@ -18,7 +18,7 @@ from fastapi.staticfiles import StaticFiles
 from scarf_service import __version__, compose, metrics
 from scarf_service.config import Settings, get_settings
 from scarf_service.errors import ConfigError
-from scarf_service.http import contract, errors
+from scarf_service.http import contract, errors, response_middleware
 from scarf_service.http.middleware import RequestContextMiddleware
 from scarf_service.http.routes import events, keyframes, maps, ops, submaps, trajectory
 from scarf_service.jobs.events import EventBus
@@ -82,6 +82,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.openapi = openapi  # type: ignore[method-assign]  # FastAPI's documented way to customize the document
 
     app.add_middleware(RequestContextMiddleware)
+    response_middleware.install(app, settings)  # gzip of JSON/text answers; CORS when SCARF_CORS_ORIGINS is set
 
     for r in (maps.router, keyframes.router, trajectory.router, submaps.router, events.router, ops.router):
         app.include_router(r)

@@ -1,9 +1,15 @@
-"""Binary little-endian PLY of point clouds: x, y, z float32; red, green, blue uchar; confidence float32.
+"""Binary little-endian PLY of point clouds: x, y, z float32; nx, ny, nz float32; red, green, blue uchar;
+confidence float32.
 
-One 19-byte record per point, written and read through a numpy structured dtype (no per-point loop).
-The header is the standard one Open3D, CloudCompare and MeshLab read (``confidence`` is an extra
-scalar property they keep or ignore). Files are written atomically: temp file in the same directory,
+One 31-byte record per point, written and read through a numpy structured dtype (no per-point loop).
+The header is the standard one Open3D, CloudCompare and MeshLab read (``nx ny nz`` are their normal
+properties; ``confidence`` is an extra scalar property they keep or ignore), with ``comment`` lines that
+say what the file is (``map_comments``). Files are written atomically: temp file in the same directory,
 fsync, rename.
+
+Coordinates are metres in the SLAM world frame (the frame of the uploaded camera-to-world poses
+``T_world_cam``); normals are unit vectors in that frame, oriented toward the cameras that saw the point
+(0, 0, 0 where none could be estimated). ``confidence`` is the point's evidence, ``CONFIDENCE_MEANING``.
 """
 
 from __future__ import annotations
@@ -11,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import os
 import tempfile
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import BinaryIO
 
@@ -18,9 +25,15 @@ import numpy as np
 
 from scarf_service.errors import InvalidInputError, StorageError
 
-#: Our vertex record (packed, little-endian): 19 bytes.
-PLY_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+#: Our vertex record (packed, little-endian): 31 bytes.
+PLY_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4"),
                       ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("confidence", "<f4")])
+
+#: What a point's ``confidence`` is (the PLY header, the README and the API contract say the same).
+CONFIDENCE_MEANING = ("the sum of the depth confidences of the pixels fused into the point (a pixel of uploaded "
+                      "depth without confidence counts 1, a plane-sweep stereo pixel its matching score in "
+                      "[0, 1], a Depth Anything 3 pixel the model's confidence); in the fused map summed over "
+                      "the voxel. Higher = more, and more confident, observations; compare it within one map")
 
 _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "<i2", "int16": "<i2",
               "ushort": "<u2", "uint16": "<u2", "int": "<i4", "int32": "<i4", "uint": "<u4", "uint32": "<u4",
@@ -29,14 +42,34 @@ _NP_TO_PLY = {"<f4": "float", "|u1": "uchar"}
 _MAX_HEADER = 64 * 1024
 
 
-def _records(points: np.ndarray, colors: np.ndarray | None, confidence: np.ndarray | None) -> np.ndarray:
-    """Pack points (P, 3), colors (P, 3) uint8 (None: 0) and confidence (P,) (None: 1) into PLY_DTYPE (P,)."""
+def map_comments(map_id: str, what: str, versions: Mapping[str, int]) -> list[str]:
+    """The header comments of a map file: ``what`` it is (e.g. ``fused map, voxel 0.02 m``), the map id, the
+    ``versions`` that identify its content (e.g. ``{"map_version": 3}``: what its ETag is made of, so that a
+    header never changes length under an ETag), frame, units and the meaning of the normals and of ``confidence``."""
+    return [f"scarf {what}", f"map_id {map_id}", *(f"{k} {int(v)}" for k, v in versions.items()),
+            "frame world = the SLAM world frame of the uploaded poses (T_world_cam: camera-to-world, OpenCV axes)",
+            "units metres", "normals nx ny nz: unit length, oriented toward the cameras that saw the point "
+                            "(0 0 0 = none estimated)",
+            f"confidence {CONFIDENCE_MEANING}"]
+
+
+def _records(points: np.ndarray, colors: np.ndarray | None, confidence: np.ndarray | None,
+             normals: np.ndarray | None = None) -> np.ndarray:
+    """Pack points (P, 3), normals (P, 3) (None: 0), colors (P, 3) uint8 (None: 0) and confidence (P,)
+    (None: 1) into PLY_DTYPE (P,)."""
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise InvalidInputError(f"points must be (P, 3), got {pts.shape}")
     n = len(pts)
     rec = np.empty(n, PLY_DTYPE)
     rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
+    if normals is not None:
+        nrm = np.asarray(normals)
+        if nrm.shape != (n, 3):
+            raise InvalidInputError(f"normals must be ({n}, 3), got {nrm.shape}")
+        rec["nx"], rec["ny"], rec["nz"] = nrm[:, 0], nrm[:, 1], nrm[:, 2]
+    else:
+        rec["nx"] = rec["ny"] = rec["nz"] = 0.0
     if colors is not None:
         col = np.asarray(colors)
         if col.shape != (n, 3):
@@ -56,9 +89,13 @@ def _records(points: np.ndarray, colors: np.ndarray | None, confidence: np.ndarr
     return rec
 
 
-def ply_header(n_points: int, comment: str = "scarf point cloud") -> bytes:
-    """The ASCII header (bytes) of a binary little-endian PLY with ``n_points`` PLY_DTYPE vertices."""
-    lines = ["ply", "format binary_little_endian 1.0", f"comment {comment}",
+def ply_header(n_points: int, comments: Sequence[str] = ("scarf point cloud",)) -> bytes:
+    """The ASCII header (bytes) of a binary little-endian PLY with ``n_points`` PLY_DTYPE vertices and one
+    ``comment`` line per item of ``comments`` (ASCII, no line breaks)."""
+    for c in comments:
+        if "\n" in c or "\r" in c or not c.isascii():
+            raise InvalidInputError(f"a PLY comment must be one ASCII line, got {c!r}")
+    lines = ["ply", "format binary_little_endian 1.0", *(f"comment {c}" for c in comments),
              f"element vertex {int(n_points)}"]
     for name in PLY_DTYPE.names or ():
         lines.append(f"property {_NP_TO_PLY[PLY_DTYPE[name].str]} {name}")
@@ -67,30 +104,31 @@ def ply_header(n_points: int, comment: str = "scarf point cloud") -> bytes:
 
 
 def write_ply_stream(stream: BinaryIO, points: np.ndarray, colors: np.ndarray | None = None,
-                     confidence: np.ndarray | None = None) -> int:
+                     confidence: np.ndarray | None = None, normals: np.ndarray | None = None,
+                     comments: Sequence[str] = ("scarf point cloud",)) -> int:
     """Write a PLY to a binary stream; returns the number of bytes written."""
-    rec = _records(points, colors, confidence)
-    head = ply_header(len(rec))
+    rec = _records(points, colors, confidence, normals)
+    head = ply_header(len(rec), comments)
     stream.write(head)
     stream.write(rec.data.cast("B"))
     return len(head) + rec.nbytes
 
 
-def ply_bytes(points: np.ndarray, colors: np.ndarray | None = None,
-              confidence: np.ndarray | None = None) -> bytes:
-    """The PLY file as bytes (header + 19 bytes per point)."""
-    rec = _records(points, colors, confidence)
-    return ply_header(len(rec)) + rec.tobytes()
+def ply_bytes(points: np.ndarray, colors: np.ndarray | None = None, confidence: np.ndarray | None = None,
+              normals: np.ndarray | None = None, comments: Sequence[str] = ("scarf point cloud",)) -> bytes:
+    """The PLY file as bytes (header + 31 bytes per point)."""
+    rec = _records(points, colors, confidence, normals)
+    return ply_header(len(rec), comments) + rec.tobytes()
 
 
 def write_ply(path: str | os.PathLike[str], points: np.ndarray, colors: np.ndarray | None = None,
-              confidence: np.ndarray | None = None) -> int:
+              confidence: np.ndarray | None = None, normals: np.ndarray | None = None) -> int:
     """Write a PLY to ``path`` atomically (temp file in the same directory, fsync, rename).
 
     Returns the file size in bytes. Raises ``StorageError`` when the file cannot be written (the
     previous file at ``path``, if any, is then left unchanged).
     """
-    rec = _records(points, colors, confidence)  # validate before touching the disk
+    rec = _records(points, colors, confidence, normals)  # validate before touching the disk
     path = Path(path)
     fd, tmp = -1, ""
     try:
@@ -156,17 +194,38 @@ def _parse_header(buf: bytes) -> tuple[int, np.dtype, int]:
     return count, np.dtype(fields), body
 
 
-def read_ply(source: str | os.PathLike[str] | bytes | bytearray | memoryview) -> tuple[np.ndarray, np.ndarray,
-                                                                                        np.ndarray]:
+PlySource = str | os.PathLike[str] | bytes | bytearray | memoryview
+
+
+def read_ply(source: PlySource) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Read a binary little-endian PLY (path or bytes) -> (points (P, 3) float32, colors (P, 3) uint8,
     confidence (P,) float32). Missing colors read as 0, missing confidence as 1."""
+    points, colors, confidence, _ = read_ply_cloud(source)
+    return points, colors, confidence
+
+
+def read_ply_comments(source: PlySource) -> list[str]:
+    """The ``comment`` lines of a PLY header (without the keyword), in order."""
+    buf = bytes(source[:_MAX_HEADER]) if isinstance(source, bytes | bytearray | memoryview) else _read(source)
+    end = buf.find(b"end_header", 0, _MAX_HEADER)
+    lines = buf[:max(end, 0)].decode("ascii", errors="replace").splitlines()
+    return [ln[len("comment "):] for ln in lines if ln.startswith("comment ")]
+
+
+def _read(source: str | os.PathLike[str]) -> bytes:
+    try:
+        return Path(source).read_bytes()
+    except OSError as exc:
+        raise StorageError(f"cannot read PLY {source}: {exc}") from exc
+
+
+def read_ply_cloud(source: PlySource) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """``read_ply`` plus the normals: (points (P, 3) float32, colors (P, 3) uint8, confidence (P,) float32,
+    normals (P, 3) float32, or None when the file has no ``nx ny nz``)."""
     if isinstance(source, bytes | bytearray | memoryview):
         buf = bytes(source)
     else:
-        try:
-            buf = Path(source).read_bytes()
-        except OSError as exc:
-            raise StorageError(f"cannot read PLY {source}: {exc}") from exc
+        buf = _read(source)
     count, dtype, body = _parse_header(buf)
     if len(buf) - body < count * dtype.itemsize:
         raise InvalidInputError(f"PLY body truncated: {count} vertices of {dtype.itemsize} bytes need "
@@ -181,4 +240,40 @@ def read_ply(source: str | os.PathLike[str] | bytes | bytearray | memoryview) ->
     else:
         colors = np.zeros((count, 3), np.uint8)
     confidence = rec["confidence"].astype(np.float32) if "confidence" in names else np.ones(count, np.float32)
-    return points, colors, confidence
+    normals = np.stack([rec["nx"], rec["ny"], rec["nz"]], axis=1).astype(np.float32) \
+        if {"nx", "ny", "nz"} <= names else None
+    return points, colors, confidence, normals
+
+
+#: A mesh vertex record (packed, little-endian): position, normal (float32), colour (uchar): 27 bytes.
+MESH_VERTEX_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "<f4"),
+                              ("nz", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+#: A triangle record: the list length (3, uchar) and three int32 vertex indices: 13 bytes.
+MESH_FACE_DTYPE = np.dtype([("n", "u1"), ("v", "<i4", (3,))])
+
+
+def mesh_ply_bytes(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray, normals: np.ndarray,
+                   comments: Sequence[str] = ("scarf mesh",)) -> bytes:
+    """A binary little-endian PLY triangle mesh: ``vertices`` (V, 3) float32, ``faces`` (F, 3) int vertex indices,
+    ``colors`` (V, 3) uint8, ``normals`` (V, 3) float32; ``element face`` with ``property list uchar int
+    vertex_indices`` (what Open3D, MeshLab and Blender read)."""
+    v, f = np.asarray(vertices), np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
+        raise InvalidInputError(f"vertices and faces must be (V, 3) and (F, 3), got {v.shape}, {f.shape}")
+    if len(f) and (f.min() < 0 or f.max() >= len(v)):
+        raise InvalidInputError(f"face indices must be in [0, {len(v)})")
+    vrec = np.empty(len(v), MESH_VERTEX_DTYPE)
+    for i, name in enumerate(("x", "y", "z")):
+        vrec[name] = v[:, i]
+    for name, src, k in (("nx", normals, 0), ("ny", normals, 1), ("nz", normals, 2),
+                         ("red", colors, 0), ("green", colors, 1), ("blue", colors, 2)):
+        vrec[name] = np.asarray(src)[:, k]
+    frec = np.empty(len(f), MESH_FACE_DTYPE)
+    frec["n"] = 3
+    frec["v"] = f
+    ply_type = {"<f4": "float", "|u1": "uchar"}
+    lines = ["ply", "format binary_little_endian 1.0", *(f"comment {c}" for c in comments),
+             f"element vertex {len(v)}",
+             *(f"property {ply_type[MESH_VERTEX_DTYPE[n].str]} {n}" for n in MESH_VERTEX_DTYPE.names or ()),
+             f"element face {len(f)}", "property list uchar int vertex_indices", "end_header"]
+    return ("\n".join(lines) + "\n").encode("ascii") + vrec.tobytes() + frec.tobytes()

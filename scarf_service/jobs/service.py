@@ -20,6 +20,7 @@ from scarf_service.config import Settings
 from scarf_service.engine.batching import SubmapBatcher
 from scarf_service.engine.config import MapConfig
 from scarf_service.engine.keyframes import KeyframeSelector
+from scarf_service.engine.normals import camera_centres, estimate_normals
 from scarf_service.errors import (
     ConflictError,
     InvalidInputError,
@@ -38,9 +39,9 @@ from scarf_service.io.images import (
     sniff_format,
     verify_file,
 )
-from scarf_service.io.ply import ply_bytes
+from scarf_service.io.ply import map_comments, ply_bytes
 from scarf_service.io.trajectory import format_tum
-from scarf_service.jobs.fused import DEFAULT_CONFIDENCE_PERCENTILE, DEFAULT_VOXEL_SIZE, FusedMaps
+from scarf_service.jobs.fused import DEFAULT_CONFIDENCE_PERCENTILE, DEFAULT_VOXEL_SIZE, ExportFormat, FusedMaps
 from scarf_service.jobs.ingest import Group, GroupCommitter, Upload
 from scarf_service.jobs.kinds import DEPTH, MAP
 from scarf_service.jobs.payloads import MapPayload, SubmapPayload, new_job
@@ -569,10 +570,20 @@ class MapService:
             raise NotFoundError(f"submap {submap_id!r} is {rec.state}, no points yet")
         sm = self.reader.submap(tenant, map_id, submap_id, rec.version)
         overrides = self.repo.get_pose_overrides(tenant, map_id)
-        pts = sm.world_points(self.reader.anchor_pose(tenant, map_id, sm, overrides), rec.scale)
-        return ply_bytes(pts, sm.colors, sm.confidence)
+        T_now = self.reader.anchor_pose(tenant, map_id, sm, overrides)
+        pts = sm.world_points(T_now, rec.scale)
+        normals = estimate_normals(pts, camera_centres(sm.T_world_cam, sm.T_world_anchor, T_now, rec.scale))
+        versions = {"submap_version": rec.version, "trajectory_version": st.trajectory_version}
+        return ply_bytes(pts, sm.colors, sm.confidence, normals,
+                         comments=map_comments(map_id, f"submap {submap_id}, scale {rec.scale:.9g}", versions))
 
     def fused_map(self, tenant: str, map_id: str, voxel_size: float | None = DEFAULT_VOXEL_SIZE,
                   confidence_percentile: float = DEFAULT_CONFIDENCE_PERCENTILE) -> tuple[str, int]:
         """Assemble (or reuse) the fused map for the current version. Returns (storage key, map_version)."""
         return self.fused.build(tenant, map_id, voxel_size, confidence_percentile)
+
+    def export_map(self, tenant: str, map_id: str, fmt: ExportFormat, voxel_size: float | None = DEFAULT_VOXEL_SIZE,
+                   confidence_percentile: float = DEFAULT_CONFIDENCE_PERCENTILE) -> tuple[str, int]:
+        """The fused map in ``fmt`` (``fused.EXPORT_FORMATS``), built and cached when not cached. Returns
+        (storage key, map_version)."""
+        return self.fused.export(tenant, map_id, fmt, voxel_size, confidence_percentile)

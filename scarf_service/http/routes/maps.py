@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse
 
 from scarf_service.http.deps import get_service, get_tenant, map_id_param
 from scarf_service.jobs.service import DEFAULT_PAGE, MAX_PAGE, MapService
@@ -27,23 +30,29 @@ async def create_map(body: MapCreate, response: Response, tenant: str = Depends(
 
 @router.get("", response_model=list[MapStatus], summary="List this tenant's maps (paginated, oldest first)",
             operation_id="list_maps",
-            responses={200: {"headers": {
+            responses={200: {"description": "the maps of this page, each without `config` unless "
+                                            "`?include=config`",
+                             "headers": {
                 "Link": {"description": 'the next page: `<...?limit=N&cursor=C>; rel="next"` (absent on the last)',
                          "schema": {"type": "string"}},
                 "X-Next-Cursor": {"description": "the cursor of the next page (absent on the last)",
                                   "schema": {"type": "string"}}}}})
-async def list_maps(request: Request, response: Response, tenant: str = Depends(get_tenant),
+async def list_maps(request: Request, tenant: str = Depends(get_tenant),
                     svc: MapService = Depends(get_service),
                     limit: int = Query(DEFAULT_PAGE, ge=1, le=MAX_PAGE, description="maps per page"),
                     cursor: str | None = Query(None, max_length=512,
-                                               description="from the previous page's X-Next-Cursor or Link")
-                    ) -> list[MapStatus]:
+                                               description="from the previous page's X-Next-Cursor or Link"),
+                    include: list[Literal["config"]] = Query(
+                        [], description="`config`: each map with its full engine configuration (left out by "
+                                        "default: every MapConfig key of every map)")) -> Response:
     page, nxt = await run_in_threadpool(svc.list_maps, tenant, limit, cursor)
+    headers: dict[str, str] = {}
     if nxt is not None:
         url = request.url.include_query_params(limit=limit, cursor=nxt)
-        response.headers["Link"] = f'<{url.path}?{url.query}>; rel="next"'
-        response.headers["X-Next-Cursor"] = nxt
-    return page
+        headers["Link"] = f'<{url.path}?{url.query}>; rel="next"'
+        headers["X-Next-Cursor"] = nxt
+    leave_out = None if "config" in include else {"config"}
+    return JSONResponse([m.model_dump(mode="json", exclude=leave_out) for m in page], headers=headers)
 
 
 @router.get("/{map_id}", response_model=MapStatus, summary="A map and its status", operation_id="get_map")

@@ -1,4 +1,5 @@
-"""Submap listing and point-cloud downloads (binary little-endian PLY)."""
+"""Submap listing and point-cloud downloads: binary little-endian PLY with normals; the fused map also as a
+Poisson mesh, LAS or LAZ (``?format=``)."""
 
 from __future__ import annotations
 
@@ -13,16 +14,29 @@ from fastapi.responses import Response
 from scarf_service.errors import NotFoundError
 from scarf_service.http.deps import get_service, get_tenant, map_id_param
 from scarf_service.http.downloads import bytes_download, etag_matches, file_download, head_download
-from scarf_service.jobs.fused import DEFAULT_CONFIDENCE_PERCENTILE, DEFAULT_VOXEL_SIZE
+from scarf_service.io.ply import CONFIDENCE_MEANING
+from scarf_service.jobs.fused import (
+    DEFAULT_CONFIDENCE_PERCENTILE,
+    DEFAULT_VOXEL_SIZE,
+    PLY_LAYOUT,
+    ExportFormat,
+)
 from scarf_service.jobs.service import MapService
 from scarf_service.schemas import SubmapOut
 
 router = APIRouter(prefix="/v1/maps/{map_id}", tags=["submaps"])
 PLY = "application/octet-stream"
-_BINARY = {PLY: {"schema": {"type": "string", "format": "binary"}}}
+#: Content type and file-name suffix of each format of the fused map.
+MEDIA: dict[str, tuple[str, str]] = {"ply": (PLY, ".ply"), "mesh": (PLY, "-mesh.ply"),
+                                     "las": ("application/vnd.las", ".las"), "laz": ("application/vnd.laszip", ".laz")}
+_FILE = {"schema": {"type": "string", "format": "binary"}}
+_BINARY = {PLY: _FILE}
+_ANY_FORMAT = {media: _FILE for media, _ in MEDIA.values()}
+PLY_TEXT = ("binary little-endian PLY: x y z float32 (metres, SLAM world frame), nx ny nz float32 (unit normals "
+            "oriented toward the cameras that saw the point), red green blue uchar, confidence float32: "
+            f"{CONFIDENCE_MEANING}. Header comments: map id, versions, frame, units")
 _PLY_DOC: dict[int | str, dict[str, Any]] = {
-    200: {"content": _BINARY,
-          "description": "binary little-endian PLY: x y z float32, red green blue uchar, confidence float32"},
+    200: {"content": _BINARY, "description": PLY_TEXT},
     206: {"content": _BINARY, "description": "partial content (Range)"},
     304: {"description": "not modified (ETag)"},
     404: {"description": "no such map or submap, or the submap has no points yet"},
@@ -58,7 +72,7 @@ async def _submap_etag(svc: MapService, tenant: str, map_id: str, submap_id: str
     rec = next((s for s in subs if s.submap_id == submap_id), None)
     if rec is None:
         raise NotFoundError(f"submap {submap_id!r} not found")
-    return f'"{map_id}-{submap_id}-v{rec.version}-t{st.trajectory_version}-s{rec.scale:.9g}"'
+    return f'"{map_id}-{submap_id}-v{rec.version}-t{st.trajectory_version}-s{rec.scale:.9g}-{PLY_LAYOUT}"'
 
 
 @router.get("/submaps/{submap_id}/points.ply", responses=_PLY_DOC, response_class=Response,
@@ -93,23 +107,41 @@ def percentile_query() -> Any:
                  description="points below this percentile of confidence are left out")
 
 
-async def _fused(svc: MapService, tenant: str, map_id: str, voxel_size: float, confidence_percentile: float
-                 ) -> tuple[str, int, str]:
-    """(storage key, map version, ETag) of the fused map, assembled when not cached."""
-    key, version = await run_in_threadpool(svc.fused_map, tenant, map_id, voxel_size or None, confidence_percentile)
-    return key, version, f'"{map_id}-v{version}-vox{voxel_size:g}-p{confidence_percentile:g}"'
+def format_query() -> Any:
+    return Query("ply", alias="format",
+                 description="`ply` (default): the points (see the 200 response); `mesh`: a triangle mesh, binary "
+                             "PLY (x y z, nx ny nz, red green blue; faces), screened Poisson reconstruction of the "
+                             "oriented points (at most 1 M points, octree depth 9; surfaces nobody saw trimmed); "
+                             "`las`: LAS 1.4 point format 7 (RGB) with extra dimensions confidence, normal_x, "
+                             "normal_y, normal_z (float32), no CRS (the SLAM world frame, metres); `laz`: the same, "
+                             "compressed (LAZ). Each is built once per map version and cached")
+
+
+_MAP_DOC: dict[int | str, dict[str, Any]] = {
+    **_PLY_DOC,
+    200: {"content": _ANY_FORMAT, "description": f"by `format`: {PLY_TEXT}; or a PLY mesh, LAS, LAZ"},
+    206: {"content": _ANY_FORMAT, "description": "partial content (Range)"}}
+
+
+async def _fused(svc: MapService, tenant: str, map_id: str, voxel_size: float, confidence_percentile: float,
+                 fmt: ExportFormat) -> tuple[str, int, str]:
+    """(storage key, map version, ETag) of the fused map in ``fmt``, built when not cached."""
+    key, version = await run_in_threadpool(svc.export_map, tenant, map_id, fmt, voxel_size or None,
+                                           confidence_percentile)
+    suffix = "" if fmt == "ply" else f"-{fmt}"
+    return key, version, f'"{map_id}-v{version}-vox{voxel_size:g}-p{confidence_percentile:g}-{PLY_LAYOUT}{suffix}"'
 
 
 FusedResponder = Callable[[str, int, str], Awaitable[Response]]  # (storage key, map version, ETag) -> response
 
 
 async def _serve_fused(request: Request, svc: MapService, tenant: str, map_id: str, voxel_size: float,
-                       confidence_percentile: float, respond: FusedResponder) -> Response:
+                       confidence_percentile: float, fmt: ExportFormat, respond: FusedResponder) -> Response:
     """The fused map's response from ``respond``, or 304 for a matching If-None-Match. When a newer version
     replaced the cached file between assembling and reading it (``respond`` raises FileNotFoundError), the newer
     one is taken (three tries)."""
     for attempt in range(3):
-        key, version, etag = await _fused(svc, tenant, map_id, voxel_size, confidence_percentile)
+        key, version, etag = await _fused(svc, tenant, map_id, voxel_size, confidence_percentile, fmt)
         if etag_matches(request.headers.get("if-none-match"), etag):
             return Response(status_code=304, headers={"ETag": etag})
         try:
@@ -120,34 +152,41 @@ async def _serve_fused(request: Request, svc: MapService, tenant: str, map_id: s
     raise AssertionError("unreachable")
 
 
-@router.get("/map.ply", responses=_PLY_DOC, response_class=Response, summary="The fused global map",
-            operation_id="get_map_ply")
+def _filename(map_id: str, version: int, fmt: ExportFormat) -> str:
+    return f"{map_id}-v{version}{MEDIA[fmt][1]}"
+
+
+@router.get("/map.ply", responses=_MAP_DOC, response_class=Response,
+            summary="The fused global map (PLY points; `format`: a mesh, LAS, LAZ)", operation_id="get_map_ply")
 async def map_ply(request: Request, map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
                   svc: MapService = Depends(get_service), voxel_size: float = voxel_size_query(),
-                  confidence_percentile: float = percentile_query()) -> Response:
+                  confidence_percentile: float = percentile_query(),
+                  fmt: ExportFormat = format_query()) -> Response:
     async def body(key: str, version: int, etag: str) -> Response:
+        media, name = MEDIA[fmt][0], _filename(map_id, version, fmt)
         path = svc.repo.storage.local_path(key)
         if path is None:  # a storage without local files
             data = await run_in_threadpool(svc.repo.storage.get_bytes, key)
-            return bytes_download(request, data, etag, PLY, f"{map_id}-v{version}.ply")
+            return bytes_download(request, data, etag, media, name)
         f = await run_in_threadpool(open, path, "rb")  # held open: a newer version replacing it is not seen
-        return file_download(request, f, etag, PLY, f"{map_id}-v{version}.ply")
+        return file_download(request, f, etag, media, name)
 
-    return await _serve_fused(request, svc, tenant, map_id, voxel_size, confidence_percentile, body)
+    return await _serve_fused(request, svc, tenant, map_id, voxel_size, confidence_percentile, fmt, body)
 
 
 @router.head("/map.ply", responses=_HEAD_DOC, response_class=Response,
-             summary="The fused map's ETag and size, without the body (assembles it when not cached)",
+             summary="The fused map's ETag and size, without the body (builds it when not cached)",
              operation_id="head_map_ply")
 async def head_map_ply(request: Request, map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
                        svc: MapService = Depends(get_service), voxel_size: float = voxel_size_query(),
-                       confidence_percentile: float = percentile_query()) -> Response:
+                       confidence_percentile: float = percentile_query(),
+                       fmt: ExportFormat = format_query()) -> Response:
     async def headers(key: str, version: int, etag: str) -> Response:
         path = svc.repo.storage.local_path(key)
         if path is None:
             size = len(await run_in_threadpool(svc.repo.storage.get_bytes, key))
         else:
             size = (await run_in_threadpool(os.stat, path)).st_size
-        return head_download(request, size, etag, PLY, f"{map_id}-v{version}.ply")
+        return head_download(request, size, etag, MEDIA[fmt][0], _filename(map_id, version, fmt))
 
-    return await _serve_fused(request, svc, tenant, map_id, voxel_size, confidence_percentile, headers)
+    return await _serve_fused(request, svc, tenant, map_id, voxel_size, confidence_percentile, fmt, headers)

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Depends, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from pydantic import ValidationError
@@ -13,7 +15,7 @@ from scarf_service.geometry.se3 import pose_to_quat_t
 from scarf_service.http.deps import get_service, get_tenant, map_id_param
 from scarf_service.http.jsonbody import load_json
 from scarf_service.http.multipart import PartTooLargeError, UnsupportedMediaError
-from scarf_service.io.trajectory import parse_tum
+from scarf_service.io.trajectory import format_tum, parse_tum
 from scarf_service.jobs.service import MapService
 from scarf_service.schemas import Trajectory, TrajectoryAccepted, TrajectoryPose, TrajectoryUpdate
 
@@ -82,17 +84,31 @@ async def put_trajectory(request: Request, map_id: str = Depends(map_id_param), 
     return JSONResponse({"trajectory_version": version}, status_code=202)
 
 
-@router.get("", summary="Current poses of all keyframes (TUM text with Accept: text/plain, else JSON)",
+@router.get("", summary="Current poses of the keyframes (JSON; TUM text with ?format=tum or Accept: text/plain)",
             operation_id="get_trajectory", response_model=None,
             responses={200: {"model": Trajectory, "description": "the current poses, by timestamp",
                              "content": {"text/plain": {"schema": {
                                  "type": "string", "description": "TUM lines: timestamp tx ty tz qx qy qz qw"}}}}})
 async def get_trajectory(request: Request, map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
-                         svc: MapService = Depends(get_service)) -> Response:
-    accept = request.headers.get("accept", "")
-    if "text/plain" in accept and "application/json" not in accept:
-        return PlainTextResponse(await run_in_threadpool(svc.trajectory_tum, tenant, map_id))
+                         svc: MapService = Depends(get_service),
+                         session: str | None = Query(None, min_length=1, max_length=128,
+                                                     description="only this session's keyframes (the `session` "
+                                                                 "of their upload); an unknown one gives none"),
+                         fmt: Literal["json", "tum"] | None = Query(
+                             None, alias="format",
+                             description="`json` (the Trajectory schema) or `tum` (text/plain, one `timestamp tx ty "
+                                         "tz qx qy qz qw` line per keyframe, camera-to-world); unset: TUM when "
+                                         "Accept asks for text/plain and not JSON, else JSON")) -> Response:
+    if fmt is None:
+        accept = request.headers.get("accept", "")
+        fmt = "tum" if "text/plain" in accept and "application/json" not in accept else "json"
     recs = await run_in_threadpool(svc.trajectory, tenant, map_id)
+    if session is not None:
+        recs = [(rec, T) for rec, T in recs if rec.session == session]
+    if fmt == "tum":
+        ts = np.array([rec.timestamp for rec, _ in recs], np.float64)
+        T_all = np.stack([T for _, T in recs]) if recs else np.zeros((0, 4, 4))
+        return PlainTextResponse(format_tum(ts, T_all))
     out = []
     for rec, T in recs:
         q, t = pose_to_quat_t(T)
