@@ -19,8 +19,10 @@ import numpy as np
 
 from scarf_service.errors import BackendUnavailableError, InvalidInputError
 
-MESH_POISSON_DEPTH = 9
-"""Octree depth: cells of the longest side / 512 (a 10 m room: about 2 cm)."""
+MESH_POISSON_DEPTH = 8
+"""Octree depth: cells of the cloud's longest side / 256 (a 5 m room: about the default 2 cm voxel). Measured on
+a voxelized 6 x 4 x 3 m box room (270 k points, this 2-core machine under load): 8 s CPU at depth 8, 20 s at 9
+(40 s with 1 M points: depth 9 grows with the points, depth 8 hardly)."""
 MESH_MAX_POINTS = 1_000_000
 """Input points of a mesh at most (a seeded uniform subsample beyond)."""
 MESH_DENSITY_QUANTILE = 0.02

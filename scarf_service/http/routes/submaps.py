@@ -111,7 +111,7 @@ def format_query() -> Any:
     return Query("ply", alias="format",
                  description="`ply` (default): the points (see the 200 response); `mesh`: a triangle mesh, binary "
                              "PLY (x y z, nx ny nz, red green blue; faces), screened Poisson reconstruction of the "
-                             "oriented points (at most 1 M points, octree depth 9; surfaces nobody saw trimmed); "
+                             "oriented points (at most 1 M points, octree depth 8; surfaces nobody saw trimmed); "
                              "`las`: LAS 1.4 point format 7 (RGB) with extra dimensions confidence, normal_x, "
                              "normal_y, normal_z (float32), no CRS (the SLAM world frame, metres); `laz`: the same, "
                              "compressed (LAZ). Each is built once per map version and cached")
