@@ -33,8 +33,9 @@ DOCS_ASSETS = "/docs/assets"
 DESCRIPTION = """Dense, scale-consistent 3-D maps from posed keyframes (ScaRF).
 
 Upload posed keyframes from a SLAM system, send corrected trajectories after loop closures, download
-submaps and the fused map as binary PLY. Poses are camera-to-world, OpenCV axes, metres, quaternions
-`[qx, qy, qz, qw]`. Errors are `application/problem+json` (RFC 9457)."""
+submaps and the fused map as binary PLY with normals (the fused map also as a mesh, LAS or LAZ). Poses
+are camera-to-world, OpenCV axes, metres, quaternions `[qx, qy, qz, qw]`. Errors are
+`application/problem+json` (RFC 9457)."""
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

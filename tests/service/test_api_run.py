@@ -18,8 +18,9 @@ from scarf_service.http.routes import events as sse_route
 from scarf_service.io.trajectory import parse_tum
 from tests.service.api_support import SMALL_MAP, assert_problem
 
-PLY_PROPS = ["property float x", "property float y", "property float z", "property uchar red",
-             "property uchar green", "property uchar blue", "property float confidence"]
+PLY_PROPS = ["property float x", "property float y", "property float z", "property float nx", "property float ny",
+             "property float nz", "property uchar red", "property uchar green", "property uchar blue",
+             "property float confidence"]
 
 
 class EventReader(threading.Thread):
@@ -76,8 +77,8 @@ def read_ply(data: bytes) -> tuple[list[str], np.ndarray]:
     lines = head.decode().splitlines()
     assert lines[0] == "ply" and lines[1] == "format binary_little_endian 1.0", lines
     n = int(next(ln for ln in lines if ln.startswith("element vertex")).split()[-1])
-    dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"),
-                   ("confidence", "<f4")])
+    dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4"),
+                   ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("confidence", "<f4")])
     assert len(body) == n * dt.itemsize
     return [ln for ln in lines if ln.startswith("property")], np.frombuffer(body, dt)
 
