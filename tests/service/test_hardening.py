@@ -191,7 +191,7 @@ def test_hostile_json_and_truncated_confidence_are_4xx(api) -> None:  # type: ig
     r = c.post("/v1/maps", content=deep.encode(), headers={"content-type": "application/json"})
     assert r.status_code in (400, 422)  # FastAPI's own body parser: a problem, not a 500
     assert_problem(r, r.status_code)
-    assert c.get("/v1/maps").json() == [c.get(f"/v1/maps/{m}").json()]
+    assert c.get("/v1/maps", params={"include": "config"}).json() == [c.get(f"/v1/maps/{m}").json()]
 
 
 # -- defect 6: implausible timestamps ------------------------------------------------------------------------------

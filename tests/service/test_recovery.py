@@ -148,7 +148,9 @@ def test_embedded_api_sigkilled_mid_run_reconciles(tmp_path) -> None:  # type: i
         api2, _ = c.start_api(port=port, embedded=True)
         st = _assert_complete(client, map_id, n, tmp_path)
         assert st["submaps"]["total"] == sub["total"]
-        assert "reconciliation: " in api2.text() and "nothing to do" not in api2.text()
+        passes = [ln for ln in api2.text().splitlines() if "reconciliation: " in ln]
+        # the start-up pass found the work (a periodic pass every 30 s may find nothing later on a slow machine)
+        assert passes and "nothing to do" not in passes[0], passes
         client.close()
     finally:
         c.close()
