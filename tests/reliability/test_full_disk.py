@@ -28,11 +28,13 @@ SOURCE = f"synthetic:room?frames={N_FRAMES}&seed=1"
 
 @pytest.fixture
 def tmpfs(tmp_path: Path) -> Iterator[Path]:
+    """A 64 MiB disk: a 16-frame map with its stored keyframe features (~0.5 MB per keyframe), submaps and the
+    fused PLY (with normals) fits it with room to spare once the fillers are removed."""
     mnt = tmp_path / "disk"
     mnt.mkdir()
     if os.geteuid() != 0 or shutil.which("mount") is None:
         pytest.skip("mounting a tmpfs needs root")
-    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=32m", "tmpfs", str(mnt)], capture_output=True)
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64m", "tmpfs", str(mnt)], capture_output=True)
     if res.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs: {res.stderr.decode().strip()}")
     yield mnt

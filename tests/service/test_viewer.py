@@ -207,8 +207,10 @@ def test_viewer_camera_pans_orbits_and_zooms(live_server, tmp_path: Path) -> Non
         step = page.evaluate("window.scarfViewer.benchmark(1, 4) >= 0 && window.scarfViewer.state().lastFrame")
         assert step["step"] == 4 and step["pointsDrawn"] == 200 * 200 // 4
         # past what the stride reaches (every 12th record of 20 bytes), a decimated copy is drawn instead
-        assert page.evaluate(f"{GRID_PLY_JS}(1700)") == 1700 * 1700
-        big = page.evaluate("window.scarfViewer.benchmark(1, 1000) >= 0 && window.scarfViewer.state().lastFrame")
+        # (2.9 M points on software WebGL: seconds on a quiet box, more when the box is shared)
+        assert page.evaluate(f"{GRID_PLY_JS}(1700)", timeout=180) == 1700 * 1700
+        big = page.evaluate("window.scarfViewer.benchmark(1, 1000) >= 0 && window.scarfViewer.state().lastFrame",
+                            timeout=180)
         assert 0 < big["pointsDrawn"] <= 200_000 // 12 + 1
 
         assert page.errors == []
