@@ -11,27 +11,14 @@ from __future__ import annotations
 import json
 import os
 import resource
-import time
-from collections.abc import Callable
 
 import cv2
-import numpy as np
 import torch
 
 from scarf_service.bench.fusion_bench import make_submap
+from scarf_service.bench.runtime import cpu_ms
 from scarf_service.engine.depth_correction import fit_depth_correction
 from scarf_service.engine.fusion import fuse_frames
-
-
-def cpu_ms(fn: Callable[[], object], repeats: int) -> float:
-    """Median thread-CPU milliseconds of ``fn`` over ``repeats`` calls after one warm-up call."""
-    fn()
-    ts = []
-    for _ in range(repeats):
-        c0 = time.thread_time()
-        fn()
-        ts.append(time.thread_time() - c0)
-    return round(1e3 * float(np.median(ts)), 1)
 
 
 def main() -> None:
@@ -40,9 +27,10 @@ def main() -> None:
     sub = make_submap()
     args = sub.arrays()
     faults0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    res = {"fusion_ms": cpu_ms(lambda: fuse_frames(*args), 7),
-           "depth_correction_ms": cpu_ms(lambda: fit_depth_correction(sub.depth, sub.valid, sub.K,
-                                                                       sub.T_world_cam, "tilt"), 3),
+    res = {"fusion_ms": round(cpu_ms(lambda: fuse_frames(*args), 7)["cpu_median_ms"], 1),
+           "depth_correction_ms": round(cpu_ms(lambda: fit_depth_correction(sub.depth, sub.valid, sub.K,
+                                                                             sub.T_world_cam, "tilt"), 3)
+                                        ["cpu_median_ms"], 1),
            "minor_faults": resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults0,
            "load_avg": os.getloadavg()[0],
            "env": {k: v for k, v in os.environ.items() if k.startswith("MALLOC_")}}

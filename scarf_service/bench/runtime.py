@@ -160,6 +160,18 @@ def real_run_breakdown(frames: int, resolution: int, with_mvs: bool, workers: in
 NON_DEPTH_STAGES = ("prepare", "filter", "matching", "frame_opt", "depth_correction", "fusion")
 
 
+def cpu_ms(fn: Any, repeats: int) -> dict[str, float]:
+    """Thread-CPU milliseconds of ``fn()`` (median and min over ``repeats`` calls after one warm-up call)."""
+    fn()
+    ts = []
+    for _ in range(repeats):
+        c0 = time.thread_time()
+        fn()
+        ts.append(time.thread_time() - c0)
+    return {"cpu_median_ms": 1e3 * float(np.median(ts)), "cpu_min_ms": 1e3 * float(np.min(ts)),
+            "repeats": repeats}
+
+
 def _submap_cost_here(frames: int, resolution: int) -> dict:
     """What ``submap_cost`` measures, in this process (one thread: see there)."""
     import cv2
@@ -184,16 +196,6 @@ def _submap_cost_here(frames: int, resolution: int) -> dict:
     args = sub.arrays()
     n = len(sub.depth)
     pairs = [(i, j) for i in range(n) for j in range(max(0, i - 5), i)]
-
-    def cpu_ms(fn: Any, repeats: int) -> dict[str, float]:
-        fn()
-        ts = []
-        for _ in range(repeats):
-            c0 = time.thread_time()
-            fn()
-            ts.append(time.thread_time() - c0)
-        return {"cpu_median_ms": 1e3 * float(np.median(ts)), "cpu_min_ms": 1e3 * float(np.min(ts)),
-                "repeats": repeats}
 
     out["fusion"] = cpu_ms(lambda: fuse_frames(*args), 9)
     out["dense_all_pairs"] = {"pairs": len(pairs), **cpu_ms(

@@ -22,15 +22,8 @@ from scarf_service.client import ScarfClient, keyframe_parts
 from scarf_service.datasets.loader import load_dataset
 from scarf_service.io.trajectory import parse_tum
 from tests.conftest import free_port
-
-SOURCE = "synthetic:room?frames=10&seed=1&width=160&height=120"
-CONFIG = json.dumps({"processing_resolution": 126, "keyframe_selection": "all", "batch_size": 4})
-
-
-def _run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
-    code = main(list(argv))
-    out, err = capsys.readouterr()
-    return code, out, err
+from tests.service.cli_support import CONFIG, SOURCE
+from tests.service.cli_support import run_cli as _run
 
 
 @pytest.mark.slow  # two mapping runs over HTTP

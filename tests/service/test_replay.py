@@ -11,21 +11,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from scarf_service.cli import main
 from scarf_service.client import ScarfClient, keyframe_parts
 from scarf_service.datasets.loader import load_dataset
 from scarf_service.geometry.se3 import make_pose
 from scarf_service.io.trajectory import format_tum, parse_tum
 from scarf_service.replay import Uploader, trajectory_update_body
-
-SOURCE = "synthetic:room?frames=10&seed=1&width=160&height=120"
-CONFIG = json.dumps({"processing_resolution": 126, "keyframe_selection": "all", "batch_size": 4})
-
-
-def _run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
-    code = main(list(argv))
-    out, err = capsys.readouterr()
-    return code, out, err
+from tests.service.cli_support import CONFIG, SOURCE
+from tests.service.cli_support import run_cli as _run
 
 
 def _replay_bag(srv: Any, bag: str, out: Path, capsys: pytest.CaptureFixture[str]) -> dict[str, Any]:
