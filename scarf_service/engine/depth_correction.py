@@ -44,8 +44,11 @@ the match pairs, a posterior standard deviation of every coefficient (``COMMON_M
 common quadratic field that explains the matches better (a lens-like radial warp). The record says why it was or
 was not applied (``diagnostics["common"]``).
 
-Cost (6 frames; about 330 transfers of ~3000 samples when accepted): 0.4-0.5 s of one core at 252x189, 0.6-0.7 s
-at 504x378 measured on a loaded box; 0.12-0.26 s when gate (1) already rejects. numpy only, no loop per pixel.
+Cost (6 frames, ~3000 samples per transfer; the transfers of a pair list in one batch, the correction evaluated
+only at the samples and their landing pixels, samples that cannot land left out, every fit's first iteration
+shared): about 0.25 s of one core per accepted submap at 252 px and 0.23 s at 504 px (0.34 / 0.43 s before),
+0.11 / 0.15 s when gate (1) rejects (docs/benchmarks.md, "Per-frame depth correction", Cost). numpy only, no loop
+per pixel.
 """
 
 from __future__ import annotations
@@ -106,6 +109,15 @@ accepted, precision 52.2 -> 42.2 % on the flat kind), and a common field is not 
 transfers to correct it."""
 HOLDOUT_MOD = 4
 """One sample in HOLDOUT_MOD (interleaved on the grid) is held out of the fit."""
+FIT_SUBSAMPLE = 1
+"""The Gauss-Newton fits use one in this many of the non-held samples (diagonal stripes of the grid cells); the
+gates' evaluations use all of them. 1 (all): with 2 or 3 the stage took 0.20-0.23 s instead of 0.25 s per
+accepted submap, but the held-out room seed 2 (gfm_tilt) lost 2 corrected frames and 8-9 points of precision
+(docs/benchmarks.md, "Per-frame depth correction", Cost)."""
+REACH_LOG = 0.5
+"""Samples that land outside frame j (behind it, or beyond one image border by more than a pixel) for every
+depth within this log factor of the input are left out of the transfers (a projected ray segment); a correction
+beyond it at any sample (checked at every transfer) falls back to all samples."""
 
 
 def basis_names(mode: str) -> list[str]:
@@ -221,23 +233,6 @@ def none_correction(n: int, mode: str, median_depth: np.ndarray | None = None, r
                            accepted=np.zeros(n, bool), reason=reason)
 
 
-@dataclass
-class _Pair:
-    """Residuals of one ordered pair at the current parameters: r ``(M,)``, the basis of the sample in frame i
-    ``Bi`` and at its landing pixel in j ``Bj`` ``(M, K)``, g ``(M,)``, d'_i / d'_j ``(M,)`` at both ends
-    (metres), held ``(M,)`` bool."""
-
-    i: int
-    j: int
-    r: np.ndarray
-    Bi: np.ndarray
-    Bj: np.ndarray
-    g: np.ndarray
-    di: np.ndarray
-    dj: np.ndarray
-    held: np.ndarray
-
-
 def _params(n: int, k: int, shift: bool) -> int:
     return 1 + k + int(shift)
 
@@ -250,84 +245,268 @@ def _unpack(theta: np.ndarray, mode: str, n: int, k: int, use_shift: bool, med: 
                            reason="ok")
 
 
+@dataclass
+class _Residuals:
+    """Residuals of a list of Q ordered pairs at given parameters, flattened over the pairs' M samples: q ``(M,)``
+    the sample's pair (index into the list), i / j ``(M,)`` its source / target frame, r ``(M,)``
+    ``log z_ij - log d'_j(u_j)``, Bi ``(M, 5)`` the quadratic basis at the sample in frame i, Bj ``(M, 5)`` at its
+    sub-pixel landing point in j, g ``(M,)`` ``(z_ij - t_z) / z_ij``, di / dj ``(M,)`` d'_i / d'_j at both ends
+    (metres), held ``(M,)`` bool (never fitted), fit ``(M,)`` bool (used by the fits: not held, in
+    ``FIT_SUBSAMPLE``'s subset)."""
+
+    n_pairs: int
+    q: np.ndarray
+    i: np.ndarray
+    j: np.ndarray
+    r: np.ndarray
+    Bi: np.ndarray
+    Bj: np.ndarray
+    g: np.ndarray
+    di: np.ndarray
+    dj: np.ndarray
+    held: np.ndarray
+    fit: np.ndarray
+
+    def take(self, m: np.ndarray) -> _Residuals:
+        """The samples selected by ``m`` (bool or index array)."""
+        return _Residuals(self.n_pairs, self.q[m], self.i[m], self.j[m], self.r[m], self.Bi[m], self.Bj[m],
+                          self.g[m], self.di[m], self.dj[m], self.held[m], self.fit[m])
+
+    def touching(self, f: int) -> np.ndarray:
+        """|r| ``(m,)`` of the samples of the pairs touching frame ``f``, occlusions (``OCCLUSION_LOG``) left out."""
+        a = np.abs(self.r[(self.i == f) | (self.j == f)])
+        return a[a < OCCLUSION_LOG]
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """The samples of a list of Q ordered pairs, concatenated (M in all): q, src (index into ``_Transfers``'s
+    samples of all frames), i, j ``(M,)``; ray ``(3, M)`` the sample's ray rotated into camera j (``R_ji`` times
+    the ray with camera-z 1), t ``(3, M)`` ``t_ji``; intr ``(4, M)`` fx, fy, cx, cy of frame j; z0 ``(M,)`` the
+    input depth at the sample (float32, metres), B ``(M, 5)`` its quadratic basis, held / fit ``(M,)`` (see
+    ``_Residuals``)."""
+
+    q: np.ndarray
+    src: np.ndarray
+    i: np.ndarray
+    j: np.ndarray
+    ray: np.ndarray
+    t: np.ndarray
+    intr: np.ndarray
+    z0: np.ndarray
+    B: np.ndarray
+    held: np.ndarray
+    fit: np.ndarray
+
+
+def _corrected(d0: np.ndarray, B: np.ndarray, th: np.ndarray, k: int, use_shift: bool, med: np.ndarray
+               ) -> np.ndarray:
+    """``DepthCorrection.apply`` at single pixels: input depth d0 ``(M,)`` float32 metres, basis there ``(M, >= k)``,
+    parameters ``(M, P)`` (c, k coefficients, [shift]) of each pixel's frame, med ``(M,)`` its median depth ->
+    corrected depth ``(M,)`` float64 of float32 values, 0 where the input or the result is not positive (as
+    ``apply``, which rounds to float32)."""
+    mult = np.exp((B[:, :k] * th[:, 1:1 + k]).sum(axis=1)) * np.exp(th[:, 0])
+    out = d0 * mult
+    if use_shift:
+        out = out + th[:, 1 + k] * med
+    return np.where((d0 > 0) & (out > 0), out, 0.0).astype(np.float32).astype(np.float64)
+
+
+def _group_median(x: np.ndarray, g: np.ndarray, n_groups: int) -> np.ndarray:
+    """Median of ``x`` ``(M,)`` per group ``g`` ``(M,)`` in [0, n_groups) -> ``(n_groups,)`` (nan where empty);
+    the same value as ``np.median`` of each group (``g`` sorted: one ``np.median`` per run of it)."""
+    if len(g) and np.any(np.diff(g) < 0):
+        order = np.argsort(g, kind="stable")
+        x, g = x[order], g[order]
+    cnt = np.bincount(g, minlength=n_groups)
+    end = np.cumsum(cnt)
+    out = np.full(n_groups, np.nan)
+    for q in np.flatnonzero(cnt):
+        out[q] = float(np.median(x[end[q] - cnt[q]:end[q]]))
+    return out
+
+
 class _Transfers:
     """The sampled pixels of every frame (every ``stride``-th row and column of ``valid``), their rays, basis and
-    held-out flags, computed once; ``residuals`` transfers a corrected depth with them (what
-    ``consistency.transfer_depth`` does, without re-sampling the grid at every call). valid ``(N, h, w)``, K
-    ``(N, 3, 3)``, T ``(N, 4, 4)`` camera-to-world."""
+    held-out flags, computed once; ``transfer`` moves the corrected depth of many pairs' samples into their target
+    frames in one batch (what ``consistency.transfer_depth`` does per pair), the correction evaluated only at the
+    samples and at their landing pixels (never on whole images). depth ``(N, h, w)`` float32 metres (the input,
+    uncorrected), valid ``(N, h, w)``, K ``(N, 3, 3)``, T ``(N, 4, 4)`` camera-to-world."""
 
-    def __init__(self, valid: np.ndarray, K: np.ndarray, T: np.ndarray, stride: int, mode: str) -> None:
+    def __init__(self, depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T: np.ndarray, stride: int,
+                 mode: str) -> None:
         self.n, self.h, self.w = valid.shape
-        self.valid = valid.reshape(self.n, -1)
+        self.depth = depth.reshape(-1)
+        self.valid = valid.reshape(-1)
         self.K, self.T, self.mode, self.stride = K, T, mode, stride
         grid = np.zeros((self.h, self.w), bool)
         grid[stride // 2::stride, stride // 2::stride] = True
-        self.flat, self.uv, self.rays, self.B, self.held = [], [], [], [], []
+        flat, rays, B, held = [], [], [], []
         for i in range(self.n):
             f = np.flatnonzero(grid & valid[i])
             v, u = np.divmod(f, self.w)
-            uv = np.stack([u, v], axis=1).astype(np.float64)
             Ki = K[i]
-            self.flat.append(f)
-            self.uv.append(uv)
-            self.rays.append(np.stack([(u - Ki[0, 2]) / Ki[0, 0], (v - Ki[1, 2]) / Ki[1, 1], np.ones(len(f))]))
-            self.B.append(basis(uv, self.h, self.w, "quadratic"))
-            self.held.append(((u // stride) + 2 * (v // stride)) % HOLDOUT_MOD == 0)
+            flat.append(f)
+            rays.append(np.stack([(u - Ki[0, 2]) / Ki[0, 0], (v - Ki[1, 2]) / Ki[1, 1], np.ones(len(f))]))
+            B.append(basis(np.stack([u, v], axis=1).astype(np.float64), self.h, self.w, "quadratic"))
+            held.append(((u // stride) + 2 * (v // stride)) % HOLDOUT_MOD == 0)
+        sizes = np.array([len(f) for f in flat])
+        self.offset = np.concatenate([[0], np.cumsum(sizes)])
+        self.frame = np.repeat(np.arange(self.n), sizes)
+        self.z0 = depth.reshape(self.n, -1)[self.frame, np.concatenate(flat)]
+        self.rays = rays
+        self.B = np.concatenate(B)
+        self.held = np.concatenate(held)
+        cell = np.concatenate([(f // self.w) // stride + (f % self.w) // stride for f in flat])
+        self.fit = ~self.held & (cell % FIT_SUBSAMPLE == 0)
+        self._pieces: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._layouts: dict[tuple[tuple[tuple[int, int], ...], bool, bool], _Layout] = {}
 
-    def residuals(self, depth_c: np.ndarray, pairs: list[tuple[int, int]]) -> list[_Pair]:
-        """Residuals of ``depth_c`` ``(N, h, w)`` (corrected depth, metres) for every ordered pair."""
-        D = depth_c.reshape(self.n, -1)
-        out = []
-        for i, j in pairs:
-            z = D[i][self.flat[i]].astype(np.float64)
+    def _piece(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """Pair (i, j): frame i's rays rotated into camera j ``(3, S_i)`` and ``t_ji`` ``(3,)`` (cached)."""
+        if (i, j) not in self._pieces:
             Rj = self.T[j, :3, :3].T
-            R_ji = Rj @ self.T[i, :3, :3]
-            t_ji = Rj @ (self.T[i, :3, 3] - self.T[j, :3, 3])
-            P = R_ji @ (self.rays[i] * z) + t_ji[:, None]
-            zj = P[2]
-            front = (zj > MIN_Z) & (z > 0)
-            Kj = self.K[j]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                uj = np.where(front, Kj[0, 0] * P[0] / zj + Kj[0, 2], -1.0)
-                vj = np.where(front, Kj[1, 1] * P[1] / zj + Kj[1, 2], -1.0)
-            ui, vi = np.rint(uj).astype(np.int64), np.rint(vj).astype(np.int64)
-            inb = front & (ui >= 0) & (ui < self.w) & (vi >= 0) & (vi < self.h)
-            tgt = np.where(inb, vi * self.w + ui, 0)
-            ok = inb & self.valid[j][tgt] & (D[j][tgt] > 0)
-            if not ok.any():
-                continue
-            dj = D[j][tgt[ok]].astype(np.float64)
-            zo = zj[ok]
-            uvj = np.stack([uj[ok], vj[ok]], axis=1)
-            out.append(_Pair(i, j, np.log(zo / dj), self.B[i][ok], basis(uvj, self.h, self.w, "quadratic"),
-                             (zo - t_ji[2]) / zo, z[ok], dj, self.held[i][ok]))
-        return out
+            self._pieces[(i, j)] = (Rj @ self.T[i, :3, :3] @ self.rays[i], Rj @ (self.T[i, :3, 3] - self.T[j, :3, 3]))
+        return self._pieces[(i, j)]
+
+    def layout(self, pairs: Sequence[tuple[int, int]], fit_only: bool = False, reach: bool = True) -> _Layout:
+        """The concatenated samples of ``pairs`` (only those the fits use where ``fit_only``; only those that can
+        land in frame j (``REACH_LOG``) where ``reach``; cached per list): slices of the layout of every ordered
+        pair, which is built once."""
+        key = tuple((int(i), int(j)) for i, j in pairs)
+        if (key, fit_only, reach) in self._layouts:
+            return self._layouts[(key, fit_only, reach)]
+        every = tuple((i, j) for i in range(self.n) for j in range(self.n) if i != j)
+        if (every, fit_only, reach) not in self._layouts:
+            self._layouts[(every, fit_only, reach)] = self._build(every, fit_only, reach)
+        M = self._layouts[(every, fit_only, reach)]
+        cnt = np.bincount(M.q, minlength=len(every))
+        end = np.cumsum(cnt)
+        pos = {p: (int(end[n] - cnt[n]), int(end[n])) for n, p in enumerate(every)}
+        segs = [pos[p] for p in key]
+        sizes = np.array([e - b for b, e in segs], np.int64)
+
+        def cat(x: np.ndarray) -> np.ndarray:
+            return np.concatenate([x[..., b:e] for b, e in segs], axis=-1) if segs else x[..., :0]
+
+        lay = _Layout(np.repeat(np.arange(len(key)), sizes), cat(M.src), cat(M.i), cat(M.j), cat(M.ray), cat(M.t),
+                      cat(M.intr), cat(M.z0), np.concatenate([M.B[b:e] for b, e in segs]) if segs else M.B[:0],
+                      cat(M.held), cat(M.fit))
+        self._layouts[(key, fit_only, reach)] = lay
+        return lay
+
+    def _build(self, key: tuple[tuple[int, int], ...], fit_only: bool, reach: bool) -> _Layout:
+        pi = np.array([p[0] for p in key], np.int64)
+        pj = np.array([p[1] for p in key], np.int64)
+        sizes = self.offset[pi + 1] - self.offset[pi]
+        src = np.concatenate([np.arange(self.offset[i], self.offset[i + 1]) for i in pi])
+        q = np.repeat(np.arange(len(key)), sizes)
+        pieces = [self._piece(i, j) for i, j in key]
+        ray = np.concatenate([r for r, _ in pieces], axis=1)
+        t = np.repeat(np.array([t for _, t in pieces]).reshape(-1, 3), sizes, axis=0).T
+        Kj = self.K[pj]
+        intr = np.repeat(np.stack([Kj[:, 0, 0], Kj[:, 1, 1], Kj[:, 0, 2], Kj[:, 1, 2]], axis=1), sizes, axis=0).T
+        keep = self.fit[src] if fit_only else np.ones(len(src), bool)
+        if reach:  # the ray segment between the depth factors exp(-+REACH_LOG) misses frame j entirely
+            out = np.zeros(len(src), bool)
+            ends = []
+            for f in (np.exp(-REACH_LOG), np.exp(REACH_LOG)):
+                P = ray * (self.z0[src] * f) + t
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    ends.append((P[2] > MIN_Z, intr[0] * P[0] / P[2] + intr[2], intr[1] * P[1] / P[2] + intr[3]))
+            (fa, ua, va), (fb, ub, vb) = ends
+            both = fa & fb
+            out |= ~fa & ~fb & (ray[2] * self.z0[src] * np.exp(REACH_LOG) + t[2] <= MIN_Z) & \
+                (ray[2] * self.z0[src] * np.exp(-REACH_LOG) + t[2] <= MIN_Z)
+            out |= both & (((ua < -1) & (ub < -1)) | ((ua > self.w) & (ub > self.w))
+                           | ((va < -1) & (vb < -1)) | ((va > self.h) & (vb > self.h)))
+            keep &= ~out
+        src, q = src[keep], q[keep]
+        return _Layout(q, src, self.frame[src], pj[q], ray[:, keep], t[:, keep], intr[:, keep], self.z0[src],
+                       self.B[src], self.held[src], self.fit[src])
+
+    def transfer(self, pairs: Sequence[tuple[int, int]], theta: np.ndarray, k: int, use_shift: bool,
+                 med: np.ndarray, raw_i: np.ndarray | None = None, raw_j: np.ndarray | None = None,
+                 width: int | None = None, fit_only: bool = False) -> _Residuals:
+        """Residuals of ``pairs`` (Q ordered frame pairs) with every frame's correction parameters ``theta``
+        ``(N, P)`` (c, k coefficients of the quadratic basis' first k, [shift]), med ``(N,)`` the frames' median
+        depths (metres); ``raw_i`` / ``raw_j`` ``(Q,)`` bool: the pair's source / target frame without its
+        correction (leave-one-out); ``width`` the basis columns returned (default: 5 where k > 2, else 2);
+        ``fit_only``: only the samples the fits use. Only samples landing in front of frame j, inside it, on a
+        valid pixel."""
+        width = width or (5 if k > 2 else 2)
+        z_all = _corrected(self.z0, self.B, theta[self.frame], k, use_shift, med[self.frame])
+        moved = z_all[z_all > 0] / self.z0[z_all > 0]
+        reach = not len(moved) or bool(np.max(np.abs(np.log(moved))) <= REACH_LOG)
+        L = self.layout(pairs, fit_only, reach)
+        z = z_all[L.src]
+        if raw_i is not None and raw_i.any():
+            z = np.where(raw_i[L.q], L.z0.astype(np.float64), z)
+        P = L.ray * z + L.t
+        zj = P[2]
+        front = (zj > MIN_Z) & (z > 0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uj = np.where(front, L.intr[0] * P[0] / zj + L.intr[2], -1.0)
+            vj = np.where(front, L.intr[1] * P[1] / zj + L.intr[3], -1.0)
+        ui, vi = np.rint(uj).astype(np.int64), np.rint(vj).astype(np.int64)
+        inb = front & (ui >= 0) & (ui < self.w) & (vi >= 0) & (vi < self.h)
+        tgt = L.j * (self.h * self.w) + np.where(inb, vi * self.w + ui, 0)
+        sel = np.flatnonzero(inb & self.valid[tgt])
+        Bt = basis(np.stack([ui[sel], vi[sel]], axis=1).astype(np.float64), self.h, self.w,
+                   "quadratic" if k > 2 else "tilt")
+        fj = L.j[sel]
+        th_j = theta[fj]
+        if raw_j is not None and raw_j.any():
+            th_j = np.where(raw_j[L.q[sel]][:, None], 0.0, th_j)
+        dj = _corrected(self.depth[tgt[sel]], Bt, th_j, k, use_shift, med[fj])
+        good = dj > 0
+        sel, dj = sel[good], dj[good]
+        zo = zj[sel]
+        Bj = basis(np.stack([uj[sel], vj[sel]], axis=1), self.h, self.w, "quadratic" if width > 2 else "tilt")
+        return _Residuals(len(pairs), L.q[sel], L.i[sel], L.j[sel], np.log(zo / dj), L.B[sel, :width], Bj,
+                          (zo - L.t[2, sel]) / zo, z[sel], dj, L.held[sel], L.fit[sel])
+
+    def residuals(self, theta: np.ndarray, pairs: Sequence[tuple[int, int]], k: int, use_shift: bool,
+                  med: np.ndarray, width: int | None = None, fit_only: bool = False) -> _Residuals:
+        """Residuals of ``pairs`` with every frame's parameters ``theta`` ``(N, P)``."""
+        return self.transfer(pairs, theta, k, use_shift, med, width=width, fit_only=fit_only)
 
 
-def _held_cost(res: list[_Pair], n: int) -> tuple[float, np.ndarray]:
+def _subset(res: _Residuals, res_pairs: Sequence[tuple[int, int]], pairs: Sequence[tuple[int, int]]) -> _Residuals:
+    """The samples of ``res`` (computed for ``res_pairs``) that belong to ``pairs``, re-indexed into ``pairs``
+    (which must keep ``res_pairs``' order for the samples to stay grouped by pair)."""
+    pos = {p: n for n, p in enumerate(pairs)}
+    qmap = np.array([pos.get(p, -1) for p in res_pairs], np.int64)
+    out = res.take(qmap[res.q] >= 0)
+    out.q = qmap[out.q]
+    out.n_pairs = len(pairs)
+    return out
+
+
+def _held_cost(res: _Residuals, n: int) -> tuple[float, np.ndarray]:
     """Held-out median |r| of all pairs and per frame (pairs touching it), occlusions (|r| >= OCCLUSION_LOG)
     left out -> (all, (N,) per frame; nan where a frame has none)."""
-    allr: list[np.ndarray] = []
-    per: list[list[np.ndarray]] = [[] for _ in range(n)]
-    for p in res:
-        a = np.abs(p.r[p.held])
-        a = a[a < OCCLUSION_LOG]
-        allr.append(a)
-        per[p.i].append(a)
-        per[p.j].append(a)
-    tot = float(np.median(np.concatenate(allr))) if allr and sum(map(len, allr)) else float("nan")
-    pf = np.array([float(np.median(np.concatenate(x))) if x and sum(map(len, x)) else np.nan for x in per])
+    a = np.abs(res.r)
+    m = res.held & (a < OCCLUSION_LOG)
+    tot = float(np.median(a[m])) if m.any() else float("nan")
+    pf = np.full(n, np.nan)
+    for f in range(n):
+        mf = m & ((res.i == f) | (res.j == f))
+        if mf.any():
+            pf[f] = float(np.median(a[mf]))
     return tot, pf
 
 
-def _fit(depth: np.ndarray, tr: _Transfers, pairs: list[tuple[int, int]], med: np.ndarray, locked: np.ndarray,
-         shared: bool = False) -> tuple[np.ndarray, dict]:
+def _fit(tr: _Transfers, pairs: list[tuple[int, int]], med: np.ndarray, locked: np.ndarray,
+         shared: bool = False, first: _Residuals | None = None) -> tuple[np.ndarray, dict]:
     """Gauss-Newton over all frames' parameters ``(N, P)`` of ``tr.mode``: per frame (default; ``locked`` frames
     stay at 0, the mean of every parameter over the free frames is held at 0: the submap's common scale and field
     stay those of the frame scales), or ``shared``: per frame only the log-scale (mean held at 0) and ONE field of
     ``tr.mode``'s basis common to all frames (the alternative model of the gate: a bias of the depth source the
-    same in every frame; basis ``SHARED_MODE``). -> (theta ``(N, P)``, info)."""
-    n = depth.shape[0]
+    same in every frame; basis ``SHARED_MODE``). All pairs' transfers in one batch per iteration; ``first``: the
+    residuals of ``pairs`` at no correction where the caller has them (the first iteration's). -> (theta
+    ``(N, P)``, info)."""
+    n = tr.n
     mode = SHARED_MODE if shared else tr.mode
     k = len(basis_names(mode))
     use_shift = mode.endswith("_shift")
@@ -358,52 +537,52 @@ def _fit(depth: np.ndarray, tr: _Transfers, pairs: list[tuple[int, int]], med: n
     phi = np.zeros(R)
     theta = np.zeros((n, P))
     info: dict = {"iterations": 0, "sigma": None, "used": 0}
-    for _ in range(ITERATIONS):
-        corr = _unpack(theta, mode, n, k, use_shift, med, np.ones(n, bool))
-        depth_c = corr.apply(depth)
-        res = tr.residuals(depth_c, pairs)
-        # robust scale and occlusion test around each pair's median (a frame far off in scale is not an outlier)
-        centre = [float(np.median(p.r[~p.held])) if np.any(~p.held) else 0.0 for p in res]
-        fit_r = [p.r[~p.held] - c for p, c in zip(res, centre, strict=True)]
-        if not fit_r or sum(map(len, fit_r)) < MIN_PAIR_SAMPLES:
+    Q = len(pairs)
+    cols = np.arange(P)
+    for it in range(ITERATIONS):
+        res = (first if it == 0 and first is not None
+               else tr.residuals(theta, pairs, k, use_shift, med, fit_only=True))
+        fit = res.fit
+        if fit.sum() < MIN_PAIR_SAMPLES:
             break
-        rr = np.abs(np.concatenate(fit_r))
+        # robust scale and occlusion test around each pair's median (a frame far off in scale is not an outlier)
+        centre = np.nan_to_num(_group_median(res.r[fit], res.q[fit], Q), nan=0.0)
+        dev = np.abs(res.r - centre[res.q])
+        rr = dev[fit]
         rr = rr[rr < OCCLUSION_LOG]
         if len(rr) < MIN_PAIR_SAMPLES:
             break
         sigma = max(MIN_SIGMA, 1.4826 * float(np.median(rr)))
+        m = fit & (dev < min(OCCLUSION_LOG, REJECT_SIGMAS * sigma))
+        cnt = np.bincount(res.q[m], minlength=Q)
+        m &= cnt[res.q] >= MIN_PAIR_SAMPLES
+        if not m.any():
+            break
+        sel = np.flatnonzero(m)
+        a, r, sq = dev[sel] / sigma, res.r[sel], res.q[sel]
+        # d log d' / d theta at both ends: (1, B, m/d') with the multiplicative part's share (d' - e m) / d'
+        one = np.ones((len(sel), 1))
+        mi = np.concatenate([one, res.Bi[sel, :k]], axis=1)
+        mj = np.concatenate([one, res.Bj[sel, :k]], axis=1)
+        if use_shift:
+            si, sj, di, dj = res.i[sel], res.j[sel], res.di[sel], res.dj[sel]
+            shi, shj = theta[si, -1] * med[si], theta[sj, -1] * med[sj]
+            mi = np.concatenate([mi * ((di - shi) / di)[:, None], (med[si] / di)[:, None]], 1)
+            mj = np.concatenate([mj * ((dj - shj) / dj)[:, None], (med[sj] / dj)[:, None]], 1)
+        wgt = np.where(a <= HUBER_K, 1.0, HUBER_K / np.maximum(a, 1e-12))
+        wgt *= np.minimum(1.0, PAIR_EFFECTIVE / cnt[sq]) / sigma ** 2
+        # per pair, the (2P, 2P) block of [J_i J_j]^T W [J_i J_j] and its part of b, scattered into H
+        G = np.concatenate([res.g[sel, None] * mi, -mj], axis=1)
+        Gw = G * wgt[:, None]
         H = np.zeros((n * P, n * P))
         b = np.zeros(n * P)
-        used = 0
-        for p, c0 in zip(res, centre, strict=True):
-            dev = np.abs(p.r - c0)
-            m = (~p.held) & (dev < min(OCCLUSION_LOG, REJECT_SIGMAS * sigma))
-            if m.sum() < MIN_PAIR_SAMPLES:
-                continue
-            r = p.r[m]
-            # d log d' / d theta at both ends: (1, B, m/d') with the multiplicative part's share (d' - e m) / d'
-            mi = np.concatenate([np.ones((len(r), 1)), p.Bi[m][:, :k]], axis=1)
-            mj = np.concatenate([np.ones((len(r), 1)), p.Bj[m][:, :k]], axis=1)
-            if use_shift:
-                shi, shj = theta[p.i, -1] * med[p.i], theta[p.j, -1] * med[p.j]
-                mi = np.concatenate([mi * ((p.di[m] - shi) / p.di[m])[:, None], (med[p.i] / p.di[m])[:, None]], 1)
-                mj = np.concatenate([mj * ((p.dj[m] - shj) / p.dj[m])[:, None], (med[p.j] / p.dj[m])[:, None]], 1)
-            Ji = p.g[m][:, None] * mi
-            Jj = -mj
-            a = dev[m] / sigma
-            wgt = np.where(a <= HUBER_K, 1.0, HUBER_K / np.maximum(a, 1e-12))
-            wgt *= min(1.0, PAIR_EFFECTIVE / len(r)) / sigma ** 2
-            si, sj = slice(p.i * P, (p.i + 1) * P), slice(p.j * P, (p.j + 1) * P)
-            Jiw, Jjw = Ji * wgt[:, None], Jj * wgt[:, None]
-            H[si, si] += Jiw.T @ Ji
-            H[sj, sj] += Jjw.T @ Jj
-            H[si, sj] += Jiw.T @ Jj
-            H[sj, si] += Jjw.T @ Ji
-            b[si] += Jiw.T @ r
-            b[sj] += Jjw.T @ r
-            used += len(r)
-        if used == 0:
-            break
+        end = np.cumsum(np.bincount(sq, minlength=Q))
+        for pq in np.flatnonzero(cnt >= MIN_PAIR_SAMPLES):
+            sl = slice(end[pq] - cnt[pq], end[pq])
+            idx = np.concatenate([pairs[pq][0] * P + cols, pairs[pq][1] * P + cols])
+            H[np.ix_(idx, idx)] += Gw[sl].T @ G[sl]
+            b[idx] += Gw[sl].T @ r[sl]
+        used = len(sel)
         Hr, br = M.T @ H @ M, M.T @ b
         # priors toward no correction (on phi + delta), the gauges, locked parameters at 0
         Hr[np.diag_indices_from(Hr)] += lam
@@ -444,15 +623,6 @@ def pair_folds(pairs: list[tuple[int, int]], n: int) -> tuple[list[tuple[int, in
     return A, B
 
 
-def _abs_residuals(res: list[_Pair], n: int, only_held: bool = False) -> list[list[np.ndarray]]:
-    """Per frame, the |r| (occlusions left out) of the pairs touching it."""
-    per: list[list[np.ndarray]] = [[] for _ in range(n)]
-    for p in res:
-        a = np.abs(p.r[p.held] if only_held else p.r)
-        a = a[a < OCCLUSION_LOG]
-        per[p.i].append(a)
-        per[p.j].append(a)
-    return per
 
 
 def _median(xs: list[np.ndarray]) -> float:
@@ -489,6 +659,7 @@ def _fit_relative(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_c
     n, h, w = depth.shape
     k = len(basis_names(mode))
     use_shift = mode.endswith("_shift")
+    P = _params(n, k, use_shift)
     med = np.array([float(np.median(d[v])) if v.any() else 1.0 for d, v in zip(depth, valid, strict=True)])
     ident = none_correction(n, mode, med, reason="ok")
 
@@ -501,9 +672,19 @@ def _fit_relative(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_c
         return done(ident, "too few frames or too little valid depth")
     pairs = pairs if pairs is not None else [(i, j) for i in range(n) for j in range(n) if i != j]
     stride = sample_stride(h, w, SAMPLES_PER_TRANSFER)
-    tr = _Transfers(valid, K, T, stride, mode)
-    base = tr.residuals(depth, pairs)
-    pairs = [(p.i, p.j) for p in base if len(p.r) >= MIN_PAIR_SAMPLES]
+    tr = _Transfers(depth, valid, K, T, stride, mode)
+
+    def res_of(theta: np.ndarray, prs: list[tuple[int, int]]) -> _Residuals:
+        return tr.residuals(theta, prs, k, use_shift, med)
+
+    all_pairs = list(pairs)
+    base = tr.residuals(np.zeros((n, P)), all_pairs, k, use_shift, med, width=5)  # every fit's first iteration
+
+    def first(prs: list[tuple[int, int]]) -> _Residuals:
+        return _subset(base, all_pairs, prs)
+
+    counts = np.bincount(base.q, minlength=len(pairs))
+    pairs = [p for p, c in zip(pairs, counts, strict=True) if c >= MIN_PAIR_SAMPLES]
     cost0, pf0 = _held_cost(base, n)
     ident.residual_before = ident.residual_after = cost0
     if not np.isfinite(cost0) or not pairs:
@@ -511,9 +692,6 @@ def _fit_relative(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_c
     seen = np.zeros(n, bool)
     for i, j in pairs:
         seen[[i, j]] = True
-
-    def corr_of(theta: np.ndarray) -> DepthCorrection:
-        return _unpack(theta, mode, n, k, use_shift, med, seen)
 
     # cross-validation over pair folds, leave-one-frame-out
     fit_r: list[list[np.ndarray]] = [[] for _ in range(n)]
@@ -523,33 +701,37 @@ def _fit_relative(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_c
     for fit_pairs, eval_pairs in (pair_folds(pairs, n), pair_folds(pairs, n)[::-1]):
         if not fit_pairs or not eval_pairs:
             continue
-        th, info = _fit(depth, tr, fit_pairs, med, ~seen)
+        th, info = _fit(tr, fit_pairs, med, ~seen, first=first(fit_pairs))
         fold_theta.append(th)
         iters += info["iterations"]
-        depth_fold = corr_of(th).apply(depth)
-        per = _abs_residuals(tr.residuals(depth_fold, eval_pairs), n)
-        for i in range(n):
-            touching = [p for p in eval_pairs if i in p]
-            if not touching or not np.any(th[i]):
-                continue
-            depth_loo = depth_fold.copy()  # frame i's correction removed, the others kept
-            depth_loo[i] = depth[i]
-            loo = _abs_residuals(tr.residuals(depth_loo, touching), n)
-            fit_r[i] += per[i]
-            loo_r[i] += loo[i]
+        ev = res_of(th, eval_pairs)
+        # every frame with a correction, its part removed (the others kept), on the pairs touching it: one batch
+        loo_frames = [i for i in range(n) if np.any(th[i]) and any(i in p for p in eval_pairs)]
+        if not loo_frames:
+            continue
+        grp = [(i, p) for i in loo_frames for p in eval_pairs if i in p]
+        who = np.array([i for i, _ in grp])
+        lp = [p for _, p in grp]
+        src, tgt = np.array([p[0] for p in lp]), np.array([p[1] for p in lp])
+        loo = tr.transfer(lp, th, k, use_shift, med, raw_i=src == who, raw_j=tgt == who)
+        a_loo = np.abs(loo.r)
+        for i in loo_frames:
+            fit_r[i].append(ev.touching(i))
+            x = a_loo[who[loo.q] == i]
+            loo_r[i].append(x[x < OCCLUSION_LOG])
     gain = np.array([(_median(loo_r[i]) / _median(fit_r[i]) - 1.0) if fit_r[i] and _median(fit_r[i]) > 0 else 0.0
                      for i in range(n)])
     gain = np.nan_to_num(gain, nan=0.0)
     keep = seen & (gain >= min_gain)
     if keep.any():
         # plausibility of the joint fit (all pairs) of the frames that passed
-        theta, info = _fit(depth, tr, pairs, med, ~keep)
+        theta, info = _fit(tr, pairs, med, ~keep, first=first(pairs))
         iters += info["iterations"]
         plausible = np.max(np.abs(theta), axis=1) <= MAX_COEFF
         if not plausible[keep].all():
             keep &= plausible
             if keep.any():
-                theta, info = _fit(depth, tr, pairs, med, ~keep)
+                theta, info = _fit(tr, pairs, med, ~keep, first=first(pairs))
                 iters += info["iterations"]
     diag: dict = {"iterations": iters, "stride": stride, "pairs": len(pairs),
                   "fold_coeffs": [t[:, 1:].tolist() for t in fold_theta],
@@ -560,11 +742,9 @@ def _fit_relative(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_c
         return done(ident, "no frame's correction carries over to held-out pairs")
     diag["iterations"] = iters
     diag["sigma"] = info["sigma"]
+    theta[~keep] = 0.0
     final = _unpack(theta, mode, n, k, use_shift, med, keep)
-    final.coeffs[~keep] = 0.0
-    final.log_scale[~keep] = 0.0
-    final.shift[~keep] = 0.0
-    cost1, pf1 = _held_cost(tr.residuals(final.apply(depth), pairs), n)
+    cost1, pf1 = _held_cost(res_of(theta, pairs), n)
     diag["frame_residual_after"] = [None if not np.isfinite(x) else float(x) for x in pf1]
     final.per_frame_gain = gain
     final.residual_before, final.residual_after = cost0, cost1
@@ -574,10 +754,9 @@ def _fit_relative(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_c
         diag["rejected_residual_after"] = cost1
         return done(ident, f"held-out residual {cost0:.4f} -> {cost1:.4f}: the model explains too little of it")
     # the alternative: one field shared by all frames (and per-frame scales)
-    th_sh, info = _fit(depth, tr, pairs, med, ~seen, shared=True)
+    th_sh, info = _fit(tr, pairs, med, ~seen, shared=True, first=first(pairs))
     diag["iterations"] += info["iterations"]
-    shared = _unpack(th_sh, SHARED_MODE, n, len(basis_names(SHARED_MODE)), False, med, seen)
-    cost_sh, _ = _held_cost(tr.residuals(shared.apply(depth), pairs), n)
+    cost_sh, _ = _held_cost(tr.residuals(th_sh, pairs, len(basis_names(SHARED_MODE)), False, med), n)
     diag["shared_residual"] = cost_sh
     diag["shared_coeffs"] = th_sh[0, 1:].tolist()
     if cost_sh <= (1.0 + SHARED_MARGIN) * cost1:

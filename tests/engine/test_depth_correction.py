@@ -294,3 +294,31 @@ def test_the_pipeline_records_the_common_field_and_undoes_it(wide_views: tuple) 
     raw = np.stack([resize_depth(x, size) for x in d])
     ok = (pred.depth > 0) & (raw > 0)
     assert np.median(np.abs(np.log(pred.depth[ok] / raw[ok]))) < 2e-3
+
+
+@pytest.mark.parametrize("offset", [0.3, 0.8])
+def test_batched_transfers_equal_the_per_pair_ones(views: tuple, offset: float) -> None:
+    """The fit's batched transfer of all pairs (the correction evaluated at the samples only, the samples that
+    cannot land left out) gives, pair by pair, the residuals of ``consistency.transfer_depth`` on the corrected
+    images; ``offset`` 0.8 is beyond ``REACH_LOG`` (the fallback to every sample)."""
+    from scarf_service.engine import depth_correction as dc
+    from scarf_service.engine.consistency import transfer_depth
+
+    _, depth, K, T = views
+    n = len(depth)
+    rng = np.random.default_rng(3)
+    theta = np.c_[rng.uniform(-offset, offset, n), rng.normal(0, 0.02, (n, 2))]
+    valid = depth > 0
+    stride = dc.sample_stride(H, W, dc.SAMPLES_PER_TRANSFER)
+    tr = dc._Transfers(depth, valid, K, T, stride, "tilt")
+    pairs = [(i, j) for i in range(n) for j in range(n) if i != j]
+    res = tr.residuals(theta, pairs, 2, False, np.ones(n))
+    corr = DepthCorrection(mode="tilt", log_scale=theta[:, 0], coeffs=theta[:, 1:], shift=np.zeros(n),
+                           median_depth=np.ones(n), accepted=np.ones(n, bool), reason="ok")
+    dcorr = corr.apply(depth)
+    for q, (i, j) in enumerate(pairs):
+        ref = transfer_depth(dcorr, valid & (dcorr > 0), K, T, i, j, stride=stride)
+        got = res.r[res.q == q]
+        assert len(got) == len(ref.rho), (i, j)
+        np.testing.assert_allclose(got, ref.rho, atol=1e-9)
+    assert len(tr.layout(pairs, reach=True).q) < len(tr.layout(pairs, reach=False).q)
