@@ -32,7 +32,7 @@ from tests.conftest import free_port
 from tests.reliability.support import RunResult, collect, compare_runs, retrying, upload_retrying, wait_complete
 from tests.service.test_distributed_support import SMALL, Cluster, Proc, assert_lane_order
 
-pytestmark = [pytest.mark.redis, pytest.mark.faults]
+pytestmark = [pytest.mark.redis, pytest.mark.faults, pytest.mark.slow]  # processes killed and restarted
 
 N_FRAMES = 10
 SOURCE = f"synthetic:room?frames={N_FRAMES}&seed=1"

@@ -61,6 +61,7 @@ def stored_keyframes(data_dir: Path, map_id: str) -> list[str]:
     return sorted(p.name for p in d.iterdir() if not p.name.startswith(".")) if d.exists() else []
 
 
+@pytest.mark.slow  # a server on a disk filled twice, mapping to the end
 def test_full_disk_507_nothing_half_stored_then_processing_recovers(tmpfs: Path, tmp_path: Path) -> None:
     data = tmpfs / "data"
     # no free-space reserve (SCARF_MIN_FREE_BYTES=0): the writes themselves meet ENOSPC; reconciliation every 5 s

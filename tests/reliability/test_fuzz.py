@@ -28,7 +28,7 @@ from tests.conftest import LiveServer
 from tests.reliability.support import PROBLEM
 from tests.service.api_support import jpeg, meta, upload
 
-pytestmark = [pytest.mark.fuzz]
+pytestmark = [pytest.mark.fuzz, pytest.mark.slow]  # about 1 200 generated requests
 
 SCALE = float(os.environ.get("SCARF_FUZZ_SCALE", "1"))
 # cases per operation: (positive, negative) with generated ids, and the same with the ids of a real map

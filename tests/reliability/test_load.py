@@ -27,7 +27,7 @@ from scarf_service.datasets.loader import load_dataset
 from tests.reliability.conftest import start_scarf_serve, stop
 from tests.reliability.support import PROBLEM, wait_complete
 
-pytestmark = [pytest.mark.load]
+pytestmark = [pytest.mark.load, pytest.mark.slow]  # a server under 12 s of load
 
 ROBOTS = int(os.environ.get("SCARF_LOAD_ROBOTS", "50"))
 RATE_HZ = float(os.environ.get("SCARF_LOAD_RATE_HZ", "3"))

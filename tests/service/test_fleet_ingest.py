@@ -194,6 +194,7 @@ def _sigkill_during_concurrent_uploads(tmp_path: Path, **env: str) -> dict[str, 
     return {"data": data, "map_id": map_id}
 
 
+@pytest.mark.slow  # a server process killed mid-group
 def test_api_sigkilled_during_concurrent_uploads_loses_no_acknowledged_keyframe(tmp_path: Path) -> None:
     _sigkill_during_concurrent_uploads(tmp_path)
 
@@ -213,6 +214,7 @@ def test_api_sigkilled_while_state_segments_are_sealed(tmp_path: Path, monkeypat
     assert len(st.submap_segments) == len(st.submaps) // 2 >= SESSIONS  # the state was in segments throughout
 
 
+@pytest.mark.slow  # two API processes and Redis, one killed
 @pytest.mark.redis
 def test_two_apis_with_redis_one_sigkilled_during_concurrent_uploads(tmp_path: Path) -> None:
     ref = sequential_reference(tmp_path)

@@ -331,6 +331,7 @@ def test_transient_failure_is_retried_by_reconciliation_and_on_request(live_serv
     assert_problem(c.post(f"/v1/maps/{m}/submaps/sm-999/retry"), 404)
 
 
+@pytest.mark.slow  # a submap fails, then is processed again
 def test_retry_endpoint_requeues_a_permanent_failure(live_server) -> None:  # type: ignore[no-untyped-def]
     c = httpx.Client(base_url=live_server.url)
     m = c.post("/v1/maps", json={"config": {**SMALL_MAP, "batch_size": 3, "overlap": 1}}).json()["map_id"]
@@ -346,6 +347,7 @@ def test_retry_endpoint_requeues_a_permanent_failure(live_server) -> None:  # ty
 
 
 # -- defect 7: a lost queue; stalled work reported and re-enqueued while the processes run -------------------------
+@pytest.mark.slow  # waits for a periodic reconciliation pass
 @pytest.mark.redis
 def test_lost_redis_data_is_reconciled_periodically(tmp_path: Path, redis_url: str) -> None:
     from scarf_service.client import keyframe_parts
