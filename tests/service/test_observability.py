@@ -10,6 +10,7 @@ import subprocess
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -48,6 +49,20 @@ def build_info(samples: Samples) -> dict[str, str]:
     return labels
 
 
+def map_small_sequence(url: str, name: str) -> dict[str, Any]:
+    """Map the first 8 frames of SOURCE through the API at ``url``; the map's status once it is idle."""
+    ds = load_dataset(SOURCE)
+    client = ScarfClient(url)
+    try:
+        m = client.create_map(name, SMALL)
+        for i in range(8):
+            client.upload(m["map_id"], ds.frame(i))
+        client.flush(m["map_id"])
+        return client.wait_idle(m["map_id"], timeout=240)
+    finally:
+        client.close()
+
+
 @pytest.fixture
 def cluster(tmp_path: Path) -> Iterator[Cluster]:
     c = Cluster(tmp_path)
@@ -70,16 +85,7 @@ def test_worker_serves_its_job_and_process_metrics(cluster: Cluster) -> None:
     before = scrape(url)
     assert value(before, "scarf_job_seconds_count") == 0
 
-    ds = load_dataset(SOURCE)
-    client = ScarfClient(api)
-    try:
-        m = client.create_map("watched", SMALL)
-        for i in range(8):
-            client.upload(m["map_id"], ds.frame(i))
-        client.flush(m["map_id"])
-        status = client.wait_idle(m["map_id"], timeout=240)
-    finally:
-        client.close()
+    status = map_small_sequence(api, "watched")
     assert status["submaps"]["done"] >= 1, status
 
     after = scrape(url)
@@ -164,16 +170,7 @@ def test_api_metrics_count_submaps_by_state(live_server_factory) -> None:  # typ
     assert {s: value(page, "scarf_submaps", state=s) for s in ("pending", "processing", "done", "failed")} == \
         dict.fromkeys(("pending", "processing", "done", "failed"), 0)
     assert value(page, "process_resident_memory_bytes") > 0 and build_info(page)["version"]
-    ds = load_dataset(SOURCE)
-    client = ScarfClient(srv.url)
-    try:
-        m = client.create_map("counted", SMALL)
-        for i in range(8):
-            client.upload(m["map_id"], ds.frame(i))
-        client.flush(m["map_id"])
-        status = client.wait_idle(m["map_id"], timeout=240)
-    finally:
-        client.close()
+    status = map_small_sequence(srv.url, "counted")
     done = status["submaps"]["done"]
     assert done >= 1
     time.sleep(ops.SUBMAP_COUNTS_TTL_S + 0.2)  # the count of the first scrape has expired
@@ -182,10 +179,10 @@ def test_api_metrics_count_submaps_by_state(live_server_factory) -> None:  # typ
     assert value(page, "scarf_submaps", state="failed") == 0
     # a failure recorded in the stored state is seen at the next count
     repo = srv.app.state.components.repo
-    with repo.map_lock("default", m["map_id"]):
-        st = repo.get_state_for_update("default", m["map_id"])
+    with repo.map_lock("default", status["map_id"]):
+        st = repo.get_state_for_update("default", status["map_id"])
         next(iter(st.submaps.values())).state = "failed"
-        repo.put_state("default", m["map_id"], st)
+        repo.put_state("default", status["map_id"], st)
     time.sleep(ops.SUBMAP_COUNTS_TTL_S + 0.2)
     page = scrape(srv.url + "/metrics")
     assert value(page, "scarf_submaps", state="done") == done - 1
