@@ -21,6 +21,8 @@ HTTP_REQUESTS = Counter("scarf_http_requests_total", "HTTP requests", ["method",
                         registry=REGISTRY)
 HTTP_LATENCY = Histogram("scarf_http_request_seconds", "HTTP request latency", ["method", "route"],
                          buckets=(0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10), registry=REGISTRY)
+UPLOAD_GROUP_SIZE = Histogram("scarf_upload_group_size", "uploads of one map committed together (one state write)",
+                              buckets=(1, 2, 4, 8, 16, 32, 64, 256), registry=REGISTRY)
 UPLOADS = Counter("scarf_keyframes_uploaded_total", "keyframes stored", ["selected"], registry=REGISTRY)
 QUEUE_DEPTH = Gauge("scarf_queue_depth", "jobs queued and not started (all workers)", ["kind"], registry=REGISTRY)
 JOBS_RUNNING = Gauge("scarf_jobs_running", "jobs running in this process", registry=REGISTRY)

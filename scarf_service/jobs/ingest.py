@@ -17,6 +17,8 @@ from scarf_service.schemas import KeyframeMeta, KeyframeOut
 from scarf_service.storage.base import Staged
 from scarf_service.storage.records import KeyframeRecord
 
+from scarf_service.metrics import UPLOAD_GROUP_SIZE
+
 MAX_GROUP = 256  # uploads committed together at most (the rest wait for the next group)
 
 
@@ -96,6 +98,7 @@ class GroupCommitter:
                         self._pending[key] = rest
                     else:
                         self._pending.pop(key, None)
+                UPLOAD_GROUP_SIZE.observe(len(group))
                 commit(group)
         except BaseException as e:
             for u in group:

@@ -163,9 +163,14 @@ def test_concurrent_uploads_into_one_map_equal_a_sequential_run(tmp_path: Path) 
         fleet.start()
         fleet.join()
         assert set(fleet.codes) == {201}, fleet.codes
+        groups = {ln.split()[0]: float(ln.split()[1]) for ln in httpx.get(f"{url}/metrics").text.splitlines()
+                  if ln.startswith("scarf_upload_group_size_")}
     finally:
         stop_server(proc)
     assert fingerprint(data, map_id) == ref
+    # every upload committed in exactly one group (one state write per group): the group-size metric counts them
+    assert groups["scarf_upload_group_size_sum"] == len(fleet.acked) == SESSIONS * PER_SESSION
+    assert 0 < groups["scarf_upload_group_size_count"] <= len(fleet.acked)
 
 
 def _sigkill_during_concurrent_uploads(tmp_path: Path, **env: str) -> dict[str, Any]:
