@@ -39,6 +39,19 @@ def tune_allocator() -> bool:
     return bool(libc is not None and libc.mallopt(M_ARENA_MAX, ARENA_MAX))
 
 
+PR_SET_NAME = 15  # prctl option (linux/prctl.h): the calling thread's name, 15 bytes at most
+
+
+def name_os_thread(name: str) -> bool:
+    """Give the calling thread ``name`` (first 15 bytes) at the OS level, as ``top -H``, ``ps -L`` and
+    ``/proc/<pid>/task/<tid>/comm`` show it; threads it starts later (OpenMP, torch) inherit the name. Linux
+    only; True when applied."""
+    libc = _libc()
+    if libc is None or not hasattr(libc, "prctl"):
+        return False
+    return bool(libc.prctl(PR_SET_NAME, ctypes.c_char_p(name.encode()[:15]), 0, 0, 0) == 0)
+
+
 def trim_heap() -> bool:
     """Return the free pages inside the heap to the system now (``malloc_trim(0)``); True if any were."""
     libc = _libc()

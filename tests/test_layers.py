@@ -31,7 +31,8 @@ ALLOWED: dict[str, set[str]] = {
     "schemas": {"geometry"},
     "datasets": {"engine", "errors", "geometry", "io", "sim"},
     "eval": {"datasets", "errors", "geometry", "io"},
-    "jobs": {"config", "engine", "errors", "geometry", "io", "jobs.kinds", "logs", "metrics", "schemas", "storage"},
+    "jobs": {"config", "engine", "errors", "geometry", "io", "jobs.kinds", "logs", "metrics", "process", "schemas",
+             "storage"},
     "client": {"datasets", "errors", "geometry", "io", "schemas"},  # datasets: a type only (no import at run time)
     "compose": {"config", "jobs", "jobs.kinds", "storage"},
     "http": {"__init__", "compose", "config", "errors", "geometry", "io", "jobs", "jobs.kinds", "logs", "metrics",

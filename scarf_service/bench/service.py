@@ -500,13 +500,32 @@ def _busy_loop() -> None:  # pragma: no cover - a CPU hog beside the server
         pass
 
 
-def _fleet_cell(p: FleetSize, mode: str, shared: bool, apis: int, closed: bool, env: dict[str, str]) -> dict:
+def _thread_cpu_seconds(pid: int, prefix: str) -> float:
+    """User + system CPU seconds so far of the live threads of process ``pid`` whose OS name starts with
+    ``prefix`` (``/proc/<pid>/task``: the embedded workers are ``scarf-worker-N``, and so are the OpenMP threads
+    they start); 0 where there are none or no ``/proc``."""
+    total = 0
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            if not (task / "comm").read_text().startswith(prefix):
+                continue
+            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += int(fields[11]) + int(fields[12])
+    return total / os.sysconf("SC_CLK_TCK")
+
+
+def _fleet_cell(p: FleetSize, mode: str, shared: bool, apis: int, closed: bool, workers: int,
+                env: dict[str, str]) -> dict:
     """One cell: fresh data directory and server(s) (``apis`` of them on it), ``p.robots`` robots into one map
-    (each its own session) or each into its own map, open loop; then optionally a closed loop into the map."""
+    (each its own session) or each into its own map, open loop; then optionally a closed loop into the map.
+    ``workers`` > 0: the embedded workers map the submaps the uploads complete meanwhile (the default
+    deployment), and their threads' CPU is reported apart from the upload path's."""
     with tempfile.TemporaryDirectory(prefix="scarf-bench-fleet-") as tmp:
         root = Path(tmp)
         rds = PrivateRedis(root) if mode == "distributed" else None
-        extra = {**env, "SCARF_MAX_QUEUE_DEPTH": "1000000000"}
+        extra = {**env, "SCARF_MAX_QUEUE_DEPTH": "1000000000", "SCARF_EMBEDDED_WORKERS": str(workers)}
         if rds is not None:
             extra["SCARF_REDIS_URL"] = rds.url
         procs: list[Any] = []
@@ -522,12 +541,17 @@ def _fleet_cell(p: FleetSize, mode: str, shared: bool, apis: int, closed: bool, 
                         for r in range(n_maps)]
             maps = made * p.robots if shared else made
             res: dict[str, Any] = {"mode": mode, "maps": 1 if shared else p.robots, "apis": apis,
-                                   "loadavg_1m_before": round(os.getloadavg()[0], 2)}
+                                   "workers": workers, "loadavg_1m_before": round(os.getloadavg()[0], 2)}
             cpu0 = [_cpu_seconds(pr.pid) or 0.0 for pr in procs]
+            w0 = sum(_thread_cpu_seconds(pr.pid, "scarf-worker") for pr in procs)
             ol = _in_generator_process(urls[0], "open", maps=maps, rate_hz=p.rate_hz, duration_s=p.duration_s,
                                        urls=urls, sessions=shared)
             cpu1 = [_cpu_seconds(pr.pid) or 0.0 for pr in procs]
-            ol["server_cpu_ms_per_upload"] = round((sum(cpu1) - sum(cpu0)) / max(1, ol["sent"]) * 1e3, 2)
+            w1 = sum(_thread_cpu_seconds(pr.pid, "scarf-worker") for pr in procs)
+            sent = max(1, ol["sent"])
+            # the process's CPU but the workers' threads: the upload path (HTTP, storage, selection, metrics)
+            ol["server_cpu_ms_per_upload"] = round((sum(cpu1) - sum(cpu0) - (w1 - w0)) / sent * 1e3, 2)
+            ol["worker_cpu_s"] = round(w1 - w0, 2)
             with httpx.Client(base_url=urls[-1], timeout=30) as c:
                 ol["stored"] = sum(c.get(f"/v1/maps/{m}").json()["keyframes"]["received"] for m in made)
             res["open_loop"] = ol
@@ -546,16 +570,18 @@ def _fleet_cell(p: FleetSize, mode: str, shared: bool, apis: int, closed: bool, 
                 rds.stop()
 
 
-FLEET_CELLS = [  # (mode, one shared map, API processes, closed loop too)
-    ("embedded", False, 1, False), ("embedded", True, 1, True),
-    ("distributed", False, 1, False), ("distributed", True, 1, True),
-    ("distributed", True, 2, True),
+FLEET_CELLS = [  # (mode, one shared map, API processes, closed loop too, embedded workers mapping meanwhile)
+    ("embedded", False, 1, False, 0), ("embedded", True, 1, True, 0),
+    ("distributed", False, 1, False, 0), ("distributed", True, 1, True, 0),
+    ("distributed", True, 2, True, 0), ("embedded", True, 1, False, 1),
 ]
 
 
-def cell_name(mode: str, shared: bool, apis: int) -> str:
-    """A cell's short name for ``--cells``: ``embedded-50maps``, ``embedded-1map``, ``distributed-1map-2apis``."""
-    return f"{mode}-{'1map' if shared else '50maps'}" + (f"-{apis}apis" if apis > 1 else "")
+def cell_name(mode: str, shared: bool, apis: int, workers: int = 0) -> str:
+    """A cell's short name for ``--cells``: ``embedded-50maps``, ``embedded-1map``, ``distributed-1map-2apis``,
+    ``embedded-1map-workers`` (the default deployment: its worker maps while the robots upload)."""
+    return f"{mode}-{'1map' if shared else '50maps'}" + (f"-{apis}apis" if apis > 1 else "") + \
+        ("-workers" if workers else "")
 
 
 def bench_fleet(size: str = "default", server_src: str | None = None, busy: int = 0,
@@ -563,9 +589,9 @@ def bench_fleet(size: str = "default", server_src: str | None = None, busy: int 
     """The fleet matrix (``FLEET_CELLS``) with ``busy`` CPU-bound processes running beside the server(s);
     ``server_src``: a checkout whose ``scarf_service`` the servers run (a before/after comparison);
     ``duration_s``: the open loop's length instead of the size's; ``cells``: only these (``cell_name``)."""
-    chosen = [c for c in FLEET_CELLS if cells is None or cell_name(c[0], c[1], c[2]) in cells]
+    chosen = [c for c in FLEET_CELLS if cells is None or cell_name(c[0], c[1], c[2], c[4]) in cells]
     if not chosen:
-        raise ValueError(f"no such cells {cells}; known: {[cell_name(c[0], c[1], c[2]) for c in FLEET_CELLS]}")
+        raise ValueError(f"no such cells {cells}; known: {[cell_name(c[0], c[1], c[2], c[4]) for c in FLEET_CELLS]}")
     p = FLEET_SIZES[size]
     if duration_s:
         p = FleetSize(p.robots, p.rate_hz, duration_s, p.closed_s, p.clients)
@@ -587,7 +613,9 @@ def bench_fleet(size: str = "default", server_src: str | None = None, busy: int 
 
         for c in results:
             if c["maps"] == 1 and c["apis"] == 1:
-                latency_timeline(Path(out) / f"fleet_{c['mode']}_one_map_busy{busy}.png", c["open_loop"]["timeline"],
+                tag = "_workers" if c.get("workers") else ""
+                latency_timeline(Path(out) / f"fleet_{c['mode']}_one_map{tag}_busy{busy}.png",
+                                 c["open_loop"]["timeline"],
                                  targets={"p50 target": 20.0, "p99 target": 100.0},
                                  title=f"{p.robots} robots x {p.rate_hz:g} Hz into ONE map ({c['mode']}, "
                                        f"{busy} CPU hogs): latency per 2 s")
@@ -602,7 +630,8 @@ def fleet_markdown(res: dict) -> str:
         ol = c["open_loop"]
         lat = ol["latency"]
         name = f"{c['mode']}, {'1 shared map' if c['maps'] == 1 else str(c['maps']) + ' maps'}" + \
-            (f", {c['apis']} API processes" if c["apis"] > 1 else "")
+            (f", {c['apis']} API processes" if c["apis"] > 1 else "") + \
+            (f", {c['workers']} worker mapping ({ol.get('worker_cpu_s')} s CPU)" if c.get("workers") else "")
         cl = c.get("closed_loop")
         closed = f"{cl['per_s']} ({cl['latency']['p50_ms']})" if cl else "-"
         rows.append(f"| {name} | {ol['offered_per_s']:.0f} | {ol['stored']} / {ol['sent']} ({ol['codes']}) | "
@@ -622,7 +651,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", help="fleet: folder for the latency plots")
     ap.add_argument("--duration", type=float, help="fleet: open-loop seconds per cell (default: the size's)")
     ap.add_argument("--cells", help="fleet: only these cells, comma-separated: " +
-                    ", ".join(cell_name(c[0], c[1], c[2]) for c in FLEET_CELLS))
+                    ", ".join(cell_name(c[0], c[1], c[2], c[4]) for c in FLEET_CELLS))
     args = ap.parse_args(argv)
     if args.fleet:
         fres = bench_fleet(args.size, args.server_src, args.busy, Path(args.out) if args.out else None,

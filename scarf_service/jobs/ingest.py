@@ -13,11 +13,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from scarf_service.jobs.queue import Job
+from scarf_service.metrics import UPLOAD_GROUP_SIZE
 from scarf_service.schemas import KeyframeMeta, KeyframeOut
 from scarf_service.storage.base import Staged
 from scarf_service.storage.records import KeyframeRecord
-
-from scarf_service.metrics import UPLOAD_GROUP_SIZE
 
 MAX_GROUP = 256  # uploads committed together at most (the rest wait for the next group)
 

@@ -23,6 +23,7 @@ from collections.abc import Iterator
 from scarf_service.jobs.executor import JobExecutor, Outcome, backoff_delay, wait_until
 from scarf_service.jobs.job import FailureHandler, Job, JobHandler
 from scarf_service.jobs.kinds import DEPTH, JOB_KINDS, MAP, SUBMAP, parse_kinds
+from scarf_service.process import name_os_thread
 
 __all__ = ["EmbeddedQueue", "FailureHandler", "Job", "JobHandler", "JobQueue", "backoff_delay",
            "counted_failures", "instrumented", "parse_kinds"]
@@ -219,7 +220,9 @@ class EmbeddedQueue(JobQueue):
         return wait_until(idle, timeout, JOIN_POLL_S)
 
     def _loop(self) -> None:
-        """A worker thread: it survives anything a job, its bookkeeping or its failure handler raises."""
+        """A worker thread: it survives anything a job, its bookkeeping or its failure handler raises. Its OS name
+        is its Python name (``scarf-worker-N``), so that its CPU shows apart from the API's in ``top -H``."""
+        name_os_thread(threading.current_thread().name)
         while not self._stop.is_set():
             try:
                 self._step()

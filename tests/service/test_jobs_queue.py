@@ -5,9 +5,11 @@ fail once with the error visible in the map status, reconciliation re-enqueues u
 from __future__ import annotations
 
 import json
+import sys
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 
@@ -97,6 +99,9 @@ def test_embedded_queue_orders_map_jobs_and_retries() -> None:
     q = EmbeddedQueue(workers=4, retries=2, backoff_s=0.1)
     try:
         _order_and_retries(q, lambda rec: q.start(rec, rec.on_failure))
+        if sys.platform == "linux":  # the workers carry their names at the OS level (top -H, /proc), apart from the API
+            names = sorted(Path(f"/proc/self/task/{t.native_id}/comm").read_text().strip() for t in q._threads)
+            assert names == [f"scarf-worker-{i}" for i in range(4)]
     finally:
         q.stop()
 
