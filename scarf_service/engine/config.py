@@ -62,6 +62,15 @@ class MapConfig(BaseModel):
     frame_scale_min_gain: float = Field(
         0.15, ge=0, lt=1, description="keep s = 1 unless the solved scales lower the median match residual by "
                                       "at least this fraction (consistent depth needs no correction)")
+    frame_scale_pin_weak_common: bool = Field(
+        True, description="with the mean anchor: where a submap's baselines say less about its common scale than "
+                          "the anchor does (rotation, a few cm of travel), frame opt keeps the mean of its frames' "
+                          "log-scales at the depth's own (it solves relative scales only); else the translation "
+                          "priors pull every scale down wherever the depth has a non-scale error")
+    frame_scale_resolve: bool = Field(
+        True, description="after an accepted depth correction (a field without shift), solve the frame scales again "
+                          "on the corrected depth (the first solve saw each frame's tilt at its matched pixels); "
+                          "kept only where it lowers the median match residual")
     depth_correction: Literal["off", "tilt", "tilt_metric", "tilt_shift", "quadratic", "quadratic_shift"] = Field(
         "tilt_metric", description="after frame opt, a per-frame low-order depth field (engine.depth_correction): "
                                    "'tilt' exp(c + a x + b y), 'quadratic' adds x^2, y^2, xy, '*_shift' adds a depth "

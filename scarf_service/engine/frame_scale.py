@@ -61,6 +61,8 @@ DEFAULT_TRANSLATION_SIGMA = 0.02  # m: uncertainty of a pair's relative translat
 #: nothing trustworthy about the absolute scale (measured: with the 2 cm of feature matches they moved whole
 #: GFM-corrupted submaps by 2-9 %); the absolute scale stays with the feature matches and the anchor.
 DENSE_TRANSLATION_SIGMA = 10.0
+#: log-scale: how tightly ``FrameScaleOptions.pin_weak_common`` holds a component's mean log-scale at 0.
+PINNED_COMMON_SIGMA = 1e-3
 RELATIVE_SIGMA = 0.02  # expected inlier size of the relative residual (fraction of depth): whitens it
 BILINEAR_REL_TOL = 0.05  # neighbouring depths within 5 % of each other are interpolated, else nearest
 
@@ -339,7 +341,12 @@ class FrameScaleOptions:
     priors (None: the residual's own). translation_sigma: uncertainty (m) of each pair's relative translation,
     a per-pair offset eliminated in closed form (residuals with ``translation_offsets`` only; None:
     translations exact): a pair's baseline fixes the absolute scale only as far as it exceeds it.
-    residual: the residual model (``RELATIVE``).
+    residual: the residual model (``RELATIVE``). pin_weak_common: with the "mean" anchor, a component whose
+    baselines say less about its common (mean) log-scale than the anchor does (``baseline_information`` below
+    ``frames / anchor_sigma^2``) gets its mean log-scale held at 0 (``PINNED_COMMON_SIGMA``): there the common
+    mode is decided by the per-pair translation priors, which pull all scales down wherever the depth's
+    non-scale error (a tilt, noise) shows in the pairs' apparent offsets (attenuation toward s = 0), not by
+    the baselines.
     """
 
     huber_k: float = DEFAULT_HUBER_K
@@ -353,6 +360,7 @@ class FrameScaleOptions:
     sigma: float | None = None
     translation_sigma: float | None = DEFAULT_TRANSLATION_SIGMA
     residual: ResidualModel = RELATIVE
+    pin_weak_common: bool = False
 
     def __post_init__(self) -> None:
         for name, val in (("huber_k", self.huber_k), ("prior_sigma", self.prior_sigma),
@@ -379,7 +387,7 @@ class FrameScaleOptions:
         ``frame_scale_anchor``: "mean", "middle" = frame ``n_frames // 2``, or "none")."""
         choice = config.frame_scale_anchor
         anchor: Anchor = "mean" if choice == "mean" else n_frames // 2 if choice == "middle" else None
-        return cls(huber_k=config.huber_k, anchor=anchor)
+        return cls(huber_k=config.huber_k, anchor=anchor, pin_weak_common=config.frame_scale_pin_weak_common)
 
 
 def _norms(r: np.ndarray) -> np.ndarray:
@@ -530,8 +538,22 @@ class _Priors:
         return cost + self.cost(a), g, H
 
 
+def baseline_information(ms: MatchSet, inv_tsig2: np.ndarray | None) -> float:
+    """What the baselines of the pairs in ``ms`` say about the common (mean) log-scale of their frames:
+    ``sum_p |t_i - t_j|^2 / translation_sigma_p^2`` over the pairs present (log-scale^-2: a pair's offset prior
+    is all that ties its baseline to the absolute scale, so the matches of one pair count once). ``inv_tsig2``
+    ``(P,)`` per input pair (m^-2); None: exact translations (infinite)."""
+    if inv_tsig2 is None:
+        return float("inf")
+    if len(ms) == 0:
+        return 0.0
+    pairs, first = np.unique(ms.pair, return_index=True)
+    b2 = np.einsum("km,km->m", ms.dt[:, first], ms.dt[:, first])
+    return float(np.sum(b2 * inv_tsig2[pairs]))
+
+
 def _solve_component(ms: MatchSet, nc: int, anchor_local: int | None, opts: FrameScaleOptions,
-                     inv_tsig2: np.ndarray | None) -> tuple[np.ndarray, int, np.ndarray]:
+                     inv_tsig2: np.ndarray | None, pin_common: bool = False) -> tuple[np.ndarray, int, np.ndarray]:
     """Robust solve of one component of ``nc`` frames (ms indexes frames locally, 0..nc-1; ``anchor_local``:
     the anchored frame's local index) -> (log-scales (nc,), Levenberg-Marquardt iterations, final residuals
     ``(dim, M)``).
@@ -540,13 +562,15 @@ def _solve_component(ms: MatchSet, nc: int, anchor_local: int | None, opts: Fram
     (``robust_scale.compressed_factor``), Huber IRLS weights renewed at each linearization. With
     ``reject_outliers`` the first (Huber) solve runs without translation offsets and only finds the outliers;
     a second solve on the matches it left within ``huber_k`` (the others get weight 0, so gross outliers do
-    not bias the result by their bounded pull) uses the full model.
+    not bias the result by their bounded pull) uses the full model. ``pin_common``: the mean log-scale is
+    held at 0 (sigma ``PINNED_COMMON_SIGMA``) instead of the mean anchor's ``anchor_sigma / sqrt(nc)``.
     """
     info = np.full(nc, 1.0 / opts.prior_sigma**2)
     if anchor_local is not None:
         info[anchor_local] += 1.0 / opts.anchor_sigma**2
     # mean anchor: the mean log-scale of the component ~ N(0, (anchor_sigma / sqrt(nc))^2), a rank-one term
-    priors = _Priors(info, nc / opts.anchor_sigma**2 if opts.anchor == "mean" else 0.0)
+    mean_sigma = PINNED_COMMON_SIGMA * np.sqrt(nc) if pin_common else opts.anchor_sigma
+    priors = _Priors(info, nc / mean_sigma**2 if opts.anchor == "mean" else 0.0)
     inv_sigma = 1.0 / opts.inlier_sigma
     keys = list(range(nc))
 
@@ -591,6 +615,8 @@ class _Solved:
     solved_mask: np.ndarray
     final_norm: np.ndarray
     skipped: list[list[int]] = field(default_factory=list)
+    baseline_info: list[float] = field(default_factory=list)
+    pinned: list[list[int]] = field(default_factory=list)
 
 
 def _solve_components(ms: MatchSet, n: int, components: list[list[int]], opts: FrameScaleOptions,
@@ -618,7 +644,13 @@ def _solve_components(ms: MatchSet, n: int, components: list[list[int]], opts: F
             sub.fi = local[sub.fi]
             sub.fj = local[sub.fj]
         anchor_local = frames.index(int(one_frame)) if one_frame is not None and one_frame in frames else None
-        a, it, r_fin = _solve_component(sub, len(frames), anchor_local, opts, inv_tsig2)
+        info_b = baseline_information(sub, inv_tsig2)
+        pin = bool(opts.pin_weak_common and opts.anchor == "mean" and opts.residual.translation_offsets
+                   and info_b < len(frames) / opts.anchor_sigma**2)
+        out.baseline_info.append(info_b)
+        if pin:
+            out.pinned.append(frames)
+        a, it, r_fin = _solve_component(sub, len(frames), anchor_local, opts, inv_tsig2, pin)
         out.final_norm[sel] = _norms(r_fin)
         out.iterations += it
         out.scales[frames] = np.exp(a)
@@ -694,5 +726,6 @@ def _result(ms: MatchSet, sv: _Solved, components: list[list[int]], counts: np.n
         residual_after=_stats(_norms(r1), _norms(world_residuals(used, a_all)), units),
         components=components, formulation=opts.residual.name,
         diagnostics={"pair_matches": counts.tolist(), "skipped_components": sv.skipped,
-                     "sigma": opts.inlier_sigma, "translation_sigma": opts.translation_sigma},
+                     "sigma": opts.inlier_sigma, "translation_sigma": opts.translation_sigma,
+                     "baseline_information": sv.baseline_info, "common_pinned": sv.pinned},
     )

@@ -232,6 +232,8 @@ def submap_summary(sm: Submap) -> dict:
         "cpu_seconds": {k: round(v, 4) for k, v in (d.get("cpu_seconds") or {}).items()},
         "features": (d.get("matching") or {}).get("features"),
         "depth_correction": _correction_summary(d.get("depth_correction")),
+        "frame_resolve": {k: v for k, v in (d.get("frame_resolve") or {}).items() if k != "reason"} or None,
+        "common_pinned": (d.get("frame_opt") or {}).get("common_pinned"),
     }
 
 
@@ -267,6 +269,32 @@ def apply_depth_correction(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, 
     if not corr.applied:
         return depth, scales
     return corr.apply(depth), scales * np.exp(corr.log_scale)
+
+
+def resolve_frame_scales(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, K: np.ndarray,
+                         sparse: list[PairMatches], dense_pairs: list[tuple[int, int]], options: FrameScaleOptions,
+                         scales: np.ndarray, config: MapConfig, diagnostics: dict, timer: StageTimer | None = None
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """Frame opt again on depth ``(N, h, w)`` metres that a depth correction changed (``valid`` ``(N, h, w)``):
+    the first solve measured every frame's scale at its matched pixels, where the frame's tilt biased it, so
+    on weakly textured frames (matches in one part of the image) the tilts became scale errors that the
+    correction's gauge keeps. ``sparse``: the feature matches; ``dense_pairs``: pairs whose dense
+    correspondences are transferred again with this depth. -> (depth, scales ``(N,)`` with the new solve's
+    factors folded in), unchanged unless the solve lowers the median match residual (``frame_resolve`` in
+    ``diagnostics`` says what happened)."""
+    pm = sparse + dense_pair_matches(batch, depth, valid, config, dense_pairs, timer) if dense_pairs else sparse
+    res = optimize_frame_scales(depth, valid, K, batch.T_world_cam, pm, options)
+    before = float(res.residual_before.get("median", float("nan")))
+    after = float(res.residual_after.get("median", float("nan")))
+    gain = 1.0 - after / before if before > 0 and np.isfinite(after) else 0.0
+    applied = bool(res.optimized.any()) and gain > 0.0
+    diagnostics["frame_resolve"] = {"scales": res.scales.tolist(), "reason": res.reason, "gain": gain,
+                                    "applied": applied,
+                                    "common_pinned": res.diagnostics.get("common_pinned", [])}
+    if not applied:
+        return depth, scales
+    s2 = np.asarray(res.scales, np.float64)
+    return depth * s2[:, None, None].astype(np.float32), scales * s2
 
 
 def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, depth_model: DepthModel | None,
@@ -353,6 +381,8 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
             "gain": gain, "applied": not gated,
             "solved": [bool(x) and not gated for x in res.optimized],
             "frame_matches": _frame_match_counts(pair_matches, n),
+            "common_pinned": res.diagnostics.get("common_pinned", []),
+            "baseline_information": res.diagnostics.get("baseline_information", []),
         }
         depth = depth * scales[:, None, None].astype(np.float32)
         if config.depth_correction != "off":
@@ -360,6 +390,13 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
                 depth, scales = apply_depth_correction(depth, valid_match, K, batch.T_world_cam, scales, config,
                                                        diagnostics, sparse)
                 valid = valid & (depth > 0)
+            dc = diagnostics.get("depth_correction") or {}
+            if (config.frame_scale_resolve and dc.get("applied") and not np.any(dc.get("shift") or [0.0])
+                    and not gated):
+                with timer.stage("frame_resolve"):
+                    dense_pairs = [(p.i, p.j) for p in pair_matches if p.kind == "dense"]
+                    depth, scales = resolve_frame_scales(batch, depth, valid_match & (depth > 0), K, sparse,
+                                                         dense_pairs, options, scales, config, diagnostics, timer)
     conf = np.where(valid, prediction.confidence, 0.0).astype(np.float32)
     with timer.stage("fusion"):
         fused = fuse_frames(depth, valid, conf, batch.images, K, batch.T_world_cam,

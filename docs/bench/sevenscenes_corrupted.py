@@ -1,0 +1,59 @@
+"""The 7-Scenes corrupted-depth rows of the quality benchmark alone (``bench.quality``, Table 1 and Table 2's
+"uploaded GFM-corrupted" row): 7-Scenes redkitchen, 46 frames (stride 7), the Kinect depth corrupted per batch by
+``sim.gfm.simulate_gfm_depth`` (seed 0), GT poses, 252 px, rows direct aggregation and full (optionally the
+ablation rows), at batch 6 and 11, scored as ``bench.quality.evaluate_run`` does (union of submaps, the
+25th-percentile confidence filter, 2 cm voxels, 3 cm; chunk-wise for full at batch 6).
+
+    OMP_NUM_THREADS=1 .venv/bin/python docs/bench/sevenscenes_corrupted.py OUT.json [--batches 6,11] [--rows all]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+from scarf_service.bench.quality import (
+    ABLATION_ROWS,
+    SIZES,
+    _config,
+    corrupt_per_batch,
+    evaluate_run,
+    load_scene,
+    map_frames,
+)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("out", type=Path)
+    p.add_argument("--batches", default="6,11")
+    p.add_argument("--rows", default="direct aggregation,full", help="comma-separated, or 'all'")
+    a = p.parse_args()
+    spec = SIZES["default"]
+    sc = next(s for s in spec.scenes if s.name == "7scenes")
+    rows = list(ABLATION_ROWS) if a.rows == "all" else a.rows.split(",")
+    t0, c0 = time.perf_counter(), time.process_time()
+    scene = load_scene(sc)
+    res: dict = {"scene": sc.source, "frames": len(scene.frames), "rows": {}}
+    with tempfile.TemporaryDirectory(prefix="scarf-7s-") as tmp:
+        k = 0
+        for B in (int(b) for b in a.batches.split(",")):
+            corrupted = corrupt_per_batch(scene.frames, B, 0)
+            for row in rows:
+                k += 1
+                run = map_frames(corrupted, Path(tmp) / f"run{k}", _config(B, spec.resolution, **ABLATION_ROWS[row]),
+                                 name=f"7scenes B{B} {row}")
+                m = evaluate_run(run, scene, chunks=(row == "full" and B == 6))
+                res["rows"][f"B{B} {row}"] = m
+                g = m["global"]
+                print(f"7scenes B={B} {row}: P {100 * g['precision']:.1f} E {100 * g['error']:.2f} cm R "
+                      f"{100 * g['recall']:.1f} ({run.seconds:.0f} s)", flush=True)
+    res["seconds"], res["cpu_seconds"] = time.perf_counter() - t0, time.process_time() - c0
+    a.out.write_text(json.dumps(res, indent=1, default=float) + "\n")
+
+
+if __name__ == "__main__":
+    main()
