@@ -62,11 +62,17 @@ class MapConfig(BaseModel):
     frame_scale_min_gain: float = Field(
         0.15, ge=0, lt=1, description="keep s = 1 unless the solved scales lower the median match residual by "
                                       "at least this fraction (consistent depth needs no correction)")
-    frame_scale_pin_weak_common: bool = Field(
-        True, description="with the mean anchor: where a submap's baselines say less about its common scale than "
-                          "the anchor does (rotation, a few cm of travel), frame opt keeps the mean of its frames' "
-                          "log-scales at the depth's own (it solves relative scales only); else the translation "
-                          "priors pull every scale down wherever the depth has a non-scale error")
+    frame_scale_pin_parallax: float = Field(
+        0.05, ge=0, le=1, description="with the mean anchor: where no feature-match pair of a submap has a baseline of "
+                                      "this fraction of its median match depth (a rotating camera), frame opt keeps "
+                                      "the mean of the frames' log-scales at the depth's own and solves relative "
+                                      "scales only (the baselines cannot fix the absolute scale there, and the "
+                                      "depth's non-scale errors pull every scale down); 0: never")
+    frame_scale_max_common: float | None = Field(
+        0.03, gt=0, le=1, description="with the mean anchor: a frame-opt solution that moves the mean log-scale of "
+                                      "a submap's frames by more than this is solved again with the mean held (the "
+                                      "matches' depth error, e.g. all matches on one object, not the frames' "
+                                      "scale); None: no limit")
     frame_scale_resolve: bool = Field(
         True, description="after an accepted depth correction (a field without shift), solve the frame scales again "
                           "on the corrected depth (the first solve saw each frame's tilt at its matched pixels); "

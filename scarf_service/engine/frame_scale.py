@@ -61,7 +61,7 @@ DEFAULT_TRANSLATION_SIGMA = 0.02  # m: uncertainty of a pair's relative translat
 #: nothing trustworthy about the absolute scale (measured: with the 2 cm of feature matches they moved whole
 #: GFM-corrupted submaps by 2-9 %); the absolute scale stays with the feature matches and the anchor.
 DENSE_TRANSLATION_SIGMA = 10.0
-#: log-scale: how tightly ``FrameScaleOptions.pin_weak_common`` holds a component's mean log-scale at 0.
+#: log-scale: how tightly ``FrameScaleOptions.pin_parallax`` / ``max_common`` hold a component's mean log-scale at 0.
 PINNED_COMMON_SIGMA = 1e-3
 RELATIVE_SIGMA = 0.02  # expected inlier size of the relative residual (fraction of depth): whitens it
 BILINEAR_REL_TOL = 0.05  # neighbouring depths within 5 % of each other are interpolated, else nearest
@@ -341,12 +341,14 @@ class FrameScaleOptions:
     priors (None: the residual's own). translation_sigma: uncertainty (m) of each pair's relative translation,
     a per-pair offset eliminated in closed form (residuals with ``translation_offsets`` only; None:
     translations exact): a pair's baseline fixes the absolute scale only as far as it exceeds it.
-    residual: the residual model (``RELATIVE``). pin_weak_common: with the "mean" anchor, a component whose
-    baselines say less about its common (mean) log-scale than the anchor does (``baseline_information`` below
-    ``frames / anchor_sigma^2``) gets its mean log-scale held at 0 (``PINNED_COMMON_SIGMA``): there the common
-    mode is decided by the per-pair translation priors, which pull all scales down wherever the depth's
-    non-scale error (a tilt, noise) shows in the pairs' apparent offsets (attenuation toward s = 0), not by
-    the baselines.
+    residual: the residual model (``RELATIVE``). With the "mean" anchor, a component's mean log-scale is held
+    at 0 (``PINNED_COMMON_SIGMA``: relative scales only) where its feature-match pairs' largest parallax
+    (``pair_parallax``: baseline / median match depth) is below ``pin_parallax``, or where the free solve moved it
+    by more than ``max_common`` (None: no limit). With parallax of a few %, the depth's non-scale error (a tilt,
+    noise: a few % of the depth) is as large as the baseline in each pair's apparent offset, and the translation
+    priors then pull every scale down (attenuation toward s = 0); a move beyond ``max_common`` of a source whose
+    frames are metric on average (the anchor's premise) is the matched pixels' own depth error (matches on one
+    object), not the frames' scale.
     """
 
     huber_k: float = DEFAULT_HUBER_K
@@ -360,7 +362,8 @@ class FrameScaleOptions:
     sigma: float | None = None
     translation_sigma: float | None = DEFAULT_TRANSLATION_SIGMA
     residual: ResidualModel = RELATIVE
-    pin_weak_common: bool = False
+    pin_parallax: float = 0.0
+    max_common: float | None = None
 
     def __post_init__(self) -> None:
         for name, val in (("huber_k", self.huber_k), ("prior_sigma", self.prior_sigma),
@@ -387,7 +390,8 @@ class FrameScaleOptions:
         ``frame_scale_anchor``: "mean", "middle" = frame ``n_frames // 2``, or "none")."""
         choice = config.frame_scale_anchor
         anchor: Anchor = "mean" if choice == "mean" else n_frames // 2 if choice == "middle" else None
-        return cls(huber_k=config.huber_k, anchor=anchor, pin_weak_common=config.frame_scale_pin_weak_common)
+        return cls(huber_k=config.huber_k, anchor=anchor, pin_parallax=config.frame_scale_pin_parallax,
+                   max_common=config.frame_scale_max_common)
 
 
 def _norms(r: np.ndarray) -> np.ndarray:
@@ -538,18 +542,21 @@ class _Priors:
         return cost + self.cost(a), g, H
 
 
-def baseline_information(ms: MatchSet, inv_tsig2: np.ndarray | None) -> float:
-    """What the baselines of the pairs in ``ms`` say about the common (mean) log-scale of their frames:
-    ``sum_p |t_i - t_j|^2 / translation_sigma_p^2`` over the pairs present (log-scale^-2: a pair's offset prior
-    is all that ties its baseline to the absolute scale, so the matches of one pair count once). ``inv_tsig2``
-    ``(P,)`` per input pair (m^-2); None: exact translations (infinite)."""
-    if inv_tsig2 is None:
-        return float("inf")
-    if len(ms) == 0:
+def pair_parallax(ms: MatchSet, absolute: np.ndarray) -> float:
+    """The largest parallax of the pairs in ``ms`` whose baselines tie the absolute scale (``absolute`` ``(P,)``
+    bool per input pair: feature matches, not dense transfers): ``|t_i - t_j|`` over the pair's median match
+    depth (unitless; 0 without such a pair)."""
+    sel = absolute[ms.pair]
+    if not sel.any():
         return 0.0
-    pairs, first = np.unique(ms.pair, return_index=True)
-    b2 = np.einsum("km,km->m", ms.dt[:, first], ms.dt[:, first])
-    return float(np.sum(b2 * inv_tsig2[pairs]))
+    pair = ms.pair[sel]
+    b = np.sqrt(np.einsum("km,km->m", ms.dt[:, sel], ms.dt[:, sel]))
+    d = 0.5 * (ms.dI[sel] + ms.dJ[sel])
+    order = np.argsort(pair, kind="stable")
+    pair, b, d = pair[order], b[order], d[order]
+    starts = np.flatnonzero(np.r_[True, pair[1:] != pair[:-1]])
+    med = np.array([np.median(x) for x in np.split(d, starts[1:])])  # a loop over the few pairs
+    return float(np.max(b[starts] / np.maximum(med, 1e-9)))
 
 
 def _solve_component(ms: MatchSet, nc: int, anchor_local: int | None, opts: FrameScaleOptions,
@@ -615,12 +622,12 @@ class _Solved:
     solved_mask: np.ndarray
     final_norm: np.ndarray
     skipped: list[list[int]] = field(default_factory=list)
-    baseline_info: list[float] = field(default_factory=list)
-    pinned: list[list[int]] = field(default_factory=list)
+    parallax: list[float] = field(default_factory=list)
+    pinned: list[dict] = field(default_factory=list)
 
 
 def _solve_components(ms: MatchSet, n: int, components: list[list[int]], opts: FrameScaleOptions,
-                      inv_tsig2: np.ndarray | None) -> _Solved:
+                      inv_tsig2: np.ndarray | None, absolute: np.ndarray) -> _Solved:
     """Solve every component of at least ``min_frames`` frames on its own (a loop over the few components,
     vectorized over matches); the others keep s = 1."""
     out = _Solved(np.ones(n), np.zeros(n, bool), 0, np.zeros(len(ms), bool), np.zeros(len(ms)))
@@ -644,13 +651,18 @@ def _solve_components(ms: MatchSet, n: int, components: list[list[int]], opts: F
             sub.fi = local[sub.fi]
             sub.fj = local[sub.fj]
         anchor_local = frames.index(int(one_frame)) if one_frame is not None and one_frame in frames else None
-        info_b = baseline_information(sub, inv_tsig2)
-        pin = bool(opts.pin_weak_common and opts.anchor == "mean" and opts.residual.translation_offsets
-                   and info_b < len(frames) / opts.anchor_sigma**2)
-        out.baseline_info.append(info_b)
-        if pin:
-            out.pinned.append(frames)
+        mean_anchor = opts.anchor == "mean" and opts.residual.translation_offsets
+        parallax = pair_parallax(sub, absolute)
+        out.parallax.append(parallax)
+        pin = bool(mean_anchor and parallax < opts.pin_parallax)
         a, it, r_fin = _solve_component(sub, len(frames), anchor_local, opts, inv_tsig2, pin)
+        move = float(a.mean())
+        if mean_anchor and not pin and opts.max_common is not None and abs(move) > opts.max_common:
+            a, it2, r_fin = _solve_component(sub, len(frames), anchor_local, opts, inv_tsig2, True)
+            it += it2
+            out.pinned.append({"frames": frames, "why": f"common move {move:.4f} beyond {opts.max_common}"})
+        elif pin:
+            out.pinned.append({"frames": frames, "why": f"parallax {parallax:.4f} < {opts.pin_parallax}"})
         out.final_norm[sel] = _norms(r_fin)
         out.iterations += it
         out.scales[frames] = np.exp(a)
@@ -697,7 +709,8 @@ def optimize_frame_scales(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T
     ts = opts.translation_sigma
     inv_tsig2 = None if ts is None else 1.0 / np.array(
         [DENSE_TRANSLATION_SIGMA if p.kind == "dense" else ts for p in pairs] or [ts]) ** 2
-    sv = _solve_components(ms, n, components, opts, inv_tsig2)
+    absolute = np.array([p.kind != "dense" for p in pairs], bool)
+    sv = _solve_components(ms, n, components, opts, inv_tsig2, absolute)
     if not sv.optimized.any():
         return unsolved(f"no connected component with >= {opts.min_frames} frames (components {components}): "
                         "scales kept at 1")
@@ -727,5 +740,5 @@ def _result(ms: MatchSet, sv: _Solved, components: list[list[int]], counts: np.n
         components=components, formulation=opts.residual.name,
         diagnostics={"pair_matches": counts.tolist(), "skipped_components": sv.skipped,
                      "sigma": opts.inlier_sigma, "translation_sigma": opts.translation_sigma,
-                     "baseline_information": sv.baseline_info, "common_pinned": sv.pinned},
+                     "parallax": sv.parallax, "common_pinned": sv.pinned},
     )

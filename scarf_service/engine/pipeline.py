@@ -382,7 +382,7 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
             "solved": [bool(x) and not gated for x in res.optimized],
             "frame_matches": _frame_match_counts(pair_matches, n),
             "common_pinned": res.diagnostics.get("common_pinned", []),
-            "baseline_information": res.diagnostics.get("baseline_information", []),
+            "parallax": res.diagnostics.get("parallax", []),
         }
         depth = depth * scales[:, None, None].astype(np.float32)
         if config.depth_correction != "off":
