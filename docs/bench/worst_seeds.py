@@ -76,7 +76,7 @@ def diagnose(kind: str, seed: int, model: str, row: str = "full", work: Path | N
         state = svc.repo.get_state(TENANT, map_id)
         recs = [state.submaps[s].model_dump() for s in state.submap_order]
         subs = []
-        dist_all = voxel_dist = None
+        voxel_dist = None
         if len(run.points):
             vox = voxel_downsample(run.points, w.voxel)
             voxel_dist = tree.query(vox)[0]
@@ -110,13 +110,14 @@ def diagnose(kind: str, seed: int, model: str, row: str = "full", work: Path | N
                 "dc_reason": dc.get("reason"), "dc_applied": dc.get("applied"),
                 "dc_common": (dc.get("common") or {}).get("reason") if dc else None,
                 "cut": dg.get("confidence_cut_share"), "d_max": dg.get("d_max"),
-                "fused_fraction": dg.get("fused_fraction"), "n_points": int(len(p)),
+                "fused_fraction": dg.get("fused_fraction"), "n_points": len(p),
+                "cpu_seconds": dg.get("cpu_seconds"), "frame_resolve": dg.get("frame_resolve"),
+                "common_pinned": dg.get("common_pinned"),
                 "precision": float(np.mean(dist < THRESHOLD_M)) if len(dist) else None,
                 "error": float(np.mean(dist)) if len(dist) else None, "frames": per_frame})
         out = {"kind": kind, "seed": seed, "model": model, "row": row, "texture": w.texture_strength,
                "precision": float(np.mean(voxel_dist < THRESHOLD_M)) if voxel_dist is not None else None,
                "error": float(np.mean(voxel_dist)) if voxel_dist is not None else None, "submaps": subs}
-        del dist_all
         return out
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -134,6 +135,9 @@ def print_report(res: dict) -> None:
         print(f"- {s['submap']} (anchor {s['anchor']}): S {s['scale']:.4f}, P {_pct(s['precision'])} E "
               f"{_pct(s['error'], 2)} ({s['n_points']} pts); frame opt: {s['frame_opt']} gain {s['gain']}; dc: "
               f"{s['dc_reason']} applied {s['dc_applied']} common {s['dc_common']}; cut {s['cut']} d_max {s['d_max']}")
+        fr = s.get("frame_resolve") or {}
+        print(f"    held common: {s.get('common_pinned')}; resolve: applied {fr.get('applied')} gain {fr.get('gain')}; "
+              f"cpu {s.get('cpu_seconds')}")
         for f in s["frames"]:
             fin, raw = f["final"], f["raw"]
             fs = "-" if fin is None else (f"within3cm {_pct(fin[0])} med {_pct(fin[1], 2)} c {_pct(fin[2], 2)} "

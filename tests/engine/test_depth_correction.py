@@ -322,3 +322,32 @@ def test_batched_transfers_equal_the_per_pair_ones(views: tuple, offset: float) 
         assert len(got) == len(ref.rho), (i, j)
         np.testing.assert_allclose(got, ref.rho, atol=1e-9)
     assert len(tr.layout(pairs, reach=True).q) < len(tr.layout(pairs, reach=False).q)
+
+
+def test_frame_scales_are_solved_again_after_the_correction(wide_views: tuple) -> None:
+    """After an accepted correction the frame scales are solved again on the corrected depth (the first solve
+    saw each frame's tilt at its matched pixels): the record says so, the result is not further from the exact
+    depth than without it, and a rebuild still starts from the uploaded depth."""
+    from scarf_service.engine.matching.sift import SiftMatcher
+    from scarf_service.engine.resize import resize_depth
+
+    images, D, _, T = wide_views
+    d = _noisy(D, _tilted(D, TILT) * np.exp(np.array([0.02, -0.03, 0.01, 0.0, 0.03, -0.02]))[:, None, None],
+               seed=7)
+    frames = [Frame(f"k{i}", 0.5 * i, images[i], K1, T[i], d[i], np.ones_like(d[i])) for i in range(6)]
+    cfg = MapConfig(batch_size=6, processing_resolution=196, keyframe_selection="all", depth_source="uploaded",
+                    depth_correction="tilt")
+    sm = build_submap("s", frames, cfg, UploadedDepth(), SiftMatcher())
+    off = build_submap("s", frames, cfg.model_copy(update={"frame_scale_resolve": False}), UploadedDepth(),
+                       SiftMatcher())
+    s, s_off = submap_summary(sm), submap_summary(off)
+    assert s["depth_correction"]["applied"] and s_off["frame_resolve"] is None
+    fr = s["frame_resolve"]
+    assert fr is not None and len(fr["scales"]) == 6 and isinstance(fr["applied"], bool)
+    size = sm.depth.shape[1:][::-1]
+    gt = np.stack([resize_depth(x, size) for x in D])
+    assert _log_error(sm.depth, gt).mean() <= 1.05 * _log_error(off.depth, gt).mean()
+    pred = stored_prediction(sm)
+    raw = np.stack([resize_depth(x, size) for x in d])
+    ok = (pred.depth > 0) & (raw > 0)
+    assert np.median(np.abs(np.log(pred.depth[ok] / raw[ok]))) < 2e-3

@@ -297,3 +297,62 @@ def test_translation_offsets_leave_well_supported_scales_alone(orbit: SyntheticS
         res = optimize_frame_scales(depth, depth > 0, orbit.K, orbit.T_world_cam, orbit.pairs,
                                     FrameScaleOptions(translation_sigma=ts))
         assert np.max(np.abs(res.scales * (1 + e) - 1)) < 0.005, ts
+
+
+def _tilt_field(sm: SyntheticSubmap, seed: int, size: float = 0.03) -> np.ndarray:
+    """A per-frame planar tilt exp(a x + b y) ``(N, H, W)`` (a, b ~ N(0, size^2), x, y in [-1, 1])."""
+    ab = np.random.default_rng(seed).normal(0.0, size, (len(sm.depth), 2))
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    x, y = (u - (W - 1) / 2) / (W / 2), (v - (H - 1) / 2) / (H / 2)
+    return np.exp(ab[:, 0, None, None] * x + ab[:, 1, None, None] * y)
+
+
+def test_short_parallax_holds_the_common_scale_at_the_depths_mean() -> None:
+    """1 cm steps at 2-4 m (parallax < 2 %): with a tilt in every frame, the translation priors pull the common
+    scale down (attenuation); with ``pin_parallax`` the mean log-scale stays the depth's own and the relative
+    scales still come from the matches."""
+    sm = synthetic_submap(6, W, H, trajectory="line", baseline=0.01, matches_per_pair=150, seed=1)
+    free_bias, held_bias = [], []
+    for seed in range(4):
+        e = np.random.default_rng(200 + seed).normal(0.0, 0.03, 6)
+        depth = (sm.depth * (1 + e)[:, None, None] * _tilt_field(sm, seed)).astype(np.float32)
+        args = (depth, depth > 0, sm.K, sm.T_world_cam, sm.pairs)
+        free = optimize_frame_scales(*args, FrameScaleOptions(anchor="mean"))
+        held = optimize_frame_scales(*args, FrameScaleOptions(anchor="mean", pin_parallax=0.05))
+        assert held.diagnostics["common_pinned"] and held.diagnostics["parallax"][0] < 0.05
+        assert not free.diagnostics["common_pinned"]
+        assert np.mean(np.log(held.scales)) == pytest.approx(0.0, abs=2e-3)
+        free_bias.append(np.mean(np.log(free.scales)))
+        held_bias.append(np.mean(np.log(held.scales)))
+        # relative scales: as good as without the hold
+        rel = np.log(held.scales * (1 + e))
+        assert np.max(np.abs(rel - rel.mean())) < 0.02
+    assert np.mean(free_bias) < -0.003  # the attenuation the hold removes
+    assert abs(np.mean(held_bias)) < 0.002
+
+
+def test_wide_parallax_keeps_the_baselines_scale(orbit: SyntheticSubmap) -> None:
+    """An orbit's baselines fix the absolute scale: ``pin_parallax`` does not hold it, the solution is the same."""
+    e = scale_errors(31)
+    depth = perturbed(orbit, e)
+    args = (depth, depth > 0, orbit.K, orbit.T_world_cam, orbit.pairs)
+    a = optimize_frame_scales(*args, FrameScaleOptions(anchor="mean"))
+    b = optimize_frame_scales(*args, FrameScaleOptions(anchor="mean", pin_parallax=0.05, max_common=0.1))
+    assert b.diagnostics["parallax"][0] > 0.05 and not b.diagnostics["common_pinned"]
+    np.testing.assert_allclose(a.scales, b.scales, rtol=1e-9)
+
+
+def test_a_common_move_beyond_max_common_is_held(orbit: SyntheticSubmap) -> None:
+    """A depth source 6 % too far in every frame: the baselines say so, but a move of the submap's common scale
+    beyond ``max_common`` is taken for the matched pixels' own error and held (the premise of the mean anchor:
+    the source is metric on average); relative scales are still solved."""
+    e = np.full(6, 0.06) + scale_errors(32) * 0.1
+    depth = perturbed(orbit, e)
+    args = (depth, depth > 0, orbit.K, orbit.T_world_cam, orbit.pairs)
+    free = optimize_frame_scales(*args, FrameScaleOptions(anchor="mean"))
+    held = optimize_frame_scales(*args, FrameScaleOptions(anchor="mean", max_common=0.03))
+    assert np.mean(np.log(free.scales)) < -0.03  # the baselines found the common error
+    assert np.mean(np.log(held.scales)) == pytest.approx(0.0, abs=2e-3)
+    assert "common move" in held.diagnostics["common_pinned"][0]["why"]
+    rel = np.log(held.scales * (1 + e))
+    assert np.max(np.abs(rel - rel.mean())) < 0.005
