@@ -58,18 +58,32 @@ MAIN_ROWS = ("direct aggregation", "full")
 DC_ROW = "full, depth correction "
 """Rows ``dc=MODE`` (``dc=off``, ``dc=tilt``, ...): the full pipeline with ``depth_correction`` set to MODE whatever the
 default, run on every seed like the main rows (before/after of ``engine.depth_correction`` on the same code)."""
+SET_ROW = "full, set "
+"""Rows ``set:KEY=VALUE+KEY=VALUE`` (e.g. ``set:frame_scale_resolve=false``): the full pipeline with those ``MapConfig``
+fields (values read as JSON, else as strings), on every seed like the main rows (an ablation of one switch)."""
 
 
 def row_switches(row: str) -> dict:
     """The ``MapConfig`` switches of a row name (``ABLATION_ROWS`` or a depth-correction row)."""
     if row.startswith(DC_ROW):
         return {"depth_correction": row[len(DC_ROW):]}
+    if row.startswith(SET_ROW):
+        out: dict = {}
+        for item in row[len(SET_ROW):].split("+"):
+            key, _, value = item.partition("=")
+            try:
+                out[key] = json.loads(value)
+            except json.JSONDecodeError:
+                out[key] = value
+        return out
     return ABLATION_ROWS[row]
 
 
 def _row_name(alias: str) -> str:
     if alias.startswith("dc="):
         return DC_ROW + alias[3:]
+    if alias.startswith("set:"):
+        return SET_ROW + alias[4:]
     return ROW_ALIASES[alias]
 ABLATION_ONLY = ("w/o frame opt", "w/o submap opt", "w/o fusion")
 
@@ -431,7 +445,7 @@ def bench_generalization(size: str = "default", out: Path | None = None, *, seed
             chosen = tuple(dict.fromkeys(_row_name(r.strip()) for r in rows))
         except KeyError as e:
             raise ValueError(f"unknown row {e.args[0]!r}; expected some of {sorted(ROW_ALIASES)}") from None
-        main = tuple(r for r in chosen if r in MAIN_ROWS or r.startswith(DC_ROW))
+        main = tuple(r for r in chosen if r in MAIN_ROWS or r.startswith((DC_ROW, SET_ROW)))
         abl = tuple(r for r in chosen if r not in main)
         if not main:  # only ablation rows asked for: run them on every seed
             main, abl, n_abl = abl, (), 0
