@@ -31,10 +31,13 @@ def main() -> None:
     p.add_argument("out", type=Path)
     p.add_argument("--batches", default="6,11")
     p.add_argument("--rows", default="direct aggregation,full", help="comma-separated, or 'all'")
+    p.add_argument("--extra", default="{}", help="JSON: MapConfig fields added to every row")
+    p.add_argument("--repeat", type=int, default=1, help="map every row this many times (rerun noise)")
     a = p.parse_args()
     spec = SIZES["default"]
     sc = next(s for s in spec.scenes if s.name == "7scenes")
     rows = list(ABLATION_ROWS) if a.rows == "all" else a.rows.split(",")
+    extra = json.loads(a.extra)
     t0, c0 = time.perf_counter(), time.process_time()
     scene = load_scene(sc)
     res: dict = {"scene": sc.source, "frames": len(scene.frames), "rows": {}}
@@ -43,14 +46,19 @@ def main() -> None:
         for B in (int(b) for b in a.batches.split(",")):
             corrupted = corrupt_per_batch(scene.frames, B, 0)
             for row in rows:
-                k += 1
-                run = map_frames(corrupted, Path(tmp) / f"run{k}", _config(B, spec.resolution, **ABLATION_ROWS[row]),
-                                 name=f"7scenes B{B} {row}")
-                m = evaluate_run(run, scene, chunks=(row == "full" and B == 6))
-                res["rows"][f"B{B} {row}"] = m
-                g = m["global"]
-                print(f"7scenes B={B} {row}: P {100 * g['precision']:.1f} E {100 * g['error']:.2f} cm R "
-                      f"{100 * g['recall']:.1f} ({run.seconds:.0f} s)", flush=True)
+                for rep in range(a.repeat):
+                    k += 1
+                    run = map_frames(corrupted, Path(tmp) / f"run{k}",
+                                     _config(B, spec.resolution, **{**ABLATION_ROWS[row], **extra}),
+                                     name=f"7scenes B{B} {row}")
+                    m = evaluate_run(run, scene, chunks=(row == "full" and B == 6))
+                    m["common_held"] = [(s.get("diagnostics") or {}).get("common_pinned") for s in run.submaps]
+                    m["frame_resolve"] = [((s.get("diagnostics") or {}).get("frame_resolve") or {}).get("applied")
+                                          for s in run.submaps]
+                    res["rows"][f"B{B} {row}" + (f" #{rep}" if rep else "")] = m
+                    g = m["global"]
+                    print(f"7scenes B={B} {row}: P {100 * g['precision']:.1f} E {100 * g['error']:.2f} cm R "
+                          f"{100 * g['recall']:.1f} ({run.seconds:.0f} s)", flush=True)
     res["seconds"], res["cpu_seconds"] = time.perf_counter() - t0, time.process_time() - c0
     a.out.write_text(json.dumps(res, indent=1, default=float) + "\n")
 
