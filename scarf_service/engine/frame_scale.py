@@ -61,6 +61,8 @@ DEFAULT_TRANSLATION_SIGMA = 0.02  # m: uncertainty of a pair's relative translat
 #: nothing trustworthy about the absolute scale (measured: with the 2 cm of feature matches they moved whole
 #: GFM-corrupted submaps by 2-9 %); the absolute scale stays with the feature matches and the anchor.
 DENSE_TRANSLATION_SIGMA = 10.0
+#: log-scale: how tightly ``FrameScaleOptions.pin_parallax`` / ``max_common`` hold a component's mean log-scale at 0.
+PINNED_COMMON_SIGMA = 1e-3
 RELATIVE_SIGMA = 0.02  # expected inlier size of the relative residual (fraction of depth): whitens it
 BILINEAR_REL_TOL = 0.05  # neighbouring depths within 5 % of each other are interpolated, else nearest
 
@@ -339,7 +341,14 @@ class FrameScaleOptions:
     priors (None: the residual's own). translation_sigma: uncertainty (m) of each pair's relative translation,
     a per-pair offset eliminated in closed form (residuals with ``translation_offsets`` only; None:
     translations exact): a pair's baseline fixes the absolute scale only as far as it exceeds it.
-    residual: the residual model (``RELATIVE``).
+    residual: the residual model (``RELATIVE``). With the "mean" anchor, a component's mean log-scale is held
+    at 0 (``PINNED_COMMON_SIGMA``: relative scales only) where its feature-match pairs' largest parallax
+    (``pair_parallax``: baseline / median match depth) is below ``pin_parallax``, or where the free solve moved it
+    by more than ``max_common`` (None: no limit). With parallax of a few %, the depth's non-scale error (a tilt,
+    noise: a few % of the depth) is as large as the baseline in each pair's apparent offset, and the translation
+    priors then pull every scale down (attenuation toward s = 0); a move beyond ``max_common`` of a source whose
+    frames are metric on average (the anchor's premise) is the matched pixels' own depth error (matches on one
+    object), not the frames' scale.
     """
 
     huber_k: float = DEFAULT_HUBER_K
@@ -353,6 +362,8 @@ class FrameScaleOptions:
     sigma: float | None = None
     translation_sigma: float | None = DEFAULT_TRANSLATION_SIGMA
     residual: ResidualModel = RELATIVE
+    pin_parallax: float = 0.0
+    max_common: float | None = None
 
     def __post_init__(self) -> None:
         for name, val in (("huber_k", self.huber_k), ("prior_sigma", self.prior_sigma),
@@ -379,7 +390,8 @@ class FrameScaleOptions:
         ``frame_scale_anchor``: "mean", "middle" = frame ``n_frames // 2``, or "none")."""
         choice = config.frame_scale_anchor
         anchor: Anchor = "mean" if choice == "mean" else n_frames // 2 if choice == "middle" else None
-        return cls(huber_k=config.huber_k, anchor=anchor)
+        return cls(huber_k=config.huber_k, anchor=anchor, pin_parallax=config.frame_scale_pin_parallax,
+                   max_common=config.frame_scale_max_common)
 
 
 def _norms(r: np.ndarray) -> np.ndarray:
@@ -530,8 +542,25 @@ class _Priors:
         return cost + self.cost(a), g, H
 
 
+def pair_parallax(ms: MatchSet, absolute: np.ndarray) -> float:
+    """The largest parallax of the pairs in ``ms`` whose baselines tie the absolute scale (``absolute`` ``(P,)``
+    bool per input pair: feature matches, not dense transfers): ``|t_i - t_j|`` over the pair's median match
+    depth (unitless; 0 without such a pair)."""
+    sel = absolute[ms.pair]
+    if not sel.any():
+        return 0.0
+    pair = ms.pair[sel]
+    b = np.sqrt(np.einsum("km,km->m", ms.dt[:, sel], ms.dt[:, sel]))
+    d = 0.5 * (ms.dI[sel] + ms.dJ[sel])
+    order = np.argsort(pair, kind="stable")
+    pair, b, d = pair[order], b[order], d[order]
+    starts = np.flatnonzero(np.r_[True, pair[1:] != pair[:-1]])
+    med = np.array([np.median(x) for x in np.split(d, starts[1:])])  # a loop over the few pairs
+    return float(np.max(b[starts] / np.maximum(med, 1e-9)))
+
+
 def _solve_component(ms: MatchSet, nc: int, anchor_local: int | None, opts: FrameScaleOptions,
-                     inv_tsig2: np.ndarray | None) -> tuple[np.ndarray, int, np.ndarray]:
+                     inv_tsig2: np.ndarray | None, pin_common: bool = False) -> tuple[np.ndarray, int, np.ndarray]:
     """Robust solve of one component of ``nc`` frames (ms indexes frames locally, 0..nc-1; ``anchor_local``:
     the anchored frame's local index) -> (log-scales (nc,), Levenberg-Marquardt iterations, final residuals
     ``(dim, M)``).
@@ -540,13 +569,15 @@ def _solve_component(ms: MatchSet, nc: int, anchor_local: int | None, opts: Fram
     (``robust_scale.compressed_factor``), Huber IRLS weights renewed at each linearization. With
     ``reject_outliers`` the first (Huber) solve runs without translation offsets and only finds the outliers;
     a second solve on the matches it left within ``huber_k`` (the others get weight 0, so gross outliers do
-    not bias the result by their bounded pull) uses the full model.
+    not bias the result by their bounded pull) uses the full model. ``pin_common``: the mean log-scale is
+    held at 0 (sigma ``PINNED_COMMON_SIGMA``) instead of the mean anchor's ``anchor_sigma / sqrt(nc)``.
     """
     info = np.full(nc, 1.0 / opts.prior_sigma**2)
     if anchor_local is not None:
         info[anchor_local] += 1.0 / opts.anchor_sigma**2
     # mean anchor: the mean log-scale of the component ~ N(0, (anchor_sigma / sqrt(nc))^2), a rank-one term
-    priors = _Priors(info, nc / opts.anchor_sigma**2 if opts.anchor == "mean" else 0.0)
+    mean_sigma = PINNED_COMMON_SIGMA * np.sqrt(nc) if pin_common else opts.anchor_sigma
+    priors = _Priors(info, nc / mean_sigma**2 if opts.anchor == "mean" else 0.0)
     inv_sigma = 1.0 / opts.inlier_sigma
     keys = list(range(nc))
 
@@ -591,10 +622,12 @@ class _Solved:
     solved_mask: np.ndarray
     final_norm: np.ndarray
     skipped: list[list[int]] = field(default_factory=list)
+    parallax: list[float] = field(default_factory=list)
+    pinned: list[dict] = field(default_factory=list)
 
 
 def _solve_components(ms: MatchSet, n: int, components: list[list[int]], opts: FrameScaleOptions,
-                      inv_tsig2: np.ndarray | None) -> _Solved:
+                      inv_tsig2: np.ndarray | None, absolute: np.ndarray) -> _Solved:
     """Solve every component of at least ``min_frames`` frames on its own (a loop over the few components,
     vectorized over matches); the others keep s = 1."""
     out = _Solved(np.ones(n), np.zeros(n, bool), 0, np.zeros(len(ms), bool), np.zeros(len(ms)))
@@ -618,7 +651,18 @@ def _solve_components(ms: MatchSet, n: int, components: list[list[int]], opts: F
             sub.fi = local[sub.fi]
             sub.fj = local[sub.fj]
         anchor_local = frames.index(int(one_frame)) if one_frame is not None and one_frame in frames else None
-        a, it, r_fin = _solve_component(sub, len(frames), anchor_local, opts, inv_tsig2)
+        mean_anchor = opts.anchor == "mean" and opts.residual.translation_offsets
+        parallax = pair_parallax(sub, absolute)
+        out.parallax.append(parallax)
+        pin = bool(mean_anchor and parallax < opts.pin_parallax)
+        a, it, r_fin = _solve_component(sub, len(frames), anchor_local, opts, inv_tsig2, pin)
+        move = float(a.mean())
+        if mean_anchor and not pin and opts.max_common is not None and abs(move) > opts.max_common:
+            a, it2, r_fin = _solve_component(sub, len(frames), anchor_local, opts, inv_tsig2, True)
+            it += it2
+            out.pinned.append({"frames": frames, "why": f"common move {move:.4f} beyond {opts.max_common}"})
+        elif pin:
+            out.pinned.append({"frames": frames, "why": f"parallax {parallax:.4f} < {opts.pin_parallax}"})
         out.final_norm[sel] = _norms(r_fin)
         out.iterations += it
         out.scales[frames] = np.exp(a)
@@ -665,7 +709,8 @@ def optimize_frame_scales(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T
     ts = opts.translation_sigma
     inv_tsig2 = None if ts is None else 1.0 / np.array(
         [DENSE_TRANSLATION_SIGMA if p.kind == "dense" else ts for p in pairs] or [ts]) ** 2
-    sv = _solve_components(ms, n, components, opts, inv_tsig2)
+    absolute = np.array([p.kind != "dense" for p in pairs], bool)
+    sv = _solve_components(ms, n, components, opts, inv_tsig2, absolute)
     if not sv.optimized.any():
         return unsolved(f"no connected component with >= {opts.min_frames} frames (components {components}): "
                         "scales kept at 1")
@@ -694,5 +739,6 @@ def _result(ms: MatchSet, sv: _Solved, components: list[list[int]], counts: np.n
         residual_after=_stats(_norms(r1), _norms(world_residuals(used, a_all)), units),
         components=components, formulation=opts.residual.name,
         diagnostics={"pair_matches": counts.tolist(), "skipped_components": sv.skipped,
-                     "sigma": opts.inlier_sigma, "translation_sigma": opts.translation_sigma},
+                     "sigma": opts.inlier_sigma, "translation_sigma": opts.translation_sigma,
+                     "parallax": sv.parallax, "common_pinned": sv.pinned},
     )
