@@ -69,10 +69,12 @@ class MapConfig(BaseModel):
                                       "scales only (the baselines cannot fix the absolute scale there, and the "
                                       "depth's non-scale errors pull every scale down); 0: never")
     frame_scale_max_common: float | None = Field(
-        0.03, gt=0, le=1, description="with the mean anchor: a frame-opt solution that moves the mean log-scale of "
+        None, gt=0, le=1, description="with the mean anchor: a frame-opt solution that moves the mean log-scale of "
                                       "a submap's frames by more than this is solved again with the mean held (the "
                                       "matches' depth error, e.g. all matches on one object, not the frames' "
-                                      "scale); None: no limit")
+                                      "scale); None (the default): no limit. Off by default: a depth source whose "
+                                      "scale is off for a whole batch is then never corrected (measured: gfm_tilt "
+                                      "x 1.08 in the room, 84 % precision without the limit, 39 % with 0.03)")
     frame_scale_resolve: bool = Field(
         True, description="after an accepted depth correction (a field without shift), solve the frame scales again "
                           "on the corrected depth (the first solve saw each frame's tilt at its matched pixels); "
