@@ -60,16 +60,25 @@ DC_ROW = "full, depth correction "
 default, run on every seed like the main rows (before/after of ``engine.depth_correction`` on the same code)."""
 
 
+DN_ROW = "full, denoise "
+"""Rows ``dn=on`` / ``dn=off``: the full pipeline with ``denoise`` on or off whatever the default (``engine.denoise``),
+run on every seed like the main rows."""
+
+
 def row_switches(row: str) -> dict:
-    """The ``MapConfig`` switches of a row name (``ABLATION_ROWS`` or a depth-correction row)."""
+    """The ``MapConfig`` switches of a row name (``ABLATION_ROWS``, a depth-correction or a denoise row)."""
     if row.startswith(DC_ROW):
         return {"depth_correction": row[len(DC_ROW):]}
+    if row.startswith(DN_ROW):
+        return {"denoise": row[len(DN_ROW):] == "on"}
     return ABLATION_ROWS[row]
 
 
 def _row_name(alias: str) -> str:
     if alias.startswith("dc="):
         return DC_ROW + alias[3:]
+    if alias in ("dn=on", "dn=off"):
+        return DN_ROW + alias[3:]
     return ROW_ALIASES[alias]
 ABLATION_ONLY = ("w/o frame opt", "w/o submap opt", "w/o fusion")
 
@@ -431,7 +440,7 @@ def bench_generalization(size: str = "default", out: Path | None = None, *, seed
             chosen = tuple(dict.fromkeys(_row_name(r.strip()) for r in rows))
         except KeyError as e:
             raise ValueError(f"unknown row {e.args[0]!r}; expected some of {sorted(ROW_ALIASES)}") from None
-        main = tuple(r for r in chosen if r in MAIN_ROWS or r.startswith(DC_ROW))
+        main = tuple(r for r in chosen if r in MAIN_ROWS or r.startswith((DC_ROW, DN_ROW)))
         abl = tuple(r for r in chosen if r not in main)
         if not main:  # only ablation rows asked for: run them on every seed
             main, abl, n_abl = abl, (), 0

@@ -37,6 +37,14 @@ class MapConfig(BaseModel):
     speckle_filter: bool = Field(
         True, description="drop isolated depth values (a pixel that none of its neighbours agrees with within 5 %): "
                           "scattered gross errors that the confidence may not flag")
+    denoise: bool = Field(
+        True, description="measure each frame's per-pixel depth noise (second differences of inverse depth) and where "
+                          "it is at least denoise_min_noise replace the depth by edge-preserving local plane fits in "
+                          "inverse depth, dropping pixels far off them (engine.denoise): i.i.d. noise and unflagged "
+                          "gross errors of a depth source; smooth depth is left as it is")
+    denoise_min_noise: float = Field(
+        0.003, gt=0, le=1, description="relative per-pixel noise from which a frame is denoised (0.3 %)")
+    denoise_radius: int = Field(2, ge=1, le=8, description="half size of the plane-fit windows of denoise (pixels)")
     scene_range_factor: float = Field(
         3.0, ge=0, le=100, description="where the range filter would remove most of a batch's depth (an open scene), "
                                        "scale estimation uses depth up to this multiple of the batch's median "

@@ -13,6 +13,7 @@ import numpy as np
 
 from scarf_service.engine.config import MapConfig
 from scarf_service.engine.consistency import dense_correspondences
+from scarf_service.engine.denoise import denoise_depth
 from scarf_service.engine.depth.base import DepthModel, DepthPrediction
 from scarf_service.engine.depth_correction import DepthCorrection, fit_depth_correction
 from scarf_service.engine.features import FeatureCache, frame_features
@@ -231,6 +232,7 @@ def submap_summary(sm: Submap) -> dict:
         "fused_fraction": (d.get("fusion") or {}).get("fused_fraction"),
         "cpu_seconds": {k: round(v, 4) for k, v in (d.get("cpu_seconds") or {}).items()},
         "features": (d.get("matching") or {}).get("features"),
+        "denoise": d.get("denoise"),
         "depth_correction": _correction_summary(d.get("depth_correction")),
     }
 
@@ -303,6 +305,15 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
         valid = valid_match if d_max is None or d_match == d_max else valid_match & (depth <= d_max)
     diagnostics: dict = {"depth": prediction.diagnostics, "d_max": d_max, "d_max_scale": d_match,
                          "filter": filter_report}
+    if config.denoise:
+        # before matching and frame opt: the transfers and fusion both see the smoothed depth
+        with timer.stage("denoise"):
+            dn = denoise_depth(depth, valid_match, radius=config.denoise_radius, min_noise=config.denoise_min_noise)
+        diagnostics["denoise"] = dn.summary()
+        if dn.applied.any():
+            depth = dn.depth
+            valid_match = dn.valid
+            valid = valid & dn.valid
     n = len(frames)
     scales = np.ones(n)
     if config.frame_scale_opt and (matcher is not None or config.dense_correspondences):
