@@ -1,6 +1,7 @@
 """The denoise stage (``engine.denoise``) on real sensor depth: 7-Scenes redkitchen (``?stride=7``, the first
 FRAMES frames, Kinect depth uploaded, ground-truth poses) mapped through the service (``bench.quality.map_frames``,
-batches of 6, every frame a keyframe) with ``denoise`` on and off, at 252 and 504 px. Scored like
+batches of 6, every frame a keyframe) with ``denoise`` off, on (default gate 0.3 %) and forced on (gate 0.1 %,
+below the Kinect's own 0.2-0.3 %), at 252 and 504 px. Scored like
 ``bench.mvs_bench.pipeline_quality`` against the back-projected Kinect depth itself (3 cm, 2 cm voxels; the
 reference carries the sensor's own noise, so smoothing can only look worse against it, not better). Also prints
 what the stage measured per submap.
@@ -38,11 +39,11 @@ def main() -> None:
     G, _ = backproject_frames(D, frames[0].camera.K, T, stride=4)
     G = voxel_downsample(G, VOXEL_INDOOR)
     for res in (252, 504):
-        for dn in (False, True):
+        for dn, gate in ((False, 0.003), (True, 0.003), (True, 0.001)):  # off, default, forced below Kinect noise
             with tempfile.TemporaryDirectory(prefix="noise7s-", dir="/dev/shm") as tmp:
                 run = map_frames(frames, Path(tmp), {"batch_size": 6, "keyframe_selection": "all",
                                                      "processing_resolution": res, "depth_source": "uploaded",
-                                                     "denoise": dn}, name="7scenes")
+                                                     "denoise": dn, "denoise_min_noise": gate}, name="7scenes")
                 records, _, _ = _service_outputs(Path(tmp), False)
             m = recon_metrics(run.points, G, threshold=0.03, confidence=None, voxel=VOXEL_INDOOR, gt_voxel=None)
             dns = [(r.get("diagnostics") or {}).get("denoise") or {} for r in records]
@@ -50,7 +51,7 @@ def main() -> None:
             applied = sum(sum(d.get("applied") or []) for d in dns)
             dropped = np.mean([x for d in dns for x in (d.get("dropped") or [0.0])])
             cpu = [((r.get("diagnostics") or {}).get("cpu_seconds") or {}).get("denoise", 0.0) for r in records]
-            print(f"7scenes {len(frames)} frames {res} px denoise {'on' if dn else 'off'}: P {100 * m.precision:.1f} "
+            print(f"7scenes {len(frames)} frames {res} px denoise {f'on (gate {100 * gate:.1f} %)' if dn else 'off'}: P {100 * m.precision:.1f} "
                   f"E {100 * m.error:.2f} cm R {100 * m.recall:.1f} | noise median {100 * np.median(noise):.3f} % "
                   f"max {100 * np.max(noise):.3f} %, frames denoised {applied} of {len(noise)}, dropped "
                   f"{100 * dropped:.3f} %, denoise CPU {1000 * np.mean(cpu):.1f} ms/submap", flush=True)

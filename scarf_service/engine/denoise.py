@@ -176,15 +176,19 @@ def _gross_errors(f: _Fits, q: np.ndarray, m: np.ndarray, radius: int, limit: fl
     shifted windows (smooth: roughness without the pixel at most ``limit``) is off by more than ``tol``
     (relative): gross errors. A pixel without a smooth window is not judged."""
     h, w = q.shape
-    p = np.flatnonzero(m)
-    pv, pu = np.divmod(p, w)
     with np.errstate(divide="ignore", invalid="ignore"):  # the centred window, on whole arrays (no gather)
         r = q - f.a
         g = np.where(f.inv[0] < 1.0 - 1e-6, 1.0 / (1.0 - f.inv[0]), np.inf)
         pred0 = q - r * g
         rough0 = np.sqrt(np.maximum(f.rss - r * r * g, 0.0) / np.maximum(f.S0 - 4.0, 1.0)) / pred0
-    rough0 = np.where(np.isfinite(f.rough) & np.isfinite(rough0) & (pred0 > 0), rough0, np.inf)
-    best_pred, best = pred0.reshape(-1)[p], rough0.reshape(-1)[p]
+        smooth0 = (rough0 <= limit) & np.isfinite(f.rough) & (pred0 > 0)
+        out = m & smooth0 & (np.abs(q / pred0 - 1.0) > tol)
+    p = np.flatnonzero(m & ~smooth0)  # the shifted windows only for the pixels whose centred one is not smooth
+    if len(p) == 0:
+        return out
+    pv, pu = np.divmod(p, w)
+    best = np.full(len(p), np.inf, np.float32)
+    best_pred = np.full(len(p), np.nan, np.float32)
     for dv, du in SHIFTS:  # the pixel lies (-du r, -dv r) from the shifted centre
         cv_, cu_ = pv + dv * radius, pu + du * radius
         inside = (cv_ >= 0) & (cv_ < h) & (cu_ >= 0) & (cu_ < w)
@@ -195,19 +199,18 @@ def _gross_errors(f: _Fits, q: np.ndarray, m: np.ndarray, radius: int, limit: fl
         take = rough < best[sel]
         best[sel] = np.where(take, rough, best[sel])
         best_pred[sel] = np.where(take, pred, best_pred[sel])
-    judged = best <= limit
-    out = np.zeros(h * w, bool)
     with np.errstate(divide="ignore", invalid="ignore"):
-        out[p] = judged & (np.abs(q.reshape(-1)[p] / best_pred - 1.0) > tol)
-    return out.reshape(h, w)
+        out.reshape(-1)[p] = (best <= limit) & (np.abs(q.reshape(-1)[p] / best_pred - 1.0) > tol)
+    return out
 
 
-def _choose(f: _Fits, radius: int, limit: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per pixel the fitted inverse depth ``(h, w)`` of its centred window when that is smooth (roughness at most
-    ``limit``), else of the smoothest shifted window that is; -> (value, has_fit) with NaN / False where none is."""
+def _choose(f: _Fits, m: np.ndarray, radius: int, limit: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel of ``m`` ``(h, w)`` the fitted inverse depth ``(h, w)`` of its centred window when that is smooth
+    (roughness at most ``limit``), else of the smoothest shifted window that is; -> (value, has_fit) with NaN /
+    False where none is (and off ``m``)."""
     h, w = f.a.shape
     val = np.where(f.rough <= limit, f.a, np.nan)
-    todo = np.flatnonzero(~(f.rough <= limit))
+    todo = np.flatnonzero(m & ~(f.rough <= limit))
     if len(todo) == 0:
         return val, np.ones((h, w), bool)
     pv, pu = np.divmod(todo, w)
@@ -228,30 +231,36 @@ def _choose(f: _Fits, radius: int, limit: float) -> tuple[np.ndarray, np.ndarray
     return val, np.isfinite(val)
 
 
+NOISE_SAMPLES = 12000
+"""``pixel_noise`` samples the triples centred on a grid of about this many pixels per frame (every 2nd row and
+column at 252 px, every 4th at 504 px; a standard error of the median of ~1 %)."""
+
+
 def pixel_noise(depth: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """Per-frame relative per-pixel noise ``(N,)`` of depth ``(N, h, w)`` (m) where ``valid`` ``(N, h, w)``: from the
     second differences of inverse depth along rows and columns (zero on a plane), ``1.4826 median(|d2 / q|) /
-    sqrt(6)`` over every valid triple (robust to depth edges and gross errors, a minority of the triples); NaN for
-    a frame without one."""
+    sqrt(6)`` over the valid triples centred on a grid of ``NOISE_SAMPLES`` pixels (robust to depth edges and gross errors, a
+    minority of the triples); NaN for a frame without one. For i.i.d. noise of relative std sigma it returns sigma."""
     d = np.asarray(depth, np.float32)
     m = np.asarray(valid, bool) & (d > 0) & np.isfinite(d)
+    s = max(2, round(float(np.sqrt(d.shape[1] * d.shape[2] / NOISE_SAMPLES))))
     with np.errstate(divide="ignore"):
         q = np.where(m, np.float32(1.0) / np.where(m, d, np.float32(1.0)), np.float32(0.0))
     n = d.shape[0]
     out = np.full(n, np.nan)
-    parts: list[list[np.ndarray]] = [[] for _ in range(n)]
-    for axis in (1, 2):
-        lo = [slice(None)] * 3
-        mid = [slice(None)] * 3
-        hi = [slice(None)] * 3
-        lo[axis], mid[axis], hi[axis] = slice(0, -2), slice(1, -1), slice(2, None)
-        ok = m[tuple(lo)] & m[tuple(mid)] & m[tuple(hi)]
-        qm = q[tuple(mid)]
-        rel = np.abs((q[tuple(lo)] + q[tuple(hi)]) / np.where(ok, qm, np.float32(1.0)) - np.float32(2.0))
-        for i in range(n):
-            parts[i].append(rel[i][ok[i]])
-    for i in range(n):
-        r = np.concatenate(parts[i])
+    rels, oks = [], []
+    for lo, mid, hi in (((slice(1, -1, s), slice(0, -2, s)), (slice(1, -1, s), slice(1, -1, s)),
+                         (slice(1, -1, s), slice(2, None, s))),
+                        ((slice(0, -2, s), slice(1, -1, s)), (slice(1, -1, s), slice(1, -1, s)),
+                         (slice(2, None, s), slice(1, -1, s)))):  # along rows, then along columns
+        ok = m[(slice(None), *lo)] & m[(slice(None), *mid)] & m[(slice(None), *hi)]
+        qm = q[(slice(None), *mid)]
+        rels.append(np.abs((q[(slice(None), *lo)] + q[(slice(None), *hi)]) / np.where(ok, qm, np.float32(1.0))
+                           - np.float32(2.0)).reshape(n, -1))
+        oks.append(ok.reshape(n, -1))
+    rel, ok = np.concatenate(rels, axis=1), np.concatenate(oks, axis=1)
+    for i in range(n):  # one median per frame
+        r = rel[i][ok[i]]
         if r.size:
             out[i] = 1.4826 * float(np.median(r)) / np.sqrt(6.0)
     return out
@@ -294,8 +303,8 @@ def denoise_depth(depth: np.ndarray, valid: np.ndarray, *, radius: int = 2, min_
         outlier = _gross_errors(f1, q, m, radius, limit, OUTLIER_SIGMAS * sigma)
         w2 = np.where(outlier, np.float32(0.0), w)
         f2 = _fit_windows(q, w2, radius)
-        val2, has2 = _choose(f2, radius, limit)
         keep = m & ~outlier
+        val2, has2 = _choose(f2, keep, radius, limit)
         fit = keep & has2
         with np.errstate(divide="ignore"):
             out_d[i] = np.where(fit, 1.0 / np.where(fit, val2, 1.0), depth[i])
