@@ -51,7 +51,8 @@ def main() -> None:
             applied = sum(sum(d.get("applied") or []) for d in dns)
             dropped = np.mean([x for d in dns for x in (d.get("dropped") or [0.0])])
             cpu = [((r.get("diagnostics") or {}).get("cpu_seconds") or {}).get("denoise", 0.0) for r in records]
-            print(f"7scenes {len(frames)} frames {res} px denoise {f'on (gate {100 * gate:.1f} %)' if dn else 'off'}: P {100 * m.precision:.1f} "
+            label = f"on (gate {100 * gate:.1f} %)" if dn else "off"
+            print(f"7scenes {len(frames)} frames {res} px denoise {label}: P {100 * m.precision:.1f} "
                   f"E {100 * m.error:.2f} cm R {100 * m.recall:.1f} | noise median {100 * np.median(noise):.3f} % "
                   f"max {100 * np.max(noise):.3f} %, frames denoised {applied} of {len(noise)}, dropped "
                   f"{100 * dropped:.3f} %, denoise CPU {1000 * np.mean(cpu):.1f} ms/submap", flush=True)

@@ -19,10 +19,10 @@ import numpy as np
 from scipy import ndimage
 
 sys.path.insert(0, str(Path(__file__).parent))
-import depth_correction_dev  # noqa: F401,E402  (registers exact, scale_only, radial, common_radial)
+import depth_correction_dev  # noqa: F401  (registers exact, scale_only, radial, common_radial)
 
-from scarf_service.bench.generalization import bench_generalization  # noqa: E402
-from scarf_service.sim import depth_errors as de  # noqa: E402
+from scarf_service.bench.generalization import bench_generalization
+from scarf_service.sim import depth_errors as de
 
 
 def _unin(scale: bool, noise: bool, outliers: bool):  # type: ignore[no-untyped-def]

@@ -18,16 +18,16 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-import noise_dev  # noqa: F401,E402  (registers the variants)
-from depth_correction_dev import _pred  # noqa: E402
+import noise_dev  # noqa: F401  (registers the variants)
+from depth_correction_dev import _pred
 
-from scarf_service.bench.generalization import default_cache_dir, load_world  # noqa: E402
-from scarf_service.engine.config import MapConfig  # noqa: E402
-from scarf_service.engine.matching.sift import SiftMatcher  # noqa: E402
-from scarf_service.engine.pipeline import build_submap  # noqa: E402
-from scarf_service.engine.resize import processing_size, resize_depth  # noqa: E402
-from scarf_service.engine.types import Frame  # noqa: E402
-from scarf_service.sim import depth_errors as de  # noqa: E402
+from scarf_service.bench.generalization import default_cache_dir, load_world
+from scarf_service.engine.config import MapConfig
+from scarf_service.engine.matching.sift import SiftMatcher
+from scarf_service.engine.pipeline import build_submap
+from scarf_service.engine.resize import processing_size, resize_depth
+from scarf_service.engine.types import Frame
+from scarf_service.sim import depth_errors as de
 
 
 def main() -> None:

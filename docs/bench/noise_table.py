@@ -41,7 +41,8 @@ def main() -> None:
         for what, fn, sc in (("precision", min, 100), ("error", max, 100), ("recall", min, 100)):
             for row in (a.before, a.after):
                 v = [r["union"][what] for r in by[row] if r["seed"] in seeds]
-                cells.append(f"{sc * np.mean(v):.{2 if what == 'error' else 1}f} / {sc * fn(v):.{2 if what == 'error' else 1}f}")
+                nd = 2 if what == "error" else 1
+                cells.append(f"{sc * np.mean(v):.{nd}f} / {sc * fn(v):.{nd}f}")
         allb += [r["union"]["precision"] for r in by[a.before] if r["seed"] in seeds]
         alla += [r["union"]["precision"] for r in by[a.after] if r["seed"] in seeds]
         print(f"| {kind} | {model} | {len(seeds)} | " + " | ".join(cells) + " |")

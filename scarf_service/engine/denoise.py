@@ -92,64 +92,70 @@ def _sep(x: np.ndarray, kx: np.ndarray, ky: np.ndarray) -> np.ndarray:
     return cv2.sepFilter2D(x, cv2.CV_32F, kx, ky, borderType=cv2.BORDER_CONSTANT)
 
 
-def _fit_windows(q: np.ndarray, w: np.ndarray, radius: int) -> _Fits:
-    """Weighted plane fits ``q ~ a + bu (u - u_c) + bv (v - v_c)`` of inverse depth ``q`` ``(h, w)`` with weights
-    ``w`` ``(h, w)`` (0/1) in the window of radius ``radius`` around every centre ``(u_c, v_c)``.
-
-    The moments of the pixel offsets from the centre are separable correlations (kernels 1, offset, offset^2 per
-    axis), so they come centred, without the cancellation of re-centred raw sums. A fully valid window has a
-    diagonal normal matrix (closed form); the general 3x3 solve runs only on the windows with missing pixels."""
+def _moments(q: np.ndarray, w: np.ndarray, radius: int) -> tuple[np.ndarray, ...]:
+    """Window sums ``(h, w)`` float32 of weights ``w`` and weighted inverse depth ``q``: (S0, cu, cv, cuu, cvv, cuv,
+    Sq, ru, rv, Sqq), the moments of the pixel offsets from the centre being separable correlations (kernels 1,
+    offset, offset^2 per axis), so they come centred, without the cancellation of re-centred raw sums."""
     k = 2 * radius + 1
     one = np.ones(k, np.float32)
     off = np.arange(-radius, radius + 1, dtype=np.float32)
-    C = float(k * np.sum(off * off))  # sum of squared offsets along one axis in a full window
+    off2 = off * off
     wq = w * q
-    S0 = _sep(w, one, one)
-    Sq, ru, rv = _sep(wq, one, one), _sep(wq, off, one), _sep(wq, one, off)
-    Sqq = _sep(wq * q, one, one)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        a = Sq / S0
-    bu = ru / np.float32(C)
-    bv = rv / np.float32(C)
-    shape = q.shape
-    f4 = np.float32
-    inv = [np.full(shape, 1.0 / (k * k), f4), np.zeros(shape, f4), np.zeros(shape, f4), np.full(shape, 1.0 / C, f4),
-           np.zeros(shape, f4), np.full(shape, 1.0 / C, f4)]
-    part = np.flatnonzero((S0 < k * k - 0.5) & (S0 > 0.5))
-    singular = np.zeros(len(part), bool)
-    if len(part):
-        def g(x: np.ndarray) -> np.ndarray:  # noqa: F811  (the subset in float64 for the solve)
-            return x.reshape(-1)[part].astype(np.float64)
+    return (_sep(w, one, one), _sep(w, off, one), _sep(w, one, off), _sep(w, off2, one), _sep(w, one, off2),
+            _sep(w, off, off), _sep(wq, one, one), _sep(wq, off, one), _sep(wq, one, off), _sep(wq * q, one, one))
 
-        s0, sq, pu, pv = g(S0), g(Sq), g(ru), g(rv)
-        cu, cv = g(_sep(w, off, one)), g(_sep(w, one, off))
-        off2 = off * off
-        cuu, cvv, cuv = g(_sep(w, off2, one)), g(_sep(w, one, off2)), g(_sep(w, off, off))
-        # the symmetric 3x3 normal equations [[S0, cu, cv], [cu, cuu, cuv], [cv, cuv, cvv]] theta = [Sq, ru, rv]
-        m00 = cuu * cvv - cuv * cuv
-        m01 = cv * cuv - cu * cvv
-        m02 = cu * cuv - cv * cuu
-        m11 = s0 * cvv - cv * cv
-        m12 = cu * cv - s0 * cuv
-        m22 = s0 * cuu - cu * cu
-        det = s0 * m00 + cu * m01 + cv * m02
-        singular = ~(det > 1e-6 * s0 ** 3)
-        idet = np.where(singular, 0.0, 1.0 / np.where(singular, 1.0, det))
-        for arr, val in zip((a, bu, bv), (m00 * sq + m01 * pu + m02 * pv, m01 * sq + m11 * pu + m12 * pv,
-                                          m02 * sq + m12 * pu + m22 * pv), strict=True):
-            arr.reshape(-1)[part] = val * idet
-        for arr, val in zip(inv, (m00, m01, m02, m11, m12, m22), strict=True):
-            arr.reshape(-1)[part] = val * idet
-    rss = Sqq - a * Sq - bu * ru - bv * rv
-    np.maximum(rss, 0.0, out=rss)
+
+def _solve(mom: tuple[np.ndarray, ...], radius: int) -> tuple[np.ndarray, ...]:
+    """The weighted plane fits of the windows whose moments are ``mom`` (``_moments``, any shape): -> (a, bu, bv,
+    rss, rough, ok, i00, i01, i02, i11, i12, i22), the 3x3 normal equations solved in closed form (cofactors)."""
+    S0, cu, cv, cuu, cvv, cuv, Sq, ru, rv, Sqq = mom
+    k = 2 * radius + 1
+    # [[S0, cu, cv], [cu, cuu, cuv], [cv, cuv, cvv]] theta = [Sq, ru, rv]
+    m00 = cuu * cvv - cuv * cuv
+    m01 = cv * cuv - cu * cvv
+    m02 = cu * cuv - cv * cuu
+    m11 = S0 * cvv - cv * cv
+    m12 = cu * cv - S0 * cuv
+    m22 = S0 * cuu - cu * cu
+    det = S0 * m00 + cu * m01 + cv * m02
+    ok = (max(6.0, MIN_SUPPORT_SHARE * k * k) <= S0) & (det > 1e-4 * S0 * S0 * S0)
     with np.errstate(divide="ignore", invalid="ignore"):
+        idet = np.where(ok, np.float32(1.0) / det, np.float32(0.0))
+        a = (m00 * Sq + m01 * ru + m02 * rv) * idet
+        bu = (m01 * Sq + m11 * ru + m12 * rv) * idet
+        bv = (m02 * Sq + m12 * ru + m22 * rv) * idet
+        rss = Sqq - a * Sq - bu * ru - bv * rv
+        np.maximum(rss, 0.0, out=rss)
         rough = np.sqrt(rss / np.maximum(S0 - np.float32(3.0), np.float32(1.0))) / a
-    ok = (S0 >= max(6.0, MIN_SUPPORT_SHARE * k * k)) & (a > 0) & np.isfinite(rough)
-    if len(part):
-        ok.reshape(-1)[part[singular]] = False
+    ok &= (a > 0) & np.isfinite(rough)
     rough = np.where(ok, rough, np.inf)
-    return _Fits(a=a, bu=bu, bv=bv, rough=rough, full=ok & (S0 >= k * k - 0.5), S0=S0, rss=rss,
+    return a, bu, bv, rss, rough, ok, m00 * idet, m01 * idet, m02 * idet, m11 * idet, m12 * idet, m22 * idet
+
+
+def _fit_windows(q: np.ndarray, w: np.ndarray, radius: int) -> _Fits:
+    """Weighted plane fits ``q ~ a + bu (u - u_c) + bv (v - v_c)`` of inverse depth ``q`` ``(h, w)`` float32 with
+    weights ``w`` ``(h, w)`` (0/1) in the window of radius ``radius`` around every centre ``(u_c, v_c)``."""
+    k = 2 * radius + 1
+    mom = _moments(q, w, radius)
+    a, bu, bv, rss, rough, ok, *inv = _solve(mom, radius)
+    return _Fits(a=a, bu=bu, bv=bv, rough=rough, full=ok & (k * k - 0.5 <= mom[0]), S0=mom[0], rss=rss,
                  inv=tuple(inv))
+
+
+def _refit(f: _Fits, q: np.ndarray, w: np.ndarray, removed: np.ndarray, radius: int) -> _Fits:
+    """``f`` (the fits with the weights of before) updated in place for the weights ``w`` ``(h, w)``, which differ
+    only at the pixels ``removed`` ``(h, w)`` bool: only the windows that hold one of them are solved again."""
+    k = 2 * radius + 1
+    touched = np.flatnonzero(cv2.dilate(removed.astype(np.uint8), np.ones((k, k), np.uint8)))
+    if len(touched) == 0:
+        return f
+    mom = tuple(x.reshape(-1)[touched] for x in _moments(q, w, radius))
+    a, bu, bv, rss, rough, ok, *inv = _solve(mom, radius)
+    for dst, src in zip((f.a, f.bu, f.bv, f.rss, f.rough, f.S0, *f.inv), (a, bu, bv, rss, rough, mom[0], *inv),
+                        strict=True):
+        dst.reshape(-1)[touched] = src
+    f.full.reshape(-1)[touched] = ok & (k * k - 0.5 <= mom[0])
+    return f
 
 
 def _loo(f: _Fits, q: np.ndarray, p: np.ndarray, c: np.ndarray, du: np.ndarray | int, dv: np.ndarray | int
@@ -239,8 +245,9 @@ column at 252 px, every 4th at 504 px; a standard error of the median of ~1 %)."
 def pixel_noise(depth: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """Per-frame relative per-pixel noise ``(N,)`` of depth ``(N, h, w)`` (m) where ``valid`` ``(N, h, w)``: from the
     second differences of inverse depth along rows and columns (zero on a plane), ``1.4826 median(|d2 / q|) /
-    sqrt(6)`` over the valid triples centred on a grid of ``NOISE_SAMPLES`` pixels (robust to depth edges and gross errors, a
-    minority of the triples); NaN for a frame without one. For i.i.d. noise of relative std sigma it returns sigma."""
+    sqrt(6)`` over the valid triples centred on a grid of ``NOISE_SAMPLES`` pixels (robust to depth edges and gross
+    errors, a minority of the triples); NaN for a frame without one. For i.i.d. noise of relative std sigma it
+    returns sigma."""
     d = np.asarray(depth, np.float32)
     m = np.asarray(valid, bool) & (d > 0) & np.isfinite(d)
     s = max(2, round(float(np.sqrt(d.shape[1] * d.shape[2] / NOISE_SAMPLES))))
@@ -302,7 +309,7 @@ def denoise_depth(depth: np.ndarray, valid: np.ndarray, *, radius: int = 2, min_
         limit = ROUGH_FACTOR * sigma
         outlier = _gross_errors(f1, q, m, radius, limit, OUTLIER_SIGMAS * sigma)
         w2 = np.where(outlier, np.float32(0.0), w)
-        f2 = _fit_windows(q, w2, radius)
+        f2 = _refit(f1, q, w2, outlier, radius)
         keep = m & ~outlier
         val2, has2 = _choose(f2, keep, radius, limit)
         fit = keep & has2
