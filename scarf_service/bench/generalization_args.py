@@ -22,8 +22,9 @@ def add_generalization_arguments(p: argparse.ArgumentParser | argparse._Argument
     p.add_argument("--seeds", type=int, help="seeds per kind (default 10; small 1)")
     p.add_argument("--kinds", help="comma list of closeup,room,rotation,flat,open")
     p.add_argument("--models", help="comma list of gfm_tilt,uninformative,affine_warp,heavy_tail")
-    p.add_argument("--rows", help="comma list of full,direct,noframe,nosubmap,nofusion (default: full,direct on "
-                                  "every seed and the ablation rows on --ablation-seeds seeds)")
+    p.add_argument("--rows", help="comma list of full,direct,noframe,nosubmap,nofusion, dc=MODE (depth_correction), "
+                                  "dn=on / dn=off (denoise) (default: full,direct on every seed and the ablation "
+                                  "rows on --ablation-seeds seeds)")
     p.add_argument("--ablation-seeds", type=int, help="seeds that also run the ablation rows (default 2)")
     p.add_argument("--jobs", type=int, default=2, help="parallel processes, one (kind, seed) each (default 2)")
     p.add_argument("--no-cache", action="store_true", help="render every world again (no on-disk cache)")

@@ -403,8 +403,9 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
 
 
 def stored_prediction(sm: Submap) -> DepthPrediction:
-    """The depth a submap was built from, as a prediction to build it again: its stored (filtered) depth with
-    the frame scales undone, its confidence and intrinsics. Pixels the filter dropped stay dropped."""
+    """The depth a submap was built from, as a prediction to build it again: its stored (filtered, denoised) depth
+    with the frame scales undone, its confidence and intrinsics. Pixels the filter dropped stay dropped; denoised
+    depth measures far below the denoise gate, so a rebuild does not smooth it again."""
     scales = np.asarray(sm.frame_scales, np.float64)
     stored = sm.depth
     dc = sm.diagnostics.get("depth_correction")

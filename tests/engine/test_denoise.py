@@ -54,6 +54,17 @@ def test_noise_is_measured_and_removed_without_crossing_the_edge() -> None:
         assert np.max(rel) < 0.05
 
 
+def test_denoised_depth_is_below_the_gate_again() -> None:
+    """A rebuild starts from the stored (denoised) depth: it is not smoothed a second time."""
+    rng = np.random.default_rng(5)
+    D = stepped_planes()
+    for sigma in (0.005, 0.02):
+        d = (D * (1.0 + sigma * rng.standard_normal(D.shape))).astype(np.float32)
+        r = denoise_depth(d, d > 0)
+        again = denoise_depth(r.depth, r.valid)
+        assert r.applied.all() and not again.applied.any() and np.all(again.noise < 0.2 * sigma)
+
+
 def test_gross_errors_that_survive_the_speckle_filter_are_dropped() -> None:
     rng = np.random.default_rng(1)
     D = stepped_planes()

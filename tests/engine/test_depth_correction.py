@@ -282,8 +282,10 @@ def test_the_pipeline_records_the_common_field_and_undoes_it(wide_views: tuple) 
     images, D, _, T = wide_views
     d = _noisy(D, _tilted(D, TILT + COMMON) * 1.015, seed=6)
     frames = [Frame(f"k{i}", 0.5 * i, images[i], K1, T[i], d[i], np.ones_like(d[i])) for i in range(6)]
+    # denoise off: its 0.4 % pixel noise would be smoothed away (engine.denoise), and the stored depth is then not the
+    # raw depth this test compares the undone one with
     cfg = MapConfig(batch_size=6, processing_resolution=196, keyframe_selection="all", depth_source="uploaded",
-                    depth_correction="tilt_metric")
+                    depth_correction="tilt_metric", denoise=False)
     sm = build_submap("s", frames, cfg, UploadedDepth(), SiftMatcher())
     s = submap_summary(sm)["depth_correction"]
     assert s["mode"] == "tilt_metric" and s["applied"]
