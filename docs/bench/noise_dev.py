@@ -7,7 +7,9 @@ registered next to the originals, then the benchmark (``bench.generalization``) 
 
 Variants (same draws otherwise): ``unin_noscale`` (s = 1), ``unin_nonoise`` (no 1 % noise), ``unin_noout`` (no
 gross outliers), ``unin_onlyscale`` (scale alone), ``tilt_nonoise`` (gfm_tilt without its 0.5 % noise),
-``tilt_noflying`` (gfm_tilt without flying pixels), ``exact`` and ``scale_only`` (``depth_correction_dev``).
+``tilt_noflying`` (gfm_tilt without flying pixels), ``heavy_noscale`` / ``tilt_noscale`` (heavy_tail /
+gfm_tilt with their per-frame scale divided out: the oracle scales), ``exact`` and ``scale_only``
+(``depth_correction_dev``).
 """
 
 from __future__ import annotations
@@ -65,7 +67,17 @@ def _tilt(noise: bool, flying: bool):  # type: ignore[no-untyped-def]
     return model
 
 
-VARIANTS = {"unin_noscale": _unin(False, True, True), "unin_nonoise": _unin(True, False, True),
+def _unscaled(name: str):  # type: ignore[no-untyped-def]
+    """``name``'s depth with its per-frame scale divided out (the oracle scales)."""
+    def model(depth_gt: np.ndarray, rng: np.random.Generator | int) -> tuple[np.ndarray, np.ndarray, dict]:
+        d, c, truth = de.MODELS[name](depth_gt, rng)
+        s = np.asarray(truth["scale"], np.float64)
+        return (d / s[:, None, None]).astype(np.float32), c, {**truth, "scale": np.ones(len(s))}
+    return model
+
+
+VARIANTS = {"heavy_noscale": _unscaled("heavy_tail"), "tilt_noscale": _unscaled("gfm_tilt"),
+            "unin_noscale": _unin(False, True, True), "unin_nonoise": _unin(True, False, True),
             "unin_noout": _unin(True, True, False), "unin_onlyscale": _unin(True, False, False),
             "unin_onlynoise": _unin(False, True, False),
             "tilt_nonoise": _tilt(False, True), "tilt_noflying": _tilt(True, False)}

@@ -305,15 +305,6 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
         valid = valid_match if d_max is None or d_match == d_max else valid_match & (depth <= d_max)
     diagnostics: dict = {"depth": prediction.diagnostics, "d_max": d_max, "d_max_scale": d_match,
                          "filter": filter_report}
-    if config.denoise:
-        # before matching and frame opt: the transfers and fusion both see the smoothed depth
-        with timer.stage("denoise"):
-            dn = denoise_depth(depth, valid_match, radius=config.denoise_radius, min_noise=config.denoise_min_noise)
-        diagnostics["denoise"] = dn.summary()
-        if dn.applied.any():
-            depth = dn.depth
-            valid_match = dn.valid
-            valid = valid & dn.valid
     n = len(frames)
     scales = np.ones(n)
     if config.frame_scale_opt and (matcher is not None or config.dense_correspondences):
@@ -371,6 +362,15 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
                 depth, scales = apply_depth_correction(depth, valid_match, K, batch.T_world_cam, scales, config,
                                                        diagnostics, sparse)
                 valid = valid & (depth > 0)
+    if config.denoise:
+        # after frame opt and depth correction, on the depth the map gets: scale estimation and its model selection
+        # see the depth as it came (measured: smoothed before frame opt, tilted depth with exact scales made the
+        # frame-opt gain gate pass and fit the tilts as 2 % scale errors, rotation seed 0: 72.1 -> 64.3 %)
+        with timer.stage("denoise"):
+            dn = denoise_depth(depth, valid, radius=config.denoise_radius, min_noise=config.denoise_min_noise)
+        diagnostics["denoise"] = dn.summary()
+        if dn.applied.any():
+            depth, valid = dn.depth, dn.valid
     conf = np.where(valid, prediction.confidence, 0.0).astype(np.float32)
     with timer.stage("fusion"):
         fused = fuse_frames(depth, valid, conf, batch.images, K, batch.T_world_cam,
