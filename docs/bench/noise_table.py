@@ -1,7 +1,10 @@
 """Before/after table of two rows of ``bench.generalization`` results (``generalization.json`` files, or
 ``generalization.partial.jsonl`` of an interrupted run): union precision % / error cm as mean / worst seed.
 
-    .venv/bin/python docs/bench/noise_table.py DIR [DIR ...] [--before "full, denoise off"] [--after "full, denoise on"]
+    .venv/bin/python docs/bench/noise_table.py DIR[=ROW] [DIR[=ROW] ...] [--before "full, denoise off"]
+        [--after "full, denoise on"] [--kinds room,rotation,...]
+
+``DIR=ROW`` takes only that row's runs from DIR (e.g. the "before" row of one run and the "after" row of another).
 """
 
 from __future__ import annotations
@@ -22,11 +25,14 @@ def load(d: Path) -> list[dict]:
 
 def main() -> None:
     p = argparse.ArgumentParser()
-    p.add_argument("dirs", nargs="+", type=Path)
+    p.add_argument("dirs", nargs="+")
     p.add_argument("--before", default="full, denoise off")
     p.add_argument("--after", default="full, denoise on")
     a = p.parse_args()
-    runs = [r for d in a.dirs for r in load(d)]
+    runs = []
+    for spec in a.dirs:
+        d, _, row = spec.partition("=")
+        runs += [r for r in load(Path(d)) if not row or r["row"] == row]
     keys = sorted({(r["kind"], r["model"]) for r in runs})
     print("| kind | model | seeds | before P | after P | before E cm | after E cm | before R | after R |")
     print("|---" * 9 + "|")
