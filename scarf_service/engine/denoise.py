@@ -19,8 +19,9 @@ and only where it is clearly above what smooth depth shows is the depth replaced
 - Robust pass: pixels farther than ``OUTLIER_SIGMAS`` times the frame's noise from the fit of pass 1 are gross
   errors (or flying pixels between two surfaces): they get no weight in pass 2 and are dropped.
 
-Depth is z-depth in metres ``(N, h, w)``; a relative deviation of inverse depth equals that of depth to first
-order.
+The pipeline runs it after frame opt and depth correction, on the depth the map gets (``engine.pipeline``): the
+estimation stages keep the depth they were calibrated on. Depth is z-depth in metres ``(N, h, w)``; a relative
+deviation of inverse depth equals that of depth to first order.
 """
 
 from __future__ import annotations
@@ -72,7 +73,7 @@ class DenoiseResult:
 
 @dataclass
 class _Fits:
-    """Window fits of one frame, each ``(h, w)`` float64 at the window centre: value ``a``, slopes ``bu``, ``bv``
+    """Window fits of one frame, each ``(h, w)`` float32 at the window centre: value ``a``, slopes ``bu``, ``bv``
     (per pixel), relative roughness ``rough`` (inf where the window has too little support)."""
 
     a: np.ndarray
@@ -88,7 +89,7 @@ class _Fits:
 
 def _sep(x: np.ndarray, kx: np.ndarray, ky: np.ndarray) -> np.ndarray:
     """Correlation of ``x`` ``(h, w)`` with the separable kernel ``ky[:, None] * kx[None, :]`` centred on every
-    pixel (zeros outside the image), float64."""
+    pixel (zeros outside the image), float32."""
     return cv2.sepFilter2D(x, cv2.CV_32F, kx, ky, borderType=cv2.BORDER_CONSTANT)
 
 
