@@ -13,6 +13,7 @@ import numpy as np
 
 from scarf_service.engine.config import MapConfig
 from scarf_service.engine.consistency import dense_correspondences
+from scarf_service.engine.denoise import denoise_depth
 from scarf_service.engine.depth.base import DepthModel, DepthPrediction
 from scarf_service.engine.depth_correction import DepthCorrection, fit_depth_correction
 from scarf_service.engine.features import FeatureCache, frame_features
@@ -231,6 +232,7 @@ def submap_summary(sm: Submap) -> dict:
         "fused_fraction": (d.get("fusion") or {}).get("fused_fraction"),
         "cpu_seconds": {k: round(v, 4) for k, v in (d.get("cpu_seconds") or {}).items()},
         "features": (d.get("matching") or {}).get("features"),
+        "denoise": d.get("denoise"),
         "depth_correction": _correction_summary(d.get("depth_correction")),
         "frame_resolve": {k: v for k, v in (d.get("frame_resolve") or {}).items() if k != "reason"} or None,
         "common_pinned": (d.get("frame_opt") or {}).get("common_pinned"),
@@ -397,6 +399,15 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
                     dense_pairs = [(p.i, p.j) for p in pair_matches if p.kind == "dense"]
                     depth, scales = resolve_frame_scales(batch, depth, valid_match & (depth > 0), K, sparse,
                                                          dense_pairs, options, scales, config, diagnostics, timer)
+    if config.denoise:
+        # after frame opt and depth correction, on the depth the map gets: scale estimation and its model selection
+        # see the depth as it came (measured: smoothed before frame opt, tilted depth with exact scales made the
+        # frame-opt gain gate pass and fit the tilts as 2 % scale errors, rotation seed 0: 72.1 -> 64.3 %)
+        with timer.stage("denoise"):
+            dn = denoise_depth(depth, valid, radius=config.denoise_radius, min_noise=config.denoise_min_noise)
+        diagnostics["denoise"] = dn.summary()
+        if dn.applied.any():
+            depth, valid = dn.depth, dn.valid
     conf = np.where(valid, prediction.confidence, 0.0).astype(np.float32)
     with timer.stage("fusion"):
         fused = fuse_frames(depth, valid, conf, batch.images, K, batch.T_world_cam,
@@ -429,8 +440,9 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
 
 
 def stored_prediction(sm: Submap) -> DepthPrediction:
-    """The depth a submap was built from, as a prediction to build it again: its stored (filtered) depth with
-    the frame scales undone, its confidence and intrinsics. Pixels the filter dropped stay dropped."""
+    """The depth a submap was built from, as a prediction to build it again: its stored (filtered, denoised) depth
+    with the frame scales undone, its confidence and intrinsics. Pixels the filter dropped stay dropped; denoised
+    depth measures far below the denoise gate, so a rebuild does not smooth it again."""
     scales = np.asarray(sm.frame_scales, np.float64)
     stored = sm.depth
     dc = sm.diagnostics.get("depth_correction")
