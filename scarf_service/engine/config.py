@@ -62,15 +62,19 @@ class MapConfig(BaseModel):
     frame_scale_min_gain: float = Field(
         0.15, ge=0, lt=1, description="keep s = 1 unless the solved scales lower the median match residual by "
                                       "at least this fraction (consistent depth needs no correction)")
-    depth_correction: Literal["off", "tilt", "tilt_metric", "tilt_shift", "quadratic", "quadratic_shift"] = Field(
+    depth_correction: Literal["off", "tilt", "tilt_metric", "tilt_metric_grid", "tilt_shift", "quadratic",
+                              "quadratic_shift", "grid"] = Field(
         "tilt_metric", description="after frame opt, a per-frame low-order depth field (engine.depth_correction): "
                                    "'tilt' exp(c + a x + b y), 'quadratic' adds x^2, y^2, xy, '*_shift' adds a depth "
                                    "shift; fitted from dense depth transfers with the poses, kept only where it "
                                    "explains the held-out transfer residual (per frame, on held-out pairs; not a field "
                                    "common to all frames); 'tilt_metric' (the default) also corrects the field common "
                                    "to the frames (scale and tilt) from the feature matches triangulated with the "
-                                   "poses (gated on held-out match pairs); 'off' keeps one scale per frame (measured "
-                                   "in docs/benchmarks.md: the shift and quadratic modes are not better)")
+                                   "poses (gated on held-out match pairs); 'tilt_metric_grid' is 'tilt_metric' and, "
+                                   "in a submap where that corrects nothing, a per-frame smooth field on a 5 x 4 grid "
+                                   "of nodes ('grid', gated the same way: a warp beyond a tilt); 'off' keeps one "
+                                   "scale per frame (measured in docs/benchmarks.md: the shift and quadratic modes are "
+                                   "not better)")
     submap_scale_opt: bool = True
     submap_link_sigma: float | None = Field(
         0.05, gt=0, description="the most one overlap or loop link counts for in submap opt, as a measurement of "

@@ -66,8 +66,10 @@ from scarf_service.engine.consistency import MIN_Z, OCCLUSION_LOG, sample_stride
 from scarf_service.engine.frame_scale import PairMatches
 from scarf_service.errors import InvalidInputError
 
-Mode = Literal["off", "tilt", "tilt_metric", "tilt_shift", "quadratic", "quadratic_shift"]
-MODES: tuple[str, ...] = ("off", "tilt", "tilt_metric", "tilt_shift", "quadratic", "quadratic_shift")
+Mode = Literal["off", "tilt", "tilt_metric", "tilt_metric_grid", "tilt_shift", "quadratic", "quadratic_shift",
+               "grid"]
+MODES: tuple[str, ...] = ("off", "tilt", "tilt_metric", "tilt_metric_grid", "tilt_shift", "quadratic",
+                          "quadratic_shift", "grid")
 
 SAMPLES_PER_TRANSFER = 3000
 """About this many pixels of a frame are transferred per pair (``consistency.sample_stride``)."""
@@ -83,9 +85,18 @@ HUBER_K = 1.5
 """Huber threshold in robust sigmas."""
 REJECT_SIGMAS = 5.0
 """Residuals beyond this many robust sigmas (or OCCLUSION_LOG) are occlusions or gross errors: not used."""
-PRIOR_SIGMA = {"c": 0.05, "lin": 0.03, "quad": 0.02, "shift": 0.03}
+PRIOR_SIGMA = {"c": 0.05, "lin": 0.03, "quad": 0.02, "shift": 0.03, "grid": 0.005}
 """Priors toward no correction: log-scale refinement, linear and quadratic coefficients (log units at the image
-border), shift (fraction of the median depth)."""
+border), shift (fraction of the median depth), a node of the ``grid`` field (log units; measured on captured
+affine_warp submaps, fit without gates: 2 % moved the room's submaps by -3..+17 points of pixels within 3 cm,
+1 % by +1..+18, 0.5 % by +1..+18 and none below their input)."""
+GRID_ITERATIONS = 2
+"""Gauss-Newton iterations of a ``grid`` fit (the field is nearly linear in its nodes once the first transfer is
+done; on the captured seed-1 submaps 2 iterations gave the same pixels within 3 cm as 3, +-1 point, for ~10 % less
+CPU)."""
+GRID_X, GRID_Y = 5, 4
+"""Nodes of the ``grid`` field across / down the image (bilinear hats, the outer nodes on the border pixels): a
+warp of up to ~1.5 cycles per image has about 3 nodes per cycle."""
 GAUGE_WEIGHT = 1e6
 """Weight (relative to the data) of the constraint mean(c) = 0."""
 DEFAULT_MIN_GAIN = 0.05
@@ -126,12 +137,30 @@ def basis_names(mode: str) -> list[str]:
         return ["x", "y"]
     if mode.startswith("quadratic"):
         return ["x", "y", "xx", "yy", "xy"]
+    if mode == "grid":
+        return [f"n{ix}_{iy}" for iy in range(GRID_Y) for ix in range(GRID_X)]
     raise InvalidInputError(f"unknown depth correction mode {mode!r}; expected one of {MODES[1:]}")
 
 
 def basis(uv: np.ndarray, h: int, w: int, mode: str) -> np.ndarray:
     """Basis functions at pixels ``uv`` ``(M, 2)`` (x right, y down, pixels of an ``(h, w)`` image) -> ``(M, K)``
-    float64, centred image coordinates (about [-1, 1]); quadratic terms minus their mean over the image."""
+    float64, centred image coordinates (about [-1, 1]); quadratic terms minus their mean over the image; ``grid``:
+    the bilinear hat of every node of a ``GRID_X`` x ``GRID_Y`` lattice (node (0, 0) at pixel (0, 0), the last at
+    (w - 1, h - 1); the hats sum to 1 at every pixel)."""
+    if mode == "grid":  # the 4 nodes of each pixel's cell and their bilinear weights, scattered
+        gx = np.clip(uv[:, 0] / max(w - 1, 1), 0.0, 1.0) * (GRID_X - 1)
+        gy = np.clip(uv[:, 1] / max(h - 1, 1), 0.0, 1.0) * (GRID_Y - 1)
+        ix = np.minimum(gx.astype(np.int64), GRID_X - 2)
+        iy = np.minimum(gy.astype(np.int64), GRID_Y - 2)
+        fx, fy = gx - ix, gy - iy
+        out = np.zeros((len(uv), GRID_Y * GRID_X))
+        rows = np.arange(len(uv))
+        node = iy * GRID_X + ix
+        out[rows, node] = (1 - fx) * (1 - fy)
+        out[rows, node + 1] = fx * (1 - fy)
+        out[rows, node + GRID_X] = (1 - fx) * fy
+        out[rows, node + GRID_X + 1] = fx * fy
+        return out
     x = (uv[:, 0] - (w - 1) / 2.0) / (w / 2.0)
     y = (uv[:, 1] - (h - 1) / 2.0) / (h / 2.0)
     cols = [x, y]
@@ -326,6 +355,19 @@ def _group_median(x: np.ndarray, g: np.ndarray, n_groups: int) -> np.ndarray:
     return out
 
 
+def _sample_basis(uv: np.ndarray, h: int, w: int, mode: str) -> np.ndarray:
+    """The basis columns kept per sample ``(M, W)``: the quadratic basis (5; its first 2 are the tilt's), followed
+    for mode ``grid`` by the grid's hats (the shared-field alternative of the gate is quadratic in every mode)."""
+    q = basis(uv, h, w, "quadratic")
+    return np.concatenate([q, basis(uv, h, w, "grid")], axis=1) if mode == "grid" else q
+
+
+def _field_offset(mode: str, k: int) -> int:
+    """First column of the field's k basis functions in the samples' basis (``_sample_basis``): the grid's hats
+    follow the 5 quadratic columns; every other field (and the quadratic shared field of mode grid) starts at 0."""
+    return 5 if mode == "grid" and k == GRID_X * GRID_Y else 0
+
+
 class _Transfers:
     """The sampled pixels of every frame (every ``stride``-th row and column of ``valid``), their rays, basis and
     held-out flags, computed once; ``transfer`` moves the corrected depth of many pairs' samples into their target
@@ -348,7 +390,7 @@ class _Transfers:
             Ki = K[i]
             flat.append(f)
             rays.append(np.stack([(u - Ki[0, 2]) / Ki[0, 0], (v - Ki[1, 2]) / Ki[1, 1], np.ones(len(f))]))
-            B.append(basis(np.stack([u, v], axis=1).astype(np.float64), self.h, self.w, "quadratic"))
+            B.append(_sample_basis(np.stack([u, v], axis=1).astype(np.float64), self.h, self.w, mode))
             held.append(((u // stride) + 2 * (v // stride)) % HOLDOUT_MOD == 0)
         sizes = np.array([len(f) for f in flat])
         self.offset = np.concatenate([[0], np.cumsum(sizes)])
@@ -434,8 +476,12 @@ class _Transfers:
         correction (leave-one-out); ``width`` the basis columns returned (default: 5 where k > 2, else 2);
         ``fit_only``: only the samples the fits use. Only samples landing in front of frame j, inside it, on a
         valid pixel."""
-        width = width or (5 if k > 2 else 2)
-        z_all = _corrected(self.z0, self.B, theta[self.frame], k, use_shift, med[self.frame])
+        off = _field_offset(self.mode, k)
+        width = width or (self.B.shape[1] if self.mode == "grid" else (5 if k > 2 else 2))
+        if np.any(theta):
+            z_all = _corrected(self.z0, self.B[:, off:], theta[self.frame], k, use_shift, med[self.frame])
+        else:  # no correction: _corrected would return the input (float32 values, all positive)
+            z_all = self.z0.astype(np.float64)
         moved = z_all[z_all > 0] / self.z0[z_all > 0]
         reach = not len(moved) or bool(np.max(np.abs(np.log(moved))) <= REACH_LOG)
         L = self.layout(pairs, fit_only, reach)
@@ -452,17 +498,22 @@ class _Transfers:
         inb = front & (ui >= 0) & (ui < self.w) & (vi >= 0) & (vi < self.h)
         tgt = L.j * (self.h * self.w) + np.where(inb, vi * self.w + ui, 0)
         sel = np.flatnonzero(inb & self.valid[tgt])
-        Bt = basis(np.stack([ui[sel], vi[sel]], axis=1).astype(np.float64), self.h, self.w,
-                   "quadratic" if k > 2 else "tilt")
         fj = L.j[sel]
         th_j = theta[fj]
         if raw_j is not None and raw_j.any():
             th_j = np.where(raw_j[L.q[sel]][:, None], 0.0, th_j)
-        dj = _corrected(self.depth[tgt[sel]], Bt, th_j, k, use_shift, med[fj])
+        if np.any(th_j):
+            Bt = basis(np.stack([ui[sel], vi[sel]], axis=1).astype(np.float64), self.h, self.w,
+                       "grid" if off else ("quadratic" if k > 2 else "tilt"))
+            dj = _corrected(self.depth[tgt[sel]], Bt, th_j, k, use_shift, med[fj])
+        else:  # valid target pixels have positive float32 depth: _corrected would return it unchanged
+            dj = self.depth[tgt[sel]].astype(np.float64)
         good = dj > 0
         sel, dj = sel[good], dj[good]
         zo = zj[sel]
-        Bj = basis(np.stack([uj[sel], vj[sel]], axis=1), self.h, self.w, "quadratic" if width > 2 else "tilt")
+        uv_j = np.stack([uj[sel], vj[sel]], axis=1)
+        Bj = (_sample_basis(uv_j, self.h, self.w, self.mode) if self.mode == "grid"
+              else basis(uv_j, self.h, self.w, "quadratic" if width > 2 else "tilt"))
         return _Residuals(len(pairs), L.q[sel], L.i[sel], L.j[sel], np.log(zo / dj), L.B[sel, :width], Bj,
                           (zo - L.t[2, sel]) / zo, z[sel], dj, L.held[sel], L.fit[sel])
 
@@ -511,7 +562,9 @@ def _fit(tr: _Transfers, pairs: list[tuple[int, int]], med: np.ndarray, locked: 
     k = len(basis_names(mode))
     use_shift = mode.endswith("_shift")
     P = _params(n, k, use_shift)
-    field_prior = [PRIOR_SIGMA["lin"]] * 2 + [PRIOR_SIGMA["quad"]] * (k - 2)
+    field_prior = ([PRIOR_SIGMA["grid"]] * k if mode == "grid"
+                   else [PRIOR_SIGMA["lin"]] * 2 + [PRIOR_SIGMA["quad"]] * (k - 2))
+    off = _field_offset(tr.mode, k)
     free = ~locked
     # reduced parameters phi, theta = M phi; priors, gauge rows and locks in phi's space
     if shared:
@@ -539,7 +592,7 @@ def _fit(tr: _Transfers, pairs: list[tuple[int, int]], med: np.ndarray, locked: 
     info: dict = {"iterations": 0, "sigma": None, "used": 0}
     Q = len(pairs)
     cols = np.arange(P)
-    for it in range(ITERATIONS):
+    for it in range(GRID_ITERATIONS if mode == "grid" else ITERATIONS):
         res = (first if it == 0 and first is not None
                else tr.residuals(theta, pairs, k, use_shift, med, fit_only=True))
         fit = res.fit
@@ -562,8 +615,8 @@ def _fit(tr: _Transfers, pairs: list[tuple[int, int]], med: np.ndarray, locked: 
         a, r, sq = dev[sel] / sigma, res.r[sel], res.q[sel]
         # d log d' / d theta at both ends: (1, B, m/d') with the multiplicative part's share (d' - e m) / d'
         one = np.ones((len(sel), 1))
-        mi = np.concatenate([one, res.Bi[sel, :k]], axis=1)
-        mj = np.concatenate([one, res.Bj[sel, :k]], axis=1)
+        mi = np.concatenate([one, res.Bi[sel, off:off + k]], axis=1)
+        mj = np.concatenate([one, res.Bj[sel, off:off + k]], axis=1)
         if use_shift:
             si, sj, di, dj = res.i[sel], res.j[sel], res.di[sel], res.dj[sel]
             shi, shj = theta[si, -1] * med[si], theta[sj, -1] * med[sj]
@@ -678,7 +731,8 @@ def _fit_relative(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_c
         return tr.residuals(theta, prs, k, use_shift, med)
 
     all_pairs = list(pairs)
-    base = tr.residuals(np.zeros((n, P)), all_pairs, k, use_shift, med, width=5)  # every fit's first iteration
+    base = tr.residuals(np.zeros((n, P)), all_pairs, k, use_shift, med,
+                        width=tr.B.shape[1])  # every fit's first iteration (and the shared field's)
 
     def first(prs: list[tuple[int, int]]) -> _Residuals:
         return _subset(base, all_pairs, prs)
@@ -1079,6 +1133,8 @@ def fit_depth_correction(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_
        pairs, posterior std, plausibility, no common field of another form); added to every frame with depth.
        Where it fails the record says why (``diagnostics["common"]["reason"]``) and 1. stands alone.
     """
+    if mode == GRID_AFTER_TILT:
+        return _tilt_then_grid(depth, valid, K, T_world_cam, pairs=pairs, min_gain=min_gain, matches=matches)
     corr = _fit_relative(depth, valid, K, T_world_cam, mode, pairs=pairs, min_gain=min_gain)
     if not mode.endswith(METRIC_SUFFIX):
         return corr
@@ -1104,3 +1160,31 @@ def fit_depth_correction(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_
         corr.reason = "ok" if corr.reason == "ok" else f"{corr.reason}; the common field alone applied"
     corr.seconds += time.perf_counter() - t0
     return corr
+
+
+GRID_AFTER_TILT = "tilt_metric_grid"
+"""Mode: ``tilt_metric``; where it corrects nothing in the submap, the per-frame ``grid`` field
+(``_tilt_then_grid``)."""
+
+
+def _tilt_then_grid(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray, *,
+                    pairs: list[tuple[int, int]] | None, min_gain: float,
+                    matches: Sequence[PairMatches] | None) -> DepthCorrection:
+    """Mode ``tilt_metric_grid``: the ``tilt_metric`` correction where it applies; in a submap where it corrects no
+    frame (its gates found no per-frame tilt: a smooth warp of higher order, an affine shift, or nothing at all),
+    the relative per-frame ``grid`` field (``GRID_X`` x ``GRID_Y`` bilinear nodes, prior ``PRIOR_SIGMA["grid"]``
+    per node, the mean over the frames of every node held at 0), fitted and gated by ``_fit_relative`` like the
+    tilt (held-out pairs per frame, plausibility, adequacy on held-out pixels, no common field explaining it as
+    well). The record keeps the tilt stage's reason (``diagnostics["tilt"]``)."""
+    tilt = fit_depth_correction(depth, valid, K, T_world_cam, "tilt_metric", pairs=pairs, min_gain=min_gain,
+                                matches=matches)
+    if tilt.applied:
+        tilt.diagnostics["grid"] = {"reason": "the tilt stage corrected the submap: no grid fitted"}
+        return tilt
+    grid = _fit_relative(depth, valid, K, T_world_cam, "grid", pairs=pairs, min_gain=min_gain)
+    grid.diagnostics["tilt"] = {"reason": tilt.reason, "common": tilt.diagnostics.get("common"),
+                                "seconds": tilt.seconds}
+    grid.seconds += tilt.seconds
+    if not grid.applied:
+        grid.reason = f"tilt: {tilt.reason}; grid: {grid.reason}"
+    return grid

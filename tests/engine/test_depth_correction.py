@@ -322,3 +322,61 @@ def test_batched_transfers_equal_the_per_pair_ones(views: tuple, offset: float) 
         assert len(got) == len(ref.rho), (i, j)
         np.testing.assert_allclose(got, ref.rho, atol=1e-9)
     assert len(tr.layout(pairs, reach=True).q) < len(tr.layout(pairs, reach=False).q)
+
+
+# --- the per-frame grid field after the tilt (mode tilt_metric_grid) -----------------------------------------------
+
+
+def _smooth_warp(seed: int, rms: float = 0.015) -> np.ndarray:
+    """A multiplicative smooth warp per frame (6, H, W): two cosines of about one cycle per image, RMS ``rms``, the
+    mean over the frames removed (the relative part, which transfers observe)."""
+    x, y = _xy()
+    rng = np.random.default_rng(seed)
+    f = rng.uniform(0.6, 1.2, (6, 2)) * np.pi
+    th, ph = rng.uniform(0, 2 * np.pi, (6, 2)), rng.uniform(0, 2 * np.pi, (6, 2))
+    w = sum(np.cos((f[:, t] * np.cos(th[:, t]))[:, None, None] * x + (f[:, t] * np.sin(th[:, t]))[:, None, None] * y
+                   + ph[:, t, None, None]) for t in range(2))
+    w = w - w.mean(axis=0, keepdims=True)
+    w *= rms / np.sqrt(np.mean(w ** 2))
+    return 1.0 + w
+
+
+def test_a_smooth_warp_beyond_a_tilt_is_corrected_by_the_grid(views: tuple) -> None:
+    _, D, K, T = views
+    d = _noisy(D, _smooth_warp(7), seed=4, noise=0.002)
+    c = fit_depth_correction(d, d > 0, K, T, "tilt_metric_grid")
+    assert c.mode == "grid" and c.applied, c.reason
+    assert "tilt" in c.diagnostics and c.diagnostics["tilt"]["reason"] != "ok"
+    assert c.accepted.sum() >= 4
+    before, after = _log_error(d, D), _log_error(c.apply(d), D)
+    assert after.mean() < 0.7 * before.mean()
+    assert c.residual_after < 0.5 * c.residual_before
+
+
+def test_the_grid_leaves_exact_and_noisy_depth_alone(views: tuple) -> None:
+    _, D, K, T = views
+    for d in (D, _noisy(D, np.ones_like(D), seed=3, noise=0.008)):
+        c = fit_depth_correction(d, d > 0, K, T, "tilt_metric_grid")
+        assert not c.applied, c.reason
+        assert "grid:" in c.reason and "tilt:" in c.reason
+
+
+def test_a_tilt_is_left_to_the_tilt_stage(views: tuple) -> None:
+    _, D, K, T = views
+    d = _noisy(D, _tilted(D, TILT))
+    c = fit_depth_correction(d, d > 0, K, T, "tilt_metric_grid")
+    assert c.applied and c.mode == "tilt_metric"
+    assert c.diagnostics["grid"]["reason"].startswith("the tilt stage corrected")
+
+
+def test_grid_apply_undo_and_summary_round_trip(views: tuple) -> None:
+    _, D, _, _ = views
+    rng = np.random.default_rng(0)
+    c = DepthCorrection(mode="grid", log_scale=np.full(6, 0.01), coeffs=rng.normal(0, 0.01, (6, 20)),
+                        shift=np.zeros(6), median_depth=np.full(6, 2.0), accepted=np.ones(6, bool), reason="ok")
+    d = c.apply(D, with_scale=False)
+    np.testing.assert_allclose(c.undo(d.astype(np.float64)), np.where(D > 0, D, 0), rtol=1e-5, atol=1e-5)
+    again = DepthCorrection.from_summary(c.summary())
+    np.testing.assert_allclose(again.apply(D), c.apply(D))
+    # the hats interpolate the nodes: at a corner pixel the field is the corner node's
+    assert abs(np.log(c.field(H, W)[0, 0, 0]) - c.coeffs[0, 0]) < 1e-12
