@@ -116,6 +116,7 @@ def main() -> None:
     p.add_argument("--modes", default="off,tilt_metric")
     p.add_argument("--verbose", action="store_true")
     p.add_argument("--capture", default="")
+    p.add_argument("--res", type=int, default=252)
     a = p.parse_args()
     modes = a.modes.split(",")
     print("| kind | model | seed | mode | scale err % mean / worst | shift err % mean / worst | rest rms % | "
@@ -125,7 +126,7 @@ def main() -> None:
         for model in a.models.split(","):
             for seed in range(a.seed0, a.seed0 + a.seeds):
                 t0 = time.perf_counter()
-                r = run(kind, seed, model, modes, verbose=a.verbose)
+                r = run(kind, seed, model, modes, res=a.res, verbose=a.verbose)
                 for mode in modes:
                     x = r[mode]
                     E, Ew = 100 * x["E"], 100 * x["Ew"]

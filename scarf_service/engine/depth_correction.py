@@ -9,8 +9,11 @@ low-frequency warp leave errors that one scale per frame cannot remove. After fr
 
 with ``B_k`` a low-order basis of the centred image coordinates ``x = (u - (w-1)/2) / (w/2)``,
 ``y = (v - (h-1)/2) / (h/2)`` (about [-1, 1]): ``tilt`` = (x, y), ``quadratic`` = (x, y, x^2 - 1/3, y^2 - 1/3,
-x*y); ``c_i`` a log-scale refinement (folded into the frame scale by the caller), ``e_i`` an optional shift as a
-fraction of the frame's median depth ``m_i`` (``*_shift`` modes).
+x*y), ``grid`` = the bilinear hats of a ``GRID_X`` x ``GRID_Y`` lattice of nodes over the image (a smooth warp of
+up to ~1.5 cycles per image, local: a node without overlapping data stays at its prior 0); ``c_i`` a log-scale
+refinement (folded into the frame scale by the caller), ``e_i`` an optional shift as a fraction of the frame's
+median depth ``m_i`` (``*_shift`` modes). Mode ``tilt_metric_grid`` runs ``tilt_metric`` and, in a submap where
+that corrects no frame, the ``grid`` field with the same gates (``_tilt_then_grid``).
 
 Observations: every ordered frame pair (i, j) of the submap, frame i's valid depth (sampled on a grid)
 transferred into frame j with the poses ``T_world_cam`` (as ``engine.consistency.transfer_depth``); the residual
