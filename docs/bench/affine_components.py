@@ -1,7 +1,9 @@
 """Which part of the held-out ``affine_warp`` model (``sim.depth_errors``) costs the precision (issue 12): variants
 with some of its components removed, registered in ``sim.depth_errors.MODELS`` for the held-out benchmark. Every
-variant draws exactly the random numbers of ``affine_warp`` (same scale s, shift beta, warp W, holes, noise per
-batch and seed) and then leaves out what its name says is off, so the rows differ only in the components:
+variant draws the random numbers in the order of ``affine_warp`` and then leaves out what its name says is off.
+NOTE: the benchmark seeds each (kind, model, seed) with ``crc32("kind/model/seed")``, so two variants of one seed
+get different draws (another scale, warp, ...): the rows differ in the components AND in the draws; compare means
+over seeds.
 
 - ``aw_scale``: d = s D (1 + 0.003 n) (the per-frame scale alone; what one scale per frame can represent)
 - ``aw_shift``: + beta (the affine shift, 2 % of the batch's median depth)
