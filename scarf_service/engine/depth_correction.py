@@ -90,9 +90,9 @@ REJECT_SIGMAS = 5.0
 """Residuals beyond this many robust sigmas (or OCCLUSION_LOG) are occlusions or gross errors: not used."""
 PRIOR_SIGMA = {"c": 0.05, "lin": 0.03, "quad": 0.02, "shift": 0.03, "grid": 0.005}
 """Priors toward no correction: log-scale refinement, linear and quadratic coefficients (log units at the image
-border), shift (fraction of the median depth), a node of the ``grid`` field (log units; measured on captured
-affine_warp submaps, fit without gates: 2 % moved the room's submaps by -3..+17 points of pixels within 3 cm,
-1 % by +1..+18, 0.5 % by +1..+18 and none below their input)."""
+border), shift (fraction of the median depth), a node of the ``grid`` field (log units; measured on 4 captured
+room affine_warp submaps, pixels within 3 cm: fitted without gates, 2 % moved them by -0.5..+16 points, 1 % and
+0.5 % by +1..+18; with the gates 1 % lost 3.4 and 5.9 points on two of them, 0.5 % at most 1.8)."""
 GRID_ITERATIONS = 2
 """Gauss-Newton iterations of a ``grid`` fit (the field is nearly linear in its nodes once the first transfer is
 done; on the captured seed-1 submaps 2 iterations gave the same pixels within 3 cm as 3, +-1 point, for ~10 % less
