@@ -1165,6 +1165,8 @@ def fit_depth_correction(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_
     return corr
 
 
+_NO_DATA = ("too few frames or too little valid depth", "no overlapping pairs")
+"""Reasons of ``_fit_relative`` that do not depend on the basis."""
 GRID_AFTER_TILT = "tilt_metric_grid"
 """Mode: ``tilt_metric``; where it corrects nothing in the submap, the per-frame ``grid`` field
 (``_tilt_then_grid``)."""
@@ -1183,6 +1185,8 @@ def _tilt_then_grid(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world
                                 matches=matches)
     if tilt.applied:
         tilt.diagnostics["grid"] = {"reason": "the tilt stage corrected the submap: no grid fitted"}
+        return tilt
+    if tilt.reason in _NO_DATA:  # the grid would find the same: nothing to fit to
         return tilt
     grid = _fit_relative(depth, valid, K, T_world_cam, "grid", pairs=pairs, min_gain=min_gain)
     grid.diagnostics["tilt"] = {"reason": tilt.reason, "common": tilt.diagnostics.get("common"),

@@ -380,3 +380,9 @@ def test_grid_apply_undo_and_summary_round_trip(views: tuple) -> None:
     np.testing.assert_allclose(again.apply(D), c.apply(D))
     # the hats interpolate the nodes: at a corner pixel the field is the corner node's
     assert abs(np.log(c.field(H, W)[0, 0, 0]) - c.coeffs[0, 0]) < 1e-12
+
+
+def test_the_grid_is_not_fitted_without_data(views: tuple) -> None:
+    _, D, K, T = views
+    c = fit_depth_correction(D[:2], D[:2] > 0, K[:2], T[:2], "tilt_metric_grid")
+    assert not c.applied and c.reason == "too few frames or too little valid depth" and "tilt" not in c.diagnostics
