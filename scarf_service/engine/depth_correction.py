@@ -97,6 +97,9 @@ GRID_ITERATIONS = 2
 """Gauss-Newton iterations of a ``grid`` fit (the field is nearly linear in its nodes once the first transfer is
 done; on the captured seed-1 submaps 2 iterations gave the same pixels within 3 cm as 3, +-1 point, for ~10 % less
 CPU)."""
+GRID_PRECHECK = True
+"""Mode ``grid`` tests the adequacy (gate (3)) on a fit of all frames before the per-frame cross-validation, and stops
+there where it fails (exact or sensor depth: the costly fold fits are not run)."""
 GRID_X, GRID_Y = 5, 4
 """Nodes of the ``grid`` field across / down the image (bilinear hats, the outer nodes on the border pixels): a
 warp of up to ~1.5 cycles per image has about 3 nodes per cycle."""
@@ -750,6 +753,16 @@ def _fit_relative(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_c
     for i, j in pairs:
         seen[[i, j]] = True
 
+    if mode == "grid" and GRID_PRECHECK:
+        # adequacy first, with every frame free: the gates' refit below frees at most these frames, so a field that
+        # explains less than half of the held-out residual here will not pass gate (3) there either
+        th_all, info = _fit(tr, pairs, med, ~seen, first=first(pairs))
+        cost_pre, _ = _held_cost(res_of(th_all, pairs), n)
+        if not (cost_pre <= MAX_ADEQUATE_RATIO * cost0):
+            ident.diagnostics = {"iterations": info["iterations"], "stride": stride, "pairs": len(pairs),
+                                 "rejected_residual_after": cost_pre}
+            return done(ident, f"held-out residual {cost0:.4f} -> {cost_pre:.4f} with every frame free: the model "
+                               "explains too little of it")
     # cross-validation over pair folds, leave-one-frame-out
     fit_r: list[list[np.ndarray]] = [[] for _ in range(n)]
     loo_r: list[list[np.ndarray]] = [[] for _ in range(n)]
