@@ -617,8 +617,9 @@ def bench_fleet(size: str = "default", server_src: str | None = None, busy: int 
                 latency_timeline(Path(out) / f"fleet_{c['mode']}_one_map{tag}_busy{busy}.png",
                                  c["open_loop"]["timeline"],
                                  targets={"p50 target": 20.0, "p99 target": 100.0},
-                                 title=f"{p.robots} robots x {p.rate_hz:g} Hz into ONE map ({c['mode']}, "
-                                       f"{busy} CPU hogs): latency per 2 s")
+                                 title=f"{p.robots} robots x {p.rate_hz:g} Hz into ONE map ({c['mode']}"
+                                       f"{', its worker mapping' if c.get('workers') else ''}, {busy} CPU hogs): "
+                                       "latency per 2 s")
     return res
 
 

@@ -337,8 +337,9 @@ def test_frame_scales_are_solved_again_after_the_correction(wide_views: tuple) -
     d = _noisy(D, _tilted(D, TILT) * np.exp(np.array([0.02, -0.03, 0.01, 0.0, 0.03, -0.02]))[:, None, None],
                seed=7)
     frames = [Frame(f"k{i}", 0.5 * i, images[i], K1, T[i], d[i], np.ones_like(d[i])) for i in range(6)]
+    # (denoise off: the round trip checked at the end is the scales' and the correction's undo; smoothing is not undone)
     cfg = MapConfig(batch_size=6, processing_resolution=196, keyframe_selection="all", depth_source="uploaded",
-                    depth_correction="tilt")
+                    depth_correction="tilt", denoise=False)
     sm = build_submap("s", frames, cfg, UploadedDepth(), SiftMatcher())
     off = build_submap("s", frames, cfg.model_copy(update={"frame_scale_resolve": False}), UploadedDepth(),
                        SiftMatcher())
