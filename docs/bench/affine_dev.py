@@ -15,22 +15,19 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-import zlib
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
 import affine_components  # noqa: F401  (registers the variants and the hostile models)
-from depth_correction_dev import _pred
+from depth_correction_dev import _pred, corrupted_frames
 
 import scarf_service.engine.pipeline as pipeline
-from scarf_service.bench.generalization import default_cache_dir, load_world
 from scarf_service.engine.config import MapConfig
 from scarf_service.engine.matching.sift import SiftMatcher
 from scarf_service.engine.pipeline import build_submap
-from scarf_service.engine.resize import processing_size, resize_depth
-from scarf_service.engine.types import Frame
+from scarf_service.engine.resize import resize_depth
 from scarf_service.sim import depth_errors as de
 
 CAPTURE: list[dict] = []
@@ -66,14 +63,7 @@ def affine_errors(d: np.ndarray, D: np.ndarray) -> tuple[float, float, float, fl
 
 
 def run(kind: str, seed: int, model: str, modes: list[str], res: int = 252, verbose: bool = False) -> dict:
-    w = load_world(kind, seed, 21, 320, 240, default_cache_dir())
-    mseed = zlib.crc32(f"{kind}/{model}/{seed}".encode())
-    depth, conf, _, _ = de.corrupt_batches(w.depth_gt, model, mseed, 6)
-    frames = [Frame(f.keyframe_id, f.timestamp, f.image, f.camera.K, f.T_world_cam, depth[i], conf[i])
-              for i, f in enumerate(w.frames)]
-    H0, W0 = w.frames[0].image.shape[:2]
-    size = processing_size(W0, H0, res)
-    gt = [resize_depth(D, size) for D in w.depth_gt]
+    frames, gt = corrupted_frames(kind, seed, model, res)
     out: dict = {}
     matcher = SiftMatcher()
     for mode in modes:
@@ -90,7 +80,8 @@ def run(kind: str, seed: int, model: str, modes: list[str], res: int = 252, verb
             secs.append(sm.timings.get("depth_correction", 0.0))
             fe = [affine_errors(sm.depth[k], gt[i]) for k, i in enumerate(idx)]
             errs += [e for e in fe if e is not None]
-            raw += [e for e in (affine_errors(resize_depth(depth[i], size), gt[i]) for i in idx) if e is not None]
+            uploaded = (resize_depth(np.asarray(frames[i].depth), gt[i].shape[::-1]) for i in idx)
+            raw += [e for e in (affine_errors(u, gt[i]) for u, i in zip(uploaded, idx, strict=True)) if e is not None]
             if verbose:
                 fo = sm.diagnostics.get("frame_opt") or {}
                 print(f"<!-- {kind} {model} s{seed} {mode} submap {s0}: dc {dc.get('reason')} "

@@ -97,7 +97,9 @@ def frame_errors(d: np.ndarray, D: np.ndarray) -> tuple[float, float, float] | N
     return abs(coef[0]), float(np.hypot(coef[1], coef[2])), float(np.sqrt(np.mean(rest ** 2)))
 
 
-def run(kind: str, seed: int, model: str, modes: list[str], res: int = 252) -> dict:
+def corrupted_frames(kind: str, seed: int, model: str, res: int) -> tuple[list[Frame], list[np.ndarray]]:
+    """The held-out world ``kind``/``seed`` (21 frames) with ``model``'s depth, as the benchmark seeds it: its frames
+    and the exact depth at the processing grid of ``res`` (metres)."""
     w = load_world(kind, seed, 21, 320, 240, default_cache_dir())
     mseed = zlib.crc32(f"{kind}/{model}/{seed}".encode())
     depth, conf, _, _ = de.corrupt_batches(w.depth_gt, model, mseed, 6)
@@ -105,7 +107,11 @@ def run(kind: str, seed: int, model: str, modes: list[str], res: int = 252) -> d
               for i, f in enumerate(w.frames)]
     H0, W0 = w.frames[0].image.shape[:2]
     size = processing_size(W0, H0, res)
-    gt = [resize_depth(D, size) for D in w.depth_gt]
+    return frames, [resize_depth(D, size) for D in w.depth_gt]
+
+
+def run(kind: str, seed: int, model: str, modes: list[str], res: int = 252) -> dict:
+    frames, gt = corrupted_frames(kind, seed, model, res)
     out: dict = {}
     matcher = SiftMatcher()
     for mode in modes:
@@ -124,7 +130,7 @@ def run(kind: str, seed: int, model: str, modes: list[str], res: int = 252) -> d
             for k, i in enumerate(idx):
                 e = frame_errors(sm.depth[k], gt[i])
                 sub_e.append(e)
-                r = frame_errors(resize_depth(depth[i], size), gt[i])
+                r = frame_errors(resize_depth(np.asarray(frames[i].depth), gt[i].shape[::-1]), gt[i])
                 n += 1
                 if e is not None:
                     errs.append(e)
