@@ -273,6 +273,13 @@ def apply_depth_correction(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, 
     return corr.apply(depth), scales * np.exp(corr.log_scale)
 
 
+def residual_gain(res: FrameScaleResult) -> float:
+    """How much a frame-opt solve lowered the median match residual: ``1 - after / before`` (0 when undefined)."""
+    before = float(res.residual_before.get("median", float("nan")))
+    after = float(res.residual_after.get("median", float("nan")))
+    return 1.0 - after / before if before > 0 and np.isfinite(after) else 0.0
+
+
 def resolve_frame_scales(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, K: np.ndarray,
                          sparse: list[PairMatches], dense_pairs: list[tuple[int, int]], options: FrameScaleOptions,
                          scales: np.ndarray, config: MapConfig, diagnostics: dict, timer: StageTimer | None = None
@@ -286,9 +293,7 @@ def resolve_frame_scales(batch: PreparedBatch, depth: np.ndarray, valid: np.ndar
     ``diagnostics`` says what happened)."""
     pm = sparse + dense_pair_matches(batch, depth, valid, config, dense_pairs, timer) if dense_pairs else sparse
     res = optimize_frame_scales(depth, valid, K, batch.T_world_cam, pm, options)
-    before = float(res.residual_before.get("median", float("nan")))
-    after = float(res.residual_after.get("median", float("nan")))
-    gain = 1.0 - after / before if before > 0 and np.isfinite(after) else 0.0
+    gain = residual_gain(res)
     applied = bool(res.optimized.any()) and gain > 0.0
     diagnostics["frame_resolve"] = {"scales": res.scales.tolist(), "reason": res.reason, "gain": gain,
                                     "applied": applied,
@@ -367,9 +372,7 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
                 if np.max(np.abs(np.log(res.scales / previous))) < DENSE_SETTLED_LOG:
                     break
         scales = np.asarray(res.scales, np.float64)
-        before = float(res.residual_before.get("median", float("nan")))
-        after = float(res.residual_after.get("median", float("nan")))
-        gain = 1.0 - after / before if before > 0 and np.isfinite(after) else 0.0
+        gain = residual_gain(res)
         gated = bool(np.any(scales != 1.0)) and gain < config.frame_scale_min_gain
         if gated:
             # Model selection: depth that is already consistent (sensor depth; measured on 7-Scenes Kinect
