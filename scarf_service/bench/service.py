@@ -284,13 +284,18 @@ def _in_generator_process(url: str, task: str, **kw: object) -> dict:
     return out
 
 
-def _cpu_seconds(pid: int) -> float | None:
-    """User + system CPU seconds of process ``pid`` so far (Linux ``/proc``; None elsewhere)."""
+def _stat_cpu_seconds(stat: Path) -> float | None:
+    """User + system CPU seconds in a ``/proc`` ``stat`` file (a process's or a thread's); None when unreadable."""
     try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        fields = stat.read_text().rsplit(")", 1)[1].split()
     except OSError:
         return None
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of process ``pid`` so far (Linux ``/proc``; None elsewhere)."""
+    return _stat_cpu_seconds(Path(f"/proc/{pid}/stat"))
 
 
 # -- setup shortcuts for the trajectory and download figures ------------------------------------------------
@@ -504,16 +509,15 @@ def _thread_cpu_seconds(pid: int, prefix: str) -> float:
     """User + system CPU seconds so far of the live threads of process ``pid`` whose OS name starts with
     ``prefix`` (``/proc/<pid>/task``: the embedded workers are ``scarf-worker-N``, and so are the OpenMP threads
     they start); 0 where there are none or no ``/proc``."""
-    total = 0
+    total = 0.0
     for task in Path(f"/proc/{pid}/task").glob("*"):
         try:
             if not (task / "comm").read_text().startswith(prefix):
                 continue
-            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
         except OSError:
             continue
-        total += int(fields[11]) + int(fields[12])
-    return total / os.sysconf("SC_CLK_TCK")
+        total += _stat_cpu_seconds(task / "stat") or 0.0
+    return total
 
 
 def _fleet_cell(p: FleetSize, mode: str, shared: bool, apis: int, closed: bool, workers: int,
@@ -584,14 +588,20 @@ def cell_name(mode: str, shared: bool, apis: int, workers: int = 0) -> str:
         ("-workers" if workers else "")
 
 
+def _cell_name(cell: tuple[str, bool, int, bool, int]) -> str:
+    """The ``cell_name`` of a ``FLEET_CELLS`` entry."""
+    mode, shared, apis, _, workers = cell
+    return cell_name(mode, shared, apis, workers)
+
+
 def bench_fleet(size: str = "default", server_src: str | None = None, busy: int = 0,
                 out: Path | None = None, duration_s: float | None = None, cells: list[str] | None = None) -> dict:
     """The fleet matrix (``FLEET_CELLS``) with ``busy`` CPU-bound processes running beside the server(s);
     ``server_src``: a checkout whose ``scarf_service`` the servers run (a before/after comparison);
     ``duration_s``: the open loop's length instead of the size's; ``cells``: only these (``cell_name``)."""
-    chosen = [c for c in FLEET_CELLS if cells is None or cell_name(c[0], c[1], c[2], c[4]) in cells]
+    chosen = [c for c in FLEET_CELLS if cells is None or _cell_name(c) in cells]
     if not chosen:
-        raise ValueError(f"no such cells {cells}; known: {[cell_name(c[0], c[1], c[2], c[4]) for c in FLEET_CELLS]}")
+        raise ValueError(f"no such cells {cells}; known: {[_cell_name(c) for c in FLEET_CELLS]}")
     p = FLEET_SIZES[size]
     if duration_s:
         p = FleetSize(p.robots, p.rate_hz, duration_s, p.closed_s, p.clients)
@@ -652,7 +662,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", help="fleet: folder for the latency plots")
     ap.add_argument("--duration", type=float, help="fleet: open-loop seconds per cell (default: the size's)")
     ap.add_argument("--cells", help="fleet: only these cells, comma-separated: " +
-                    ", ".join(cell_name(c[0], c[1], c[2], c[4]) for c in FLEET_CELLS))
+                    ", ".join(_cell_name(c) for c in FLEET_CELLS))
     args = ap.parse_args(argv)
     if args.fleet:
         fres = bench_fleet(args.size, args.server_src, args.busy, Path(args.out) if args.out else None,
