@@ -9,14 +9,21 @@ client reconnecting with ``Last-Event-ID`` gets the events it missed and nothing
 process's start time in microseconds: a client that reconnects to a restarted API process with an older id gets
 that process's whole history rather than nothing. Ids are per process: behind several API processes, a map's
 stream should be routed to one of them (or a reconnect may miss or repeat events).
+
+In distributed mode ``publish`` only queues the event: one publisher thread per process sends every event queued by
+then in one pipelined round trip, in publish order, so that an upload's thread never waits on Redis for its event
+(measured: 8 % of an upload's time in the 50-map fleet cell, docs/benchmarks.md). ``stop`` (and the process's exit)
+sends what is still queued.
 """
 
 from __future__ import annotations
 
 import asyncio
+import atexit
 import itertools
 import json
 import logging
+import queue
 import threading
 import time
 from collections import OrderedDict, defaultdict, deque
@@ -27,6 +34,9 @@ CHANNEL = "scarf:events"
 EventQueue = asyncio.Queue[dict[str, Any]]  # one SSE subscriber's messages
 HISTORY = 512  # events kept per map for reconnecting subscribers
 HISTORY_MAPS = 256  # maps whose events are kept (the least recently active are dropped first)
+PUBLISH_BATCH = 512  # events sent in one pipelined round trip at most
+FLUSH_S = 2.0  # how long ``stop`` waits for the queued events to be sent
+_STOP = object()  # the publisher thread's last message
 
 
 class EventBus:
@@ -40,20 +50,63 @@ class EventBus:
         self._redis = None
         self._relay: threading.Thread | None = None
         self._stop = threading.Event()
+        self._outbox: queue.SimpleQueue[object] = queue.SimpleQueue()
+        self._publisher: threading.Thread | None = None
+        self._publisher_guard = threading.Lock()
         if redis_url:
             import redis
 
             self._redis = redis.Redis.from_url(redis_url, socket_connect_timeout=2, socket_timeout=5)
 
     def publish(self, event: dict[str, Any]) -> None:
-        """``event`` = {tenant, map_id, event, data}. Never raises: a lost event must not fail a job."""
+        """``event`` = {tenant, map_id, event, data}. Never raises: a lost event must not fail a job. Distributed
+        mode: queued for the publisher thread (started on first use)."""
         if self._redis is None:
             self._dispatch(event)
             return
-        try:
-            self._redis.publish(CHANNEL, json.dumps(event, default=str))
-        except Exception as e:
-            log.warning("event not published (%s): %s", event.get("event"), e)
+        if self._publisher is None:
+            self._start_publisher()
+        self._outbox.put(event)
+
+    def _start_publisher(self) -> None:
+        with self._publisher_guard:
+            if self._publisher is not None:
+                return
+            self._publisher = threading.Thread(target=self._publish_loop, name="scarf-publish", daemon=True)
+            self._publisher.start()
+            atexit.register(self._flush)
+
+    def _publish_loop(self) -> None:
+        """Send the queued events to Redis: every event queued by now (up to ``PUBLISH_BATCH``) in one pipeline,
+        in publish order, until ``_STOP``."""
+        assert self._redis is not None
+        while True:
+            batch = [self._outbox.get()]
+            while len(batch) < PUBLISH_BATCH:
+                try:
+                    batch.append(self._outbox.get_nowait())
+                except queue.Empty:
+                    break
+            last = any(ev is _STOP for ev in batch)
+            events = [ev for ev in batch if isinstance(ev, dict)]
+            if events:
+                try:
+                    pipe = self._redis.pipeline(transaction=False)
+                    for ev in events:
+                        pipe.publish(CHANNEL, json.dumps(ev, default=str))
+                    pipe.execute()
+                except Exception as e:
+                    log.warning("%d events not published (%s ...): %s", len(events), events[0].get("event"), e)
+            if last:
+                return
+
+    def _flush(self) -> None:
+        """Send what is queued (at most ``FLUSH_S``) and end the publisher thread."""
+        with self._publisher_guard:
+            thread, self._publisher = self._publisher, None
+        if thread is not None and thread.is_alive():
+            self._outbox.put(_STOP)
+            thread.join(FLUSH_S)
 
     def _dispatch(self, event: dict[str, Any]) -> None:
         key = (event["tenant"], event["map_id"])
@@ -98,6 +151,7 @@ class EventBus:
 
     def stop(self) -> None:
         self._stop.set()
+        self._flush()
 
     @staticmethod
     def _put(q: EventQueue, msg: dict[str, Any]) -> None:

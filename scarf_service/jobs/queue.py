@@ -87,6 +87,11 @@ class JobQueue(ABC):
         """Jobs of one map that are queued or running (not yet completed or failed for good)."""
 
     @abstractmethod
+    def outstanding_by_map(self) -> dict[tuple[str, str], list[Job]]:
+        """Every queued or running job, by (tenant, map_id): one read of the queue for a pass over many maps
+        (reconciliation), where ``outstanding`` per map would read the whole queue once per map."""
+
+    @abstractmethod
     def map_jobs(self, tenant: str, map_id: str) -> MapJobCounts:
         """What is queued and running for one map: ``{"queued": {kind: n}, "running": {kind: n}}``."""
 
@@ -167,6 +172,13 @@ class EmbeddedQueue(JobQueue):
     def outstanding(self, tenant: str, map_id: str) -> list[Job]:
         with self._lock:
             return [j for j in self._jobs.values() if (j.tenant, j.map_id) == (tenant, map_id)]
+
+    def outstanding_by_map(self) -> dict[tuple[str, str], list[Job]]:
+        out: dict[tuple[str, str], list[Job]] = {}
+        with self._lock:
+            for j in self._jobs.values():
+                out.setdefault((j.tenant, j.map_id), []).append(j)
+        return out
 
     def map_jobs(self, tenant: str, map_id: str) -> MapJobCounts:
         queued: Counter[str] = Counter()

@@ -88,10 +88,30 @@ def has_room(repo: MapRepository, min_free_bytes: int = 0) -> bool:
     return repo.storage.free_bytes() >= max(min_free_bytes, RETRY_MIN_FREE_BYTES)
 
 
+class QueueSnapshot:
+    """The queue's outstanding jobs of every map, read once (lazily, by the first map that needs them) for a
+    reconciliation pass over many maps; ``at`` is the time of the read. A submap queued after it is not in it
+    and is judged at ``at`` (so not stalled); a map job it does not show is asked of the queue again before one
+    is enqueued."""
+
+    def __init__(self, queue: JobQueue) -> None:
+        self.queue = queue
+        self.at = 0.0
+        self._jobs: dict[tuple[str, str], list[Job]] | None = None
+
+    def outstanding(self, tenant: str, map_id: str) -> list[Job]:
+        if self._jobs is None:
+            self.at = time.time()
+            self._jobs = self.queue.outstanding_by_map()
+        return self._jobs.get((tenant, map_id), [])
+
+
 def reconcile_map(repo: MapRepository, queue: JobQueue, tenant: str, map_id: str, *,
-                  retry_transient: bool = False, stall_grace_s: float = 0.0) -> Counter[str]:
+                  retry_transient: bool = False, stall_grace_s: float = 0.0,
+                  snapshot: QueueSnapshot | None = None) -> Counter[str]:
     """Enqueue the missing jobs of one map (``retry_transient``: also retry submaps failed by a transient
-    error; ``stall_grace_s``: see ``stalled_submaps``; 0 at start-up, when this process enqueues nothing yet).
+    error; ``stall_grace_s``: see ``stalled_submaps``; 0 at start-up, when this process enqueues nothing yet;
+    ``snapshot``: the pass's one read of the queue, else the queue is asked about this map alone).
     Returns the number enqueued per kind, and ``stalled``: submaps found without their job."""
     counts: Counter[str] = Counter()
     try:
@@ -108,8 +128,14 @@ def reconcile_map(repo: MapRepository, queue: JobQueue, tenant: str, map_id: str
         applied = repo.storage.get_json(key) if repo.storage.exists(key) else {}
         map_behind = applied.get("map_version") != state.map_version
     # the queue is asked only about maps with something to check (an idle, settled map costs no queue call)
-    out = queue.outstanding(tenant, map_id) if in_work or map_behind else []
-    for sid in stalled_submaps(state, out, stall_grace_s):
+    out: list[Job] = []
+    now: float | None = None
+    if in_work or map_behind:
+        if snapshot is None:
+            out = queue.outstanding(tenant, map_id)
+        else:
+            out, now = snapshot.outstanding(tenant, map_id), snapshot.at
+    for sid in stalled_submaps(state, out, stall_grace_s, now=now):
         job = submap_job(repo, tenant, map_id, sid)
         queue.enqueue(job)
         counts[job.kind] += 1
@@ -117,7 +143,7 @@ def reconcile_map(repo: MapRepository, queue: JobQueue, tenant: str, map_id: str
     if retry_transient and any(s.state == "failed" and s.failure == "transient" for s in state.submaps.values()):
         counts["retried"] += len(retry_failed(repo, queue, tenant, map_id, transient_only=True))
     # only when nothing of the map is under way: a submap job in work enqueues its own map job when it ends
-    if map_behind and not out and not counts:
+    if map_behind and not out and not counts and (snapshot is None or not queue.outstanding(tenant, map_id)):
         queue.enqueue(new_job(MAP, tenant, map_id, MapPayload("all")))
         counts[MAP] += 1
     return counts
@@ -133,11 +159,12 @@ def reconcile(repo: MapRepository, queue: JobQueue, *, sweep: bool = True, retry
     retry = retry_transient and has_room(repo, min_free_bytes)
     with queue.reconcile_lock():
         counts["lanes"] += queue.resume()
+        snapshot = QueueSnapshot(queue)  # one read of the queue for every map (not one per map)
         for tenant in repo.list_tenants():
             for mrec in repo.list_maps(tenant):
                 try:
                     counts += reconcile_map(repo, queue, tenant, mrec.map_id, retry_transient=retry,
-                                            stall_grace_s=stall_grace_s)
+                                            stall_grace_s=stall_grace_s, snapshot=snapshot)
                 except Exception:  # one broken map must not stop the others
                     log.exception("reconciling map %s/%s failed", tenant, mrec.map_id)
     if sweep:

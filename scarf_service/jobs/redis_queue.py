@@ -277,16 +277,24 @@ class RedisQueue(JobQueue):
     def outstanding(self, tenant: str, map_id: str) -> list[Job]:
         """Queued or running jobs of one map; entries never handed to Dramatiq (a crash between the two
         writes) are left out once ``UNSENT_GRACE_S`` old, so that reconciliation enqueues them again."""
+        return self._outstanding(lambda key: key == (tenant, map_id)).get((tenant, map_id), [])
+
+    def outstanding_by_map(self) -> dict[tuple[str, str], list[Job]]:
+        """``outstanding`` of every map from one read of the out hashes."""
+        return self._outstanding(lambda key: True)
+
+    def _outstanding(self, wanted: Callable[[tuple[str, str]], bool]) -> dict[tuple[str, str], list[Job]]:
         now = time.time()
-        out = []
+        out: dict[tuple[str, str], list[Job]] = {}
         for jobs in self._out().values():
             for j in jobs:
-                if (j["tenant"], j["map_id"]) != (tenant, map_id):
+                key = (j["tenant"], j["map_id"])
+                if not wanted(key):
                     continue
                 if not j.get("sent", True) and now - j.get("enqueued_at", now) > UNSENT_GRACE_S:
                     self._retrying(functools.partial(self.client.hdel, self._k("out", j["kind"]), j["job_id"]))
                     continue
-                out.append(Job.from_dict(j))
+                out.setdefault(key, []).append(Job.from_dict(j))
         return out
 
     def map_jobs(self, tenant: str, map_id: str) -> MapJobCounts:

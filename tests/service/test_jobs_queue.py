@@ -162,3 +162,44 @@ def test_reconciliation_enqueues_unfinished_work(tmp_path) -> None:  # type: ign
     st = second.status("default", map_id)
     assert st.submaps.done == n_submaps and st.idle
     assert reconcile(second.repo, second.queue)[DEPTH] == 0  # done: nothing to do
+
+
+def test_reconciliation_reads_the_queue_once_per_pass(tmp_path, redis_queue: RedisQueue,  # type: ignore[no-untyped-def]
+                                                      monkeypatch) -> None:
+    """Three maps whose submaps lost their jobs (stored, never enqueued): one pass enqueues each exactly once into
+    Redis from a single read of the outstanding jobs, not one read per map; the next pass finds them all
+    outstanding and enqueues nothing."""
+    from scarf_service.client import keyframe_parts
+
+    settings = load_settings(data_dir=tmp_path / "data", redis_url=None, api_keys=None, api_keys_file=None)
+    ds = load_dataset(SOURCE)
+    svc = build_service(settings)  # its embedded queue is never started: the jobs it holds are "lost"
+    n_submaps = 0
+    for k in range(3):
+        map_id = svc.create_map("default", f"m{k}", SMALL).map_id
+        for i in range(8):
+            parts = keyframe_parts(ds.frame(i), jpeg=False)
+            meta = KeyframeMeta.model_validate(json.loads(parts["meta"][1]))
+            svc.add_keyframe("default", map_id, ds.frame(i).keyframe_id, meta, parts["image"][1], parts["depth"][1])
+        svc.flush("default", map_id)
+        n_submaps += len(svc.submaps("default", map_id))
+    reads = {"all": 0, "one map": 0}
+    by_map, one_map = redis_queue.outstanding_by_map, redis_queue.outstanding
+
+    def counted_all() -> dict[tuple[str, str], list[Job]]:
+        reads["all"] += 1
+        return by_map()
+
+    def counted_one(tenant: str, map_id: str) -> list[Job]:
+        reads["one map"] += 1
+        return one_map(tenant, map_id)
+
+    monkeypatch.setattr(redis_queue, "outstanding_by_map", counted_all)
+    monkeypatch.setattr(redis_queue, "outstanding", counted_one)
+    counts = reconcile(svc.repo, redis_queue, sweep=False)
+    assert counts[DEPTH] == n_submaps >= 6
+    assert reads == {"all": 1, "one map": 0}
+    assert sum(len(v) for v in redis_queue.outstanding_by_map().values()) == n_submaps
+    reads["all"] = 0
+    assert reconcile(svc.repo, redis_queue, sweep=False)[DEPTH] == 0
+    assert reads == {"all": 1, "one map": 0}
