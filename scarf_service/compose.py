@@ -55,7 +55,8 @@ def build_queue(settings: Settings, *, api: bool = False) -> JobQueue:
     """The embedded queue, or the Redis queue in distributed mode (``redis_url`` set). ``api``: for an API
     process, whose calls fail fast (503) while Redis is unreachable instead of waiting for it."""
     if settings.embedded:
-        return EmbeddedQueue(workers=settings.embedded_workers, retries=settings.job_retries)
+        return EmbeddedQueue(workers=settings.embedded_workers, retries=settings.job_retries,
+                             nice=settings.embedded_worker_nice)
     from scarf_service.jobs.redis_queue import API_REDIS_RETRY_S, REDIS_RETRY_S, RedisQueue  # late: see above
 
     return RedisQueue.from_settings(settings, retry_s=API_REDIS_RETRY_S if api else REDIS_RETRY_S)

@@ -38,6 +38,9 @@ class Settings(BaseSettings):
     api_keys: str | None = Field(None, repr=False, description='"tenant:key,tenant:key"; unset = open on loopback only')
     api_keys_file: Path | None = Field(None, description="file with one `tenant:key` a line")
     embedded_workers: int = Field(1, ge=0, le=64, description="worker threads in embedded mode")
+    embedded_worker_nice: int = Field(10, ge=0, le=19, description="added to the embedded worker threads' nice "
+                                      "value, so that the API's threads in the same process are served first "
+                                      "(0: same priority)")
     worker_kinds: str = Field("all", description="job kinds a worker takes: all, or a comma list")
     device: Literal["auto", "cpu", "cuda"] = Field("auto", description="torch device for the models")
     da3_variant: str = Field("da3-small", description="Depth Anything 3 variant")

@@ -52,6 +52,20 @@ def name_os_thread(name: str) -> bool:
     return bool(libc.prctl(PR_SET_NAME, ctypes.c_char_p(name.encode()[:15]), 0, 0, 0) == 0)
 
 
+def lower_os_thread_priority(increment: int) -> bool:
+    """Raise the calling thread's nice value by ``increment`` (Linux: nice is per thread, and the threads it
+    starts later, OpenMP and torch pools included, inherit it), so that the scheduler serves the process's
+    other threads first when the cores are busy. True when applied; ``increment <= 0`` does nothing."""
+    if increment <= 0 or not hasattr(os, "setpriority"):
+        return False
+    tid = threading.get_native_id()
+    try:
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + increment))
+    except OSError:
+        return False
+    return True
+
+
 def trim_heap() -> bool:
     """Return the free pages inside the heap to the system now (``malloc_trim(0)``); True if any were."""
     libc = _libc()

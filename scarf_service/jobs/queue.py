@@ -23,7 +23,7 @@ from collections.abc import Iterator
 from scarf_service.jobs.executor import JobExecutor, Outcome, backoff_delay, wait_until
 from scarf_service.jobs.job import FailureHandler, Job, JobHandler
 from scarf_service.jobs.kinds import DEPTH, JOB_KINDS, MAP, SUBMAP, parse_kinds
-from scarf_service.process import name_os_thread
+from scarf_service.process import lower_os_thread_priority, name_os_thread
 
 __all__ = ["EmbeddedQueue", "FailureHandler", "Job", "JobHandler", "JobQueue", "backoff_delay",
            "counted_failures", "instrumented", "parse_kinds"]
@@ -116,8 +116,11 @@ class EmbeddedQueue(JobQueue):
     the lane, so map jobs of one map never overlap and run in enqueue order, whatever ``workers`` is.
     """
 
-    def __init__(self, workers: int = 1, retries: int = 3, backoff_s: float = 0.5) -> None:
+    def __init__(self, workers: int = 1, retries: int = 3, backoff_s: float = 0.5, nice: int = 0) -> None:
+        """``nice``: added to each worker thread's nice value (0: none), so that the API threads of the same
+        process are scheduled first when the cores are busy."""
         self.workers = workers
+        self.nice = nice
         self.retries = retries
         self.backoff_s = backoff_s
         self._q: queue.PriorityQueue[tuple[float, int, Job]] = queue.PriorityQueue()
@@ -235,6 +238,7 @@ class EmbeddedQueue(JobQueue):
         """A worker thread: it survives anything a job, its bookkeeping or its failure handler raises. Its OS name
         is its Python name (``scarf-worker-N``), so that its CPU shows apart from the API's in ``top -H``."""
         name_os_thread(threading.current_thread().name)
+        lower_os_thread_priority(self.nice)
         while not self._stop.is_set():
             try:
                 self._step()

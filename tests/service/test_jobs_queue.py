@@ -5,6 +5,7 @@ fail once with the error visible in the map status, reconciliation re-enqueues u
 from __future__ import annotations
 
 import json
+import os
 import sys
 import threading
 import time
@@ -96,12 +97,16 @@ def _order_and_retries(q: JobQueue, threads_started, growing_backoff: bool = Tru
 
 
 def test_embedded_queue_orders_map_jobs_and_retries() -> None:
-    q = EmbeddedQueue(workers=4, retries=2, backoff_s=0.1)
+    q = EmbeddedQueue(workers=4, retries=2, backoff_s=0.1, nice=5)
     try:
         _order_and_retries(q, lambda rec: q.start(rec, rec.on_failure))
         if sys.platform == "linux":  # the workers carry their names at the OS level (top -H, /proc), apart from the API
             names = sorted(Path(f"/proc/self/task/{t.native_id}/comm").read_text().strip() for t in q._threads)
             assert names == [f"scarf-worker-{i}" for i in range(4)]
+            # ... and run at a lower priority than the process's other threads (the API's)
+            mine = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+            assert {os.getpriority(os.PRIO_PROCESS, t.native_id) for t in q._threads if t.native_id} == \
+                {min(19, mine + 5)}
     finally:
         q.stop()
 

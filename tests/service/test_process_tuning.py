@@ -55,3 +55,31 @@ def test_trimming_thread_runs_in_the_background() -> None:
         time.sleep(0.01)
     t.stop()
     assert t.passes >= 3 and not t.thread.is_alive()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice values are Linux's")
+def test_a_lowered_thread_and_the_threads_it_starts_run_niced_the_others_not() -> None:
+    import os
+    import threading
+
+    from scarf_service.process import lower_os_thread_priority
+
+    main = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    seen: dict[str, int] = {}
+
+    def child() -> None:
+        seen["child"] = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    def worker() -> None:
+        seen["applied"] = int(lower_os_thread_priority(3))
+        seen["worker"] = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        t = threading.Thread(target=child)
+        t.start()
+        t.join()
+
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join()
+    assert seen == {"applied": 1, "worker": min(19, main + 3), "child": min(19, main + 3)}
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == main  # the calling thread only
+    assert not lower_os_thread_priority(0)
