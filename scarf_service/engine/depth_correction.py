@@ -97,9 +97,19 @@ GRID_ITERATIONS = 2
 """Gauss-Newton iterations of a ``grid`` fit (the field is nearly linear in its nodes once the first transfer is
 done; on the captured seed-1 submaps 2 iterations gave the same pixels within 3 cm as 3, +-1 point, for ~10 % less
 CPU)."""
-GRID_PRECHECK = True
-"""Mode ``grid`` tests the adequacy (gate (3)) on a fit of all frames before the per-frame cross-validation, and stops
-there where it fails (exact or sensor depth: the costly fold fits are not run)."""
+QUICK_RATIO = 0.65
+"""The pre-check stops after its fit's first Gauss-Newton step where the held-out median |r| is still above this
+fraction of the uncorrected one (the converged fit must reach ``MAX_ADEQUATE_RATIO``). Measured on 128 captured
+held-out submaps at 252 px (room, rotation, flat, closeup x gfm_tilt, heavy_tail, affine_warp, exact, seeds 0-1): the
+first step's ratio is within 0.06 of the converged one (0.600 -> 0.544 at most), every accepted submap has one of at
+most 0.49; 7-Scenes Kinect submaps 0.84-0.98."""
+ADEQUACY_PRECHECK = True
+"""Every mode tests the adequacy (gate (3)) on a fit of all frames before the per-frame cross-validation, and stops
+there where it fails (exact or sensor depth: the costly fold fits are not run). The gates' refit frees at most these
+frames, so a field that explains less than half of the held-out residual with all of them free does not pass gate
+(3) after the cross-validation either; where the cross-validation keeps every frame, that refit is this fit (reused,
+not run again). First for mode ``grid`` (commit fc399b9), then for every mode (issue 12's cost: 7-Scenes Kinect
+submaps at 504 px fail gate (3) with ratios 0.86-1.0 after 0.17 s of fold fits)."""
 GRID_X, GRID_Y = 5, 4
 """Nodes of the ``grid`` field across / down the image (bilinear hats, the outer nodes on the border pixels): a
 warp of up to ~1.5 cycles per image has about 3 nodes per cycle."""
@@ -555,14 +565,17 @@ def _held_cost(res: _Residuals, n: int) -> tuple[float, np.ndarray]:
 
 
 def _fit(tr: _Transfers, pairs: list[tuple[int, int]], med: np.ndarray, locked: np.ndarray,
-         shared: bool = False, first: _Residuals | None = None) -> tuple[np.ndarray, dict]:
+         shared: bool = False, first: _Residuals | None = None, stop_after: int | None = None,
+         resume: tuple[dict, _Residuals] | None = None) -> tuple[np.ndarray, dict]:
     """Gauss-Newton over all frames' parameters ``(N, P)`` of ``tr.mode``: per frame (default; ``locked`` frames
     stay at 0, the mean of every parameter over the free frames is held at 0: the submap's common scale and field
     stay those of the frame scales), or ``shared``: per frame only the log-scale (mean held at 0) and ONE field of
     ``tr.mode``'s basis common to all frames (the alternative model of the gate: a bias of the depth source the
     same in every frame; basis ``SHARED_MODE``). All pairs' transfers in one batch per iteration; ``first``: the
-    residuals of ``pairs`` at no correction where the caller has them (the first iteration's). -> (theta
-    ``(N, P)``, info)."""
+    residuals of ``pairs`` at no correction where the caller has them (the first iteration's). ``stop_after``: return
+    after that many iterations; ``resume``: (the info of such a call, the residuals of ``pairs`` at its theta): go on
+    from there, the same iterations as one uninterrupted call. -> (theta ``(N, P)``, info: iterations, sigma, used;
+    phi and "done" (converged or out of iterations) for ``resume``)."""
     n = tr.n
     mode = SHARED_MODE if shared else tr.mode
     k = len(basis_names(mode))
@@ -595,11 +608,26 @@ def _fit(tr: _Transfers, pairs: list[tuple[int, int]], med: np.ndarray, locked: 
             gauges.append(gv)
     phi = np.zeros(R)
     theta = np.zeros((n, P))
-    info: dict = {"iterations": 0, "sigma": None, "used": 0}
+    info: dict = {"iterations": 0, "sigma": None, "used": 0, "phi": phi, "done": False}
+    it0 = 0
+    if resume is not None:
+        info, first = dict(resume[0]), resume[1]
+        phi = info["phi"]
+        theta = (M @ phi).reshape(n, P)
+        if not shared:
+            theta[locked] = 0.0
+        it0 = info["iterations"]
+        if info["done"]:
+            return theta, info
     Q = len(pairs)
     cols = np.arange(P)
-    for it in range(GRID_ITERATIONS if mode == "grid" else ITERATIONS):
-        res = (first if it == 0 and first is not None
+    n_iter = GRID_ITERATIONS if mode == "grid" else ITERATIONS
+    info["done"] = True  # unless stop_after ends the loop below
+    for it in range(it0, n_iter):
+        if stop_after is not None and it - it0 >= stop_after:
+            info["done"] = False
+            break
+        res = (first if it == it0 and first is not None
                else tr.residuals(theta, pairs, k, use_shift, med, fit_only=True))
         fit = res.fit
         if fit.sum() < MIN_PAIR_SAMPLES:
@@ -658,7 +686,7 @@ def _fit(tr: _Transfers, pairs: list[tuple[int, int]], med: np.ndarray, locked: 
         theta = (M @ phi).reshape(n, P)
         if not shared:
             theta[locked] = 0.0
-        info = {"iterations": info["iterations"] + 1, "sigma": sigma, "used": used}
+        info = {"iterations": info["iterations"] + 1, "sigma": sigma, "used": used, "phi": phi, "done": True}
         if np.max(np.abs(delta)) < 1e-4:
             break
     return theta, info
@@ -753,14 +781,30 @@ def _fit_relative(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_c
     for i, j in pairs:
         seen[[i, j]] = True
 
-    if mode == "grid" and GRID_PRECHECK:
+    pre: tuple[np.ndarray, dict, float, np.ndarray] | None = None  # the all-frames fit: theta, info, held costs
+    precheck: dict = {}
+    if ADEQUACY_PRECHECK:
         # adequacy first, with every frame free: the gates' refit below frees at most these frames, so a field that
         # explains less than half of the held-out residual here will not pass gate (3) there either
-        th_all, info = _fit(tr, pairs, med, ~seen, first=first(pairs))
-        cost_pre, _ = _held_cost(res_of(th_all, pairs), n)
+        # (its first Gauss-Newton step alone already tells most submaps with nothing to correct: QUICK_RATIO)
+        th_all, info = _fit(tr, pairs, med, ~seen, first=first(pairs), stop_after=1)
+        res_all = res_of(th_all, pairs)
+        cost_quick, pf_pre = _held_cost(res_all, n)
+        precheck = {"quick_ratio": cost_quick / cost0 if cost0 > 0 else float("nan")}
+        if not (cost_quick <= QUICK_RATIO * cost0):
+            ident.diagnostics = {"iterations": info["iterations"], "stride": stride, "pairs": len(pairs),
+                                 "rejected_residual_after": cost_quick, "precheck": precheck}
+            return done(ident, f"held-out residual {cost0:.4f} -> {cost_quick:.4f} with every frame free after one "
+                               "step: the model explains too little of it")
+        if not info["done"]:
+            th_all, info = _fit(tr, pairs, med, ~seen, resume=(info, res_all))
+            res_all = res_of(th_all, pairs)
+        cost_pre, pf_pre = _held_cost(res_all, n)
+        precheck["ratio"] = cost_pre / cost0 if cost0 > 0 else float("nan")
+        pre = (th_all, info, cost_pre, pf_pre)
         if not (cost_pre <= MAX_ADEQUATE_RATIO * cost0):
             ident.diagnostics = {"iterations": info["iterations"], "stride": stride, "pairs": len(pairs),
-                                 "rejected_residual_after": cost_pre}
+                                 "rejected_residual_after": cost_pre, "precheck": precheck}
             return done(ident, f"held-out residual {cost0:.4f} -> {cost_pre:.4f} with every frame free: the model "
                                "explains too little of it")
     # cross-validation over pair folds, leave-one-frame-out
@@ -794,16 +838,21 @@ def _fit_relative(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_c
     gain = np.nan_to_num(gain, nan=0.0)
     keep = seen & (gain >= min_gain)
     if keep.any():
-        # plausibility of the joint fit (all pairs) of the frames that passed
-        theta, info = _fit(tr, pairs, med, ~keep, first=first(pairs))
+        # plausibility of the joint fit (all pairs) of the frames that passed (the pre-check's fit where they all did)
+        if pre is not None and np.array_equal(keep, seen):
+            theta, info = pre[0].copy(), pre[1]
+        else:
+            theta, info = _fit(tr, pairs, med, ~keep, first=first(pairs))
+            pre = None
         iters += info["iterations"]
         plausible = np.max(np.abs(theta), axis=1) <= MAX_COEFF
         if not plausible[keep].all():
             keep &= plausible
+            pre = None
             if keep.any():
                 theta, info = _fit(tr, pairs, med, ~keep, first=first(pairs))
                 iters += info["iterations"]
-    diag: dict = {"iterations": iters, "stride": stride, "pairs": len(pairs),
+    diag: dict = {"iterations": iters, "stride": stride, "pairs": len(pairs), "precheck": precheck,
                   "fold_coeffs": [t[:, 1:].tolist() for t in fold_theta],
                   "frame_residual_before": [None if not np.isfinite(x) else float(x) for x in pf0]}
     ident.per_frame_gain = gain
@@ -814,7 +863,8 @@ def _fit_relative(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_c
     diag["sigma"] = info["sigma"]
     theta[~keep] = 0.0
     final = _unpack(theta, mode, n, k, use_shift, med, keep)
-    cost1, pf1 = _held_cost(res_of(theta, pairs), n)
+    # theta of the frames the fit left free is unchanged, the others were locked at 0: the pre-check's costs hold
+    cost1, pf1 = (pre[2], pre[3]) if pre is not None else _held_cost(res_of(theta, pairs), n)
     diag["frame_residual_after"] = [None if not np.isfinite(x) else float(x) for x in pf1]
     final.per_frame_gain = gain
     final.residual_before, final.residual_after = cost0, cost1

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from scarf_service.datasets.analytic import default_room, orbit_trajectory
+from scarf_service.engine import depth_correction as dc
 from scarf_service.engine.config import MapConfig
 from scarf_service.engine.depth.uploaded import UploadedDepth
 from scarf_service.engine.depth_correction import (
@@ -76,7 +77,7 @@ def test_a_known_tilt_is_found_and_removed(views: tuple) -> None:
     assert abs(float(np.mean(c.log_scale[acc]))) < 1e-3
 
 
-def test_depth_without_such_an_error_is_left_alone(views: tuple) -> None:
+def test_depth_without_such_an_error_is_left_alone(views: tuple, monkeypatch: pytest.MonkeyPatch) -> None:
     _, D, K, T = views
     exact = fit_depth_correction(D, D > 0, K, T, "tilt")
     assert not exact.applied and not exact.accepted.any()
@@ -84,7 +85,32 @@ def test_depth_without_such_an_error_is_left_alone(views: tuple) -> None:
     noisy = _noisy(D, np.ones_like(D), seed=3, noise=0.008)
     c = fit_depth_correction(noisy, noisy > 0, K, T, "quadratic")
     assert not c.applied, c.reason
+    # the adequacy pre-check stops it: with every frame free the field explains little of the held-out residual
+    assert c.per_frame_gain is None and c.diagnostics["precheck"]["quick_ratio"] > dc.MAX_ADEQUATE_RATIO
+    # without the pre-check the cross-validation rejects every frame: nothing carries over to held-out pairs
+    monkeypatch.setattr(dc, "ADEQUACY_PRECHECK", False)
+    c = fit_depth_correction(noisy, noisy > 0, K, T, "quadratic")
+    assert not c.applied, c.reason
     assert np.all(np.abs(c.per_frame_gain) < 0.05)
+
+
+def test_adequacy_precheck_changes_no_decision(views: tuple, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The pre-check (and its quick first step) only stops fits that the later gates would reject: accepted and
+    rejected corrections, coefficients included, are the same with it and without it."""
+    _, D, K, T = views
+    cases = [_noisy(D, np.ones_like(D), seed=3, noise=0.008), _noisy(D, _tilted(D, TILT), seed=4)]
+    accepted = 0
+    for d in cases:
+        for mode in ("tilt", "quadratic", "grid"):
+            with_pre = fit_depth_correction(d, d > 0, K, T, mode)
+            monkeypatch.setattr(dc, "ADEQUACY_PRECHECK", False)
+            without = fit_depth_correction(d, d > 0, K, T, mode)
+            monkeypatch.setattr(dc, "ADEQUACY_PRECHECK", True)
+            assert np.array_equal(with_pre.accepted, without.accepted), (mode, with_pre.reason, without.reason)
+            np.testing.assert_array_equal(with_pre.coeffs, without.coeffs)
+            np.testing.assert_array_equal(with_pre.log_scale, without.log_scale)
+            accepted += int(with_pre.applied)
+    assert accepted >= 1  # the tilted views are corrected: the path where the pre-check's fit is reused
 
 
 def test_an_error_of_another_form_is_gated_out(views: tuple) -> None:
