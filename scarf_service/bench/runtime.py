@@ -157,7 +157,8 @@ def real_run_breakdown(frames: int, resolution: int, with_mvs: bool, workers: in
 
 # -- issue 12: the cost of one submap on one core ------------------------------------------------------------
 #: the stages of a submap that are not depth inference (their sum is the issue-12 cost target, <= 0.45 s)
-NON_DEPTH_STAGES = ("prepare", "filter", "matching", "frame_opt", "depth_correction", "fusion")
+NON_DEPTH_STAGES = ("prepare", "filter", "matching", "frame_opt", "depth_correction", "frame_resolve", "denoise",
+                    "fusion")
 
 
 def cpu_ms(fn: Any, repeats: int) -> dict[str, float]:
@@ -428,10 +429,12 @@ def markdown(res: dict) -> str:
           "| depth | 0.93 (DA3) | " + ", ".join(f"{k}: {v:.2f}" for k, v in depth_alt.items()) + " |",
           f"| matching | 0.32 (LightGlue) | {up.get('matching', 0.0):.3f} (SIFT) |",
           f"| frame opt | 0.047 | {up.get('frame_opt', 0.0):.3f} |",
+          f"| depth correction + re-solve + denoise (issue 12) | — | "
+          f"{sum(up.get(k, 0.0) for k in ('depth_correction', 'frame_resolve', 'denoise')):.3f} |",
           f"| fusion | 0.10 | {up.get('fusion', 0.0):.3f} |",
           f"| prepare + filter | — | {up.get('prepare', 0.0) + up.get('filter', 0.0):.3f} |",
           f"| submap opt | 0.12 | {so['window3_wall_s']:.3f} |"]
-    rest = sum(up.get(k, 0.0) for k in ("matching", "frame_opt", "fusion", "prepare", "filter")) + so["window3_wall_s"]
+    rest = sum(up.get(k, 0.0) for k in NON_DEPTH_STAGES) + so["window3_wall_s"]
     L.append("| total | 1.5 | " + ", ".join(f"with {k}: {v + rest:.2f}" for k, v in depth_alt.items()) + " |")
     if "cost" in res:
         L += ["", cost_markdown(res["cost"])]

@@ -31,14 +31,39 @@ def matcher_signature(matcher: Matcher) -> str:
     return str(sig) if sig else str(matcher.name)
 
 
-def feature_signature(matcher: Matcher, size: tuple[int, int]) -> str:
-    """What a keyframe's stored features are valid for: format, matcher settings and the processing grid
-    ``size = (w, h)`` pixels. Any change (another matcher, more keypoints, another processing resolution)
-    gives another signature, so features of the old one are never used."""
+def extraction_size(matcher: Matcher | None, size: tuple[int, int], max_side: int = 0) -> tuple[int, int]:
+    """The image size ``(w, h)`` pixels that ``matcher`` extracts the features of a processing grid ``size = (w, h)``
+    at: the grid itself, or, for a matcher that allows it (``rescalable``, SIFT) and ``max_side`` > 0 below the
+    grid's long side, the grid scaled to that long side (both sides by the same factor, rounded)."""
+    w, h = int(size[0]), int(size[1])
+    if matcher is None or not getattr(matcher, "rescalable", False) or max_side <= 0 or max(w, h) <= max_side:
+        return w, h
+    s = max_side / max(w, h)
+    return max(1, round(w * s)), max(1, round(h * s))
+
+
+def feature_signature(matcher: Matcher, size: tuple[int, int], extract: tuple[int, int] | None = None) -> str:
+    """What a keyframe's stored features are valid for: format, matcher settings, the processing grid
+    ``size = (w, h)`` pixels and, where it differs, the size ``extract`` they were extracted at
+    (``extraction_size``). Any change (another matcher, more keypoints, another processing or feature
+    resolution) gives another signature, so features of the old one are never used."""
     w, h = int(size[0]), int(size[1])
     if w <= 0 or h <= 0:
         raise InvalidInputError(f"feature grid size must be positive (w, h), got {size}")
-    return f"v{FEATURES_FORMAT}|{matcher_signature(matcher)}|{w}x{h}"
+    at = "" if extract is None or tuple(extract) == (w, h) else f"|at{int(extract[0])}x{int(extract[1])}"
+    return f"v{FEATURES_FORMAT}|{matcher_signature(matcher)}|{w}x{h}{at}"
+
+
+def extract_at(matcher: Matcher, image: np.ndarray, extract: tuple[int, int] | None = None) -> Features:
+    """``matcher.extract`` of ``image`` (h, w, 3) uint8, or, where ``extract = (w', h')`` differs from its size (a
+    ``rescalable`` matcher: ``extraction_size``), the matcher's ``extract_resized``: keypoints in ``image``'s
+    pixels."""
+    h, w = image.shape[:2]
+    if extract is None or (int(extract[0]), int(extract[1])) == (w, h):
+        return matcher.extract(image)
+    if not getattr(matcher, "rescalable", False):
+        raise InvalidInputError(f"matcher {matcher.name} extracts at the processing grid only, not at {extract}")
+    return matcher.extract_resized(image, (int(extract[0]), int(extract[1])))  # type: ignore[attr-defined]
 
 
 @dataclass
@@ -53,10 +78,12 @@ class FeatureUse:
 
 
 def frame_features(keyframe_ids: Sequence[str], images: np.ndarray | Sequence[np.ndarray], matcher: Matcher,
-                   cache: FeatureCache | None = None) -> tuple[list[Features], FeatureUse]:
-    """Features of each frame: from ``cache`` where it has the keyframe, else ``matcher.extract(image)``
-    (then added to ``cache``). images: (N, h, w, 3) uint8 RGB at the grid the cache's signature names.
-    A keyframe id that appears twice is extracted once. Returns (features per frame, what was reused)."""
+                   cache: FeatureCache | None = None, extract: tuple[int, int] | None = None
+                   ) -> tuple[list[Features], FeatureUse]:
+    """Features of each frame: from ``cache`` where it has the keyframe, else ``matcher.extract`` of the image at
+    ``extract = (w, h)`` (``extract_at``; None: as it is), then added to ``cache``. images: (N, h, w, 3) uint8 RGB
+    at the grid the cache's signature names. A keyframe id that appears twice is extracted once. Returns (features
+    per frame, what was reused)."""
     if len(keyframe_ids) != len(images):
         raise InvalidInputError(f"{len(keyframe_ids)} keyframe ids for {len(images)} images")
     store: FeatureCache = {} if cache is None else cache
@@ -65,7 +92,7 @@ def frame_features(keyframe_ids: Sequence[str], images: np.ndarray | Sequence[np
     for kf, image in zip(keyframe_ids, images, strict=True):
         f = store.get(kf)
         if f is None:
-            f = matcher.extract(image)
+            f = extract_at(matcher, image, extract)
             store[kf] = f
             use.extracted.append(kf)
         else:

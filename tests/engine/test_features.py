@@ -9,7 +9,7 @@ import pytest
 from scarf_service.datasets.analytic import default_room, orbit_trajectory
 from scarf_service.engine.config import MapConfig
 from scarf_service.engine.depth.uploaded import UploadedDepth
-from scarf_service.engine.features import FeatureCache, feature_signature, frame_features
+from scarf_service.engine.features import FeatureCache, extract_at, extraction_size, feature_signature, frame_features
 from scarf_service.engine.matching.base import Features
 from scarf_service.engine.matching.sift import SiftMatcher
 from scarf_service.engine.pipeline import build_submap, feature_grid, prepare_batch, stored_prediction
@@ -81,3 +81,35 @@ def test_signature_changes_with_the_settings_that_change_features(frames: list[F
               feature_signature(SiftMatcher(contrast_threshold=0.02), grid),
               feature_signature(SiftMatcher(), feature_grid(frames, MapConfig(processing_resolution=168)))}
     assert base not in others and len(others) == 3
+
+
+def test_features_extracted_at_a_smaller_size_land_at_the_processing_grid(frames: list[Frame]) -> None:
+    """``feature_resolution`` below the grid: SIFT sees the image at that long side, its keypoints come back in the
+    grid's pixels (a match between two frames transfers through the exact depth as well as at the full size), and
+    the signature names the extraction size; matchers that cannot be rescaled and larger limits change nothing."""
+    matcher = SiftMatcher()
+    grid = (W, H)
+    at = extraction_size(matcher, grid, 240)
+    assert at == (240, 180)
+    assert extraction_size(matcher, grid, 0) == grid and extraction_size(matcher, grid, 400) == grid
+    assert extraction_size(None, grid, 240) == grid
+    assert feature_signature(matcher, grid, at) != feature_signature(matcher, grid)
+    assert feature_signature(matcher, grid, grid) == feature_signature(matcher, grid)
+    # the keypoints of the downscaled image, mapped back, sit where the full-size keypoints of the same corners are
+    scene = default_room(seed=2)
+    T = orbit_trajectory(2, radius=1.0, arc_deg=6.0)
+    (img0, d0), (img1, _) = (scene.render(K, W, H, t) for t in T)
+    errs = {}
+    for name, size in (("full", None), ("small", at)):
+        f0, f1 = (extract_at(matcher, im, size) for im in (img0, img1))
+        assert len(f0) > 50 and f0.keypoints[:, 0].max() > 0.8 * W  # the grid's pixels, not the small image's
+        m = matcher.match(f0, f1)
+        u, v = m.uv_a[:, 0], m.uv_a[:, 1]
+        z = d0[np.clip(np.rint(v).astype(int), 0, H - 1), np.clip(np.rint(u).astype(int), 0, W - 1)]
+        ok = z > 0
+        Xc = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)[ok]
+        T10 = np.linalg.inv(T[1]) @ T[0]
+        Y = Xc @ T10[:3, :3].T + T10[:3, 3]
+        p = (Y[:, :2] / Y[:, 2:]) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+        errs[name] = float(np.median(np.linalg.norm(p - m.uv_b[ok], axis=1)))
+    assert errs["small"] < 1.0 and errs["small"] < 2.5 * errs["full"] + 0.2, errs

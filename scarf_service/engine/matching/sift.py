@@ -126,6 +126,8 @@ class SiftMatcher:
     """
 
     name = "sift"
+    rescalable = True
+    """Its features may be extracted from a smaller image than the processing grid (``engine.features.extract_at``)."""
 
     def __init__(
         self,
@@ -172,16 +174,39 @@ class SiftMatcher:
     def extract(self, image: np.ndarray) -> Features:
         """image (H, W, 3) uint8 RGB -> Features: keypoints (M, 2) float32 pixels (x, y), descriptors
         (M, 128) float32 unit-L2 (RootSIFT by default). A texture-less image gives M = 0."""
+        return self._extract(check_rgb_image(image), self.min_keypoints)
+
+    def extract_resized(self, image: np.ndarray, size: tuple[int, int]) -> Features:
+        """``extract`` of image (H, W, 3) uint8 RGB resized to ``size = (w, h)`` (area interpolation), keypoints
+        mapped back to the image's pixels (pixel centres at integer coordinates: ``x = (x' + 0.5) W / w - 0.5``).
+        The weak-texture retry counts the keypoints of the resized image (fewer than ``min_keypoints``: measured
+        better than keeping the retry's density per processing pixel, docs/benchmarks.md "Cost per 6-frame
+        submap")."""
         image = check_rgb_image(image)
+        H, W = image.shape[:2]
+        w, h = int(size[0]), int(size[1])
+        if (w, h) == (W, H):
+            return self._extract(image, self.min_keypoints)
+        if w < 1 or h < 1:
+            raise InvalidInputError(f"extraction size must be positive (w, h), got {size}")
+        small = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+        f = self._extract(small, self.min_keypoints)
+        xy = np.empty_like(f.keypoints)
+        xy[:, 0] = (f.keypoints[:, 0] + np.float32(0.5)) * np.float32(W / w) - np.float32(0.5)
+        xy[:, 1] = (f.keypoints[:, 1] + np.float32(0.5)) * np.float32(H / h) - np.float32(0.5)
+        return Features(xy, f.descriptors)
+
+    def _extract(self, image: np.ndarray, min_keypoints: int) -> Features:
+        """``extract`` of a checked image with the weak-texture retry below ``min_keypoints``."""
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
         kps, desc = self._detector().detectAndCompute(gray, None)
-        if len(kps) < self.min_keypoints and self.weak_contrast_threshold < self.contrast_threshold:
+        if len(kps) < min_keypoints and self.weak_contrast_threshold < self.contrast_threshold:
             kps2, desc2 = self._detector(weak=True).detectAndCompute(gray, None)
             if desc2 is not None and len(kps2) > len(kps):
                 kps, desc = kps2, desc2
         if desc is None or len(kps) == 0:
             return Features(np.zeros((0, 2), np.float32), np.zeros((0, SIFT_DIM), np.float32))
-        xy = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)  # one tuple per keypoint: unavoidable
+        xy = cv2.KeyPoint_convert(kps).astype(np.float32).reshape(-1, 2)
         xy -= OPENCV_SIFT_OFFSET_PX  # into K's pixel convention
         if len(xy) > self.max_features:  # OpenCV may return a few extra on ties
             resp = np.array([k.response for k in kps], np.float32)
