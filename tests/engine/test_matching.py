@@ -5,12 +5,14 @@ from __future__ import annotations
 import threading
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
 
 from scarf_service.datasets.analytic import default_room, look_at, orbit_trajectory
 from scarf_service.engine.matching import lightglue as lg_mod
+from scarf_service.engine.matching import sift as sift_mod
 from scarf_service.engine.matching.base import Features, Matcher, Matches
 from scarf_service.engine.matching.lightglue import (
     DISK_FILE,
@@ -21,7 +23,7 @@ from scarf_service.engine.matching.lightglue import (
 )
 from scarf_service.engine.matching.pairs import overlap_fraction, select_pairs
 from scarf_service.engine.matching.registry import clear_matcher_cache, create_matcher
-from scarf_service.engine.matching.sift import SiftMatcher, mutual_nn_ratio
+from scarf_service.engine.matching.sift import OPENCV_SIFT_OFFSET_PX, SiftMatcher, mutual_nn_ratio
 from scarf_service.errors import BackendUnavailableError, ConfigError, InvalidInputError
 from scarf_service.geometry.projection import project_points, sample_nearest, unproject_pixels
 from scarf_service.geometry.se3 import relative_pose, transform_points
@@ -72,6 +74,62 @@ def test_sift_matches_agree_with_ground_truth(views: tuple) -> None:
     assert np.mean(err < 2.0) >= 0.95  # measured: 99% within 3 px at 504x378
     # mutual: no keypoint used twice on either side
     assert len(np.unique(m.uv_a, axis=0)) == len(m) and len(np.unique(m.uv_b, axis=0)) == len(m)
+
+
+def _two_detections(m: SiftMatcher, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The weak-texture rule written out with two OpenCV detections (the reference of ``SiftMatcher``'s one):
+    keypoints (M, 2) and raw descriptors (M, 128) of the strong detection, or of the weak one where the strong one
+    has fewer than ``min_keypoints`` and the weak one has more."""
+    gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    strong = cv2.SIFT.create(nfeatures=m.max_features, contrastThreshold=m.contrast_threshold,
+                             edgeThreshold=m.edge_threshold)
+    kps, desc = strong.detectAndCompute(gray, None)
+    if len(kps) < m.min_keypoints:
+        weak = cv2.SIFT.create(nfeatures=m.max_features, contrastThreshold=m.weak_contrast_threshold,
+                               edgeThreshold=m.edge_threshold)
+        k2, d2 = weak.detectAndCompute(gray, None)
+        if len(k2) > len(kps):
+            kps, desc = k2, d2
+    return np.array([k.pt for k in kps], np.float32).reshape(-1, 2), desc
+
+
+@pytest.mark.parametrize("size", [(320, 240), (200, 150), (120, 90)])
+def test_sift_one_weak_detection_gives_what_two_detections_give(views: tuple, size: tuple[int, int]) -> None:
+    """Whichever path ``extract`` takes (the weak detection first, once most recent frames needed the retry; the
+    strong one first otherwise), it returns the two-detection rule's keypoints and descriptors, bit for bit: on a
+    textured render (strong detection enough), smaller ones (the retry fires) and one capped at ``max_features``."""
+    _, imgs, _ = views
+    for max_features in (2000, 150):
+        for rate in (1.0, 0.0):  # the weak-first path, the strong-first path
+            m = SiftMatcher(max_features=max_features, rootsift=False)
+            for im in imgs:
+                small = cv2.resize(im, size, interpolation=cv2.INTER_AREA)
+                m._retry_rate = rate
+                f = m.extract(small)
+                xy, desc = _two_detections(m, small)
+                if len(xy) > max_features:
+                    continue  # OpenCV keeps ties beyond the cap: the trim by response is tested elsewhere
+                got_xy, got_d = f.keypoints, f.descriptors
+                ref_xy, ref_d = xy - OPENCV_SIFT_OFFSET_PX, desc.astype(np.float32)
+                ref_d = ref_d / np.linalg.norm(ref_d, axis=1, keepdims=True)
+                if len(xy) == max_features:  # a capped detection: OpenCV's order is arbitrary, the set is not
+                    a, b = np.lexsort(np.c_[got_xy, got_d].T), np.lexsort(np.c_[ref_xy, ref_d].T)
+                    got_xy, got_d, ref_xy, ref_d = got_xy[a], got_d[a], ref_xy[b], ref_d[b]
+                np.testing.assert_array_equal(got_xy, ref_xy)
+                np.testing.assert_array_equal(got_d, ref_d)
+
+
+def test_sift_switches_to_one_detection_where_the_retry_is_common(views: tuple) -> None:
+    _, imgs, _ = views
+    m = SiftMatcher(min_keypoints=10**6)  # every frame retries
+    m._retry_rate = 0.0
+    for _ in range(6):
+        m.extract(imgs[0])
+    assert m._retry_rate >= sift_mod.WEAK_FIRST_RATE
+    m = SiftMatcher(min_keypoints=0)  # none does
+    for _ in range(6):
+        m.extract(imgs[0])
+    assert m._retry_rate < sift_mod.WEAK_FIRST_RATE
 
 
 def test_sift_max_features_caps_keypoints(views: tuple) -> None:

@@ -25,6 +25,7 @@ detector (``threading.local``); matching is pure numpy.
 from __future__ import annotations
 
 import threading
+from collections.abc import Sequence
 
 import cv2
 import numpy as np
@@ -33,12 +34,30 @@ from scarf_service.engine.matching.base import Features, Matches
 from scarf_service.errors import ConfigError, InvalidInputError
 
 SIFT_DIM = 128
+WEAK_FIRST_RATE = 0.5
+"""Where at least this share of recent extractions needed the weak-texture retry, ``extract`` detects once at the
+weak threshold and takes the strong detection from it (``SiftMatcher._weak_first``: the same output); below it, the
+strong detection first and the weak one only when needed. One weak detection costs about as much as a strong one and
+1/2 (504 px: 107 / 70 ms) to 3/5 (378 px: 60 / 34 ms) of a weak one, so it pays from a retry share of 0.35-0.45."""
+RETRY_RATE_WEIGHT = 0.2
+"""Weight of the newest extraction in the running retry share (about the last 5 frames)."""
+SIFT_LAYERS = 3
+"""OpenCV SIFT's ``nOctaveLayers`` (its default, as the detectors here are created): its contrast test is
+``|D| * nOctaveLayers >= contrastThreshold``."""
 #: OpenCV's SIFT reports keypoints a quarter pixel right of and below where they are, in the convention of K
 #: (pixel centres at integer coordinates): it doubles the image for its first octave without the half-pixel
 #: shift. Measured: Gaussian blobs at known sub-pixel centres, sigma 2.5-20 px, come back at +0.25 px in x
 #: and y (std 0.02-0.08 px; tests/engine/test_matching.py). Left in, it gave SIFT matches on exact depth a
 #: false common scale of +0.3-0.4 % and a false vertical tilt of 0.3-0.4 % against the SLAM poses.
 OPENCV_SIFT_OFFSET_PX = 0.25
+
+
+def _opencv_order(kps: Sequence[cv2.KeyPoint]) -> np.ndarray:
+    """Permutation that sorts ``kps`` as OpenCV's ``KeyPointsFilter::removeDuplicatedSorted`` does (x, y ascending,
+    size descending, angle ascending, response and octave descending, then the index): the order of a SIFT detection
+    that ``retainBest`` did not cap."""
+    a = np.array([(k.pt[0], k.pt[1], k.size, k.angle, k.response, k.octave) for k in kps], np.float64).reshape(-1, 6)
+    return np.lexsort((np.arange(len(a)), -a[:, 5], -a[:, 4], a[:, 3], -a[:, 2], a[:, 1], a[:, 0]))
 
 
 def check_rgb_image(image: np.ndarray) -> np.ndarray:
@@ -151,6 +170,7 @@ class SiftMatcher:
         self.min_keypoints = int(min_keypoints)
         self.weak_contrast_threshold = float(weak_contrast_threshold)
         self._local = threading.local()
+        self._retry_rate = 1.0  # running share of extractions that retried (starts with the one-detection path)
 
     @property
     def signature(self) -> str:
@@ -197,19 +217,32 @@ class SiftMatcher:
         return Features(xy, f.descriptors)
 
     def _extract(self, image: np.ndarray, min_keypoints: int) -> Features:
-        """``extract`` of a checked image with the weak-texture retry below ``min_keypoints``."""
+        """``extract`` of a checked image with the weak-texture retry below ``min_keypoints``: one detection at
+        ``weak_contrast_threshold`` (``_weak_first``) where there is a retry, else one at ``contrast_threshold``."""
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-        kps, desc = self._detector().detectAndCompute(gray, None)
-        if len(kps) < min_keypoints and self.weak_contrast_threshold < self.contrast_threshold:
-            kps2, desc2 = self._detector(weak=True).detectAndCompute(gray, None)
-            if desc2 is not None and len(kps2) > len(kps):
-                kps, desc = kps2, desc2
+        resp: np.ndarray | None = None
+        kps: Sequence[cv2.KeyPoint]
+        desc: np.ndarray | None
+        if self.weak_contrast_threshold >= self.contrast_threshold:  # no retry
+            kps, desc = self._detector().detectAndCompute(gray, None)
+        elif self._retry_rate >= WEAK_FIRST_RATE:
+            kps, desc, resp, retried = self._weak_first(gray, min_keypoints)
+            self._note_retry(retried)
+        else:
+            kps, desc = self._detector().detectAndCompute(gray, None)
+            retried = len(kps) < min_keypoints
+            self._note_retry(retried)
+            if retried:
+                kps2, desc2 = self._detector(weak=True).detectAndCompute(gray, None)
+                if desc2 is not None and len(kps2) > len(kps):
+                    kps, desc = kps2, desc2
         if desc is None or len(kps) == 0:
             return Features(np.zeros((0, 2), np.float32), np.zeros((0, SIFT_DIM), np.float32))
-        xy = cv2.KeyPoint_convert(kps).astype(np.float32).reshape(-1, 2)
+        xy = np.asarray(cv2.KeyPoint.convert(kps), np.float32).reshape(-1, 2)
         xy -= OPENCV_SIFT_OFFSET_PX  # into K's pixel convention
         if len(xy) > self.max_features:  # OpenCV may return a few extra on ties
-            resp = np.array([k.response for k in kps], np.float32)
+            if resp is None:
+                resp = np.array([k.response for k in kps], np.float32)
             keep = np.argsort(-resp, kind="stable")[: self.max_features]
             xy, desc = xy[keep], desc[keep]
         desc = desc.astype(np.float32)
@@ -217,6 +250,35 @@ class SiftMatcher:
             desc = np.sqrt(desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-12))
         desc /= np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
         return Features(xy, desc)
+
+    def _note_retry(self, retried: bool) -> None:
+        """Update the running share of extractions that needed the weak-texture retry (``WEAK_FIRST_RATE``)."""
+        self._retry_rate += RETRY_RATE_WEIGHT * (float(retried) - self._retry_rate)
+
+    def _weak_first(self, gray: np.ndarray, min_keypoints: int
+                    ) -> tuple[Sequence[cv2.KeyPoint], np.ndarray | None, np.ndarray, bool]:
+        """What a detection at ``contrast_threshold`` and, when it gives fewer than ``min_keypoints``, a second one at
+        ``weak_contrast_threshold`` (kept when it has more) return, from the second detection alone: OpenCV keeps an
+        extremum when ``|D| * SIFT_LAYERS >= contrastThreshold`` and reports ``response = |D|``, so the strong
+        detection is the weak one's keypoints that pass that test, with the same descriptors (one scale space), in
+        the order OpenCV sorts them (``_opencv_order``; it is already so unless the weak detection was capped at
+        ``max_features``). Measured on 7-Scenes frames at 504 / 378 / 252 px: the same keypoints, order and
+        descriptors as the two detections wherever the strong one had at most ``max_features``; one detection
+        instead of two where the retry fires, a weak one instead of a strong one where it does not.
+        -> (keypoints, descriptors (M, 128) uint8-valued float32 or None, responses (M,) float32, whether the
+        retry fired)."""
+        kw, dw = self._detector(weak=True).detectAndCompute(gray, None)
+        if dw is None or len(kw) == 0:
+            return (), None, np.zeros(0, np.float32), min_keypoints > 0
+        resp = np.array([k.response for k in kw], np.float32)  # one attribute per keypoint: no array accessor
+        strong = resp * np.float32(SIFT_LAYERS) >= np.float32(self.contrast_threshold)
+        n_strong = int(strong.sum())
+        if n_strong < min_keypoints and len(kw) > n_strong:
+            return kw, dw, resp, True  # the retry's result
+        idx = np.flatnonzero(strong)
+        if len(kw) >= self.max_features:  # OpenCV's retainBest reordered the capped weak detection
+            idx = idx[_opencv_order([kw[int(i)] for i in idx])]
+        return [kw[int(i)] for i in idx], dw[idx], resp[idx], n_strong < min_keypoints
 
     def match(self, fa: Features, fb: Features) -> Matches:
         """Mutual nearest neighbours passing the ratio test, one match per keypoint location;
