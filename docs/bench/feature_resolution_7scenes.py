@@ -6,7 +6,7 @@ percentile confidence filter, 2 cm voxels, 3 cm). Variants interleaved per seed;
 recall, the matching stage's thread CPU per submap (of it the extraction) and the verified matches per submap.
 
     OMP_NUM_THREADS=1 .venv/bin/python docs/bench/feature_resolution_7scenes.py OUT.json [--seeds 3] [--kinect]
-        [--variants '[{"name": "378", "extra": {"feature_resolution": 378}, "sift": {"min_keypoints": 281}}]']
+        [--no-baseline] [--variants '[{"name": "378", "extra": {"feature_resolution": 378}, "sift": {}}]']
 
 ``extra``: MapConfig fields; ``sift``: ``SiftMatcher`` constructor defaults for that variant (the registry's
 matcher is built anew per variant).
@@ -49,9 +49,10 @@ def main() -> None:
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--kinect", action="store_true", help="also the uncorrupted Kinect depth")
     p.add_argument("--resolution", type=int, default=504)
-    p.add_argument("--variants", default="[]", help="JSON list of {name, extra, sift} (the baseline is always run)")
+    p.add_argument("--variants", default="[]", help="JSON list of {name, extra, sift} (after the baseline)")
+    p.add_argument("--no-baseline", action="store_true", help="only the variants (the baseline repeats exactly)")
     a = p.parse_args()
-    variants = BASE + json.loads(a.variants)
+    variants = ([] if a.no_baseline else BASE) + json.loads(a.variants)
     sc = next(s for s in SIZES["default"].scenes if s.name == "7scenes")
     scene = load_scene(sc)
     depths: list[tuple[str, Any]] = [(f"seed{s}", s) for s in range(a.seeds)] + ([("kinect", None)] if a.kinect else [])

@@ -22,9 +22,11 @@ class MapConfig(BaseModel):
     use_pose_input: bool = Field(True, description="condition the depth model on the SLAM poses")
     matcher: Literal["sift", "lightglue"] = "sift"
     feature_resolution: int = Field(
-        0, ge=0, le=8192, description="long side (px) of the image SIFT features are extracted at where the "
-                                      "processing grid is larger (keypoints come back at the processing grid; "
-                                      "engine.features.extraction_size); 0: the processing grid")
+        336, ge=0, le=8192, description="long side (px) of the image SIFT features are extracted at where the "
+                                        "processing grid is larger (keypoints come back at the processing grid; "
+                                        "engine.features.extraction_size); 0: the processing grid. 336 at the "
+                                        "504 grid: half the extraction CPU, precision on GFM-corrupted 7-Scenes no "
+                                        "lower (docs/benchmarks.md, issue-12 cost)")
     keyframe_selection: Literal["adaptive", "fixed", "all"] = "adaptive"
     tau_t: float = Field(0.2, gt=0, le=100, description="translation threshold for a new keyframe (m)")
     tau_t_max: float = Field(1.0, gt=0, le=100, description="largest adaptive translation threshold (m)")

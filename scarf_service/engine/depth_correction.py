@@ -50,8 +50,10 @@ was not applied (``diagnostics["common"]``).
 Cost (6 frames, ~3000 samples per transfer; the transfers of a pair list in one batch, the correction evaluated
 only at the samples and their landing pixels, samples that cannot land left out, every fit's first iteration
 shared): about 0.25 s of one core per accepted submap at 252 px and 0.23 s at 504 px (0.34 / 0.43 s before),
-0.11 / 0.15 s when gate (1) rejects (docs/benchmarks.md, "Per-frame depth correction", Cost). numpy only, no loop
-per pixel.
+0.11 / 0.15 s when gate (1) rejects (docs/benchmarks.md, "Per-frame depth correction", Cost). Where nothing can pay
+off (sensor depth, exact depth, errors of another form) the adequacy pre-check (``ADEQUACY_PRECHECK``, ``QUICK_RATIO``)
+stops after the first transfers and one Gauss-Newton step: 0.16 -> 0.07 s per rejected submap, the same decisions
+(docs/benchmarks.md, "Cost per 6-frame submap", issue-12 cost subsection). numpy only, no loop per pixel.
 """
 
 from __future__ import annotations

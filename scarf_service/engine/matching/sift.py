@@ -18,8 +18,14 @@ matches more than many, so OpenCV it is. RootSIFT descriptors (the default here)
 correct matches further (7-Scenes 0 / 6: 98%, 0 / 15: 96%, analytic 99.5%); one match per keypoint
 location (OpenCV repeats a location once per dominant orientation) leaves 459 / 431 / 749 matches.
 
+Cost: the weak-texture retry (a second detection at a lower contrast threshold where the first gives fewer than
+``min_keypoints``) fires on most frames of small images (7-Scenes: 12 of 31 frames at 504 px, 12 of 16 at 378, all at
+252); there one detection at the weak threshold gives both results (``SiftMatcher._weak_first``, ``WEAK_FIRST_RATE``).
+``extract_resized`` extracts from a smaller image than the processing grid (``MapConfig.feature_resolution``).
+
 Thread safety: ``cv2.SIFT`` objects are not documented as thread-safe, so each thread gets its own
-detector (``threading.local``); matching is pure numpy.
+detector (``threading.local``); matching is pure numpy. The running retry share is a plain float that threads may
+update concurrently: it only picks between two paths that give the same features.
 """
 
 from __future__ import annotations
