@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -23,8 +24,15 @@ from typing import Any
 
 import numpy as np
 
-from scarf_service.bench.quality import ABLATION_ROWS, SIZES, _config, corrupt_per_batch, evaluate_run, load_scene, \
-    map_frames
+from scarf_service.bench.quality import (
+    ABLATION_ROWS,
+    SIZES,
+    _config,
+    corrupt_per_batch,
+    evaluate_run,
+    load_scene,
+    map_frames,
+)
 from scarf_service.engine.matching import registry
 from scarf_service.engine.matching.sift import SiftMatcher
 
@@ -55,7 +63,8 @@ def main() -> None:
     variants = ([] if a.no_baseline else BASE) + json.loads(a.variants)
     sc = next(s for s in SIZES["default"].scenes if s.name == "7scenes")
     scene = load_scene(sc)
-    depths: list[tuple[str, Any]] = [(f"seed{s}", s) for s in range(a.seeds)] + ([("kinect", None)] if a.kinect else [])
+    depths: list[tuple[str, Any]] = [(f"seed{s}", s) for s in range(a.seeds)]
+    depths += [("kinect", None)] if a.kinect else []
     rows: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="scarf-fr-") as tmp:
         k = 0
@@ -74,8 +83,9 @@ def main() -> None:
                        for s in run.submaps]
                 row = {"depth": tag, "variant": v["name"], "precision": g["precision"], "error": g["error"],
                        "recall": g["recall"], "matching_cpu": cpu.get("matching", 0.0),
-                       "features_cpu": cpu.get("features", 0.0), "sparse_matches": float(np.mean([sum(x) for x in ver])),
-                       "submaps": len(run.submaps), "load": round(__import__("os").getloadavg()[0], 1)}
+                       "features_cpu": cpu.get("features", 0.0),
+                       "sparse_matches": float(np.mean([sum(x) for x in ver])),
+                       "submaps": len(run.submaps), "load": round(os.getloadavg()[0], 1)}
                 rows.append(row)
                 print(json.dumps(row), flush=True)
     _set_sift({})
