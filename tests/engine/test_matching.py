@@ -23,7 +23,7 @@ from scarf_service.engine.matching.lightglue import (
 )
 from scarf_service.engine.matching.pairs import overlap_fraction, select_pairs
 from scarf_service.engine.matching.registry import clear_matcher_cache, create_matcher
-from scarf_service.engine.matching.sift import OPENCV_SIFT_OFFSET_PX, SiftMatcher, mutual_nn_ratio
+from scarf_service.engine.matching.sift import OPENCV_SIFT_OFFSET_PX, SiftMatcher, mutual_nn_ratio, unique_locations
 from scarf_service.errors import BackendUnavailableError, ConfigError, InvalidInputError
 from scarf_service.geometry.projection import project_points, sample_nearest, unproject_pixels
 from scarf_service.geometry.se3 import relative_pose, transform_points
@@ -130,6 +130,39 @@ def test_sift_switches_to_one_detection_where_the_retry_is_common(views: tuple) 
     for _ in range(6):
         m.extract(imgs[0])
     assert m._retry_rate < sift_mod.WEAK_FIRST_RATE
+
+
+def test_mutual_nn_equals_the_argmax_rule_with_tied_descriptors() -> None:
+    """The mutual check from column maxima gives what ``argmax`` over both axes gives (the first row of a column's
+    maximum wins), also where equal descriptors tie; the unique-location filter keeps the first (highest-score)
+    match of each location as ``np.unique(axis=0)`` does."""
+    rng = np.random.default_rng(3)
+    for _ in range(60):
+        M, N = (int(x) for x in rng.integers(2, 120, 2))
+        a = rng.random((M, 8), np.float32)
+        b = rng.random((N, 8), np.float32)
+        a[1::7] = a[0]  # equal descriptors: ties in every column's maximum they reach
+        b[1::5] = b[0]
+        a /= np.linalg.norm(a, axis=1, keepdims=True)
+        b /= np.linalg.norm(b, axis=1, keepdims=True)
+        ia, ib, _ = mutual_nn_ratio(a.copy(), b.copy(), ratio=1.0)
+        sim = a @ b.T
+        nn, back = np.argmax(sim, axis=1), np.argmax(sim, axis=0)
+        mutual = np.flatnonzero(back[nn] == np.arange(M))
+        d = np.sort(-sim, axis=1)
+        ratio_ok = np.sqrt(np.maximum(2 + 2 * d[:, 0], 0)) < np.sqrt(np.maximum(2 + 2 * d[:, 1], 0))
+        expect = mutual[ratio_ok[mutual]] if N >= 2 else mutual
+        np.testing.assert_array_equal(ia, expect)
+        np.testing.assert_array_equal(ib, nn[expect])
+        uv = rng.integers(0, 6, (M, 2)).astype(np.float32) - 0.25
+        m = Matches(uv, uv[::-1].copy(), rng.random(M).astype(np.float32).round(1))
+        got = unique_locations(m)
+        keep = np.argsort(-m.score, kind="stable")
+        for side in (m.uv_a, m.uv_b):
+            _, first = np.unique(side[keep], axis=0, return_index=True)
+            keep = keep[np.sort(first)]
+        np.testing.assert_array_equal(got.uv_a, m.uv_a[np.sort(keep)])
+        np.testing.assert_array_equal(got.score, m.score[np.sort(keep)])
 
 
 def test_sift_max_features_caps_keypoints(views: tuple) -> None:

@@ -94,7 +94,17 @@ def mutual_nn_ratio(
     sim = desc_a @ desc_b.T  # (M, N)
     rows = np.arange(M)
     nn = np.argmax(sim, axis=1)
-    back = np.argmax(sim, axis=0)  # (N,) best a for each b
+    # mutual: row i is the first row reaching column nn[i]'s maximum (what argmax over axis 0 gives), from the
+    # column maxima (a contiguous reduction; argmax over axis 0 copies the transposed matrix first) and, in the
+    # columns that more than one row reaches (equal descriptors), argmax itself
+    colmax = sim.max(axis=0)
+    mutual = sim[rows, nn] >= colmax[nn]
+    tied = np.flatnonzero(np.count_nonzero(sim == colmax, axis=0) > 1)
+    if len(tied):
+        back = np.full(N, -1, np.int64)
+        back[tied] = np.argmax(sim[:, tied], axis=0)
+        at_tie = back[nn] >= 0
+        mutual[at_tie] = back[nn[at_tie]] == rows[at_tie]
     if N >= 2:
         s1 = sim[rows, nn]
         sim[rows, nn] = -np.inf  # sim is ours: mask the best column in place for the runner-up
@@ -105,7 +115,7 @@ def mutual_nn_ratio(
             r = np.where(d2 > 0, d1 / np.where(d2 > 0, d2, 1.0), 1.0)
     else:
         r = np.zeros(M)
-    ok = (back[nn] == rows) & (r < ratio)
+    ok = mutual & (r < ratio)
     ia = rows[ok]
     ib = nn[ok].astype(np.int64)
     return ia, ib, (1.0 - r[ok]).astype(np.float32)
@@ -122,7 +132,10 @@ def unique_locations(m: Matches) -> Matches:
     order = np.argsort(-m.score, kind="stable")
     keep = order
     for uv in (m.uv_a, m.uv_b):
-        _, first = np.unique(uv[keep], axis=0, return_index=True)
+        # one int64 per location (the two float32 bit patterns; + 0.0 turns -0.0 into 0.0): the first occurrence
+        # of each, as np.unique(axis=0) finds it, without its per-call cost of structured rows
+        loc = np.ascontiguousarray(uv[keep], np.float32) + np.float32(0.0)
+        _, first = np.unique(loc.view(np.int64).ravel(), return_index=True)
         keep = keep[np.sort(first)]
     return m.subset(np.sort(keep))
 
