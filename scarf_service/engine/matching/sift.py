@@ -18,13 +18,20 @@ matches more than many, so OpenCV it is. RootSIFT descriptors (the default here)
 correct matches further (7-Scenes 0 / 6: 98%, 0 / 15: 96%, analytic 99.5%); one match per keypoint
 location (OpenCV repeats a location once per dominant orientation) leaves 459 / 431 / 749 matches.
 
+Cost: the weak-texture retry (a second detection at a lower contrast threshold where the first gives fewer than
+``min_keypoints``) fires on most frames of small images (7-Scenes: 12 of 31 frames at 504 px, 12 of 16 at 378, all at
+252); there one detection at the weak threshold gives both results (``SiftMatcher._weak_first``, ``WEAK_FIRST_RATE``).
+``extract_resized`` extracts from a smaller image than the processing grid (``MapConfig.feature_resolution``).
+
 Thread safety: ``cv2.SIFT`` objects are not documented as thread-safe, so each thread gets its own
-detector (``threading.local``); matching is pure numpy.
+detector (``threading.local``); matching is pure numpy. The running retry share is a plain float that threads may
+update concurrently: it only picks between two paths that give the same features.
 """
 
 from __future__ import annotations
 
 import threading
+from collections.abc import Sequence
 
 import cv2
 import numpy as np
@@ -33,12 +40,30 @@ from scarf_service.engine.matching.base import Features, Matches
 from scarf_service.errors import ConfigError, InvalidInputError
 
 SIFT_DIM = 128
+WEAK_FIRST_RATE = 0.5
+"""Where at least this share of recent extractions needed the weak-texture retry, ``extract`` detects once at the
+weak threshold and takes the strong detection from it (``SiftMatcher._weak_first``: the same output); below it, the
+strong detection first and the weak one only when needed. One weak detection costs about as much as a strong one and
+1/2 (504 px: 107 / 70 ms) to 3/5 (378 px: 60 / 34 ms) of a weak one, so it pays from a retry share of 0.35-0.45."""
+RETRY_RATE_WEIGHT = 0.2
+"""Weight of the newest extraction in the running retry share (about the last 5 frames)."""
+SIFT_LAYERS = 3
+"""OpenCV SIFT's ``nOctaveLayers`` (its default, as the detectors here are created): its contrast test is
+``|D| * nOctaveLayers >= contrastThreshold``."""
 #: OpenCV's SIFT reports keypoints a quarter pixel right of and below where they are, in the convention of K
 #: (pixel centres at integer coordinates): it doubles the image for its first octave without the half-pixel
 #: shift. Measured: Gaussian blobs at known sub-pixel centres, sigma 2.5-20 px, come back at +0.25 px in x
 #: and y (std 0.02-0.08 px; tests/engine/test_matching.py). Left in, it gave SIFT matches on exact depth a
 #: false common scale of +0.3-0.4 % and a false vertical tilt of 0.3-0.4 % against the SLAM poses.
 OPENCV_SIFT_OFFSET_PX = 0.25
+
+
+def _opencv_order(kps: Sequence[cv2.KeyPoint]) -> np.ndarray:
+    """Permutation that sorts ``kps`` as OpenCV's ``KeyPointsFilter::removeDuplicatedSorted`` does (x, y ascending,
+    size descending, angle ascending, response and octave descending, then the index): the order of a SIFT detection
+    that ``retainBest`` did not cap."""
+    a = np.array([(k.pt[0], k.pt[1], k.size, k.angle, k.response, k.octave) for k in kps], np.float64).reshape(-1, 6)
+    return np.lexsort((np.arange(len(a)), -a[:, 5], -a[:, 4], a[:, 3], -a[:, 2], a[:, 1], a[:, 0]))
 
 
 def check_rgb_image(image: np.ndarray) -> np.ndarray:
@@ -69,7 +94,17 @@ def mutual_nn_ratio(
     sim = desc_a @ desc_b.T  # (M, N)
     rows = np.arange(M)
     nn = np.argmax(sim, axis=1)
-    back = np.argmax(sim, axis=0)  # (N,) best a for each b
+    # mutual: row i is the first row reaching column nn[i]'s maximum (what argmax over axis 0 gives), from the
+    # column maxima (a contiguous reduction; argmax over axis 0 copies the transposed matrix first) and, in the
+    # columns that more than one row reaches (equal descriptors), argmax itself
+    colmax = sim.max(axis=0)
+    mutual = sim[rows, nn] >= colmax[nn]
+    tied = np.flatnonzero(np.count_nonzero(sim == colmax, axis=0) > 1)
+    if len(tied):
+        back = np.full(N, -1, np.int64)
+        back[tied] = np.argmax(sim[:, tied], axis=0)
+        at_tie = back[nn] >= 0
+        mutual[at_tie] = back[nn[at_tie]] == rows[at_tie]
     if N >= 2:
         s1 = sim[rows, nn]
         sim[rows, nn] = -np.inf  # sim is ours: mask the best column in place for the runner-up
@@ -80,7 +115,7 @@ def mutual_nn_ratio(
             r = np.where(d2 > 0, d1 / np.where(d2 > 0, d2, 1.0), 1.0)
     else:
         r = np.zeros(M)
-    ok = (back[nn] == rows) & (r < ratio)
+    ok = mutual & (r < ratio)
     ia = rows[ok]
     ib = nn[ok].astype(np.int64)
     return ia, ib, (1.0 - r[ok]).astype(np.float32)
@@ -97,7 +132,10 @@ def unique_locations(m: Matches) -> Matches:
     order = np.argsort(-m.score, kind="stable")
     keep = order
     for uv in (m.uv_a, m.uv_b):
-        _, first = np.unique(uv[keep], axis=0, return_index=True)
+        # one int64 per location (the two float32 bit patterns; + 0.0 turns -0.0 into 0.0): the first occurrence
+        # of each, as np.unique(axis=0) finds it, without its per-call cost of structured rows
+        loc = np.ascontiguousarray(uv[keep], np.float32) + np.float32(0.0)
+        _, first = np.unique(loc.view(np.int64).ravel(), return_index=True)
         keep = keep[np.sort(first)]
     return m.subset(np.sort(keep))
 
@@ -126,6 +164,8 @@ class SiftMatcher:
     """
 
     name = "sift"
+    rescalable = True
+    """Its features may be extracted from a smaller image than the processing grid (``engine.features.extract_at``)."""
 
     def __init__(
         self,
@@ -149,6 +189,7 @@ class SiftMatcher:
         self.min_keypoints = int(min_keypoints)
         self.weak_contrast_threshold = float(weak_contrast_threshold)
         self._local = threading.local()
+        self._retry_rate = 1.0  # running share of extractions that retried (starts with the one-detection path)
 
     @property
     def signature(self) -> str:
@@ -172,19 +213,55 @@ class SiftMatcher:
     def extract(self, image: np.ndarray) -> Features:
         """image (H, W, 3) uint8 RGB -> Features: keypoints (M, 2) float32 pixels (x, y), descriptors
         (M, 128) float32 unit-L2 (RootSIFT by default). A texture-less image gives M = 0."""
+        return self._extract(check_rgb_image(image), self.min_keypoints)
+
+    def extract_resized(self, image: np.ndarray, size: tuple[int, int]) -> Features:
+        """``extract`` of image (H, W, 3) uint8 RGB resized to ``size = (w, h)`` (area interpolation), keypoints
+        mapped back to the image's pixels (pixel centres at integer coordinates: ``x = (x' + 0.5) W / w - 0.5``).
+        The weak-texture retry counts the keypoints of the resized image (fewer than ``min_keypoints``: measured
+        better than keeping the retry's density per processing pixel, docs/benchmarks.md "Cost per 6-frame
+        submap")."""
         image = check_rgb_image(image)
+        H, W = image.shape[:2]
+        w, h = int(size[0]), int(size[1])
+        if (w, h) == (W, H):
+            return self._extract(image, self.min_keypoints)
+        if w < 1 or h < 1:
+            raise InvalidInputError(f"extraction size must be positive (w, h), got {size}")
+        small = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+        f = self._extract(small, self.min_keypoints)
+        xy = np.empty_like(f.keypoints)
+        xy[:, 0] = (f.keypoints[:, 0] + np.float32(0.5)) * np.float32(W / w) - np.float32(0.5)
+        xy[:, 1] = (f.keypoints[:, 1] + np.float32(0.5)) * np.float32(H / h) - np.float32(0.5)
+        return Features(xy, f.descriptors)
+
+    def _extract(self, image: np.ndarray, min_keypoints: int) -> Features:
+        """``extract`` of a checked image with the weak-texture retry below ``min_keypoints``: one detection at
+        ``weak_contrast_threshold`` (``_weak_first``) where there is a retry, else one at ``contrast_threshold``."""
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-        kps, desc = self._detector().detectAndCompute(gray, None)
-        if len(kps) < self.min_keypoints and self.weak_contrast_threshold < self.contrast_threshold:
-            kps2, desc2 = self._detector(weak=True).detectAndCompute(gray, None)
-            if desc2 is not None and len(kps2) > len(kps):
-                kps, desc = kps2, desc2
+        resp: np.ndarray | None = None
+        kps: Sequence[cv2.KeyPoint]
+        desc: np.ndarray | None
+        if self.weak_contrast_threshold >= self.contrast_threshold:  # no retry
+            kps, desc = self._detector().detectAndCompute(gray, None)
+        elif self._retry_rate >= WEAK_FIRST_RATE:
+            kps, desc, resp, retried = self._weak_first(gray, min_keypoints)
+            self._note_retry(retried)
+        else:
+            kps, desc = self._detector().detectAndCompute(gray, None)
+            retried = len(kps) < min_keypoints
+            self._note_retry(retried)
+            if retried:
+                kps2, desc2 = self._detector(weak=True).detectAndCompute(gray, None)
+                if desc2 is not None and len(kps2) > len(kps):
+                    kps, desc = kps2, desc2
         if desc is None or len(kps) == 0:
             return Features(np.zeros((0, 2), np.float32), np.zeros((0, SIFT_DIM), np.float32))
-        xy = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)  # one tuple per keypoint: unavoidable
+        xy = np.asarray(cv2.KeyPoint.convert(kps), np.float32).reshape(-1, 2)
         xy -= OPENCV_SIFT_OFFSET_PX  # into K's pixel convention
         if len(xy) > self.max_features:  # OpenCV may return a few extra on ties
-            resp = np.array([k.response for k in kps], np.float32)
+            if resp is None:
+                resp = np.array([k.response for k in kps], np.float32)
             keep = np.argsort(-resp, kind="stable")[: self.max_features]
             xy, desc = xy[keep], desc[keep]
         desc = desc.astype(np.float32)
@@ -192,6 +269,35 @@ class SiftMatcher:
             desc = np.sqrt(desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-12))
         desc /= np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
         return Features(xy, desc)
+
+    def _note_retry(self, retried: bool) -> None:
+        """Update the running share of extractions that needed the weak-texture retry (``WEAK_FIRST_RATE``)."""
+        self._retry_rate += RETRY_RATE_WEIGHT * (float(retried) - self._retry_rate)
+
+    def _weak_first(self, gray: np.ndarray, min_keypoints: int
+                    ) -> tuple[Sequence[cv2.KeyPoint], np.ndarray | None, np.ndarray, bool]:
+        """What a detection at ``contrast_threshold`` and, when it gives fewer than ``min_keypoints``, a second one at
+        ``weak_contrast_threshold`` (kept when it has more) return, from the second detection alone: OpenCV keeps an
+        extremum when ``|D| * SIFT_LAYERS >= contrastThreshold`` and reports ``response = |D|``, so the strong
+        detection is the weak one's keypoints that pass that test, with the same descriptors (one scale space), in
+        the order OpenCV sorts them (``_opencv_order``; it is already so unless the weak detection was capped at
+        ``max_features``). Measured on 7-Scenes frames at 504 / 378 / 252 px: the same keypoints, order and
+        descriptors as the two detections wherever the strong one had at most ``max_features``; one detection
+        instead of two where the retry fires, a weak one instead of a strong one where it does not.
+        -> (keypoints, descriptors (M, 128) uint8-valued float32 or None, responses (M,) float32, whether the
+        retry fired)."""
+        kw, dw = self._detector(weak=True).detectAndCompute(gray, None)
+        if dw is None or len(kw) == 0:
+            return (), None, np.zeros(0, np.float32), min_keypoints > 0
+        resp = np.array([k.response for k in kw], np.float32)  # one attribute per keypoint: no array accessor
+        strong = resp * np.float32(SIFT_LAYERS) >= np.float32(self.contrast_threshold)
+        n_strong = int(strong.sum())
+        if n_strong < min_keypoints and len(kw) > n_strong:
+            return kw, dw, resp, True  # the retry's result
+        idx = np.flatnonzero(strong)
+        if len(kw) >= self.max_features:  # OpenCV's retainBest reordered the capped weak detection
+            idx = idx[_opencv_order([kw[int(i)] for i in idx])]
+        return [kw[int(i)] for i in idx], dw[idx], resp[idx], n_strong < min_keypoints
 
     def match(self, fa: Features, fb: Features) -> Matches:
         """Mutual nearest neighbours passing the ratio test, one match per keypoint location;
