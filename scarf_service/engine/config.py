@@ -113,6 +113,12 @@ class MapConfig(BaseModel):
                                 "solved it; an unsolved one counts submap_link_sigma")
     submap_accept_gate: bool = Field(
         True, description="keep a submap-scale correction only where it lowers the residual of that submap's links")
+    submap_metric_gate: bool = Field(
+        True, description="in submap opt, hold a submap at its old scale where the solve moves it by less than its "
+                          "own uncertainty (prior and links) and its depth, transferred between its own frames with "
+                          "their SLAM poses, agrees significantly worse (2 standard errors over its frame pairs) at "
+                          "the new scale; the others are solved again (engine.submap_gate): the links alone cannot "
+                          "tell a right submap pulled toward a wrong neighbour from a wrong one corrected")
     rebuild_on_update: bool = Field(
         True, description="after a trajectory update, build again (frame scales and fusion, from the stored depth) "
                           "the submaps whose frames moved relative to each other; the others only move rigidly")

@@ -25,7 +25,7 @@ toward 1. In a window, submaps outside the window are held fixed and anchor it.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -41,6 +41,7 @@ from scarf_service.engine.robust_scale import (
     huber_sqrt_weights,
     levenberg_marquardt,
 )
+from scarf_service.engine.submap_gate import MAX_MOVE_SIGMAS, RISE_Z, TransferCost
 from scarf_service.engine.types import Submap
 from scarf_service.errors import InvalidInputError
 
@@ -290,7 +291,11 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
                            max_scale_change: float = MAX_SCALE_CHANGE,
                            link_sigma: float | None = None,
                            prior_sigmas: Mapping[str, float | None] | None = None,
-                           accept_gate: bool = False) -> SubmapScaleResult:
+                           accept_gate: bool = False,
+                           metric_cost: Callable[[str], TransferCost | None] | None = None,
+                           metric_z: float = RISE_Z,
+                           metric_max_move: float | None = MAX_MOVE_SIGMAS,
+                           measurements: Mapping[str, tuple[float, float]] | None = None) -> SubmapScaleResult:
     """Solve one scale per submap from inter-submap correspondences; poses stay fixed.
 
     poses: submap id -> current ``T_world_anchor`` (4, 4). scales: submap id -> current scale (> 0),
@@ -313,6 +318,12 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
     and replace ``prior_sigma`` for the ids they name.
     accept_gate: keep a submap's new scale only where it lowers the summed median residual (m) of that
     submap's links (the metric constraints: SLAM poses and correspondences); elsewhere the old scale stays.
+    metric_cost: submap id -> the ``engine.submap_gate.TransferCost`` of its own frames (None: no verdict), asked
+    only for submaps whose scale the solve changed. A submap whose own pose-anchored transfers are worse at its
+    new scale by more than ``metric_z`` standard errors is held at its old scale and the others are solved again
+    (until none is refused): the links alone cannot tell a right submap pulled toward a wrong neighbour from a
+    wrong one corrected. Only moves smaller than ``metric_max_move`` times the submap's solve uncertainty
+    (``(1 / prior^2 + sum over its links of 1 / sigma^2)^-1/2``, log-scale) are checked (None: every move).
     Returns a ``SubmapScaleResult``.
     """
     if not max_scale_change > 1:
@@ -376,6 +387,9 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
     for sid in free:
         noise = gtsam.noiseModel.Isotropic.Sigma(1, own_prior[sid]) if sid in own_prior else prior_noise
         graph.add(gtsam.PriorFactorVector(key_of[sid], np.zeros(1), noise))
+        if measurements and sid in measurements:
+            m, sg = measurements[sid]
+            graph.add(gtsam.PriorFactorVector(key_of[sid], np.array([m]), gtsam.noiseModel.Isotropic.Sigma(1, sg)))
 
     # One anchor per component of free submaps that no fixed submap ties down.
     edges = [(d.link.a, d.link.b) for d in data if d.link.a in free_set and d.link.b in free_set]
@@ -404,6 +418,28 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
                   f"{solved[worst] / out_scales[worst]:.3g} (limit {max_scale_change:g}); scales kept")
         return SubmapScaleResult(out_scales, iterations, [], fixed, residual_before,
                                  dict(residual_before), reason)
+    if metric_cost is not None:
+        limit = None
+        if metric_max_move is not None:
+            info = {sid: 1.0 / own_prior.get(sid, prior_sigma) ** 2 for sid in free}
+            for d in data:
+                lsg = d.link.sigma if d.link.sigma is not None else link_sigma
+                for sid in (d.link.a, d.link.b):
+                    if sid in info:
+                        info[sid] += np.inf if lsg is None else 1.0 / lsg**2
+            limit = {sid: metric_max_move / np.sqrt(v) for sid, v in info.items()}
+        refused = _metric_refusals(metric_cost, free, out_scales, solved, metric_z, limit)
+        if refused:
+            held_prior: dict[str, float | None] = {**(prior_sigmas or {}), **dict.fromkeys(refused)}
+            again = optimize_submap_scales(
+                poses, scales, links, window=window, huber_k=huber_k, prior_sigma=prior_sigma,
+                anchor_sigma=anchor_sigma, anchor=anchor, formulation=formulation, point_sigma=point_sigma,
+                max_iterations=max_iterations, max_scale_change=max_scale_change, link_sigma=link_sigma,
+                prior_sigmas=held_prior, accept_gate=accept_gate, metric_cost=metric_cost, metric_z=metric_z,
+                metric_max_move=metric_max_move, measurements=measurements)
+            note = f"held (own transfers worse at the new scale): {', '.join(refused)}"
+            again.reason = f"{again.reason[:-1]}; {note})" if again.reason.endswith(")") else f"{again.reason} ({note})"
+            return again
     if accept_gate:
         solved, kept = _gate_by_residual(data, out_scales, solved)
         if kept:
@@ -414,6 +450,23 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
     reason = "ok" + (f" ({'; '.join(notes)})" if notes else "")
     return SubmapScaleResult(out_scales, iterations, free, fixed, residual_before,
                              residual_after, reason)
+
+
+def _metric_refusals(metric_cost: Callable[[str], TransferCost | None], free: Sequence[str],
+                     old: Mapping[str, float], new: Mapping[str, float], z: float,
+                     limit: Mapping[str, float] | None = None) -> list[str]:
+    """The free submaps whose own ``TransferCost`` rises significantly (``z`` standard errors) from the old to
+    the new scale; a submap whose scale moved by less than 1e-4 (log), or by more than its ``limit`` (log), is
+    not asked."""
+    out = []
+    for sid in free:
+        move = abs(np.log(new[sid] / old[sid]))
+        if move < 1e-4 or (limit is not None and move > limit[sid]):
+            continue
+        cost = metric_cost(sid)
+        if cost is not None and cost.significant_rise(old[sid], new[sid], z)[0]:
+            out.append(sid)
+    return out
 
 
 def _gate_by_residual(data: Sequence[_LinkData], old: Mapping[str, float], new: Mapping[str, float]

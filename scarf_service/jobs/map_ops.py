@@ -17,6 +17,7 @@ from scarf_service.engine.features import feature_signature, frame_features
 from scarf_service.engine.loops import loop_link
 from scarf_service.engine.matching.base import Matcher
 from scarf_service.engine.resize import resize_image
+from scarf_service.engine.submap_gate import metric_cost_provider
 from scarf_service.engine.submap_scale import (
     SubmapLink,
     WindowKind,
@@ -140,7 +141,8 @@ def optimize_map(repo: MapRepository, reader: MapReader, matcher_for: MatcherFac
         if config.submap_scale_opt and links:
             res = optimize_submap_scales(poses, scales, links, window=ids, huber_k=config.huber_k,
                                          link_sigma=config.submap_link_sigma, prior_sigmas=submap_priors(subs, config),
-                                         accept_gate=config.submap_accept_gate)
+                                         accept_gate=config.submap_accept_gate,
+                                         metric_cost=metric_cost_provider(subs) if config.submap_metric_gate else None)
         with repo.map_lock(tenant, map_id):
             st = repo.get_state(tenant, map_id)
             for i, s_, link_key, why in loops:
