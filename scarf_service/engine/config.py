@@ -114,11 +114,13 @@ class MapConfig(BaseModel):
     submap_accept_gate: bool = Field(
         True, description="keep a submap-scale correction only where it lowers the residual of that submap's links")
     submap_metric_gate: bool = Field(
-        True, description="in submap opt, hold a submap at its old scale where the solve moves it by less than its "
-                          "own uncertainty (prior and links) and its depth, transferred between its own frames with "
-                          "their SLAM poses, agrees significantly worse (2 standard errors over its frame pairs) at "
-                          "the new scale; the others are solved again (engine.submap_gate): the links alone cannot "
-                          "tell a right submap pulled toward a wrong neighbour from a wrong one corrected")
+        False, description="in submap opt, hold a submap at its old scale where the solve moves it by less than its "
+                           "own uncertainty (prior and links) and its depth, transferred between its own frames with "
+                           "their SLAM poses, agrees significantly worse (2 standard errors over its frame pairs) at "
+                           "the new scale; the others are solved again (engine.submap_gate). Off by default: on the "
+                           "held-out table it fixes room heavy_tail seed 0 (80.3 -> 94.4 %) but the transfers are "
+                           "biased on flat scenes and tilted or shifted depth (flat seeds 10-13 points lower, mean "
+                           "lower; docs/benchmarks.md)")
     rebuild_on_update: bool = Field(
         True, description="after a trajectory update, build again (frame scales and fusion, from the stored depth) "
                           "the submaps whose frames moved relative to each other; the others only move rigidly")
