@@ -129,6 +129,8 @@ def _measure(subs: dict, config: MapConfig, inflate: float = 1.0, floor: float =
 
 
 VARIANTS = {
+    "hub1": {"prior_huber": 1.0},
+    "hub2": {"prior_huber": 2.0},
     "mm1": {"extra": lambda subs, config: {"metric_cost": _provider(subs), "metric_max_move": 1.0}},
     "mm2": {"extra": lambda subs, config: {"metric_cost": _provider(subs), "metric_max_move": 2.0}},
     "mm05": {"extra": lambda subs, config: {"metric_cost": _provider(subs), "metric_max_move": 0.5}},

@@ -108,6 +108,11 @@ class MapConfig(BaseModel):
         0.02, gt=0, description="uncertainty (log-scale) of a submap's own absolute scale, a prior toward s = 1 in "
                                 "submap opt: the mean of its frames' metric depth (about 5 % per frame / sqrt(6)); "
                                 "None: the paper's weak prior (sigma 1) and one anchor")
+    submap_prior_huber: float | None = Field(
+        None, gt=0, le=10, description="a heavy-tailed (Huber) submap prior: beyond this many submap_prior_sigma "
+                                       "the prior's pull toward s = 1 stops growing, so a submap whose depth is "
+                                       "off by more than the prior expects is corrected by its links (None: "
+                                       "Gaussian); an option, measured in docs/benchmarks.md")
     submap_link_solved_sigma: float = Field(
         0.01, gt=0, description="uncertainty (log-scale) of an overlap frame's scale in a submap whose frame opt "
                                 "solved it; an unsolved one counts submap_link_sigma")

@@ -295,7 +295,8 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
                            metric_cost: Callable[[str], TransferCost | None] | None = None,
                            metric_z: float = RISE_Z,
                            metric_max_move: float | None = MAX_MOVE_SIGMAS,
-                           measurements: Mapping[str, tuple[float, float]] | None = None) -> SubmapScaleResult:
+                           measurements: Mapping[str, tuple[float, float]] | None = None,
+                           prior_huber: float | None = None) -> SubmapScaleResult:
     """Solve one scale per submap from inter-submap correspondences; poses stay fixed.
 
     poses: submap id -> current ``T_world_anchor`` (4, 4). scales: submap id -> current scale (> 0),
@@ -324,6 +325,8 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
     (until none is refused): the links alone cannot tell a right submap pulled toward a wrong neighbour from a
     wrong one corrected. Only moves smaller than ``metric_max_move`` times the submap's solve uncertainty
     (``(1 / prior^2 + sum over its links of 1 / sigma^2)^-1/2``, log-scale) are checked (None: every move).
+    prior_huber: the priors toward s = 1 (``prior_sigma`` / ``prior_sigmas``) as Huber losses with this width in
+    sigmas (None: Gaussian): a submap off by more than its prior expects is then corrected by its links.
     Returns a ``SubmapScaleResult``.
     """
     if not max_scale_change > 1:
@@ -385,7 +388,10 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
     prior_noise = gtsam.noiseModel.Isotropic.Sigma(1, prior_sigma)
     own_prior = {sid: sg for sid, sg in (prior_sigmas or {}).items() if sg is not None}
     for sid in free:
-        noise = gtsam.noiseModel.Isotropic.Sigma(1, own_prior[sid]) if sid in own_prior else prior_noise
+        noise: gtsam.noiseModel.Base = (gtsam.noiseModel.Isotropic.Sigma(1, own_prior[sid]) if sid in own_prior
+                                        else prior_noise)
+        if prior_huber is not None:  # a heavy-tailed prior: beyond prior_huber sigmas its pull stops growing
+            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(prior_huber), noise)
         graph.add(gtsam.PriorFactorVector(key_of[sid], np.zeros(1), noise))
         if measurements and sid in measurements:
             m, sg = measurements[sid]
@@ -436,7 +442,7 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
                 anchor_sigma=anchor_sigma, anchor=anchor, formulation=formulation, point_sigma=point_sigma,
                 max_iterations=max_iterations, max_scale_change=max_scale_change, link_sigma=link_sigma,
                 prior_sigmas=held_prior, accept_gate=accept_gate, metric_cost=metric_cost, metric_z=metric_z,
-                metric_max_move=metric_max_move, measurements=measurements)
+                metric_max_move=metric_max_move, measurements=measurements, prior_huber=prior_huber)
             note = f"held (own transfers worse at the new scale): {', '.join(refused)}"
             again.reason = f"{again.reason[:-1]}; {note})" if again.reason.endswith(")") else f"{again.reason} ({note})"
             return again

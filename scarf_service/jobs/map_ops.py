@@ -142,7 +142,8 @@ def optimize_map(repo: MapRepository, reader: MapReader, matcher_for: MatcherFac
             res = optimize_submap_scales(poses, scales, links, window=ids, huber_k=config.huber_k,
                                          link_sigma=config.submap_link_sigma, prior_sigmas=submap_priors(subs, config),
                                          accept_gate=config.submap_accept_gate,
-                                         metric_cost=metric_cost_provider(subs) if config.submap_metric_gate else None)
+                                         metric_cost=metric_cost_provider(subs) if config.submap_metric_gate else None,
+                                         prior_huber=config.submap_prior_huber)
         with repo.map_lock(tenant, map_id):
             st = repo.get_state(tenant, map_id)
             for i, s_, link_key, why in loops:

@@ -60,3 +60,17 @@ def test_a_wrong_submap_corrected_by_its_neighbours_is_kept() -> None:
     assert abs(np.log(free.scales["s001"] * 1.02)) < abs(np.log(1.02)) / 2  # the links correct it ...
     assert gated.scales["s001"] == pytest.approx(free.scales["s001"])  # ... and the gate keeps it
     assert "held" not in gated.reason
+
+
+def test_a_heavy_tailed_prior_lets_the_links_correct_a_submap_far_off() -> None:
+    # s002's depth is 8 % too long, far beyond its 2 % prior; its neighbour is right and held.
+    _, poses, scales, links = _chain([1.0, 1.0, 1.08])
+    kw = {"prior_sigmas": {"s000": None, "s001": None, "s002": 0.02}, "link_sigma": 0.014}
+    gauss = optimize_submap_scales(poses, scales, links, **kw)
+    huber = optimize_submap_scales(poses, scales, links, prior_huber=1.0, **kw)
+    err_g, err_h = (abs(np.log(r.scales["s002"] * 1.08)) for r in (gauss, huber))
+    assert err_h < 0.5 * err_g  # the Gaussian prior holds back most of the correction (4.6 of 7.7 %), Huber less
+    # A submap within its prior is solved the same way either way.
+    _, poses, scales, links = _chain([1.0, 1.0, 1.01])
+    same = [optimize_submap_scales(poses, scales, links, prior_huber=h, **kw).scales["s002"] for h in (None, 1.0)]
+    assert same[1] == pytest.approx(same[0], abs=1e-6)
