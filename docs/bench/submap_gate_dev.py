@@ -100,42 +100,12 @@ def _provider(subs: dict):
     return get
 
 
-def measurement(cost, half: float = 0.06, n: int = 25, floor: float = 0.002, inflate: float = 1.0):
-    """(log-scale the submap's own transfers prefer, its sigma): per frame pair the argmin of its curve on a grid,
-    median over pairs, sigma = MAD / sqrt(pairs) * inflate (at least ``floor``); None without enough pairs."""
-    grid = np.linspace(-half, half, n)
-    pp = cost.per_pair(np.exp(grid))
-    ok = np.all(np.isfinite(pp), axis=1)
-    if ok.sum() < 3:
-        return None
-    am = grid[np.argmin(pp[ok], axis=1)]
-    m = float(np.median(am))
-    mad = 1.4826 * float(np.median(np.abs(am - m)))
-    return m, max(floor, inflate * mad / np.sqrt(len(am)))
-
-
-def _measure(subs: dict, config: MapConfig, inflate: float = 1.0, floor: float = 0.002) -> dict:
-    from scarf_service.engine.submap_gate import transfer_cost
-
-    out = {}
-    for s, sm in subs.items():
-        key = ("m", id(sm))
-        if key not in _COSTS:
-            c = transfer_cost(sm)
-            _COSTS[key] = None if c is None else measurement(c, floor=floor, inflate=inflate)
-        if _COSTS[key] is not None:
-            out[s] = _COSTS[key]
-    return {"measurements": out}
-
-
 VARIANTS = {
     "hub1": {"prior_huber": 1.0},
     "hub2": {"prior_huber": 2.0},
     "mm1": {"extra": lambda subs, config: {"metric_cost": _provider(subs), "metric_max_move": 1.0}},
     "mm2": {"extra": lambda subs, config: {"metric_cost": _provider(subs), "metric_max_move": 2.0}},
     "mm05": {"extra": lambda subs, config: {"metric_cost": _provider(subs), "metric_max_move": 0.5}},
-    "meas": {"extra": lambda subs, config: _measure(subs, config)},
-    "meas3": {"extra": lambda subs, config: _measure(subs, config, inflate=3.0, floor=0.004)},
     "none": None,
     "current": {"metric_max_move": None},
     "nogate": {"accept_gate": False},

@@ -295,7 +295,6 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
                            metric_cost: Callable[[str], TransferCost | None] | None = None,
                            metric_z: float = RISE_Z,
                            metric_max_move: float | None = MAX_MOVE_SIGMAS,
-                           measurements: Mapping[str, tuple[float, float]] | None = None,
                            prior_huber: float | None = None) -> SubmapScaleResult:
     """Solve one scale per submap from inter-submap correspondences; poses stay fixed.
 
@@ -393,9 +392,6 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
         if prior_huber is not None:  # a heavy-tailed prior: beyond prior_huber sigmas its pull stops growing
             noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(prior_huber), noise)
         graph.add(gtsam.PriorFactorVector(key_of[sid], np.zeros(1), noise))
-        if measurements and sid in measurements:
-            m, sg = measurements[sid]
-            graph.add(gtsam.PriorFactorVector(key_of[sid], np.array([m]), gtsam.noiseModel.Isotropic.Sigma(1, sg)))
 
     # One anchor per component of free submaps that no fixed submap ties down.
     edges = [(d.link.a, d.link.b) for d in data if d.link.a in free_set and d.link.b in free_set]
@@ -442,7 +438,7 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
                 anchor_sigma=anchor_sigma, anchor=anchor, formulation=formulation, point_sigma=point_sigma,
                 max_iterations=max_iterations, max_scale_change=max_scale_change, link_sigma=link_sigma,
                 prior_sigmas=held_prior, accept_gate=accept_gate, metric_cost=metric_cost, metric_z=metric_z,
-                metric_max_move=metric_max_move, measurements=measurements, prior_huber=prior_huber)
+                metric_max_move=metric_max_move, prior_huber=prior_huber)
             note = f"held (own transfers worse at the new scale): {', '.join(refused)}"
             again.reason = f"{again.reason[:-1]}; {note})" if again.reason.endswith(")") else f"{again.reason} ({note})"
             return again
