@@ -114,11 +114,24 @@ class MapConfig(BaseModel):
         0.02, gt=0, description="uncertainty (log-scale) of a submap's own absolute scale, a prior toward s = 1 in "
                                 "submap opt: the mean of its frames' metric depth (about 5 % per frame / sqrt(6)); "
                                 "None: the paper's weak prior (sigma 1) and one anchor")
+    submap_prior_huber: float | None = Field(
+        None, gt=0, le=10, description="a heavy-tailed (Huber) submap prior: beyond this many submap_prior_sigma "
+                                       "the prior's pull toward s = 1 stops growing, so a submap whose depth is "
+                                       "off by more than the prior expects is corrected by its links (None: "
+                                       "Gaussian); an option, measured in docs/benchmarks.md")
     submap_link_solved_sigma: float = Field(
         0.01, gt=0, description="uncertainty (log-scale) of an overlap frame's scale in a submap whose frame opt "
                                 "solved it; an unsolved one counts submap_link_sigma")
     submap_accept_gate: bool = Field(
         True, description="keep a submap-scale correction only where it lowers the residual of that submap's links")
+    submap_metric_gate: bool = Field(
+        False, description="in submap opt, hold a submap at its old scale where the solve moves it by less than its "
+                           "own uncertainty (prior and links) and its depth, transferred between its own frames with "
+                           "their SLAM poses, agrees significantly worse (2 standard errors over its frame pairs) at "
+                           "the new scale; the others are solved again (engine.submap_gate). Off by default: on the "
+                           "held-out table it fixes room heavy_tail seed 0 (80.3 -> 94.4 %) but the transfers are "
+                           "biased on flat scenes and tilted or shifted depth (flat seeds 10-13 points lower, mean "
+                           "lower; docs/benchmarks.md)")
     rebuild_on_update: bool = Field(
         True, description="after a trajectory update, build again (frame scales and fusion, from the stored depth) "
                           "the submaps whose frames moved relative to each other; the others only move rigidly")
