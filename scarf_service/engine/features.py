@@ -54,6 +54,14 @@ def feature_signature(matcher: Matcher, size: tuple[int, int], extract: tuple[in
     return f"v{FEATURES_FORMAT}|{matcher_signature(matcher)}|{w}x{h}{at}"
 
 
+def feature_plan(matcher: Matcher, size: tuple[int, int], max_side: int = 0) -> tuple[tuple[int, int], str]:
+    """Where and under which name a keyframe's features are made for a processing grid ``size = (w, h)`` pixels:
+    ``(extraction_size, feature_signature)``. The one place the job layer and the pipeline derive both, so that
+    features stored by one are found by the other."""
+    at = extraction_size(matcher, size, max_side)
+    return at, feature_signature(matcher, size, at)
+
+
 def extract_at(matcher: Matcher, image: np.ndarray, extract: tuple[int, int] | None = None) -> Features:
     """``matcher.extract`` of ``image`` (h, w, 3) uint8, or, where ``extract = (w', h')`` differs from its size (a
     ``rescalable`` matcher: ``extraction_size``), the matcher's ``extract_resized``: keypoints in ``image``'s

@@ -16,7 +16,7 @@ from scarf_service.engine.consistency import dense_correspondences
 from scarf_service.engine.denoise import denoise_depth
 from scarf_service.engine.depth.base import DepthModel, DepthPrediction
 from scarf_service.engine.depth_correction import DepthCorrection, fit_depth_correction
-from scarf_service.engine.features import FeatureCache, extraction_size, frame_features
+from scarf_service.engine.features import FeatureCache, feature_plan, frame_features
 from scarf_service.engine.filtering import filter_depth
 from scarf_service.engine.frame_scale import FrameScaleOptions, FrameScaleResult, PairMatches, optimize_frame_scales
 from scarf_service.engine.fusion import fuse_frames
@@ -79,7 +79,7 @@ class StageTimer:
 def feature_grid(frames: Sequence[Frame], config: MapConfig) -> tuple[int, int]:
     """The processing grid ``(w, h)`` pixels that ``prepare_batch`` resizes ``frames`` to (the first frame's
     size at ``config.processing_resolution``): the grid their features are given at (extracted at
-    ``engine.features.extraction_size`` of it)."""
+    ``engine.features.feature_plan`` of it)."""
     if not frames:
         raise InvalidInputError("no frames")
     H0, W0 = frames[0].image.shape[:2]
@@ -187,8 +187,8 @@ def match_batch(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, matc
     sparse_count = dict.fromkeys(pairs, 0)
     if matcher is not None:
         with timer.stage("features"):
-            feats, use = frame_features(batch.keyframe_ids, batch.images, matcher, features,
-                                        extract=extraction_size(matcher, (w, h), config.feature_resolution))
+            extract, _ = feature_plan(matcher, (w, h), config.feature_resolution)
+            feats, use = frame_features(batch.keyframe_ids, batch.images, matcher, features, extract=extract)
         stats["features"] = use.summary()
         for i, j in pairs:
             m = matcher.match(feats[i], feats[j])

@@ -13,7 +13,7 @@ from collections.abc import Callable
 from typing import Any
 
 from scarf_service.engine.config import MapConfig
-from scarf_service.engine.features import extraction_size, feature_signature, frame_features
+from scarf_service.engine.features import feature_plan, frame_features
 from scarf_service.engine.loops import loop_link
 from scarf_service.engine.matching.base import Matcher
 from scarf_service.engine.resize import resize_image
@@ -81,8 +81,7 @@ def _resolve_loops(repo: MapRepository, reader: MapReader, matcher_for: MatcherF
         for kf, fr, sub in ((lc.a, fr_a, subs[sa]), (lc.b, fr_b, subs[sb])):
             h, w = sub.pixel_index.shape[1:]
             image = resize_image(fr.image, (w, h))
-            at = extraction_size(matcher, (w, h), config.feature_resolution)
-            sig = feature_signature(matcher, (w, h), at)
+            at, sig = feature_plan(matcher, (w, h), config.feature_resolution)
             cache = features.load(tenant, map_id, [kf], sig) if features is not None else {}
             known = dict(cache)
             (f,), _ = frame_features([kf], image[None], matcher, cache, extract=at)

@@ -20,7 +20,7 @@ import numpy as np
 from scarf_service.config import Settings
 from scarf_service.engine.config import MapConfig
 from scarf_service.engine.depth.base import DepthModel, DepthPrediction
-from scarf_service.engine.features import extraction_size, feature_signature
+from scarf_service.engine.features import feature_plan
 from scarf_service.engine.keyframes import KeyframeSelector
 from scarf_service.engine.matching.base import Matcher
 from scarf_service.engine.pipeline import (
@@ -326,8 +326,7 @@ class JobRunner:
         matcher = backends.matcher_for(self.settings, config.matcher) if config.frame_scale_opt else None
         # features once per keyframe: the overlap frame of the previous batch, every frame of a rebuild
         grid = feature_grid(frames, config)
-        signature = (feature_signature(matcher, grid, extraction_size(matcher, grid, config.feature_resolution))
-                     if matcher is not None else None)
+        signature = feature_plan(matcher, grid, config.feature_resolution)[1] if matcher is not None else None
         known = self.features.load(tenant, map_id, srec.keyframe_ids, signature) if signature else {}
         features = dict(known)
         if stored is None:

@@ -9,7 +9,14 @@ import pytest
 from scarf_service.datasets.analytic import default_room, orbit_trajectory
 from scarf_service.engine.config import MapConfig
 from scarf_service.engine.depth.uploaded import UploadedDepth
-from scarf_service.engine.features import FeatureCache, extract_at, extraction_size, feature_signature, frame_features
+from scarf_service.engine.features import (
+    FeatureCache,
+    extract_at,
+    extraction_size,
+    feature_plan,
+    feature_signature,
+    frame_features,
+)
 from scarf_service.engine.matching.base import Features
 from scarf_service.engine.matching.sift import SiftMatcher
 from scarf_service.engine.pipeline import build_submap, feature_grid, prepare_batch, stored_prediction
@@ -95,6 +102,7 @@ def test_features_extracted_at_a_smaller_size_land_at_the_processing_grid(frames
     assert extraction_size(None, grid, 240) == grid
     assert feature_signature(matcher, grid, at) != feature_signature(matcher, grid)
     assert feature_signature(matcher, grid, grid) == feature_signature(matcher, grid)
+    assert feature_plan(matcher, grid, 240) == (at, feature_signature(matcher, grid, at))  # what the jobs store under
     # the keypoints of the downscaled image, mapped back, sit where the full-size keypoints of the same corners are
     scene = default_room(seed=2)
     T = orbit_trajectory(2, radius=1.0, arc_deg=6.0)
