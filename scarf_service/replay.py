@@ -20,10 +20,16 @@ from scarf_service.client import Event, ScarfClient, keyframe_parts
 from scarf_service.datasets.loader import load_dataset
 from scarf_service.errors import ConfigError
 
+_last_progress: dict[str, tuple[int, int]] = {}  # label -> the (done, total) shown last
+
 
 def _progress(done: int, total: int, label: str) -> None:
-    """A progress bar on a terminal; a line per quarter otherwise (logs, CI)."""
+    """A progress bar on a terminal; a line per quarter otherwise (logs, CI). A call that repeats the last
+    (done, total) of its label shows nothing (downloads report per chunk, status polls repeat)."""
     total = max(total, 1)
+    if _last_progress.get(label) == (done, total):
+        return
+    _last_progress[label] = (done, total)
     if sys.stderr.isatty():
         width = 30
         filled = int(width * done / total)
@@ -277,6 +283,7 @@ def replay(source: str, *, url: str, api_key: str | None, out: str | Path, name:
         throttles += 1
         say(f"\nthrottled ({status}), retrying in {seconds:g} s")
 
+    _last_progress.clear()  # a new run shows its progress from the start
     client = ScarfClient(url, api_key, on_throttle=throttled,
                          on_retry=lambda why, s: say(f"\nno answer ({why}), retrying in {s:.1f} s"))
     name = name or f"replay {source}"

@@ -173,6 +173,8 @@ def test_replay_with_concurrency_and_a_loop_closure_update(live_server: Any, tmp
     assert report["events"].get("keyframe") == 10 and report["events"].get("submap", 0) >= 2
     assert report["events"].get("trajectory") == 1
     assert "mapping" in err and "download" in err and "map.ply: assembling and downloading" in err
+    progress = [line for line in err.splitlines() if line.startswith(("upload ", "mapping ", "download MB "))]
+    assert len(progress) == len(set(progress))  # each progress line once (downloads report per chunk)
     # the report's quality is `scarf eval` on the same outputs, number for number
     o = tmp_path / "o"
     code, _, err = _run(capsys, "eval", "--gt", SOURCE, "--map", str(o / "map.ply"), "--trajectory",
