@@ -24,6 +24,9 @@ PRINCIPAL_POINT_MARGIN = 0.5
 #: The latest accepted keyframe timestamp, seconds (2100-01-01 UTC as Unix time): SLAM clocks count from boot
 #: or from the Unix epoch; anything later is a unit error (milli- or nanoseconds sent as seconds).
 MAX_TIMESTAMP_S = 4_102_444_800.0
+#: The largest accepted distortion coefficient (absolute): real calibrations stay within tens; 1e308 overflows the
+#: (un)distortion polynomials to inf/NaN and fails the whole submap in processing.
+MAX_DISTORTION_COEFF = 1e4
 ID_RE = re.compile(ID_PATTERN)
 
 
@@ -65,6 +68,10 @@ class CameraIn(BaseModel):
     def _check(self) -> CameraIn:
         for k in ("fx", "fy", "cx", "cy"):
             _finite(getattr(self, k), f"camera.{k}")
+        for i, d in enumerate(self.distortion):
+            if not (math.isfinite(d) and abs(d) <= MAX_DISTORTION_COEFF):
+                raise ValueError(f"camera.distortion[{i}] = {d:.6g} must be finite and at most "
+                                 f"{MAX_DISTORTION_COEFF:g} in absolute value")
         for f, size, axis in ((self.fx, self.width, "fx"), (self.fy, self.height, "fy")):
             fov = math.degrees(2.0 * math.atan(size / (2.0 * f)))
             if not MIN_FOV_DEG <= fov <= MAX_FOV_DEG:
@@ -145,6 +152,11 @@ class KeyframeMeta(BaseModel):
     def _ts(cls, v: float) -> float:
         return _finite(v, "timestamp")
 
+    @field_validator("depth_scale")
+    @classmethod
+    def _depth_scale(cls, v: float) -> float:
+        return _finite(v, "depth_scale")  # inf (JSON 1e400) would be stored as null and break the keyframe
+
     @field_validator("session")
     @classmethod
     def _sess(cls, v: str) -> str:
@@ -217,6 +229,15 @@ class MapCreate(BaseModel):
     config: Annotated[dict[str, Any], _MAP_CONFIG_SCHEMA] = Field(
         default_factory=dict, description="engine configuration (MapConfig); omitted keys take their defaults, an "
                                           "unknown key is a 422")
+
+    @field_validator("config")
+    @classmethod
+    def _finite_config(cls, v: dict[str, Any]) -> dict[str, Any]:
+        """No inf/NaN (JSON 1e400): stored as null, it would make every later upload to the map fail."""
+        for k, x in v.items():
+            if isinstance(x, float) and not math.isfinite(x):
+                raise ValueError(f"config.{k} must be finite, got {x}")
+        return v
 
 
 class KeyframeCounts(BaseModel):
@@ -309,6 +330,11 @@ class TrajectoryPose(PoseIn):
 
     keyframe_id: str = Field(..., description="an uploaded keyframe of this map", examples=["kf-000006"])
 
+    @field_validator("keyframe_id")
+    @classmethod
+    def _kf(cls, v: str) -> str:
+        return check_id(v, "keyframe_id")
+
 
 class LoopClosure(BaseModel):
     """Two keyframes the SLAM system found to see the same place (a loop-closure pair)."""
@@ -317,6 +343,11 @@ class LoopClosure(BaseModel):
 
     a: str = Field(..., description="one keyframe of the pair", examples=["kf-000000"])
     b: str = Field(..., description="the other keyframe of the pair", examples=["kf-000118"])
+
+    @field_validator("a", "b")
+    @classmethod
+    def _kf(cls, v: str) -> str:
+        return check_id(v, "keyframe_id")
 
 
 class TrajectoryUpdate(BaseModel):
@@ -331,6 +362,16 @@ class TrajectoryUpdate(BaseModel):
     poses: list[TrajectoryPose] = Field(default_factory=list, description="new poses of some or all keyframes")
     loop_closures: list[LoopClosure] = Field(default_factory=list,
                                              description="keyframe pairs that see the same place")
+
+    @model_validator(mode="after")
+    def _one_pose_each(self) -> TrajectoryUpdate:
+        """A keyframe given twice with different poses is ambiguous (which one is the correction?)."""
+        seen: dict[str, tuple[list[float], list[float]]] = {}
+        for p in self.poses:
+            prev = seen.setdefault(p.keyframe_id, (p.position, p.orientation_xyzw))
+            if prev != (p.position, p.orientation_xyzw):
+                raise ValueError(f"keyframe {p.keyframe_id!r} is given twice with different poses")
+        return self
 
 
 class TrajectoryPoseOut(BaseModel):

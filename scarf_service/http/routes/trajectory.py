@@ -55,7 +55,10 @@ def tum_to_update(text: str, svc: MapService, tenant: str, map_id: str) -> Traje
     q, t = pose_to_quat_t(T)
     poses = [TrajectoryPose(keyframe_id=recs[order[b]][0].keyframe_id, position=t[i].tolist(),
                             orientation_xyzw=q[i].tolist()) for i, b in enumerate(best)]
-    return TrajectoryUpdate(poses=poses)
+    try:
+        return TrajectoryUpdate(poses=poses)
+    except ValidationError as e:  # e.g. two lines of one keyframe with different poses
+        raise InvalidInputError("TUM text: " + validation_message(e.errors(), limit=20)) from None
 
 
 @router.put("", status_code=202, response_model=TrajectoryAccepted, openapi_extra=_PUT_DOC,

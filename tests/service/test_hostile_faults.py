@@ -1,0 +1,45 @@
+"""Black-box faults and races: a map deleted while its job runs. Real uvicorn servers on loopback with their
+embedded worker, real files; the race is made deterministic by deleting from inside the job."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import httpx
+import pytest
+
+from scarf_service.jobs.tasks import JobRunner
+from tests.service.api_support import SMALL_MAP, depth_png, jpeg, meta, upload
+
+
+def test_a_map_deleted_mid_job_leaves_nothing_on_disk(live_server, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
+    """DELETE answered 204 while the submap job ran; the job then wrote ``submaps/sm-000000.npz`` into the
+    deleted map's folder, which stayed there for good (nothing of the map is reachable, the bytes never freed).
+    Seen black-box with uploads racing a DELETE; here the DELETE is sent from inside the job, after the build."""
+    build = JobRunner._build_submap
+    deleted: list[int] = []
+
+    def build_then_delete(self: JobRunner, tenant: str, map_id: str, *args: Any, **kw: Any) -> Any:
+        sm = build(self, tenant, map_id, *args, **kw)
+        deleted.append(httpx.delete(f"{live_server.url}/v1/maps/{map_id}", timeout=30).status_code)
+        return sm
+
+    monkeypatch.setattr(JobRunner, "_build_submap", build_then_delete)
+    c = httpx.Client(base_url=live_server.url, timeout=30)
+    m = c.post("/v1/maps", json={"config": {**SMALL_MAP, "batch_size": 3}}).json()["map_id"]
+    d = ("d.png", depth_png(), "image/png")
+    for i in range(3):
+        assert upload(c, m, f"kf-{i}", meta(i), jpeg(seed=i), depth=d).status_code == 201
+    t_end = time.monotonic() + 30
+    while not deleted:
+        assert time.monotonic() < t_end, "the submap job never ran"
+        time.sleep(0.02)
+    assert deleted == [204]
+    folder = live_server.data_dir / "tenants" / "default" / "maps" / m
+    t_end = time.monotonic() + 10  # the job ends right after the build
+    while folder.exists() and time.monotonic() < t_end:
+        time.sleep(0.05)
+    assert not folder.exists(), sorted(str(p.relative_to(folder)) for p in folder.rglob("*"))
+    assert c.get(f"/v1/maps/{m}").status_code == 404
+    assert c.get("/healthz").status_code == 200

@@ -1,0 +1,96 @@
+"""Black-box input attacks that got past the upload checks: each was a 201/202 (or a 500) that broke the map later.
+Real uvicorn servers on loopback, real files; each test sends the hostile request, then checks that it is a 422
+problem that names the field, that nothing was stored, and that the map still takes good input."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import httpx
+
+from tests.service.api_support import SMALL_MAP, assert_problem, depth_png, jpeg, meta, upload
+
+
+def _map(c: httpx.Client, config: dict | None = None) -> str:
+    return str(c.post("/v1/maps", json={"config": config or SMALL_MAP}).json()["map_id"])
+
+
+def _received(c: httpx.Client, m: str) -> int:
+    return int(c.get(f"/v1/maps/{m}").json()["keyframes"]["received"])
+
+
+def test_infinite_depth_scale_is_refused(live_server) -> None:  # type: ignore[no-untyped-def]
+    """JSON ``1e400`` parses as inf; a keyframe with ``depth_scale`` inf was stored (as null) and then GET keyframe,
+    GET trajectory (of the whole map) and its submap failed with a 500 / a validation error."""
+    c = httpx.Client(base_url=live_server.url)
+    m = _map(c)
+    body = json.dumps(meta(0, depth_scale=12345.0)).replace("12345.0", "1e400")
+    r = upload(c, m, "kf-inf", body, jpeg(), depth=("d.png", depth_png(), "image/png"))
+    assert_problem(r, 422, "depth_scale")
+    assert c.get(f"/v1/maps/{m}/keyframes/kf-inf").status_code == 404
+    assert _received(c, m) == 0
+    assert upload(c, m, "kf-0", meta(0), jpeg()).status_code == 201
+    assert c.get(f"/v1/maps/{m}/trajectory").status_code == 200
+
+
+def test_non_finite_map_config_is_refused(live_server) -> None:  # type: ignore[no-untyped-def]
+    """``{"config": {"alpha": 1e400}}`` made a map (201) whose stored config held null: every keyframe upload and
+    flush of that map then answered 500."""
+    c = httpx.Client(base_url=live_server.url)
+    n_maps = len(c.get("/v1/maps").json())
+    for key in ("alpha", "huber_k", "tau_d"):
+        body = json.dumps({"config": {key: 12345.0}}).replace("12345.0", "1e400")
+        r = c.post("/v1/maps", content=body, headers={"content-type": "application/json"})
+        assert_problem(r, 422, key)
+    assert len(c.get("/v1/maps").json()) == n_maps
+    m = _map(c, {**SMALL_MAP, "alpha": 25.0})
+    assert upload(c, m, "kf-0", meta(0), jpeg()).status_code == 201
+
+
+def test_absurd_distortion_is_refused(live_server) -> None:  # type: ignore[no-untyped-def]
+    """Distortion coefficients of 1e308 (finite) were accepted; the submap with that keyframe and its good
+    neighbours then failed for good (LinAlgError: infs or NaNs)."""
+    c = httpx.Client(base_url=live_server.url)
+    m = _map(c)
+    cam = {**meta(0)["camera"], "model": "opencv", "distortion": [1e308, 1e308, 0.0, 0.0, 0.0]}
+    assert_problem(upload(c, m, "kf-x", meta(0, camera=cam), jpeg()), 422, "distortion")
+    assert _received(c, m) == 0
+    real = {**cam, "distortion": [-0.28, 0.07, 0.0002, 0.00002, 0.0]}  # a real wide-angle calibration
+    assert upload(c, m, "kf-0", meta(0, camera=real), jpeg()).status_code == 201
+
+
+def test_trajectory_with_a_bad_keyframe_id_says_so(live_server) -> None:  # type: ignore[no-untyped-def]
+    """A pose for keyframe ``../x`` was answered with the internal storage key ('bad storage key
+    tenants/default/maps/...'), not with what is wrong."""
+    c = httpx.Client(base_url=live_server.url)
+    m = _map(c)
+    assert upload(c, m, "kf-0", meta(0), jpeg()).status_code == 201
+    bad = {"poses": [{"keyframe_id": "../x", "position": [0, 0, 0], "orientation_xyzw": [0, 0, 0, 1]}]}
+    body = assert_problem(c.put(f"/v1/maps/{m}/trajectory", json=bad), 422, "keyframe_id")
+    assert "tenants/" not in body["detail"] and "storage" not in body["detail"]
+    loop = {"loop_closures": [{"a": "kf-0", "b": "../../etc"}]}
+    assert "tenants/" not in assert_problem(c.put(f"/v1/maps/{m}/trajectory", json=loop), 422, "keyframe_id")["detail"]
+    assert c.get(f"/v1/maps/{m}").json()["trajectory_version"] == 0
+
+
+def test_trajectory_with_two_poses_for_one_keyframe_is_refused(live_server) -> None:  # type: ignore[no-untyped-def]
+    """Two different poses for one keyframe (JSON, or two TUM lines of one timestamp) were accepted as a new
+    version, silently keeping one of them."""
+    c = httpx.Client(base_url=live_server.url)
+    m = _map(c)
+    for i in range(2):
+        assert upload(c, m, f"kf-{i}", meta(i), jpeg(seed=i)).status_code == 201
+    pose = {"keyframe_id": "kf-0", "orientation_xyzw": [0, 0, 0, 1]}
+    two = {"poses": [{**pose, "position": [0, 0, 0]}, {**pose, "position": [1, 0, 0]}]}
+    assert_problem(c.put(f"/v1/maps/{m}/trajectory", json=two), 422, "kf-0")
+    tum = "0.0 0 0 0 0 0 0 1\n0.0 1 0 0 0 0 0 1\n"
+    r = c.put(f"/v1/maps/{m}/trajectory", content=tum, headers={"content-type": "text/plain"})
+    assert_problem(r, 422, "kf-0")
+    assert c.get(f"/v1/maps/{m}").json()["trajectory_version"] == 0
+    same = {"poses": [{**pose, "position": [0.5, 0, 0]}, {**pose, "position": [0.5, 0, 0]}]}  # a repeat: fine
+    assert c.put(f"/v1/maps/{m}/trajectory", json=same).status_code == 202
+    t_end = time.monotonic() + 5
+    while c.get(f"/v1/maps/{m}").json()["trajectory_version"] != 1 and time.monotonic() < t_end:
+        time.sleep(0.05)
+    assert c.get(f"/v1/maps/{m}/trajectory").json()["poses"][0]["position"] == [0.5, 0.0, 0.0]
