@@ -2,8 +2,8 @@
 
 FastAPI documents the models of parameters and ``response_model``s. What this module adds:
 
-* the models that routes read by hand (``TrajectoryUpdate``, the ``meta`` part's ``KeyframeMeta``) and ``MapConfig``
-  (``MapCreate.config`` is a ``$ref`` to it) as components, and ``Problem``;
+* the models that routes read by hand (``MapCreate``, ``TrajectoryUpdate``, the ``meta`` part's ``KeyframeMeta``)
+  and ``MapConfig`` (``MapCreate.config`` is a ``$ref`` to it) as components, and ``Problem``;
 * every error response an operation can give (``OPERATION_ERRORS``, from ``errors.status_for`` and each route),
   as ``application/problem+json`` with the ``Problem`` schema: the body the server sends (``errors.problem``),
   instead of FastAPI's ``HTTPValidationError``, which it never sends;
@@ -25,13 +25,13 @@ from pydantic.json_schema import models_json_schema
 
 from scarf_service.http.errors import PROBLEM
 from scarf_service.jobs import MapConfig
-from scarf_service.schemas import KeyframeMeta, Problem, TrajectoryUpdate
+from scarf_service.schemas import KeyframeMeta, MapCreate, Problem, TrajectoryUpdate
 
 REF = "#/components/schemas/{model}"
 PROBLEM_REF = {"$ref": REF.format(model="Problem")}
 
 #: Components that no route parameter or response model brings in.
-EXTRA_MODELS: tuple[type[BaseModel], ...] = (MapConfig, TrajectoryUpdate, KeyframeMeta, Problem)
+EXTRA_MODELS: tuple[type[BaseModel], ...] = (MapConfig, MapCreate, TrajectoryUpdate, KeyframeMeta, Problem)
 
 #: What each error status means, unless the route says more precisely (its own ``responses=``).
 ERROR_TEXT: dict[int, str] = {
@@ -52,7 +52,7 @@ ERROR_TEXT: dict[int, str] = {
 #: Every operation and the error statuses it can answer with (see ``errors.status_for`` and the routes). A new
 #: route must be added here: building the document fails otherwise.
 OPERATION_ERRORS: dict[str, tuple[int, ...]] = {
-    "create_map": (401, 422, 429, 503, 507),
+    "create_map": (401, 413, 422, 429, 503, 507),
     "list_maps": (401, 422, 503),
     "get_map": (401, 404, 422, 503),
     "delete_map": (401, 404, 422),

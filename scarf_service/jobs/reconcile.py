@@ -123,14 +123,18 @@ def reconcile_map(repo: MapRepository, queue: JobQueue, tenant: str, map_id: str
     in_work = any(s.state in ("pending", "processing") for s in state.submaps.values())
     n_done = sum(1 for s in state.submaps.values() if s.state == "done")
     map_behind = False  # the last map job left an older map version than the current one
-    if config.submap_scale_opt and n_done >= 2:
+    # a trajectory update whose map job was lost (stored, then the queue was unreachable: its PUT answered 503
+    # and the client's re-send is a no-op): the submaps it bent are not rebuilt until a map job does it
+    trajectory_behind = False
+    if (config.submap_scale_opt and n_done >= 2) or (n_done and state.trajectory_version):
         key = repo.map_applied_key(tenant, map_id)
         applied = repo.storage.get_json(key) if repo.storage.exists(key) else {}
-        map_behind = applied.get("map_version") != state.map_version
+        map_behind = config.submap_scale_opt and n_done >= 2 and applied.get("map_version") != state.map_version
+        trajectory_behind = int(applied.get("trajectory_version", 0)) < state.trajectory_version
     # the queue is asked only about maps with something to check (an idle, settled map costs no queue call)
     out: list[Job] = []
     now: float | None = None
-    if in_work or map_behind:
+    if in_work or map_behind or trajectory_behind:
         if snapshot is None:
             out = queue.outstanding(tenant, map_id)
         else:
@@ -143,8 +147,9 @@ def reconcile_map(repo: MapRepository, queue: JobQueue, tenant: str, map_id: str
     if retry_transient and any(s.state == "failed" and s.failure == "transient" for s in state.submaps.values()):
         counts["retried"] += len(retry_failed(repo, queue, tenant, map_id, transient_only=True))
     # only when nothing of the map is under way: a submap job in work enqueues its own map job when it ends
-    if map_behind and not out and not counts and (snapshot is None or not queue.outstanding(tenant, map_id)):
-        queue.enqueue(new_job(MAP, tenant, map_id, MapPayload("all")))
+    if ((map_behind or trajectory_behind) and not out and not counts
+            and (snapshot is None or not queue.outstanding(tenant, map_id))):
+        queue.enqueue(new_job(MAP, tenant, map_id, MapPayload("all", trajectory_update=trajectory_behind)))
         counts[MAP] += 1
     return counts
 

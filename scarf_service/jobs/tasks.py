@@ -179,10 +179,12 @@ class JobRunner:
         elif job.kind == SUBMAP and isinstance(p, SubmapPayload):
             self.process_submap(job.tenant, job.map_id, p.submap_id, rebuild=p.rebuild)
         elif job.kind == MAP and isinstance(p, MapPayload):
-            if p.trajectory_update:
+            trajectory_version = None
+            if p.trajectory_update:  # the version whose rebuild this job does (read before it looks at poses)
+                trajectory_version = self.repo.get_state(job.tenant, job.map_id).trajectory_version
                 self.rebuild_moved_submaps(job.tenant, job.map_id)
             self.optimize_map(job.tenant, job.map_id, p.window)
-            self._map_job_applied(job, p)
+            self._map_job_applied(job, p, trajectory_version)
         elif job.kind == ASSEMBLE and isinstance(p, AssemblePayload):
             self.fused.build(job.tenant, job.map_id, p.voxel_size, p.confidence_percentile)
         else:
@@ -403,12 +405,17 @@ class JobRunner:
     def _matcher(self, name: str) -> Matcher:
         return backends.matcher_for(self.settings, name)
 
-    def _map_job_applied(self, job: Job, p: MapPayload) -> None:
-        """After a map job: note the map version it left (reconciliation compares), pre-build the fused map
-        after a whole-map optimization (the end of a run, a trajectory update)."""
+    def _map_job_applied(self, job: Job, p: MapPayload, trajectory_version: int | None = None) -> None:
+        """After a map job: note the map version it left and the latest trajectory version whose moved submaps
+        were rebuilt (``trajectory_version``, for a trajectory-update job; reconciliation compares both), pre-build
+        the fused map after a whole-map optimization (the end of a run, a trajectory update)."""
         state = self.repo.get_state(job.tenant, job.map_id)
-        self.repo.storage.put_json(self.repo.map_applied_key(job.tenant, job.map_id),
-                                   {"map_version": state.map_version, "seq": job.seq, "job_id": job.job_id})
+        key = self.repo.map_applied_key(job.tenant, job.map_id)
+        if trajectory_version is None:
+            before = self.repo.storage.get_json(key) if self.repo.storage.exists(key) else {}
+            trajectory_version = int(before.get("trajectory_version", 0))
+        self.repo.storage.put_json(key, {"map_version": state.map_version, "trajectory_version": trajectory_version,
+                                         "seq": job.seq, "job_id": job.job_id})
         in_work = any(s.state in ("pending", "processing") for s in state.submaps.values())
         if p.window == "all" and not in_work:  # (with submaps in work it would be stale at once)
             self.queue.enqueue(new_job(ASSEMBLE, job.tenant, job.map_id, AssemblePayload()))

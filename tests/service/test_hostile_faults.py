@@ -43,3 +43,49 @@ def test_a_map_deleted_mid_job_leaves_nothing_on_disk(live_server, monkeypatch: 
     assert not folder.exists(), sorted(str(p.relative_to(folder)) for p in folder.rglob("*"))
     assert c.get(f"/v1/maps/{m}").status_code == 404
     assert c.get("/healthz").status_code == 200
+
+
+def _wait(pred, timeout: float = 20.0) -> bool:  # type: ignore[no-untyped-def]
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_a_correction_answered_503_is_still_rebuilt(live_server, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
+    """The queue unreachable (Redis down) right after a trajectory update was stored: the PUT answered 503 but
+    the poses were applied; the client's re-send was a no-op (the same version) and the rebuild of the submap
+    that the correction bent was never queued, by the re-send or by reconciliation. Black-box: Redis killed
+    during PUT /trajectory; here the queue refuses that one job."""
+    from scarf_service.jobs.kinds import MAP
+    from scarf_service.jobs.queue import EmbeddedQueue
+    from scarf_service.jobs.redis_queue import QueueUnavailableError
+
+    enqueue = EmbeddedQueue.enqueue
+    refused: list[str] = []
+
+    def flaky(self: EmbeddedQueue, job: Any, delay: float = 0.0) -> str:
+        if job.kind == MAP and job.payload.get("trajectory_update") and not refused:
+            refused.append(job.job_id)
+            raise QueueUnavailableError("the job queue (Redis) is unreachable: test")
+        return enqueue(self, job, delay)
+
+    c = httpx.Client(base_url=live_server.url, timeout=30)
+    m = c.post("/v1/maps", json={"config": {**SMALL_MAP, "batch_size": 3}}).json()["map_id"]
+    d = ("d.png", depth_png(), "image/png")
+    for i in range(3):
+        assert upload(c, m, f"kf-{i}", meta(i), jpeg(seed=i), depth=d).status_code == 201
+    assert _wait(lambda: c.get(f"/v1/maps/{m}/submaps").json()[0]["state"] == "done", 60)
+    assert c.get(f"/v1/maps/{m}/submaps").json()[0]["version"] == 1
+    monkeypatch.setattr(EmbeddedQueue, "enqueue", flaky)
+    bend = {"poses": [{"keyframe_id": "kf-1", "position": [0.1, 0.05, 0.0], "orientation_xyzw": [0, 0, 0, 1]}]}
+    assert c.put(f"/v1/maps/{m}/trajectory", json=bend).status_code == 503
+    assert refused
+    r = c.put(f"/v1/maps/{m}/trajectory", json=bend)  # the client's retry after the 503
+    assert r.status_code == 202 and r.json()["trajectory_version"] == 1
+    assert c.post(f"/v1/maps/{m}/reconcile").status_code == 200
+    assert _wait(lambda: c.get(f"/v1/maps/{m}/submaps").json()[0]["version"] == 2), \
+        c.get(f"/v1/maps/{m}/submaps").json()[0]
+    assert c.get(f"/v1/maps/{m}").json()["idle"] or _wait(lambda: c.get(f"/v1/maps/{m}").json()["idle"])

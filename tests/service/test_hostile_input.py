@@ -94,3 +94,35 @@ def test_trajectory_with_two_poses_for_one_keyframe_is_refused(live_server) -> N
     while c.get(f"/v1/maps/{m}").json()["trajectory_version"] != 1 and time.monotonic() < t_end:
         time.sleep(0.05)
     assert c.get(f"/v1/maps/{m}/trajectory").json()["poses"][0]["position"] == [0.5, 0.0, 0.0]
+
+
+def test_map_creation_body_is_bounded_and_hostile_json_is_422(live_server) -> None:  # type: ignore[no-untyped-def]
+    """POST /v1/maps read its body whole into memory, unbounded: a 300 MB body grew the API process to 1.1 GB
+    and took 21 s before its 422; JSON nested 5000 deep or with a 5000-digit number was a 400 that the contract
+    does not list (README: 422)."""
+    from scarf_service.http.routes.maps import MAX_CREATE_BYTES
+
+    c = httpx.Client(base_url=live_server.url, timeout=30)
+    n_maps = len(c.get("/v1/maps").json())
+    huge = b'{"name": "' + b"a" * (MAX_CREATE_BYTES + 1) + b'"}'
+    assert_problem(c.post("/v1/maps", content=huge, headers={"content-type": "application/json"}), 413, "exceeds")
+
+    def chunks():  # type: ignore[no-untyped-def]  # no Content-Length: counted while it streams
+        yield b'{"name": "'
+        for _ in range(MAX_CREATE_BYTES // 65536 + 2):
+            yield b"a" * 65536
+        yield b'"}'
+
+    assert_problem(c.post("/v1/maps", content=chunks(), headers={"content-type": "application/json"}), 413)
+    deep = "[" * 5000 + "]" * 5000
+    assert_problem(c.post("/v1/maps", content=deep, headers={"content-type": "application/json"}), 422, "nested")
+    digits = '{"config": {"batch_size": 1' + "0" * 5000 + "}}"
+    assert_problem(c.post("/v1/maps", content=digits, headers={"content-type": "application/json"}), 422)
+    assert_problem(c.post("/v1/maps", content="{", headers={"content-type": "application/json"}), 422, "JSON")
+    assert_problem(c.post("/v1/maps", json={"config": {"nope": 1}}), 422, "nope")
+    assert_problem(c.post("/v1/maps", json={"name": "n" * 300}), 422, "name")
+    assert len(c.get("/v1/maps").json()) == n_maps
+    r = c.post("/v1/maps", json={"name": "lab", "config": {"batch_size": 4}})
+    assert r.status_code == 201 and r.headers["location"] == f"/v1/maps/{r.json()['map_id']}"
+    assert r.json()["name"] == "lab" and r.json()["config"]["batch_size"] == 4
+    assert c.post("/v1/maps", content=b'{"name": "x"}').status_code == 201  # no content type: JSON, as before

@@ -7,22 +7,52 @@ from typing import Literal
 from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
+from pydantic import ValidationError
 
+from scarf_service.errors import InvalidInputError, validation_message
 from scarf_service.http.deps import get_service, get_tenant, map_id_param
+from scarf_service.http.jsonbody import load_json
+from scarf_service.http.multipart import PartTooLargeError
 from scarf_service.jobs.service import DEFAULT_PAGE, MAX_PAGE, MapService
 from scarf_service.schemas import FlushAccepted, MapCreate, MapStatus, ReconcileCounts
 
 router = APIRouter(prefix="/v1/maps", tags=["maps"])
 
+#: The largest POST /v1/maps body (a name and a config: a few KiB); read with this bound, not into memory whole.
+MAX_CREATE_BYTES = 1024 * 1024
+_CREATE_DOC = {"requestBody": {"required": True, "content": {
+    "application/json": {"schema": {"$ref": "#/components/schemas/MapCreate"}}}}}
+
+
+async def read_map_create(request: Request) -> MapCreate:
+    """The body as ``MapCreate``: at most MAX_CREATE_BYTES (413 beyond, counted while it streams), JSON that is not
+    nested too deeply and has no numbers of thousands of digits (422), the model's checks (422)."""
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if ctype and ctype != "application/json" and not ctype.endswith("+json"):
+        raise InvalidInputError(f"expected an application/json body, got {ctype}")
+    body = bytearray()
+    async for chunk in request.stream():
+        body += chunk
+        if len(body) > MAX_CREATE_BYTES:
+            raise PartTooLargeError(f"the map's body exceeds {MAX_CREATE_BYTES} bytes")
+    raw = load_json(bytes(body), "body", MAX_CREATE_BYTES)
+    try:
+        return MapCreate.model_validate(raw)
+    except ValidationError as e:
+        raise InvalidInputError(validation_message(e.errors(), limit=20)) from None
+
 
 @router.post("", status_code=201, response_model=MapStatus, summary="Create a map", operation_id="create_map",
              responses={201: {"headers": {"Location": {"description": "the new map's URL, /v1/maps/{map_id}",
                                                        "schema": {"type": "string"}}}},
+                        413: {"description": f"the body exceeds {MAX_CREATE_BYTES} bytes"},
                         422: {"description": "a bad body: not JSON, an unknown key, a config value out of range"},
                         429: {"description": "the tenant's map limit is reached"},
-                        507: {"description": "storage is nearly full; no map was created"}})
-async def create_map(body: MapCreate, response: Response, tenant: str = Depends(get_tenant),
+                        507: {"description": "storage is nearly full; no map was created"}},
+             openapi_extra=_CREATE_DOC)
+async def create_map(request: Request, response: Response, tenant: str = Depends(get_tenant),
                      svc: MapService = Depends(get_service)) -> MapStatus:
+    body = await read_map_create(request)
     rec = await run_in_threadpool(svc.create_map, tenant, body.name, body.config)
     response.headers["Location"] = f"/v1/maps/{rec.map_id}"
     return await run_in_threadpool(svc.status, tenant, rec.map_id)
