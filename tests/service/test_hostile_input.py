@@ -126,3 +126,35 @@ def test_map_creation_body_is_bounded_and_hostile_json_is_422(live_server) -> No
     assert r.status_code == 201 and r.headers["location"] == f"/v1/maps/{r.json()['map_id']}"
     assert r.json()["name"] == "lab" and r.json()["config"]["batch_size"] == 4
     assert c.post("/v1/maps", content=b'{"name": "x"}').status_code == 201  # no content type: JSON, as before
+
+
+def test_a_big_json_trajectory_does_not_stall_the_server(live_server) -> None:  # type: ignore[no-untyped-def]
+    """A JSON trajectory body was parsed and validated on the event loop: a 10 MB PUT held every other request
+    (GET /healthz, keyframe uploads) for its whole 2.9 s (60 MB: 30 s). The TUM body already went to a thread."""
+    import threading
+
+    c = httpx.Client(base_url=live_server.url, timeout=60)
+    m = _map(c)
+    one = '{"keyframe_id": "kf-nope", "position": [0, 0, 0], "orientation_xyzw": [0, 0, 0, 1]}'
+    body = '{"poses": [' + ",".join([one] * ((6 << 20) // len(one))) + "]}"
+    latencies: list[float] = []
+    stop = threading.Event()
+
+    def probe() -> None:
+        with httpx.Client(base_url=live_server.url, timeout=60) as p:
+            while not stop.is_set():
+                t0 = time.monotonic()
+                assert p.get("/healthz").status_code == 200
+                latencies.append(time.monotonic() - t0)
+                time.sleep(0.02)
+
+    th = threading.Thread(target=probe)
+    th.start()
+    time.sleep(0.2)
+    t0 = time.monotonic()
+    r = c.put(f"/v1/maps/{m}/trajectory", content=body, headers={"content-type": "application/json"})
+    took = time.monotonic() - t0
+    stop.set()
+    th.join()
+    assert_problem(r, 422, "kf-nope")
+    assert max(latencies) < 0.5 * took, (max(latencies), took)

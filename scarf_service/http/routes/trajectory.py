@@ -61,6 +61,15 @@ def tum_to_update(text: str, svc: MapService, tenant: str, map_id: str) -> Traje
         raise InvalidInputError("TUM text: " + validation_message(e.errors(), limit=20)) from None
 
 
+def json_to_update(data: bytes) -> TrajectoryUpdate:
+    """A JSON body as ``TrajectoryUpdate`` (422 for bad JSON or a bad pose)."""
+    raw = load_json(data, "body", MAX_TRAJECTORY_BYTES)
+    try:
+        return TrajectoryUpdate.model_validate(raw)
+    except ValidationError as e:
+        raise InvalidInputError(validation_message(e.errors(), limit=20)) from None
+
+
 @router.put("", status_code=202, response_model=TrajectoryAccepted, openapi_extra=_PUT_DOC,
             summary="Corrected poses and loop-closure pairs (all or nothing)", operation_id="update_trajectory")
 async def put_trajectory(request: Request, map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
@@ -71,12 +80,8 @@ async def put_trajectory(request: Request, map_id: str = Depends(map_id_param), 
         body += chunk
         if len(body) > MAX_TRAJECTORY_BYTES:
             raise PartTooLargeError(f"trajectory body exceeds {MAX_TRAJECTORY_BYTES} bytes")
-    if ctype == "application/json":
-        raw = load_json(bytes(body), "body", MAX_TRAJECTORY_BYTES)
-        try:
-            update = TrajectoryUpdate.model_validate(raw)
-        except ValidationError as e:
-            raise InvalidInputError(validation_message(e.errors(), limit=20)) from None
+    if ctype == "application/json":  # (parsed off the event loop: tens of MB take seconds)
+        update = await run_in_threadpool(json_to_update, bytes(body))
     elif ctype == "text/plain":
         update = await run_in_threadpool(tum_to_update, bytes(body).decode("utf-8", "replace"), svc, tenant, map_id)
     else:
@@ -113,9 +118,10 @@ async def get_trajectory(request: Request, map_id: str = Depends(map_id_param), 
         T_all = np.stack([T for _, T in recs]) if recs else np.zeros((0, 4, 4))
         return PlainTextResponse(format_tum(ts, T_all))
     out = []
-    for rec, T in recs:
-        q, t = pose_to_quat_t(T)
-        out.append({"keyframe_id": rec.keyframe_id, "timestamp": rec.timestamp, "session": rec.session,
-                    "selected": rec.selected, "position": t.tolist(), "orientation_xyzw": q.tolist()})
+    if recs:  # one batched conversion (N, 4, 4) -> (N, 4), (N, 3): 70 us a pose one by one, on the event loop
+        q_all, t_all = pose_to_quat_t(np.stack([T for _, T in recs]))
+        for (rec, _), q, t in zip(recs, q_all.tolist(), t_all.tolist(), strict=True):
+            out.append({"keyframe_id": rec.keyframe_id, "timestamp": rec.timestamp, "session": rec.session,
+                        "selected": rec.selected, "position": t, "orientation_xyzw": q})
     st = await run_in_threadpool(svc.status, tenant, map_id)
     return JSONResponse({"trajectory_version": st.trajectory_version, "poses": out})
