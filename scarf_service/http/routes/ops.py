@@ -16,7 +16,9 @@ from scarf_service.compose import Components
 from scarf_service.errors import ScarfError
 from scarf_service.jobs.backends import weights_problems
 from scarf_service.jobs.kinds import JOB_KINDS
+from scarf_service.jobs.queue import JobQueue
 from scarf_service.jobs.reconcile import Reconciler
+from scarf_service.jobs.redis_queue import QueueUnavailableError
 from scarf_service.metrics import JOBS_RUNNING, QUEUE_DEPTH, REGISTRY, SUBMAP_STATES, SUBMAPS
 from scarf_service.schemas import Health, Readiness
 from scarf_service.storage.repository import MapRepository
@@ -87,14 +89,25 @@ def readiness(parts: Components, reconciler: Reconciler) -> tuple[dict[str, str]
             responses={200: {"description": "the Prometheus text format",
                              "content": {CONTENT_TYPE_LATEST: {"schema": {"type": "string"}}}}})
 async def metrics(request: Request) -> Response:
-    q = request.app.state.service.queue
-    for k in JOB_KINDS:
-        QUEUE_DEPTH.labels(kind=k).set(q.pending(k))
-    JOBS_RUNNING.set(q.running())
+    await run_in_threadpool(queue_gauges, request.app.state.service.queue)
     counts = await run_in_threadpool(submap_counts, request.app.state.components.repo)
     for state, n in counts.items():
         SUBMAPS.labels(state=state).set(n)
     return Response(generate_latest(REGISTRY), media_type=CONTENT_TYPE_LATEST)
+
+
+def queue_gauges(q: JobQueue) -> None:
+    """Jobs queued per kind and running, into their gauges (a thread: Redis calls, retried while it is down).
+    With the queue unreachable the gauges keep their last values and the rest of the metrics are still served:
+    a scrape must not fail (or hold the event loop) just when an operator needs it."""
+    try:
+        pending = {k: q.pending(k) for k in JOB_KINDS}
+        running = q.running()
+    except QueueUnavailableError:
+        return
+    for k, n in pending.items():
+        QUEUE_DEPTH.labels(kind=k).set(n)
+    JOBS_RUNNING.set(running)
 
 
 SUBMAP_COUNTS_TTL_S = 5.0  # scrapes closer together than this reuse the last count
