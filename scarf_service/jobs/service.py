@@ -536,7 +536,6 @@ class MapService:
                 T = pose_from_quat_t(np.array([p.orientation_xyzw for p in update.poses]),
                                      np.array([p.position for p in update.poses]))  # (N, 4, 4), one batched call
                 overrides.update(zip((p.keyframe_id for p in update.poses), T, strict=True))
-            self.repo.put_pose_overrides(tenant, map_id, overrides)
             state.trajectory_version += 1
             state.map_version += 1
             state.trajectory_hashes = [*state.trajectory_hashes, f"{digest}:{state.trajectory_version}"][-256:]
@@ -549,7 +548,9 @@ class MapService:
                 for rec in state.loop_closures:
                     if rec.state == "rejected":
                         rec.state = "pending"
-            self.repo.put_state(tenant, map_id, state)
+            # the poses and the version that names them in one write: a full disk refuses both (507), never
+            # stores the poses alone
+            self.repo.put_state(tenant, map_id, state, along=[self.repo.pose_overrides_file(tenant, map_id, overrides)])
             version = state.trajectory_version
         self.queue.enqueue(new_job(MAP, tenant, map_id, MapPayload("all", trajectory_update=True)))
         return version

@@ -8,7 +8,7 @@ import json
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
@@ -245,12 +245,16 @@ class MapRepository:
     def _segment_prefix(self, tenant: str, map_id: str) -> str:
         return f"{_map_prefix(tenant, map_id)}/{SEGMENT_DIR}"
 
-    def put_state(self, tenant: str, map_id: str, state: MapState) -> None:
+    def put_state(self, tenant: str, map_id: str, state: MapState,
+                  along: Sequence[tuple[str, bytes]] = ()) -> None:
         """Store the state (under the map lock, except for a new map): the sealed segments whose content changed,
-        then state.json. Every sealed segment is serialized to find out which changed."""
-        self._store_state(tenant, map_id, state, trust_sealed=False)
+        then state.json. Every sealed segment is serialized to find out which changed. ``along``: other files
+        (key, bytes) of the same change, written in the same ``put_many`` (e.g. ``pose_overrides_file``): a full
+        disk stores all of them or none."""
+        self._store_state(tenant, map_id, state, trust_sealed=False, along=along)
 
-    def _store_state(self, tenant: str, map_id: str, state: MapState, trust_sealed: bool) -> bytes:
+    def _store_state(self, tenant: str, map_id: str, state: MapState, trust_sealed: bool,
+                     along: Sequence[tuple[str, bytes]] = ()) -> bytes:
         """Write ``state``: its submaps in ``submap_order`` cut into sealed segments of ``SEGMENT_SUBMAPS`` (content-
         named files, new ones written first) and a tail kept inline in state.json, written last (atomic: a crash
         leaves the old state.json and its segments, or the new ones). ``trust_sealed``: a segment with the same
@@ -298,7 +302,7 @@ class MapRepository:
         head = state.model_copy(update={"submaps": inline, "submap_order": tail,
                                         "submap_segments": [seg.name for seg in sealed], "sessions": sessions})
         raw = head.model_dump_json().encode()
-        self.storage.put_many([*files, (f"{_map_prefix(tenant, map_id)}/state.json", raw)])
+        self.storage.put_many([*along, *files, (f"{_map_prefix(tenant, map_id)}/state.json", raw)])
         state.submap_segments = head.submap_segments
         state._sealed = sealed
         state._stripped = stripped
@@ -429,11 +433,15 @@ class MapRepository:
         return dict(zip(z["ids"].tolist(), z["T"], strict=True))
 
     def put_pose_overrides(self, tenant: str, map_id: str, poses: dict[str, np.ndarray]) -> None:
+        self.storage.put_bytes(*self.pose_overrides_file(tenant, map_id, poses))
+
+    def pose_overrides_file(self, tenant: str, map_id: str, poses: dict[str, np.ndarray]) -> tuple[str, bytes]:
+        """``trajectory.npz`` (key, bytes) for ``poses``: keyframe id -> (4, 4) T_world_cam."""
         buf = io.BytesIO()
         ids = list(poses)
         T = np.stack([np.asarray(poses[k], np.float64).reshape(4, 4) for k in ids]) if ids else np.zeros((0, 4, 4))
         np.savez(buf, ids=np.array(ids, dtype=str), T=T)
-        self.storage.put_bytes(f"{_map_prefix(tenant, map_id)}/trajectory.npz", buf.getvalue())
+        return f"{_map_prefix(tenant, map_id)}/trajectory.npz", buf.getvalue()
 
     # -- submaps ----------------------------------------------------------------------------------
     def put_submap(self, tenant: str, map_id: str, submap_id: str, arrays: dict[str, np.ndarray],

@@ -123,3 +123,36 @@ def test_metrics_are_served_without_redis(live_server_factory) -> None:  # type:
     assert r.status_code == 200, r.text[:300]
     assert "scarf_submaps{" in r.text  # the rest of the metrics, from storage
     assert max(latencies) < 0.5 * took, (max(latencies), took)
+
+
+def test_a_correction_refused_for_a_full_disk_stores_nothing(live_server_factory, tmpfs) -> None:  # type: ignore[no-untyped-def]
+    """A disk with room for one more small file: PUT /trajectory answered 507 ("nothing was stored") but had
+    written the new poses (trajectory.npz) before the state that names their version failed: GET trajectory
+    served the refused correction under the old version, and no rebuild was queued for it."""
+    import os
+
+    disk = tmpfs("2m")
+    srv = live_server_factory(data_dir=disk, min_free_bytes=0, embedded_workers=0)
+    c = httpx.Client(base_url=srv.url, timeout=30)
+    m = c.post("/v1/maps", json={"config": {**SMALL_MAP, "batch_size": 8}}).json()["map_id"]
+    for i in range(3):
+        assert upload(c, m, f"kf-{i}", meta(i), jpeg(seed=i)).status_code == 201
+    fill = disk / "fill"
+    seen = set()
+    for pages in range(5):  # leave 0, 1, 2, ... blocks free, then send a correction
+        st = os.statvfs(disk)
+        fill.write_bytes(bytes(max(0, st.f_bavail * st.f_frsize - pages * st.f_frsize)))
+        before = c.get(f"/v1/maps/{m}/trajectory").json()
+        body = {"poses": [{"keyframe_id": "kf-1", "position": [5.0 + pages, 0, 0], "orientation_xyzw": [0, 0, 0, 1]}]}
+        r = c.put(f"/v1/maps/{m}/trajectory", json=body)
+        after = c.get(f"/v1/maps/{m}/trajectory").json()
+        fill.unlink()
+        seen.add(r.status_code)
+        if r.status_code == 507:
+            assert after == before, (pages, before["poses"][1], after["poses"][1])
+        else:
+            assert r.status_code == 202, r.text
+            assert after["trajectory_version"] == before["trajectory_version"] + 1
+            assert after["poses"][1]["position"] == [5.0 + pages, 0.0, 0.0]
+    assert seen == {202, 507}
+    assert c.get("/healthz").status_code == 200
