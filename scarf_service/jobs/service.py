@@ -232,6 +232,8 @@ class MapService:
             finally:
                 up.group.meta_written()
             up.group.wait()  # every keyframe of the group complete before any of its jobs can run
+            if self.repo.sweep_if_deleted(tenant, map_id):  # deleted since the commit: meta.json removed again
+                raise NotFoundError(f"map {map_id!r} not found")
             for j in up.jobs:
                 self.queue.enqueue(j)
         assert up.out is not None

@@ -160,17 +160,8 @@ class JobRunner:
             return
         try:
             self._dispatch(job, t0)
-        finally:
-            self._sweep_if_deleted(job.tenant, job.map_id)
-
-    def _sweep_if_deleted(self, tenant: str, map_id: str) -> None:
-        """A map deleted while its job ran: the files the job wrote after the deletion (its depth prediction,
-        submap, features) are removed, so that nothing of a deleted map is left on disk."""
-        if self.repo.map_exists(tenant, map_id):
-            return
-        with self.repo.map_lock(tenant, map_id):
-            if not self.repo.map_exists(tenant, map_id):
-                self.repo.delete_map(tenant, map_id)
+        finally:  # a map deleted while its job ran: what the job wrote after the DELETE is removed
+            self.repo.sweep_if_deleted(job.tenant, job.map_id)
 
     def _dispatch(self, job: Job, t0: float) -> None:
         p = payload_of(job)

@@ -163,6 +163,17 @@ class MapRepository:
     def delete_map(self, tenant: str, map_id: str) -> None:
         self.storage.delete_prefix(_map_prefix(tenant, map_id))
 
+    def sweep_if_deleted(self, tenant: str, map_id: str) -> bool:
+        """Remove what a job or an upload that ran across the map's DELETE wrote after it (its submap, features, a
+        keyframe's meta.json), so that nothing of a deleted map stays on disk. True when the map is gone."""
+        if self.map_exists(tenant, map_id):
+            return False
+        with self.map_lock(tenant, map_id):
+            if not self.map_exists(tenant, map_id):
+                self.delete_map(tenant, map_id)
+                return True
+        return False
+
     @contextmanager
     def map_lock(self, tenant: str, map_id: str) -> Iterator[None]:
         with self.storage.lock(f"{tenant}/{map_id}"):

@@ -156,3 +156,28 @@ def test_a_correction_refused_for_a_full_disk_stores_nothing(live_server_factory
             assert after["poses"][1]["position"] == [5.0 + pages, 0.0, 0.0]
     assert seen == {202, 507}
     assert c.get("/healthz").status_code == 200
+
+
+def test_an_upload_across_a_delete_leaves_nothing_on_disk(live_server, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
+    """An upload committed, then the map was deleted, then the upload wrote the keyframe's meta.json (outside the
+    map lock): the deleted map's folder came back with it and stayed, and the upload answered 201 for a map that
+    is gone. Here the DELETE is sent from inside the upload, right before meta.json is written."""
+    from scarf_service.storage.repository import MapRepository
+
+    put = MapRepository.put_keyframe
+    deleted: list[int] = []
+
+    def delete_then_put(self: MapRepository, tenant: str, map_id: str, *args: Any, **kw: Any) -> Any:
+        if not deleted:
+            deleted.append(httpx.delete(f"{live_server.url}/v1/maps/{map_id}", timeout=30).status_code)
+        return put(self, tenant, map_id, *args, **kw)
+
+    c = httpx.Client(base_url=live_server.url, timeout=30)
+    m = c.post("/v1/maps", json={"config": SMALL_MAP}).json()["map_id"]
+    monkeypatch.setattr(MapRepository, "put_keyframe", delete_then_put)
+    r = upload(c, m, "kf-0", meta(0), jpeg())
+    assert deleted == [204]
+    assert r.status_code == 404, r.text
+    folder = live_server.data_dir / "tenants" / "default" / "maps" / m
+    assert not folder.exists(), sorted(str(p.relative_to(folder)) for p in folder.rglob("*"))
+    assert c.get(f"/v1/maps/{m}").status_code == 404
