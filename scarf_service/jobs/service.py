@@ -160,7 +160,11 @@ class MapService:
         rec = MapRecord(map_id="m-" + uuid.uuid4().hex[:12], tenant=tenant, name=name,
                         config=cfg.model_dump(exclude_unset=False), created_at=time.time())
         self.repo.put_state(tenant, rec.map_id, MapState())
-        self.repo.put_map(rec)
+        try:
+            self.repo.put_map(rec)
+        except BaseException:
+            self.repo.delete_map(tenant, rec.map_id)  # refused (a full disk: 507): its state.json is not left behind
+            raise
         self.quotas.accepted(tenant, maps=1)
         return rec
 

@@ -181,3 +181,26 @@ def test_an_upload_across_a_delete_leaves_nothing_on_disk(live_server, monkeypat
     folder = live_server.data_dir / "tenants" / "default" / "maps" / m
     assert not folder.exists(), sorted(str(p.relative_to(folder)) for p in folder.rglob("*"))
     assert c.get(f"/v1/maps/{m}").status_code == 404
+
+
+def test_a_map_refused_for_a_full_disk_leaves_no_folder(live_server_factory, tmpfs) -> None:  # type: ignore[no-untyped-def]
+    """POST /v1/maps with room for one small file: 507, but the new map's state.json stayed in a folder of its own
+    (no map.json: never listed, never swept), one more for every retry of the client: space leaked exactly when
+    the disk is full."""
+    import os
+
+    disk = tmpfs("2m")
+    srv = live_server_factory(data_dir=disk, min_free_bytes=0, embedded_workers=0)
+    c = httpx.Client(base_url=srv.url, timeout=30)
+    maps_dir = disk / "tenants" / "default" / "maps"
+    fill = disk / "fill"
+    for _ in range(3):
+        st = os.statvfs(disk)
+        fill.write_bytes(bytes(max(0, (st.f_bavail - 1) * st.f_frsize)))  # one block left
+        r = c.post("/v1/maps", json={"name": "full"})
+        fill.unlink()
+        assert r.status_code == 507, r.text
+    assert not maps_dir.exists() or not os.listdir(maps_dir), os.listdir(maps_dir)
+    assert c.get("/v1/maps").json() == []
+    assert c.post("/v1/maps", json={"name": "room"}).status_code == 201
+    assert len(os.listdir(maps_dir)) == 1
