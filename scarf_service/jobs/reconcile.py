@@ -130,7 +130,9 @@ def reconcile_map(repo: MapRepository, queue: JobQueue, tenant: str, map_id: str
         key = repo.map_applied_key(tenant, map_id)
         applied = repo.storage.get_json(key) if repo.storage.exists(key) else {}
         map_behind = config.submap_scale_opt and n_done >= 2 and applied.get("map_version") != state.map_version
-        trajectory_behind = int(applied.get("trajectory_version", 0)) < state.trajectory_version
+        # (a record written before this field existed counts as up to date: no rebuild pass over old maps)
+        done_version = applied.get("trajectory_version", state.trajectory_version if applied else 0)
+        trajectory_behind = int(done_version) < state.trajectory_version
     # the queue is asked only about maps with something to check (an idle, settled map costs no queue call)
     out: list[Job] = []
     now: float | None = None

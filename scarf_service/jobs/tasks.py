@@ -404,7 +404,7 @@ class JobRunner:
         key = self.repo.map_applied_key(job.tenant, job.map_id)
         if trajectory_version is None:
             before = self.repo.storage.get_json(key) if self.repo.storage.exists(key) else {}
-            trajectory_version = int(before.get("trajectory_version", 0))
+            trajectory_version = int(before.get("trajectory_version", state.trajectory_version if before else 0))
         self.repo.storage.put_json(key, {"map_version": state.map_version, "trajectory_version": trajectory_version,
                                          "seq": job.seq, "job_id": job.job_id})
         in_work = any(s.state in ("pending", "processing") for s in state.submaps.values())
