@@ -29,7 +29,7 @@ def cors_origin_list(text: str) -> list[str]:
 class Settings(BaseSettings):
     """Service configuration. Sizes in bytes, times in seconds."""
 
-    model_config = SettingsConfigDict(env_prefix="SCARF_", extra="ignore", frozen=True)
+    model_config = SettingsConfigDict(env_prefix="SCARF_", extra="ignore", frozen=True, allow_inf_nan=False)
 
     data_dir: Path = Field(Path("./data"), description="where maps, keyframes and submaps are stored")
     host: str = Field("127.0.0.1", description="bind address of `scarf serve`")

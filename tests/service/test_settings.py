@@ -40,7 +40,10 @@ def test_environment_is_read(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) ->
     ("var", "value"),
     [("SCARF_PORT", "not-a-port"), ("SCARF_PORT", "70000"), ("SCARF_REDIS_URL", "http://x"),
      ("SCARF_DEVICE", "tpu"), ("SCARF_LOG_FORMAT", "xml"), ("SCARF_WORKER_KINDS", "depth,coffee"),
-     ("SCARF_API_KEYS", "no-colon-here"), ("SCARF_EMBEDDED_WORKERS", "-1")],
+     ("SCARF_API_KEYS", "no-colon-here"), ("SCARF_EMBEDDED_WORKERS", "-1"),
+     # inf passed gt=0: a visibility timeout of inf never redelivers a killed worker's job (hostile test)
+     ("SCARF_VISIBILITY_TIMEOUT_S", "inf"), ("SCARF_JOB_TIMEOUT_S", "inf"), ("SCARF_WORKER_STALE_S", "Infinity"),
+     ("SCARF_RECONCILE_INTERVAL_S", "inf")],
 )
 def test_bad_values_name_the_variable(monkeypatch: pytest.MonkeyPatch, var: str, value: str) -> None:
     monkeypatch.setenv(var, value)
