@@ -160,7 +160,11 @@ class MapService:
         rec = MapRecord(map_id="m-" + uuid.uuid4().hex[:12], tenant=tenant, name=name,
                         config=cfg.model_dump(exclude_unset=False), created_at=time.time())
         self.repo.put_state(tenant, rec.map_id, MapState())
-        self.repo.put_map(rec)
+        try:
+            self.repo.put_map(rec)
+        except BaseException:
+            self.repo.delete_map(tenant, rec.map_id)  # refused (a full disk: 507): its state.json is not left behind
+            raise
         self.quotas.accepted(tenant, maps=1)
         return rec
 
@@ -232,6 +236,8 @@ class MapService:
             finally:
                 up.group.meta_written()
             up.group.wait()  # every keyframe of the group complete before any of its jobs can run
+            if self.repo.sweep_if_deleted(tenant, map_id):  # deleted since the commit: meta.json removed again
+                raise NotFoundError(f"map {map_id!r} not found")
             for j in up.jobs:
                 self.queue.enqueue(j)
         assert up.out is not None
@@ -536,7 +542,6 @@ class MapService:
                 T = pose_from_quat_t(np.array([p.orientation_xyzw for p in update.poses]),
                                      np.array([p.position for p in update.poses]))  # (N, 4, 4), one batched call
                 overrides.update(zip((p.keyframe_id for p in update.poses), T, strict=True))
-            self.repo.put_pose_overrides(tenant, map_id, overrides)
             state.trajectory_version += 1
             state.map_version += 1
             state.trajectory_hashes = [*state.trajectory_hashes, f"{digest}:{state.trajectory_version}"][-256:]
@@ -549,7 +554,9 @@ class MapService:
                 for rec in state.loop_closures:
                     if rec.state == "rejected":
                         rec.state = "pending"
-            self.repo.put_state(tenant, map_id, state)
+            # the poses and the version that names them in one write: a full disk refuses both (507), never
+            # stores the poses alone
+            self.repo.put_state(tenant, map_id, state, along=[self.repo.pose_overrides_file(tenant, map_id, overrides)])
             version = state.trajectory_version
         self.queue.enqueue(new_job(MAP, tenant, map_id, MapPayload("all", trajectory_update=True)))
         return version
