@@ -257,10 +257,12 @@ def _load_png(data: bytes, what: str) -> np.ndarray:
         raise InvalidInputError(f"cannot decode {what} PNG: {e}") from None
 
 
-def decode_depth(data: bytes, depth_scale: float = 1000.0) -> np.ndarray:
+def decode_depth(data: bytes, depth_scale: float = 1000.0, strict: bool = False) -> np.ndarray:
     """16-bit PNG (units of ``depth_scale`` per metre, 0 invalid) or float32 .npy (metres) -> (H, W) float32 m.
 
-    Non-finite or negative values become 0 (invalid); 65535 in PNGs (Kinect "no reading") too.
+    Non-finite or negative values become 0 (invalid); 65535 in PNGs (Kinect "no reading") too. ``strict`` (an
+    upload): an 8-bit PNG is refused (at most 255 units: 0.255 m at the default scale, a wrong export); stored
+    keyframes of before that check still decode.
     """
     fmt = sniff_format(data)
     if fmt == "npy":
@@ -272,6 +274,8 @@ def decode_depth(data: bytes, depth_scale: float = 1000.0) -> np.ndarray:
         raw = _load_png(data, "depth")
         if raw.ndim != 2 or raw.dtype not in (np.uint16, np.int32, np.uint8):
             raise InvalidInputError(f"depth PNG must be single-channel 16-bit, got {raw.dtype} {raw.shape}")
+        if strict and raw.dtype == np.uint8:
+            raise InvalidInputError("depth PNG must be 16-bit, got 8-bit (at most 255 units of meta.depth_scale)")
         if depth_scale <= 0:
             raise InvalidInputError("depth_scale must be positive")
         d = raw.astype(np.float32) / np.float32(depth_scale)

@@ -318,7 +318,7 @@ class MapService:
             dw, dh = check_pixels(depth, self.settings.max_image_pixels, "depth")
             if (dw, dh) != (w, h):
                 raise InvalidInputError(f"depth is {dw}x{dh} but image is {w}x{h}")
-            decode_depth(depth, meta.depth_scale)  # refuse undecodable depth before storing anything
+            decode_depth(depth, meta.depth_scale, strict=True)  # refuse bad depth before storing anything
             blobs[DEPTH_BLOB] = depth
         if confidence is not None:
             cw, ch = check_pixels(confidence, self.settings.max_image_pixels, "confidence")

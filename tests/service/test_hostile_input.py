@@ -8,7 +8,9 @@ import json
 import time
 
 import httpx
+import numpy as np
 
+from scarf_service.io.images import encode_png
 from tests.service.api_support import SMALL_MAP, assert_problem, depth_png, jpeg, meta, upload
 
 
@@ -158,3 +160,15 @@ def test_a_big_json_trajectory_does_not_stall_the_server(live_server) -> None:  
     th.join()
     assert_problem(r, 422, "kf-nope")
     assert max(latencies) < 0.5 * took, (max(latencies), took)
+
+
+def test_an_8_bit_depth_png_is_refused(live_server) -> None:  # type: ignore[no-untyped-def]
+    """An 8-bit depth PNG holds at most 255 units (0.255 m at the default scale): a wrong export, refused with a
+    422 that says 16-bit, nothing stored; the same frame with 16-bit depth is taken."""
+    c = httpx.Client(base_url=live_server.url)
+    m = _map(c)
+    gray8 = encode_png(np.full((48, 64), 200, np.uint8))
+    r = upload(c, m, "kf-8", meta(0), jpeg(), depth=("d.png", gray8, "image/png"))
+    assert_problem(r, 422, "16-bit")
+    assert c.get(f"/v1/maps/{m}/keyframes/kf-8").status_code == 404 and _received(c, m) == 0
+    assert upload(c, m, "kf-8", meta(0), jpeg(), depth=("d.png", depth_png(), "image/png")).status_code == 201
