@@ -124,6 +124,12 @@ class MapConfig(BaseModel):
                                 "solved it; an unsolved one counts submap_link_sigma")
     submap_accept_gate: bool = Field(
         True, description="keep a submap-scale correction only where it lowers the residual of that submap's links")
+    submap_fresh_start: bool = Field(
+        True, description="every submap-opt window solves its submaps from s = 1 and keeps a move only against s = 1 "
+                          "(submap_accept_gate), the submaps outside it at their current scales: the whole-map "
+                          "solve at the end of a run is then one batch solve, whatever windows ran before; False: "
+                          "from the current scales (a move an earlier, shorter window made can stick: "
+                          "docs/benchmarks.md)")
     submap_metric_gate: bool = Field(
         False, description="in submap opt, hold a submap at its old scale where the solve moves it by less than its "
                            "own uncertainty (prior and links) and its depth, transferred between its own frames with "

@@ -218,6 +218,18 @@ def schedule_window(n_submaps: int) -> Literal["latest3", "latest10"]:
     return "latest10" if n_submaps % LONG_WINDOW_EVERY == 0 else "latest3"
 
 
+def fresh_start(scales: Mapping[str, float], window: Sequence[str],
+                prior_sigmas: Mapping[str, float | None] | None = None) -> dict[str, float]:
+    """Start scales for solving ``window`` afresh: its free submaps at s = 1 (where the priors pull, and the reference
+    of ``accept_gate``), the others (outside the window, or held by a None in ``prior_sigmas``) at their current
+    scale. Solved from these, a window's result depends on the scales outside it only, not on the moves earlier
+    windows made inside it: the "all" window gives the one batch solve whatever windows ran before (so the final map
+    does not depend on the order in which submaps finished). scales: submap id -> current scale (> 0)."""
+    held = {sid for sid, sg in (prior_sigmas or {}).items() if sg is None}
+    inside = set(window) - held
+    return {sid: 1.0 if sid in inside else float(v) for sid, v in scales.items()}
+
+
 @dataclass
 class _LinkData:
     """A link's correspondences rotated into the world, (3, M) layout: r = c + s_a A - s_b B."""

@@ -21,6 +21,7 @@ from scarf_service.engine.submap_gate import metric_cost_provider
 from scarf_service.engine.submap_scale import (
     SubmapLink,
     WindowKind,
+    fresh_start,
     optimize_submap_scales,
     overlap_link,
     submap_priors,
@@ -140,8 +141,10 @@ def optimize_map(repo: MapRepository, reader: MapReader, matcher_for: MatcherFac
         scales = {s: state.submaps[s].scale for s in done}
         res = None
         if config.submap_scale_opt and links:
-            res = optimize_submap_scales(poses, scales, links, window=ids, huber_k=config.huber_k,
-                                         link_sigma=config.submap_link_sigma, prior_sigmas=submap_priors(subs, config),
+            priors = submap_priors(subs, config)
+            start = fresh_start(scales, ids, priors) if config.submap_fresh_start else scales
+            res = optimize_submap_scales(poses, start, links, window=ids, huber_k=config.huber_k,
+                                         link_sigma=config.submap_link_sigma, prior_sigmas=priors,
                                          accept_gate=config.submap_accept_gate,
                                          metric_cost=metric_cost_provider(subs) if config.submap_metric_gate else None,
                                          prior_huber=config.submap_prior_huber)
@@ -153,7 +156,8 @@ def optimize_map(repo: MapRepository, reader: MapReader, matcher_for: MatcherFac
                     st.loop_closures[i].link_key = link_key
                     st.loop_closures[i].reason = why
             if res is not None:
-                for s, v in res.scales.items():
+                # a solve that moved nothing (rejected, no links) keeps the current scales, not fresh_start's
+                for s, v in (res.scales if res.optimized else {}).items():
                     if s in st.submaps and abs(st.submaps[s].scale - v) > 1e-12:
                         st.submaps[s].scale = float(v)
                 st.scales_version += 1

@@ -11,6 +11,7 @@ import pytest
 from scarf_service.bench.global_bench import analytic_submaps
 from scarf_service.engine.submap_scale import (
     SubmapLink,
+    fresh_start,
     optimize_submap_scales,
     overlap_link,
     schedule_window,
@@ -335,3 +336,51 @@ def test_accept_gate_never_raises_a_submaps_link_residual(noisy: tuple) -> None:
     for sid in poses:
         mine = [k for k in res.residual_before if sid in k.split("->")]
         assert sum(res.residual_after[k] for k in mine) <= sum(res.residual_before[k] for k in mine) + 1e-9
+
+
+def test_fresh_start_puts_the_window_at_the_prior_and_keeps_the_rest() -> None:
+    scales = {"a": 1.03, "b": 0.98, "c": 1.01, "m": 1.02}
+    start = fresh_start(scales, ["b", "c", "m"], {"a": 0.02, "b": 0.02, "c": 0.02, "m": None})
+    assert start == {"a": 1.03, "b": 1.0, "c": 1.0, "m": 1.02}  # a outside the window, m held (pose-scaled)
+    assert fresh_start(scales, ["a"]) == {**scales, "a": 1.0}  # no priors: the window only
+    assert scales["b"] == 0.98  # the input is not changed
+
+
+def _windows_then_all(subs: list, links: list[SubmapLink], fresh: bool, **kw: object) -> dict[str, float]:
+    """The live sequence of map jobs, one submap done at a time: ``schedule_window`` after each of submaps 2..N
+    (over the submaps done so far), then the whole map; each window from the current scales or ``fresh_start``."""
+    ids = [s.submap_id for s in subs]
+    poses = {s.submap_id: s.T_world_anchor for s in subs}
+    priors = kw.get("prior_sigmas")
+    scales = dict.fromkeys(ids, 1.0)
+    steps = [(ids[:k], window_ids(ids[:k], schedule_window(k))) for k in range(2, len(ids) + 1)]
+    for done, win in [*steps, (ids, ids)]:
+        mine = [ln for ln in links if ln.a in done and ln.b in done and (ln.a in win or ln.b in win)]
+        cur = {s: scales[s] for s in done}
+        start = fresh_start(cur, win, priors) if fresh else cur  # type: ignore[arg-type]
+        scales.update(optimize_submap_scales({s: poses[s] for s in done}, start, mine, window=win,
+                                             **kw).scales)  # type: ignore[arg-type]
+    return scales
+
+
+@pytest.mark.parametrize("depth_noise", [0.0, 0.01])
+def test_whole_map_solve_from_fresh_start_does_not_depend_on_earlier_windows(depth_noise: float) -> None:
+    """A chain of 4 submaps (depth 2.1 / 3.3 / 0.8 / -0.3 % long), priors of 2 %, overlap links of 1.4 %, the accept
+    gate on: solved window by window as the submaps arrive, the third submap is pulled toward its 3.3 % neighbour
+    while it is the chain's end. From the current scales the gate then compares the whole-map solution against that
+    move and part of it sticks: the end differs from one batch solve. From ``fresh_start`` every window is decided
+    against s = 1 and the whole-map solve is the batch solve."""
+    subs, _ = analytic_submaps(4, scale_errors=np.exp([0.021, 0.033, 0.008, -0.003]), depth_noise=depth_noise,
+                               seed=3)
+    links = [overlap_link(a, b) for a, b in itertools.pairwise(subs)]
+    for ln in links:
+        assert ln is not None
+        ln.sigma = 0.014
+    ids = [s.submap_id for s in subs]
+    kw = {"prior_sigmas": dict.fromkeys(ids, 0.02), "link_sigma": 0.05, "accept_gate": True}
+    batch = optimize_submap_scales({s.submap_id: s.T_world_anchor for s in subs}, dict.fromkeys(ids, 1.0),
+                                   links, **kw).scales  # type: ignore[arg-type]
+    fresh = _windows_then_all(subs, links, True, **kw)  # type: ignore[arg-type]
+    stale = _windows_then_all(subs, links, False, **kw)  # type: ignore[arg-type]
+    assert fresh == pytest.approx(batch, abs=1e-9)
+    assert max(abs(np.log(stale[s] / batch[s])) for s in ids) > 2e-4
