@@ -7,7 +7,8 @@ reason). The stored submaps do not depend on the scales (a submap's build reads 
 submaps then replay offline:
 
 - ``live``: the scales the service stored (the recorded sequence's end);
-- ``replay``: the recorded sequence of windows re-run offline (checks that the offline replay reproduces the live run);
+- ``replay``: the recorded sequence of windows re-run offline with the service's default (``submap_fresh_start``:
+  every window from s = 1), a check that the offline replay reproduces the live run;
 - ``batch``: one "all" solve from s = 1 (``submap_gate_dev.py``'s replay);
 - each variant in VARIANTS as the live sequence (every window) with that variant's keyword arguments;
 - each variant with a ``batch:`` prefix as one batch solve, with a ``seq:`` prefix as the sequence one submap at a
@@ -48,6 +49,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "current": {},
     "nogate": {"accept_gate": False},
     "hub1": {"prior_huber": 1.0},
+    "agree1": {"prior_huber": 1.0, "prior_huber_where": "agree"},
     "fresh": {"fresh_all": True},
     "freshhub1": {"fresh_all": True, "prior_huber": 1.0},
 }
@@ -90,7 +92,7 @@ def replay(subs: dict, config: MapConfig, calls: list[dict], start: dict[str, fl
            **variant: Any) -> tuple[dict[str, float], list[str]]:
     """Re-run the recorded windows offline on ``subs`` (links rebuilt as ``optimize_map`` builds them)."""
     variant = dict(variant)
-    fresh_all = variant.pop("fresh_all", False)  # the "all" window solves from s = 1 (the fix under test)
+    fresh_all = variant.pop("fresh_all", False)  # every window from ``fresh_start`` (the service's default)
     poses = {s: sm.T_world_anchor for s, sm in subs.items()}
     scales = dict.fromkeys(subs, 1.0) if start is None else dict(start)
     reasons = []
@@ -108,12 +110,14 @@ def replay(subs: dict, config: MapConfig, calls: list[dict], start: dict[str, fl
                     links.append(ln)
         if not links:
             continue
-        if fresh_all and (not c["window"] or set(c["window"]) >= set(done)):
-            scales.update(dict.fromkeys(done, 1.0))
-        kw = {**c["kw"], "prior_sigmas": submap_scale.submap_priors({s: subs[s] for s in done}, config), **variant}
-        res = submap_scale.optimize_submap_scales({s: poses[s] for s in done}, {s: scales[s] for s in done}, links,
+        priors = submap_scale.submap_priors({s: subs[s] for s in done}, config)
+        cur = {s: scales[s] for s in done}
+        start = submap_scale.fresh_start(cur, c["window"] or done, priors) if fresh_all else cur
+        kw = {**c["kw"], "prior_sigmas": priors, **variant}
+        res = submap_scale.optimize_submap_scales({s: poses[s] for s in done}, start, links,
                                                   window=c["window"] or None, **kw)
-        scales.update(res.scales)
+        if res.optimized:
+            scales.update(res.scales)
         reasons.append(res.reason)
     return scales, reasons
 
@@ -165,7 +169,7 @@ def main(argv: list[str]) -> None:
         sequential.append({"window": [], "start": dict.fromkeys(ids, 1.0), "kw": kw0})
         for name in ["replay", *names]:
             prefix, _, base = name.rpartition(":")
-            v = VARIANTS[base] if name != "replay" else {}
+            v = VARIANTS[base] if name != "replay" else {"fresh_all": True}  # the service's default
             seq = {"batch": [{"window": [], "start": dict.fromkeys(ids, 1.0), "kw": kw0}], "seq": sequential,
                    "": calls}[prefix]
             scales, reasons = replay(subs, config, seq, **v)

@@ -59,6 +59,9 @@ LONG_WINDOW_EVERY = 5
 #: Levenberg-Marquardt stops when the cost (whitened, unitless) drops by less than this fraction, or this much.
 RELATIVE_COST_TOL = 1e-10
 ABSOLUTE_COST_TOL = 1e-12
+#: ``prior_huber_where="agree"``: links agree about a submap's scale when every two of them imply log-scales within
+#: this many standard errors (their sigmas, added in quadrature) of each other.
+AGREE_Z = 2.0
 #: Relative ridge on a link's J^T J (its trace times this on the diagonal): keeps its Cholesky factor defined.
 LINK_RIDGE = 1e-12
 
@@ -307,7 +310,8 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
                            metric_cost: Callable[[str], TransferCost | None] | None = None,
                            metric_z: float = RISE_Z,
                            metric_max_move: float | None = MAX_MOVE_SIGMAS,
-                           prior_huber: float | None = None) -> SubmapScaleResult:
+                           prior_huber: float | None = None,
+                           prior_huber_where: Literal["all", "agree"] = "all") -> SubmapScaleResult:
     """Solve one scale per submap from inter-submap correspondences; poses stay fixed.
 
     poses: submap id -> current ``T_world_anchor`` (4, 4). scales: submap id -> current scale (> 0),
@@ -338,6 +342,9 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
     (``(1 / prior^2 + sum over its links of 1 / sigma^2)^-1/2``, log-scale) are checked (None: every move).
     prior_huber: the priors toward s = 1 (``prior_sigma`` / ``prior_sigmas``) as Huber losses with this width in
     sigmas (None: Gaussian): a submap off by more than its prior expects is then corrected by its links.
+    prior_huber_where: "all" (every free submap's prior) or "agree" (``huber_release``: only the priors of the
+    submaps that the Gaussian solve leaves beyond ``prior_huber`` sigmas and whose links agree among themselves
+    about their scale; the others stay Gaussian).
     Returns a ``SubmapScaleResult``.
     """
     if not max_scale_change > 1:
@@ -348,6 +355,8 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
             raise InvalidInputError(f"{name} must be finite and > 0, got {v}")
     if formulation not in ("world", "relative"):
         raise InvalidInputError(f"formulation must be 'world' or 'relative', got {formulation!r}")
+    if prior_huber_where not in ("all", "agree"):
+        raise InvalidInputError(f"prior_huber_where must be 'all' or 'agree', got {prior_huber_where!r}")
     out_scales = {k: float(v) for k, v in scales.items()}
     vals = np.fromiter(out_scales.values(), np.float64, len(out_scales))
     if not np.all(np.isfinite(vals) & (vals > 0)):  # one vectorized check; name the first bad one
@@ -398,10 +407,20 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
                                d.link.sigma if d.link.sigma is not None else link_sigma))
     prior_noise = gtsam.noiseModel.Isotropic.Sigma(1, prior_sigma)
     own_prior = {sid: sg for sid, sg in (prior_sigmas or {}).items() if sg is not None}
+    heavy: set[str] | None = None  # the ids whose prior is heavy-tailed (None: all, when prior_huber is set)
+    if prior_huber is not None and prior_huber_where == "agree":
+        gauss = optimize_submap_scales(
+            poses, scales, links, window=window, huber_k=huber_k, prior_sigma=prior_sigma, anchor_sigma=anchor_sigma,
+            anchor=anchor, formulation=formulation, point_sigma=point_sigma, max_iterations=max_iterations,
+            max_scale_change=max_scale_change, link_sigma=link_sigma, prior_sigmas=prior_sigmas)
+        sig = {sid: own_prior.get(sid, prior_sigma) for sid in free}
+        heavy = huber_release(data, {**out_scales, **gauss.scales}, sig, prior_huber, formulation, huber_k,
+                              link_sigma)
     for sid in free:
         noise: gtsam.noiseModel.Base = (gtsam.noiseModel.Isotropic.Sigma(1, own_prior[sid]) if sid in own_prior
                                         else prior_noise)
-        if prior_huber is not None:  # a heavy-tailed prior: beyond prior_huber sigmas its pull stops growing
+        if prior_huber is not None and (heavy is None or sid in heavy):
+            # a heavy-tailed prior: beyond prior_huber sigmas its pull stops growing
             noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(prior_huber), noise)
         graph.add(gtsam.PriorFactorVector(key_of[sid], np.zeros(1), noise))
 
@@ -423,6 +442,8 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
     solved = {sid: float(np.exp(result.atVector(key_of[sid])[0])) for sid in free}
     ratio = np.array([solved[sid] / out_scales[sid] for sid in free])
     notes = [f"anchored: {', '.join(anchors)}"] if anchors else []
+    if heavy:
+        notes.append(f"heavy-tailed prior (links agree): {', '.join(sorted(heavy))}")
     if unlinked:
         notes.append(f"no links, kept: {', '.join(unlinked)}")
     bad = ~np.isfinite(ratio) | (ratio > max_scale_change) | (ratio < 1 / max_scale_change)
@@ -450,7 +471,7 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
                 anchor_sigma=anchor_sigma, anchor=anchor, formulation=formulation, point_sigma=point_sigma,
                 max_iterations=max_iterations, max_scale_change=max_scale_change, link_sigma=link_sigma,
                 prior_sigmas=held_prior, accept_gate=accept_gate, metric_cost=metric_cost, metric_z=metric_z,
-                metric_max_move=metric_max_move, prior_huber=prior_huber)
+                metric_max_move=metric_max_move, prior_huber=prior_huber, prior_huber_where=prior_huber_where)
             note = f"held (own transfers worse at the new scale): {', '.join(refused)}"
             again.reason = f"{again.reason[:-1]}; {note})" if again.reason.endswith(")") else f"{again.reason} ({note})"
             return again
@@ -464,6 +485,74 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
     reason = "ok" + (f" ({'; '.join(notes)})" if notes else "")
     return SubmapScaleResult(out_scales, iterations, free, fixed, residual_before,
                              residual_after, reason)
+
+
+def link_log_ratio(d: _LinkData, s_a: float, s_b: float, formulation: Formulation, huber_k: float,
+                   iterations: int = 20) -> float:
+    """What one link alone says about its submaps: the ``log(s_b / s_a)`` that minimizes its own (Huber-weighted)
+    residual with ``s_a`` held, by Gauss-Newton on ``log s_b`` from ``s_b``."""
+    x = float(np.log(s_b))
+    for _ in range(iterations):
+        r, _, dr_b = d.residual(s_a, float(np.exp(x)), formulation, jac=True)
+        w = huber_sqrt_weights(np.sqrt(np.einsum("ij,ij->j", r, r)), huber_k)
+        e = (r * w).reshape(-1)
+        J = (dr_b * w).reshape(-1) if dr_b is not None else np.zeros_like(e)
+        jj = float(J @ J)
+        if not jj > 0:
+            break
+        step = -float(J @ e) / jj
+        x += step
+        if abs(step) < 1e-8:
+            break
+    return x - float(np.log(s_a))
+
+
+def _agree(values: Sequence[float], sigmas: Sequence[float], z: float) -> bool:
+    """Whether every two of ``values`` (log-scales, >= 2 of them) lie within ``z`` times their sigmas (in
+    quadrature) of each other."""
+    v = np.asarray(values, np.float64)
+    sg = np.asarray(sigmas, np.float64)
+    gap = np.abs(v[:, None] - v[None, :])
+    return bool(np.all(gap <= z * np.hypot(sg[:, None], sg[None, :])))
+
+
+def huber_release(data: Sequence[_LinkData], solved: Mapping[str, float], sigmas: Mapping[str, float],
+                  width: float, formulation: Formulation, huber_k: float, link_sigma: float | None,
+                  z: float = AGREE_Z) -> set[str]:
+    """The free submaps (the keys of ``sigmas``: id -> prior sigma, log-scale) whose prior may be heavy-tailed:
+    the Gaussian solution ``solved`` (id -> scale) leaves them beyond ``width`` prior sigmas, and their links agree
+    among themselves about their scale. Each link implies a log-scale for the submap (its other submap's solved
+    log-scale plus what the link alone says, ``link_log_ratio``); with two or more links the implied values must
+    lie within ``z`` standard errors (the links' sigmas) of each other. A single link (a chain's end) cannot be
+    checked against another: it counts only where its other submap's position is confirmed (that submap's prior
+    and its other links agree about it). Links without a sigma (None: one per correspondence) count ``link_sigma``
+    or, without it, 0.01."""
+    default = link_sigma if link_sigma is not None else 0.01
+    implied: dict[str, list[tuple[float, float, str]]] = {}  # id -> (implied log-scale, sigma, other id)
+    for d in data:
+        a, b = d.link.a, d.link.b
+        delta = link_log_ratio(d, solved[a], solved[b], formulation, huber_k)
+        sg = d.link.sigma if d.link.sigma is not None else default
+        implied.setdefault(b, []).append((float(np.log(solved[a])) + delta, sg, a))
+        implied.setdefault(a, []).append((float(np.log(solved[b])) - delta, sg, b))
+
+    def confirmed(nb: str, sid: str) -> bool:
+        """The neighbour's own prior (toward s = 1, where it has one) and its links other than the one to ``sid``
+        agree about its scale."""
+        vals = [(v, sg) for v, sg, other in implied.get(nb, []) if other != sid]
+        if nb in sigmas:
+            vals.append((0.0, sigmas[nb]))
+        return len(vals) >= 2 and _agree([v[0] for v in vals], [v[1] for v in vals], z)
+
+    out = set()
+    for sid, sg in sigmas.items():
+        mine = implied.get(sid, [])
+        if abs(np.log(solved[sid])) <= width * sg or not mine:
+            continue
+        if (len(mine) >= 2 and _agree([m[0] for m in mine], [m[1] for m in mine], z)) or (
+                len(mine) == 1 and confirmed(mine[0][2], sid)):
+            out.add(sid)
+    return out
 
 
 def _metric_refusals(metric_cost: Callable[[str], TransferCost | None], free: Sequence[str],

@@ -147,7 +147,8 @@ def optimize_map(repo: MapRepository, reader: MapReader, matcher_for: MatcherFac
                                          link_sigma=config.submap_link_sigma, prior_sigmas=priors,
                                          accept_gate=config.submap_accept_gate,
                                          metric_cost=metric_cost_provider(subs) if config.submap_metric_gate else None,
-                                         prior_huber=config.submap_prior_huber)
+                                         prior_huber=config.submap_prior_huber,
+                                         prior_huber_where=config.submap_prior_huber_where)
         with repo.map_lock(tenant, map_id):
             st = repo.get_state(tenant, map_id)
             for i, s_, link_key, why in loops:
