@@ -115,16 +115,17 @@ class MapConfig(BaseModel):
                                 "submap opt: the mean of its frames' metric depth (about 5 % per frame / sqrt(6)); "
                                 "None: the paper's weak prior (sigma 1) and one anchor")
     submap_prior_huber: float | None = Field(
-        None, gt=0, le=10, description="a heavy-tailed (Huber) submap prior: beyond this many submap_prior_sigma "
-                                       "the prior's pull toward s = 1 stops growing, so a submap whose depth is "
-                                       "off by more than the prior expects is corrected by its links (None: "
-                                       "Gaussian); an option, measured in docs/benchmarks.md")
+        1.0, gt=0, le=10, description="a heavy-tailed (Huber) submap prior: beyond this many submap_prior_sigma "
+                                      "the prior's pull toward s = 1 stops growing, so a submap whose depth is "
+                                      "off by more than the prior expects is corrected by its links (None: "
+                                      "Gaussian); which priors, submap_prior_huber_where says (measured in "
+                                      "docs/benchmarks.md)")
     submap_prior_huber_where: Literal["all", "agree"] = Field(
-        "all", description="which submap priors submap_prior_huber makes heavy-tailed: 'all', or 'agree': only "
-                           "those of submaps that the Gaussian solve leaves beyond submap_prior_huber sigmas and "
-                           "whose links agree among themselves about their scale (two links within 2 standard "
-                           "errors; one link where its other submap's prior and other links agree) "
-                           "(engine.submap_scale.huber_release)")
+        "agree", description="which submap priors submap_prior_huber makes heavy-tailed: 'all', or 'agree': only "
+                             "those of submaps that the Gaussian solve leaves beyond submap_prior_huber sigmas and "
+                             "whose links agree among themselves about their scale (two links within 2 standard "
+                             "errors; one link where its other submap's prior and other links agree) "
+                             "(engine.submap_scale.huber_release; 'all' makes 4 held-out runs worse)")
     submap_link_solved_sigma: float = Field(
         0.01, gt=0, description="uncertainty (log-scale) of an overlap frame's scale in a submap whose frame opt "
                                 "solved it; an unsolved one counts submap_link_sigma")

@@ -278,6 +278,20 @@ class _LinkData:
         return _median(np.sqrt(np.einsum("ij,ij->j", u, u)))
 
 
+def link_data(ln: SubmapLink, poses: Mapping[str, np.ndarray], scales: Mapping[str, float]) -> _LinkData:
+    """A link's correspondences rotated into the world with the submaps' poses (id -> ``T_world_anchor`` (4, 4)),
+    its median range taken at ``scales`` (id -> scale)."""
+    Ta = np.asarray(poses[ln.a], np.float64)
+    Tb = np.asarray(poses[ln.b], np.float64)
+    A = Ta[:3, :3] @ ln.p_a.T.astype(np.float64)
+    B = Tb[:3, :3] @ ln.p_b.T.astype(np.float64)
+    nA = _row_norms(ln.p_a).astype(np.float64)
+    nB = _row_norms(ln.p_b).astype(np.float64)
+    rho0 = 0.5 * (scales[ln.a] * nA + scales[ln.b] * nB)
+    c = (Ta[:3, 3] - Tb[:3, 3])[:, None]
+    return _LinkData(ln, A, B, c, nA, nB, max(_median(rho0), 1e-6))
+
+
 def _row_norms(p: np.ndarray) -> np.ndarray:
     """Euclidean norms (M,) of the rows of p (M, 3), in p's dtype: ``np.linalg.norm(p, axis=1)``
     (same sums, same order) without its per-call overhead."""
@@ -381,17 +395,7 @@ def optimize_submap_scales(poses: Mapping[str, np.ndarray], scales: Mapping[str,
     if not used:
         return SubmapScaleResult(out_scales, 0, [], fixed, {}, {}, "no links touch the window: scales kept")
 
-    data: list[_LinkData] = []
-    for ln in used:
-        Ta = np.asarray(poses[ln.a], np.float64)
-        Tb = np.asarray(poses[ln.b], np.float64)
-        A = Ta[:3, :3] @ ln.p_a.T.astype(np.float64)
-        B = Tb[:3, :3] @ ln.p_b.T.astype(np.float64)
-        nA = _row_norms(ln.p_a).astype(np.float64)
-        nB = _row_norms(ln.p_b).astype(np.float64)
-        rho0 = 0.5 * (out_scales[ln.a] * nA + out_scales[ln.b] * nB)
-        c = (Ta[:3, 3] - Tb[:3, 3])[:, None]
-        data.append(_LinkData(ln, A, B, c, nA, nB, max(_median(rho0), 1e-6)))
+    data = [link_data(ln, poses, out_scales) for ln in used]
 
     keys = _link_keys([d.link for d in data])
     residual_before = {k: d.distance(out_scales[d.link.a], out_scales[d.link.b])

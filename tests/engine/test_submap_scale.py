@@ -12,6 +12,9 @@ from scarf_service.bench.global_bench import analytic_submaps
 from scarf_service.engine.submap_scale import (
     SubmapLink,
     fresh_start,
+    huber_release,
+    link_data,
+    link_log_ratio,
     optimize_submap_scales,
     overlap_link,
     schedule_window,
@@ -384,3 +387,72 @@ def test_whole_map_solve_from_fresh_start_does_not_depend_on_earlier_windows(dep
     stale = _windows_then_all(subs, links, False, **kw)  # type: ignore[arg-type]
     assert fresh == pytest.approx(batch, abs=1e-9)
     assert max(abs(np.log(stale[s] / batch[s])) for s in ids) > 2e-4
+
+
+def _line_links(ratios: dict[tuple[str, str], float]) -> tuple[dict, list]:
+    """Submaps on a line 1 m apart and, per pair (a, b), a link of 300 exact correspondences that says
+    ``log(s_b / s_a) = log(ratio)``: (poses, link data at unit scales)."""
+    rng = np.random.default_rng(5)
+    ids = sorted({sid for pair in ratios for sid in pair})
+    poses = {}
+    for k, sid in enumerate(ids):
+        T = np.eye(4)
+        T[:3, 3] = [float(k), 0.0, 0.0]
+        poses[sid] = T
+    data = []
+    for (a, b), ratio in ratios.items():
+        w = rng.uniform(-2, 2, (300, 3)) + np.array([0.5, 0.0, 4.0])
+        ln = SubmapLink(a, b, (w - poses[a][:3, 3]).astype(np.float32),
+                        ((w - poses[b][:3, 3]) / ratio).astype(np.float32), sigma=0.014)
+        data.append(link_data(ln, poses, dict.fromkeys(ids, 1.0)))
+    return poses, data
+
+
+def test_link_log_ratio_is_what_the_link_alone_says() -> None:
+    _, (d,) = _line_links({("a", "b"): 1.04})
+    for s_b in (1.0, 1.03, 1.1):  # from any start, with a at its true scale
+        assert link_log_ratio(d, 1.0, s_b, "relative", 10.0) == pytest.approx(np.log(1.04), abs=1e-6)
+        assert link_log_ratio(d, 1.0, s_b, "world", 10.0) == pytest.approx(np.log(1.04), abs=1e-6)
+
+
+def test_huber_release_needs_a_large_prior_residual_and_agreeing_links() -> None:
+    """An interior submap b left 3 % (1.5 prior sigmas) off s = 1: released where both its links put it at +5 %,
+    kept Gaussian where one says +5 % and the other -5 %, or where it is within one sigma. A chain end (one link)
+    is released where its neighbour's prior and other link agree about the neighbour, not where they do not."""
+    sig = dict.fromkeys("abc", 0.02)
+    solved = {"a": 1.0, "b": np.exp(0.03), "c": 1.0}
+    kw = {"formulation": "relative", "huber_k": 10.0, "link_sigma": 0.05}
+    _, agree = _line_links({("a", "b"): np.exp(0.05), ("b", "c"): np.exp(-0.05)})
+    _, split = _line_links({("a", "b"): np.exp(0.05), ("b", "c"): np.exp(0.05)})
+    assert huber_release(agree, solved, sig, 1.0, **kw) == {"b"}  # type: ignore[arg-type]
+    assert huber_release(split, solved, sig, 1.0, **kw) == set()  # type: ignore[arg-type]
+    assert huber_release(agree, {**solved, "b": np.exp(0.015)}, sig, 1.0, **kw) == set()  # type: ignore[arg-type]
+    end = {"a": np.exp(0.03), "b": 1.0, "c": 1.0}
+    _, confirmed = _line_links({("a", "b"): np.exp(-0.05), ("b", "c"): 1.0})
+    _, doubtful = _line_links({("a", "b"): np.exp(-0.05), ("b", "c"): np.exp(0.08)})
+    assert huber_release(confirmed, end, sig, 1.0, **kw) == {"a"}  # type: ignore[arg-type]
+    assert huber_release(doubtful, end, sig, 1.0, **kw) == set()  # type: ignore[arg-type]
+
+
+def test_heavy_tailed_prior_where_links_agree_corrects_an_outlying_submap() -> None:
+    """A chain of 4 exact submaps, the first one's depth 5 % short: Gaussian priors of 2 % leave it short; with
+    ``prior_huber_where="agree"`` its prior is heavy-tailed (its neighbour is confirmed) and it moves closer to
+    the truth, as with every prior heavy-tailed; the reason names it."""
+    errs = np.array([np.exp(-0.05), 1.0, 1.0, 1.0])
+    subs, _ = analytic_submaps(4, scale_errors=errs, seed=3)
+    poses, scales, links = _problem(subs)
+    for ln in links:
+        ln.sigma = 0.014
+    ids = [s.submap_id for s in subs]
+    kw = {"prior_sigmas": dict.fromkeys(ids, 0.02), "link_sigma": 0.05}
+    gauss = optimize_submap_scales(poses, scales, links, **kw)  # type: ignore[arg-type]
+    every = optimize_submap_scales(poses, scales, links, prior_huber=1.0, **kw)  # type: ignore[arg-type]
+    agree = optimize_submap_scales(poses, scales, links, prior_huber=1.0, prior_huber_where="agree",
+                                   **kw)  # type: ignore[arg-type]
+    left = {name: abs(np.log(r.scales[ids[0]] * errs[0])) for name, r in (("gauss", gauss), ("agree", agree))}
+    assert left["agree"] < left["gauss"] - 0.003
+    assert agree.scales == pytest.approx(every.scales, rel=1e-6)
+    assert ids[0] in agree.reason and "heavy-tailed" in agree.reason and "heavy-tailed" not in every.reason
+    with pytest.raises(InvalidInputError, match="prior_huber_where"):
+        optimize_submap_scales(poses, scales, links, prior_huber=1.0, prior_huber_where="some",  # type: ignore[arg-type]
+                               **kw)  # type: ignore[arg-type]
