@@ -14,6 +14,11 @@ submaps then replay offline:
 - each variant with a ``batch:`` prefix as one batch solve, with a ``seq:`` prefix as the sequence one submap at a
   time would give (``schedule_window`` after each of submaps 2..N, then "all").
 
+Every solve takes the keyword arguments of the recorded calls (the config of the live run: for the runs of
+``submap_order_dev_results.json``, recorded before ``submap_prior_huber`` became the default, Gaussian priors), then the
+variant's: "current" none, "nogate" without the accept gate, "hub1" every prior heavy-tailed, "agree1" heavy-tailed
+where links agree, "fresh" every window from ``fresh_start``.
+
 Per solution it prints the union precision @3 cm, the per-submap true scale error (%) and per-submap precision.
 
     OMP_NUM_THREADS=1 nice -n 19 .venv/bin/python docs/bench/submap_order_dev.py WORK rotation uninformative 3 \
