@@ -172,3 +172,48 @@ def test_an_8_bit_depth_png_is_refused(live_server) -> None:  # type: ignore[no-
     assert_problem(r, 422, "16-bit")
     assert c.get(f"/v1/maps/{m}/keyframes/kf-8").status_code == 404 and _received(c, m) == 0
     assert upload(c, m, "kf-8", meta(0), jpeg(), depth=("d.png", depth_png(), "image/png")).status_code == 201
+
+
+def test_big_trajectory_bodies_are_parsed_one_at_a_time(live_server) -> None:  # type: ignore[no-untyped-def]
+    """A 64 MiB JSON trajectory takes 1-2.5 GB while it becomes pose models: concurrent big updates wait for the
+    app's one parse slot (peaks do not add up), and every one still gets its own answer."""
+    import threading
+
+    c = httpx.Client(base_url=live_server.url, timeout=120)
+    m = _map(c)
+    assert upload(c, m, "kf-0", meta(0), jpeg()).status_code == 201
+    one = '{"keyframe_id": "kf-nope", "position": [0, 0, 0], "orientation_xyzw": [0, 0, 0, 1]}'
+    body = '{"poses": [' + ",".join([one] * ((4 << 20) // len(one))) + "]}"
+    answers: list[httpx.Response] = []
+    seen = {"borrowed": 0, "waiting": 0}
+    done = threading.Event()
+
+    def put() -> None:
+        with httpx.Client(base_url=live_server.url, timeout=120) as p:
+            answers.append(p.put(f"/v1/maps/{m}/trajectory", content=body,
+                                 headers={"content-type": "application/json"}))
+
+    def watch() -> None:
+        while not done.is_set():
+            slots = getattr(live_server.app.state, "trajectory_parse_slots", None)
+            if slots is not None:
+                stats = slots.statistics()
+                seen["borrowed"] = max(seen["borrowed"], stats.borrowed_tokens)
+                seen["waiting"] = max(seen["waiting"], stats.tasks_waiting)
+            time.sleep(0.005)
+
+    watcher = threading.Thread(target=watch)
+    watcher.start()
+    threads = [threading.Thread(target=put) for _ in range(3)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    done.set()
+    watcher.join()
+    assert len(answers) == 3
+    for r in answers:
+        assert_problem(r, 422, "kf-nope")
+    assert seen["borrowed"] == 1 and seen["waiting"] >= 1, seen
+    good = {"poses": [{"keyframe_id": "kf-0", "position": [0, 0, 0.01], "orientation_xyzw": [0, 0, 0, 1]}]}
+    assert c.put(f"/v1/maps/{m}/trajectory", json=good).status_code == 202

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
+import anyio
 import numpy as np
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.concurrency import run_in_threadpool
@@ -23,6 +24,17 @@ router = APIRouter(prefix="/v1/maps/{map_id}/trajectory", tags=["trajectory"])
 
 MAX_TRAJECTORY_BYTES = 64 * 1024 * 1024
 TIMESTAMP_TOL_S = 1e-3
+#: Trajectory bodies parsed at once per process: a 64 MiB body takes 1-2.5 GB while it becomes pose models, so
+#: concurrent large updates wait for each other instead of adding up (uploads and reads do not wait).
+PARSE_SLOTS = 1
+
+
+def _parse_slots(request: Request) -> anyio.CapacityLimiter:
+    """The app's limiter of trajectory parses (one per app: its event loop's)."""
+    limiter = getattr(request.app.state, "trajectory_parse_slots", None)
+    if limiter is None:
+        limiter = request.app.state.trajectory_parse_slots = anyio.CapacityLimiter(PARSE_SLOTS)
+    return limiter
 
 _PUT_DOC = {"requestBody": {"required": True, "content": {
     "application/json": {"schema": {"$ref": "#/components/schemas/TrajectoryUpdate"}},
@@ -81,9 +93,10 @@ async def put_trajectory(request: Request, map_id: str = Depends(map_id_param), 
         if len(body) > MAX_TRAJECTORY_BYTES:
             raise PartTooLargeError(f"trajectory body exceeds {MAX_TRAJECTORY_BYTES} bytes")
     if ctype == "application/json":  # (parsed off the event loop: tens of MB take seconds)
-        update = await run_in_threadpool(json_to_update, bytes(body))
+        update = await anyio.to_thread.run_sync(json_to_update, bytes(body), limiter=_parse_slots(request))
     elif ctype == "text/plain":
-        update = await run_in_threadpool(tum_to_update, bytes(body).decode("utf-8", "replace"), svc, tenant, map_id)
+        update = await anyio.to_thread.run_sync(tum_to_update, bytes(body).decode("utf-8", "replace"), svc, tenant,
+                                                map_id, limiter=_parse_slots(request))
     else:
         raise UnsupportedMediaError(f"expected application/json or text/plain, got {ctype or 'no content type'}")
     version = await run_in_threadpool(svc.update_trajectory, tenant, map_id, update)
