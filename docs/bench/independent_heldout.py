@@ -32,6 +32,10 @@ Depth error models (``d`` the true z-depth in metres, ``t`` the frame index):
   A confidence map is uploaded: informative on even seeds (0.15 at flying pixels, falling with depth
   elsewhere), uninformative on odd seeds (uniform in [0.5, 1]).
 
+The error draw depends on (model, seed) only: the kinds of one seed share their scale series. Controls, not run
+by default (``--models iid_scale,clean``): ``iid_scale`` (log s_t ~ N(0, 0.05) independent per frame, no common
+offset, nothing else: the error the engine is built for) and ``clean`` (the true depth: what the metric reaches).
+
 Metrics (our own): the downloaded map (``voxel_size`` 0.01, the server's default confidence percentile) is
 voxel-downsampled again at 1 cm; each point's error is its exact distance to the true surface (the minimum of
 the primitives' unsigned signed-distance functions); precision@3cm is the fraction within 3 cm, mean / median
@@ -71,6 +75,7 @@ CX, CY = (W - 1) / 2.0, (H - 1) / 2.0
 DEPTH_SCALE = 4000.0  # 16-bit PNG units per metre (max 16.4 m)
 KINDS = ("forward", "orbit", "rotate", "pan")
 MODELS = ("heavy_scale", "affine_warp", "disparity")
+CONTROLS = ("iid_scale", "clean")  # not run by default: what the engine is built for, and the true depth
 TEXTURES = ("rich", "mixed", "poor")
 FULL_CONFIG: dict[str, Any] = {"keyframe_selection": "all"}
 DIRECT_CONFIG: dict[str, Any] = {"keyframe_selection": "all", "frame_scale_opt": False,
@@ -106,7 +111,8 @@ class Texture:
         if self.checker > 0:
             cells = np.floor(p / self.checker).astype(np.int64).sum(axis=1) % 2
             v = 0.6 * v + 0.8 * (cells[:, None] - 0.5)
-        return np.clip(self.base[None, :] * (1.0 + self.contrast * v), 0.0, 1.0)
+        rgb: np.ndarray = np.clip(self.base[None, :] * (1.0 + self.contrast * v), 0.0, 1.0)
+        return rgb
 
 
 def make_texture(rng: np.random.Generator, contrast: float) -> Texture:
@@ -207,12 +213,15 @@ class Primitive:
         if self.kind in ("room", "box"):
             q = np.abs((p - self.center) @ self.R) - self.half
             out = np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
-            return np.abs(out)
+            dist: np.ndarray = np.abs(out)
+            return dist
         if self.kind == "sphere":
-            return np.abs(np.linalg.norm(p - self.center, axis=1) - self.half[0])
+            ds: np.ndarray = np.abs(np.linalg.norm(p - self.center, axis=1) - self.half[0])
+            return ds
         rel = p - self.center
         dd = np.stack([np.hypot(rel[:, 0], rel[:, 1]) - self.half[0], np.abs(rel[:, 2]) - self.half[2]], axis=1)
-        return np.abs(np.minimum(dd.max(axis=1), 0.0) + np.linalg.norm(np.maximum(dd, 0.0), axis=1))
+        dc: np.ndarray = np.abs(np.minimum(dd.max(axis=1), 0.0) + np.linalg.norm(np.maximum(dd, 0.0), axis=1))
+        return dc
 
 
 @dataclass
@@ -426,7 +435,8 @@ def ar1(rng: np.random.Generator, n: int, rho: float, innov: np.ndarray) -> np.n
 def smooth_field(rng: np.random.Generator, sigma_px: float) -> np.ndarray:
     """(H, W) Gaussian-filtered white noise of unit standard deviation."""
     f = gaussian_filter(rng.normal(size=(H, W)), sigma_px, mode="reflect")
-    return f / (f.std() + 1e-12)
+    out: np.ndarray = f / (f.std() + 1e-12)
+    return out
 
 
 def cosine_field(rng: np.random.Generator, amp: float) -> np.ndarray:
@@ -458,6 +468,9 @@ def corrupt(model: str, depths: np.ndarray, seed: int) -> Corrupted:
     n = len(depths)
     if model == "clean":  # the control: the true depth as it is
         return Corrupted(depths.copy(), None, np.ones(n), {})
+    if model == "iid_scale":  # the control: independent per-frame scales, no common offset, nothing else
+        s = np.exp(rng.normal(0, 0.05, size=n))
+        return Corrupted(depths * s[:, None, None], None, s, {})
     if model == "heavy_scale":
         innov = 0.03 * rng.standard_t(2.0, size=n)
         logs = np.clip(rng.normal(0, 0.08) + ar1(rng, n, 0.85, innov), -0.5, 0.5)
@@ -529,7 +542,7 @@ def quat_xyzw(R: np.ndarray) -> list[float]:
         q[j] = (R[j, i] + R[i, j]) / s
         q[k] = (R[k, i] + R[i, k]) / s
     qa = np.array(q)
-    return (qa / np.linalg.norm(qa)).tolist()
+    return [float(x) for x in qa / np.linalg.norm(qa)]
 
 
 def png_bytes(arr: np.ndarray) -> bytes:
@@ -665,7 +678,7 @@ def cell_rows(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
     recall %)."""
     rows = []
     for kind in KINDS:
-        for model in MODELS:
+        for model in MODELS + CONTROLS:
             rs = [r for r in results if r["kind"] == kind and r["model"] == model and "full" in r]
             if not rs:
                 continue
@@ -680,6 +693,37 @@ def cell_rows(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
                             "recall_mean": float(np.nanmean(rec))}
             rows.append(row)
     return rows
+
+
+def scale_errors(run: dict[str, Any]) -> dict[str, float]:
+    """From the full map's submap records: per frame the engine's correction c = frame scale x submap scale
+    against the injected scale s; mean |log s| (before), mean |log(s c)| (after), the mean over submaps of the
+    |mean log(s c)| of its frames (what is left common to a submap), all in %, and counts of what the engine
+    did (depth corrections applied, frames whose scale stayed exactly 1, submaps with frame opt not 'ok')."""
+    s_true = np.array(run["true_scales"])
+    before, after, common = [], [], []
+    corrected = unsolved = frames = not_ok = 0
+    for sm in run["full"]["submaps"]:
+        diag = sm.get("diagnostics") or {}
+        fs = diag.get("frame_scales")
+        if sm.get("state") != "done" or not fs:
+            continue
+        idx = [int(k.rsplit("-", 1)[1]) for k in sm["keyframe_ids"]]
+        res = np.log(s_true[idx] * np.array(fs) * float(sm["scale"]))
+        before += list(np.abs(np.log(s_true[idx])))
+        after += list(np.abs(res))
+        common.append(abs(float(res.mean())))
+        frames += len(fs)
+        unsolved += int(np.sum(np.array(fs) == 1.0))
+        not_ok += int(diag.get("frame_opt") != "ok")
+        dc = diag.get("depth_correction") or {}
+        corrected += int(np.sum(dc.get("accepted") or [])) if dc.get("applied") else 0
+    if not frames:
+        return {}
+    return {"before_pct": 100 * float(np.mean(before)), "after_pct": 100 * float(np.mean(after)),
+            "after_worst_pct": 100 * float(np.max(after)), "submap_common_pct": 100 * float(np.mean(common)),
+            "frames": frames, "frames_at_1": unsolved, "depth_corrected_frames": corrected,
+            "submaps_frame_opt_not_ok": not_ok}
 
 
 def markdown(results: list[dict[str, Any]], meta: dict[str, Any]) -> str:
@@ -713,6 +757,25 @@ def markdown(results: list[dict[str, Any]], meta: dict[str, Any]) -> str:
             lines.append(f"| {r['kind']} | {r['model']} | {r['seed']} | {r['texture']} | "
                          f"{r['full']['precision']:.1f} | {r['direct']['precision']:.1f} | "
                          f"{r['full']['mean_cm']:.2f} | {r['direct']['mean_cm']:.2f} |")
+    lines += ["", "Per-frame scale error of the full map from its submap records, |log(s c)| in % with s the "
+              "injected scale (affine_warp: its geometric mean over the frame) and c = frame scale x submap "
+              "scale (mean over the cell's frames; before = |log s|); 'common' = the mean over submaps of "
+              "|mean log(s c)| of its frames; frames at exactly 1 and frames with a depth correction applied:",
+              "", "| kind | model | before | after (worst frame) | common | frames at 1 | depth-corrected |",
+              "|---|---|---|---|---|---|---|"]
+    for kind in KINDS:
+        for model in MODELS + CONTROLS:
+            es = [scale_errors(r) for r in done if r["kind"] == kind and r["model"] == model]
+            es = [e for e in es if e]
+            if not es:
+                continue
+            nf = sum(e["frames"] for e in es)
+            lines.append(f"| {kind} | {model} | {np.mean([e['before_pct'] for e in es]):.2f} | "
+                         f"{np.mean([e['after_pct'] for e in es]):.2f} "
+                         f"({max(e['after_worst_pct'] for e in es):.1f}) | "
+                         f"{np.mean([e['submap_common_pct'] for e in es]):.2f} | "
+                         f"{sum(e['frames_at_1'] for e in es)} of {nf} | "
+                         f"{sum(e['depth_corrected_frames'] for e in es)} of {nf} |")
     failed = [r for r in results if "error" in r]
     if failed:
         lines += ["", "Scenes that did not complete: " + ", ".join(
@@ -740,9 +803,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--models", default=",".join(MODELS))
     ap.add_argument("--time-budget", type=float, default=0.0, help="s; 0 = none: no new scene after this")
     ap.add_argument("--map-timeout", type=float, default=900.0)
+    ap.add_argument("--from-json", type=Path, default=None, help="only rewrite the markdown of a finished run")
     args = ap.parse_args(argv)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
+    if args.from_json is not None:
+        saved = json.loads(args.from_json.read_text())
+        md = markdown(saved["runs"], saved["meta"])
+        (out / "independent_heldout.md").write_text(md)
+        print(md)
+        return 0
     work = out / "work"
     work.mkdir(exist_ok=True)
     data = out / "data"
