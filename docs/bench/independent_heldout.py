@@ -43,7 +43,8 @@ error in cm. Recall@3cm: the true surface seen by the uploaded frames (their tru
 1 cm voxels) within 3 cm of a map point. The same is computed for every submap's own ``points.ply``.
 
 Usage: ``OMP_NUM_THREADS=1 nice -n 19 .venv/bin/python docs/bench/independent_heldout.py OUT_DIR --seeds 3``
-(``--kinds``, ``--models``, ``--frames``, ``--time-budget`` to stop starting new scenes after that many seconds).
+(``--kinds``, ``--models``, ``--frames``, ``--time-budget`` to stop starting new scenes after that many seconds;
+``--from-json FILE`` rewrites the JSON and markdown of a finished run).
 Writes ``OUT_DIR/independent_heldout.json`` (after every scene) and ``OUT_DIR/independent_heldout.md``.
 """
 
@@ -639,6 +640,52 @@ def score(scene: Scene, pts: np.ndarray, gt_tree: cKDTree | None, n_gt: int) -> 
     return out
 
 
+KEEP_DIAGNOSTICS = ("frame_scales", "frame_opt", "frames_solved", "frame_matches", "frame_opt_gain", "d_max",
+                    "confidence_threshold", "confidence_cut_share", "fused_fraction", "frame_resolve",
+                    "common_pinned")
+
+
+def slim_diagnostics(diag: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The parts of a submap's diagnostics kept in the JSON: scales, matches, filters, what the depth correction
+    did and why (timings, coefficients and per-pixel statistics dropped)."""
+    if not diag:
+        return diag
+    out = {k: diag.get(k) for k in KEEP_DIAGNOSTICS if k in diag}
+    if isinstance(diag.get("denoise"), dict):
+        out["denoise_applied"] = diag["denoise"].get("applied")
+    dc = diag.get("depth_correction")
+    if isinstance(dc, dict):
+        out["depth_correction"] = {"mode": dc.get("mode"), "applied": dc.get("applied"), "reason": dc.get("reason"),
+                                   "accepted": dc.get("accepted"), "log_scale": dc.get("log_scale"),
+                                   "common_reason": (dc.get("common") or {}).get("reason")}
+    return out
+
+
+def _rounded(x: Any) -> Any:
+    """``x`` with every float rounded to 7 significant digits (lists and dicts walked)."""
+    if isinstance(x, float):
+        return float(f"{x:.7g}")
+    if isinstance(x, list):
+        return [_rounded(v) for v in x]
+    if isinstance(x, dict):
+        return {k: _rounded(v) for k, v in x.items()}
+    return x
+
+
+def write_json(path: Path, meta: dict[str, Any], results: list[dict[str, Any]]) -> None:
+    """The run's meta, cell table and every run (submap diagnostics slimmed), compact."""
+    runs = []
+    for r in results:
+        r = dict(r)
+        for cfg in ("full", "direct"):
+            if cfg in r:
+                r[cfg] = {**r[cfg], "submaps": [{**sm, "diagnostics": slim_diagnostics(sm.get("diagnostics"))}
+                                                for sm in r[cfg].get("submaps", [])]}
+        runs.append(r)
+    body = _rounded({"meta": meta, "cells": cell_rows(results), "runs": runs})
+    path.write_text(json.dumps(body, separators=(",", ":")))
+
+
 def run_map(client: ScarfClient, name: str, config: dict[str, Any], scene: Scene, images: list[np.ndarray],
             cor: Corrupted, work: Path, gt_tree: cKDTree, timeout_s: float) -> dict[str, Any]:
     """Upload every frame into a new map with ``config``, flush, wait, download and score the map and its
@@ -809,6 +856,7 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     if args.from_json is not None:
         saved = json.loads(args.from_json.read_text())
+        write_json(out / "independent_heldout.json", saved["meta"], saved["runs"])
         md = markdown(saved["runs"], saved["meta"])
         (out / "independent_heldout.md").write_text(md)
         print(md)
@@ -862,8 +910,7 @@ def main(argv: list[str] | None = None) -> int:
                           flush=True)
                     meta.update(scenes=len(results), elapsed_s=time.monotonic() - t_start,
                                 date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
-                    (out / "independent_heldout.json").write_text(
-                        json.dumps({"meta": meta, "cells": cell_rows(results), "runs": results}, indent=1))
+                    write_json(out / "independent_heldout.json", meta, results)
     except (TimeoutError, KeyboardInterrupt) as e:
         print(f"stopped: {e}", flush=True)
     finally:
@@ -872,8 +919,7 @@ def main(argv: list[str] | None = None) -> int:
         shutil.rmtree(data, ignore_errors=True)
     meta.update(scenes=len(results), elapsed_s=time.monotonic() - t_start,
                 date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
-    (out / "independent_heldout.json").write_text(
-        json.dumps({"meta": meta, "cells": cell_rows(results), "runs": results}, indent=1))
+    write_json(out / "independent_heldout.json", meta, results)
     md = markdown(results, meta)
     (out / "independent_heldout.md").write_text(md)
     print(md)
