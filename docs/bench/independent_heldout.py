@@ -731,6 +731,8 @@ def cell_rows(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 continue
             row: dict[str, Any] = {"kind": kind, "model": model, "seeds": [r["seed"] for r in rs]}
             for cfg in ("full", "direct"):
+                if not all(cfg in r for r in rs):  # a run with --rows full
+                    continue
                 prec = np.array([r[cfg]["precision"] for r in rs])
                 mean_cm = np.array([r[cfg]["mean_cm"] for r in rs])
                 rec = np.array([r[cfg].get("recall", float("nan")) for r in rs])
@@ -851,7 +853,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--time-budget", type=float, default=0.0, help="s; 0 = none: no new scene after this")
     ap.add_argument("--map-timeout", type=float, default=900.0)
     ap.add_argument("--from-json", type=Path, default=None, help="only rewrite the markdown of a finished run")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
+                    help="a MapConfig field of the full config (repeatable), e.g. frame_scale_anchor_sigma=0.1")
+    ap.add_argument("--rows", default="full,direct", help="configs to map: full, direct or both")
     args = ap.parse_args(argv)
+    for item in args.set:
+        key, _, value = item.partition("=")
+        FULL_CONFIG[key] = json.loads(value)
+    rows = [r for r in args.rows.split(",") if r]
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     if args.from_json is not None:
@@ -897,6 +906,8 @@ def main(argv: list[str] | None = None) -> int:
                                            "render_s": round(time.monotonic() - t0, 1)}
                     try:
                         for cfg_name, cfg in (("full", FULL_CONFIG), ("direct", DIRECT_CONFIG)):
+                            if cfg_name not in rows:
+                                continue
                             rec[cfg_name] = run_map(client, f"{kind}-{model}-{seed}-{cfg_name}", cfg, scene,
                                                     images, cor, work, gt_tree, args.map_timeout)
                     except Exception as e:  # a failed scene is reported, the run goes on
@@ -920,9 +931,10 @@ def main(argv: list[str] | None = None) -> int:
     meta.update(scenes=len(results), elapsed_s=time.monotonic() - t_start,
                 date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
     write_json(out / "independent_heldout.json", meta, results)
-    md = markdown(results, meta)
-    (out / "independent_heldout.md").write_text(md)
-    print(md)
+    if set(rows) >= {"full", "direct"}:  # the tables compare the two
+        md = markdown(results, meta)
+        (out / "independent_heldout.md").write_text(md)
+        print(md)
     return 0
 
 

@@ -73,6 +73,14 @@ class MapConfig(BaseModel):
                             "sources): the mean log-scale of the submap's frames (prior sigma/sqrt(n)), the middle "
                             "frame's scale alone (prior sigma), or not at all ('none'). Formerly a bool plus "
                             "frame_scale_anchor_mode; those are still read (true: the mode, false: 'none')")
+    frame_scale_anchor_sigma: float = Field(
+        0.05, gt=0, le=1, description="frame opt: log-scale error of one frame's depth that the anchor allows (the "
+                                      "mean anchor holds a submap's mean log-scale with this / sqrt(frames)): how far "
+                                      "the depth source's own scale is trusted against the baselines of the poses")
+    frame_scale_translation_sigma: float = Field(
+        0.02, gt=0, le=1, description="frame opt: uncertainty (m) of a frame pair's relative translation from the "
+                                      "poses (a per-pair offset with this prior absorbs it): the absolute scale is "
+                                      "set by a pair's baseline only as far as the baseline exceeds it")
     frame_scale_min_gain: float = Field(
         0.15, ge=0, lt=1, description="keep s = 1 unless the solved scales lower the median match residual by "
                                       "at least this fraction (consistent depth needs no correction)")

@@ -391,7 +391,8 @@ class FrameScaleOptions:
         choice = config.frame_scale_anchor
         anchor: Anchor = "mean" if choice == "mean" else n_frames // 2 if choice == "middle" else None
         return cls(huber_k=config.huber_k, anchor=anchor, pin_parallax=config.frame_scale_pin_parallax,
-                   max_common=config.frame_scale_max_common)
+                   max_common=config.frame_scale_max_common, anchor_sigma=config.frame_scale_anchor_sigma,
+                   translation_sigma=config.frame_scale_translation_sigma)
 
 
 def _norms(r: np.ndarray) -> np.ndarray:

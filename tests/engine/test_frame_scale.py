@@ -356,3 +356,24 @@ def test_a_common_move_beyond_max_common_is_held(orbit: SyntheticSubmap) -> None
     assert "common move" in held.diagnostics["common_pinned"][0]["why"]
     rel = np.log(held.scales * (1 + e))
     assert np.max(np.abs(rel - rel.mean())) < 0.005
+
+
+def test_map_config_sets_how_far_the_baselines_move_the_common_scale(orbit: SyntheticSubmap) -> None:
+    """A submap whose depth is 8 % long in every frame (exact matches, true poses): with the map defaults
+    (``frame_scale_anchor_sigma`` 0.05, ``frame_scale_translation_sigma`` 2 cm) the depth's own scale is trusted
+    and most of the common error stays; with a looser anchor and a tighter translation prior the baselines fix
+    more of it. ``FrameScaleOptions.for_map`` carries both fields."""
+    from scarf_service.engine.config import MapConfig
+
+    depth = (orbit.depth * 1.08).astype(np.float32)
+
+    def common_error(config: MapConfig) -> float:
+        opts = FrameScaleOptions.for_map(config, 6)
+        assert opts.anchor_sigma == config.frame_scale_anchor_sigma
+        assert opts.translation_sigma == config.frame_scale_translation_sigma
+        res = optimize_frame_scales(depth, depth > 0, orbit.K, orbit.T_world_cam, orbit.pairs, opts)
+        return abs(float(np.mean(np.log(res.scales * 1.08))))
+
+    trusted = common_error(MapConfig())
+    looser = common_error(MapConfig(frame_scale_anchor_sigma=0.3, frame_scale_translation_sigma=0.002))
+    assert looser < 0.5 * trusted, (trusted, looser)
