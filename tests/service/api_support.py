@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import io
 import json
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import httpx
 import numpy as np
@@ -63,3 +67,28 @@ def assert_problem(r: httpx.Response, status: int, *needles: str) -> dict:
     for n in needles:
         assert n in (body["detail"] or ""), (n, body["detail"])
     return body
+
+
+@contextmanager
+def healthz_probe(url: str, period_s: float = 0.02) -> Iterator[list[float]]:
+    """GET /healthz every ``period_s`` from a thread while the block runs; yields the list its latencies (s) go to
+    (each answer must be 200), filled until the block ends."""
+    latencies: list[float] = []
+    stop = threading.Event()
+
+    def probe() -> None:
+        with httpx.Client(base_url=url, timeout=60) as p:
+            while not stop.is_set():
+                t0 = time.monotonic()
+                assert p.get("/healthz").status_code == 200
+                latencies.append(time.monotonic() - t0)
+                time.sleep(period_s)
+
+    th = threading.Thread(target=probe)
+    th.start()
+    time.sleep(0.2)
+    try:
+        yield latencies
+    finally:
+        stop.set()
+        th.join()

@@ -10,7 +10,7 @@ import httpx
 import pytest
 
 from scarf_service.jobs.tasks import JobRunner
-from tests.service.api_support import SMALL_MAP, depth_png, jpeg, meta, upload
+from tests.service.api_support import SMALL_MAP, depth_png, healthz_probe, jpeg, meta, upload
 
 
 def test_a_map_deleted_mid_job_leaves_nothing_on_disk(live_server, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
@@ -94,32 +94,15 @@ def test_a_correction_answered_503_is_still_rebuilt(live_server, monkeypatch: py
 def test_metrics_are_served_without_redis(live_server_factory) -> None:  # type: ignore[no-untyped-def]
     """Redis down: GET /metrics answered 503 (the scrape failed just when an operator needs it) after reading the
     queue depth on the event loop, with its retries: every other request (GET /healthz) waited 0.7 s meanwhile."""
-    import threading
-
     from tests.conftest import free_port
 
     srv = live_server_factory(redis_url=f"redis://127.0.0.1:{free_port()}/0")
-    latencies: list[float] = []
-    stop = threading.Event()
-
-    def probe() -> None:
-        with httpx.Client(base_url=srv.url, timeout=30) as p:
-            while not stop.is_set():
-                t0 = time.monotonic()
-                assert p.get("/healthz").status_code == 200
-                latencies.append(time.monotonic() - t0)
-                time.sleep(0.02)
-
-    th = threading.Thread(target=probe)
-    th.start()
-    time.sleep(0.2)
-    c = httpx.Client(base_url=srv.url, timeout=30)
-    t0 = time.monotonic()
-    r = c.get("/metrics")
-    took = time.monotonic() - t0
-    time.sleep(0.1)
-    stop.set()
-    th.join()
+    with healthz_probe(srv.url) as latencies:
+        c = httpx.Client(base_url=srv.url, timeout=30)
+        t0 = time.monotonic()
+        r = c.get("/metrics")
+        took = time.monotonic() - t0
+        time.sleep(0.1)
     assert r.status_code == 200, r.text[:300]
     assert "scarf_submaps{" in r.text  # the rest of the metrics, from storage
     assert max(latencies) < 0.5 * took, (max(latencies), took)

@@ -11,7 +11,7 @@ import httpx
 import numpy as np
 
 from scarf_service.io.images import encode_png
-from tests.service.api_support import SMALL_MAP, assert_problem, depth_png, jpeg, meta, upload
+from tests.service.api_support import SMALL_MAP, assert_problem, depth_png, healthz_probe, jpeg, meta, upload
 
 
 def _map(c: httpx.Client, config: dict | None = None) -> str:
@@ -133,31 +133,14 @@ def test_map_creation_body_is_bounded_and_hostile_json_is_422(live_server) -> No
 def test_a_big_json_trajectory_does_not_stall_the_server(live_server) -> None:  # type: ignore[no-untyped-def]
     """A JSON trajectory body was parsed and validated on the event loop: a 10 MB PUT held every other request
     (GET /healthz, keyframe uploads) for its whole 2.9 s (60 MB: 30 s). The TUM body already went to a thread."""
-    import threading
-
     c = httpx.Client(base_url=live_server.url, timeout=60)
     m = _map(c)
     one = '{"keyframe_id": "kf-nope", "position": [0, 0, 0], "orientation_xyzw": [0, 0, 0, 1]}'
     body = '{"poses": [' + ",".join([one] * ((6 << 20) // len(one))) + "]}"
-    latencies: list[float] = []
-    stop = threading.Event()
-
-    def probe() -> None:
-        with httpx.Client(base_url=live_server.url, timeout=60) as p:
-            while not stop.is_set():
-                t0 = time.monotonic()
-                assert p.get("/healthz").status_code == 200
-                latencies.append(time.monotonic() - t0)
-                time.sleep(0.02)
-
-    th = threading.Thread(target=probe)
-    th.start()
-    time.sleep(0.2)
-    t0 = time.monotonic()
-    r = c.put(f"/v1/maps/{m}/trajectory", content=body, headers={"content-type": "application/json"})
-    took = time.monotonic() - t0
-    stop.set()
-    th.join()
+    with healthz_probe(live_server.url) as latencies:
+        t0 = time.monotonic()
+        r = c.put(f"/v1/maps/{m}/trajectory", content=body, headers={"content-type": "application/json"})
+        took = time.monotonic() - t0
     assert_problem(r, 422, "kf-nope")
     assert max(latencies) < 0.5 * took, (max(latencies), took)
 
