@@ -85,9 +85,14 @@ def test_a_correction_answered_503_is_still_rebuilt(live_server, monkeypatch: py
     assert refused
     r = c.put(f"/v1/maps/{m}/trajectory", json=bend)  # the client's retry after the 503
     assert r.status_code == 202 and r.json()["trajectory_version"] == 1
-    assert c.post(f"/v1/maps/{m}/reconcile").status_code == 200
-    assert _wait(lambda: c.get(f"/v1/maps/{m}/submaps").json()[0]["version"] == 2), \
-        c.get(f"/v1/maps/{m}/submaps").json()[0]
+    # reconciliation passes, as its timer runs them (a pass leaves the map alone while any of its jobs is queued,
+    # e.g. the fused-map job of the first submap on a loaded machine; a later pass then queues the rebuild)
+
+    def rebuilt() -> bool:
+        assert c.post(f"/v1/maps/{m}/reconcile").status_code == 200
+        return bool(_wait(lambda: c.get(f"/v1/maps/{m}/submaps").json()[0]["version"] == 2, 2.0))
+
+    assert _wait(rebuilt, 60), c.get(f"/v1/maps/{m}/submaps").json()[0]
     assert c.get(f"/v1/maps/{m}").json()["idle"] or _wait(lambda: c.get(f"/v1/maps/{m}").json()["idle"])
 
 
