@@ -60,9 +60,9 @@ class MapConfig(BaseModel):
                           "depth transferred into its pair frames): frames on weak texture get a scale too")
     dense_per_pair: int = Field(400, ge=10, le=20000, description="dense correspondences per frame pair")
     dense_min_sparse: int = Field(
-        100, ge=0, le=100000, description="a frame with fewer verified feature matches than this (over all its "
-                                          "pairs) gets dense correspondences with its pair frames (0: never; a "
-                                          "large number: always)")
+        100, ge=0, le=100000, description="a frame with fewer verified feature matches with a depth at both "
+                                          "ends than this (over all its pairs) gets dense correspondences with its "
+                                          "pair frames (0: never; a large number: always)")
     fusion_depth_threshold: float = Field(0.05, gt=0, description="fusion correspondence threshold (m)")
     fusion_neighbours: int = Field(1, ge=1, le=8, description="previous frames each frame is fused into")
     max_pairs_per_frame: int = Field(5, ge=1, le=16, description="previous frames matched per frame")

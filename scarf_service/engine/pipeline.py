@@ -161,6 +161,14 @@ def dense_pair_matches(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarra
                                                               max_per_pair=config.dense_per_pair)]
 
 
+def _with_depth(uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """(M,) bool: the pixels ``uv`` (M, 2) whose nearest pixel of ``depth`` (h, w) has a depth (> 0)."""
+    h, w = depth.shape
+    x = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, w - 1)
+    y = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, h - 1)
+    return np.asarray(depth[y, x] > 0)
+
+
 def match_batch(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, matcher: Matcher | None,
                 config: MapConfig, features: FeatureCache | None = None, timer: StageTimer | None = None
                 ) -> tuple[list[PairMatches], dict]:
@@ -198,7 +206,9 @@ def match_batch(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, matc
             v, _ = verify_matches(m, batch.K[i], batch.K[j], batch.T_world_cam[i], batch.T_world_cam[j],
                                   masked[i], masked[j])
             stats["verified"] += len(v)
-            sparse_count[(i, j)] = len(v)
+            # what frame opt can use: a match with a depth at both ends (the check passes a match without one)
+            usable = _with_depth(v.uv_a, masked[i]) & _with_depth(v.uv_b, masked[j])
+            sparse_count[(i, j)] = int(np.count_nonzero(usable))
             if len(v):
                 out.append(PairMatches(i=i, j=j, uv_i=v.uv_a, uv_j=v.uv_b, weight=None))
     if config.dense_correspondences:

@@ -97,3 +97,28 @@ def test_rebuild_after_a_trajectory_update_uses_the_corrected_poses(frames: list
     err_fresh = np.mean(scene.distance_to_surface(fresh.world_points()))
     assert err_again < 0.7 * err_drift
     assert err_again < 1.2 * err_fresh + 1e-3
+
+
+def test_dense_fallback_counts_the_matches_frame_opt_can_use(frames: list[Frame]) -> None:
+    """A frame whose feature matches mostly fall on invalid depth (holes in the depth source) has too few usable
+    matches even where the pose check passed many: the dense correspondences fill in for it, as for a frame on
+    weak texture; with the whole depth valid the same matches need no fallback."""
+    from scarf_service.engine.pipeline import match_batch, prepare_batch
+
+    cfg = MapConfig(processing_resolution=322)
+    batch = prepare_batch(frames, cfg.processing_resolution)
+    assert batch.depth is not None
+    depth = batch.depth
+    full = depth > 0
+    band = full.copy()
+    band[:, :, depth.shape[2] // 6:] = False  # depth only in the left sixth of every frame
+    sparse_only = cfg.model_copy(update={"dense_correspondences": False})
+    matches, _ = match_batch(batch, depth, band, SiftMatcher(), sparse_only)
+    verified = np.zeros(len(frames), int)
+    for p in matches:
+        verified[[p.i, p.j]] += len(p.uv_i)
+    assert verified.min() >= cfg.dense_min_sparse  # the pose check alone passes enough of them
+    _, with_holes = match_batch(batch, depth, band, SiftMatcher(), cfg)
+    _, whole = match_batch(batch, depth, full, SiftMatcher(), cfg)
+    assert with_holes["dense_pairs"] > 0 and with_holes["dense"] > 0
+    assert whole["dense_pairs"] == 0
