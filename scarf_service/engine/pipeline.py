@@ -32,6 +32,7 @@ from scarf_service.engine.resize import (
 )
 from scarf_service.engine.types import Frame, Submap
 from scarf_service.errors import InvalidInputError
+from scarf_service.geometry.projection import sample_nearest
 from scarf_service.geometry.se3 import invert_pose, relative_pose, rotation_angle, transform_points, validate_pose
 
 OPEN_SCENE_SHARE = 0.5
@@ -163,10 +164,8 @@ def dense_pair_matches(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarra
 
 def _with_depth(uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
     """(M,) bool: the pixels ``uv`` (M, 2) whose nearest pixel of ``depth`` (h, w) has a depth (> 0)."""
-    h, w = depth.shape
-    x = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, w - 1)
-    y = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, h - 1)
-    return np.asarray(depth[y, x] > 0)
+    d, inside = sample_nearest(depth, uv)
+    return np.asarray(inside & (d > 0))
 
 
 def match_batch(batch: PreparedBatch, depth: np.ndarray, valid: np.ndarray, matcher: Matcher | None,
