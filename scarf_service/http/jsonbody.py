@@ -4,10 +4,15 @@ limited, and every decoder failure is a 422 (never a 500)."""
 from __future__ import annotations
 
 import json
-from typing import Any
+from typing import Any, TypeVar
 
-from scarf_service.errors import InvalidInputError
+from pydantic import BaseModel, ValidationError
+from starlette.requests import Request
+
+from scarf_service.errors import InvalidInputError, validation_message
 from scarf_service.http.multipart import PartTooLargeError
+
+M = TypeVar("M", bound=BaseModel)
 
 MAX_DEPTH = 32  # nesting levels of arrays and objects (our documents use at most 4)
 
@@ -42,3 +47,23 @@ def load_json(data: bytes, what: str, max_bytes: int, max_depth: int = MAX_DEPTH
     if nesting_depth(value) > max_depth:
         raise InvalidInputError(f"{what} is nested too deeply (at most {max_depth} levels)")
     return value
+
+
+async def read_body(request: Request, max_bytes: int, what: str) -> bytes:
+    """The request body, counted while it streams: PartTooLargeError (413) as soon as it exceeds ``max_bytes``
+    (never read into memory whole)."""
+    body = bytearray()
+    async for chunk in request.stream():
+        body += chunk
+        if len(body) > max_bytes:
+            raise PartTooLargeError(f"{what} exceeds {max_bytes} bytes")
+    return bytes(body)
+
+
+def load_model(data: bytes, model: type[M], what: str, max_bytes: int) -> M:
+    """``data`` as ``model``: ``load_json``'s checks, then the model's (InvalidInputError, 422, naming the fields)."""
+    raw = load_json(data, what, max_bytes)
+    try:
+        return model.model_validate(raw)
+    except ValidationError as e:
+        raise InvalidInputError(validation_message(e.errors(), limit=20)) from None

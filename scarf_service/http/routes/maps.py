@@ -7,12 +7,10 @@ from typing import Literal
 from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
-from pydantic import ValidationError
 
-from scarf_service.errors import InvalidInputError, validation_message
+from scarf_service.errors import InvalidInputError
 from scarf_service.http.deps import get_service, get_tenant, map_id_param
-from scarf_service.http.jsonbody import load_json
-from scarf_service.http.multipart import PartTooLargeError
+from scarf_service.http.jsonbody import load_model, read_body
 from scarf_service.jobs.service import DEFAULT_PAGE, MAX_PAGE, MapService
 from scarf_service.schemas import FlushAccepted, MapCreate, MapStatus, ReconcileCounts
 
@@ -30,16 +28,8 @@ async def read_map_create(request: Request) -> MapCreate:
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if ctype and ctype != "application/json" and not ctype.endswith("+json"):
         raise InvalidInputError(f"expected an application/json body, got {ctype}")
-    body = bytearray()
-    async for chunk in request.stream():
-        body += chunk
-        if len(body) > MAX_CREATE_BYTES:
-            raise PartTooLargeError(f"the map's body exceeds {MAX_CREATE_BYTES} bytes")
-    raw = load_json(bytes(body), "body", MAX_CREATE_BYTES)
-    try:
-        return MapCreate.model_validate(raw)
-    except ValidationError as e:
-        raise InvalidInputError(validation_message(e.errors(), limit=20)) from None
+    return load_model(await read_body(request, MAX_CREATE_BYTES, "the map's body"), MapCreate, "body",
+                      MAX_CREATE_BYTES)
 
 
 @router.post("", status_code=201, response_model=MapStatus, summary="Create a map", operation_id="create_map",

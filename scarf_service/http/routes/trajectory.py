@@ -14,8 +14,8 @@ from pydantic import ValidationError
 from scarf_service.errors import InvalidInputError, validation_message
 from scarf_service.geometry.se3 import pose_to_quat_t
 from scarf_service.http.deps import get_service, get_tenant, map_id_param
-from scarf_service.http.jsonbody import load_json
-from scarf_service.http.multipart import PartTooLargeError, UnsupportedMediaError
+from scarf_service.http.jsonbody import load_model, read_body
+from scarf_service.http.multipart import UnsupportedMediaError
 from scarf_service.io.trajectory import format_tum, parse_tum
 from scarf_service.jobs.service import MapService
 from scarf_service.schemas import Trajectory, TrajectoryAccepted, TrajectoryPose, TrajectoryUpdate
@@ -75,11 +75,7 @@ def tum_to_update(text: str, svc: MapService, tenant: str, map_id: str) -> Traje
 
 def json_to_update(data: bytes) -> TrajectoryUpdate:
     """A JSON body as ``TrajectoryUpdate`` (422 for bad JSON or a bad pose)."""
-    raw = load_json(data, "body", MAX_TRAJECTORY_BYTES)
-    try:
-        return TrajectoryUpdate.model_validate(raw)
-    except ValidationError as e:
-        raise InvalidInputError(validation_message(e.errors(), limit=20)) from None
+    return load_model(data, TrajectoryUpdate, "body", MAX_TRAJECTORY_BYTES)
 
 
 @router.put("", status_code=202, response_model=TrajectoryAccepted, openapi_extra=_PUT_DOC,
@@ -87,15 +83,11 @@ def json_to_update(data: bytes) -> TrajectoryUpdate:
 async def put_trajectory(request: Request, map_id: str = Depends(map_id_param), tenant: str = Depends(get_tenant),
                          svc: MapService = Depends(get_service)) -> JSONResponse:
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
-    body = bytearray()
-    async for chunk in request.stream():
-        body += chunk
-        if len(body) > MAX_TRAJECTORY_BYTES:
-            raise PartTooLargeError(f"trajectory body exceeds {MAX_TRAJECTORY_BYTES} bytes")
+    body = await read_body(request, MAX_TRAJECTORY_BYTES, "trajectory body")
     if ctype == "application/json":  # (parsed off the event loop: tens of MB take seconds)
-        update = await anyio.to_thread.run_sync(json_to_update, bytes(body), limiter=_parse_slots(request))
+        update = await anyio.to_thread.run_sync(json_to_update, body, limiter=_parse_slots(request))
     elif ctype == "text/plain":
-        update = await anyio.to_thread.run_sync(tum_to_update, bytes(body).decode("utf-8", "replace"), svc, tenant,
+        update = await anyio.to_thread.run_sync(tum_to_update, body.decode("utf-8", "replace"), svc, tenant,
                                                 map_id, limiter=_parse_slots(request))
     else:
         raise UnsupportedMediaError(f"expected application/json or text/plain, got {ctype or 'no content type'}")
