@@ -657,7 +657,8 @@ def slim_diagnostics(diag: dict[str, Any] | None) -> dict[str, Any] | None:
     if isinstance(dc, dict):
         out["depth_correction"] = {"mode": dc.get("mode"), "applied": dc.get("applied"), "reason": dc.get("reason"),
                                    "accepted": dc.get("accepted"), "log_scale": dc.get("log_scale"),
-                                   "common_reason": (dc.get("common") or {}).get("reason")}
+                                   "common_reason": (dc.get("common") or {}).get("reason"),
+                                   "common_theta": (dc.get("common") or {}).get("theta")}
     return out
 
 

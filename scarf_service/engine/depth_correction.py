@@ -47,6 +47,16 @@ the match pairs, a posterior standard deviation of every coefficient (``COMMON_M
 common quadratic field that explains the matches better (a lens-like radial warp). The record says why it was or
 was not applied (``diagnostics["common"]``).
 
+Where the relative part accepted nothing (no frame needs a tilt), the common log-scale C alone is fitted from the
+same ends (``scale_only``): frame opt removes the scale differences between a submap's frames but holds their mean
+at the depth source's (its mean anchor), so a scale error the frames share (a metric GFM's per-scene bias) stays
+unless the baselines correct it. Gates beyond the ones above: the source's scale as the baselines see it (C plus
+the mean log-scale frame opt gave, ``moved``) must be ``COMMON_SCALE_MIN_Z`` uncertainties off 0, the uncertainty
+being the larger of the posterior std and a leave-one-frame-out jackknife, with the ``COMMON_SCALE_SYSTEMATIC``
+floor in quadrature (focal length, SLAM scale, registration); neither a common tilt nor one scale per frame may
+explain held-out match pairs clearly better; a posterior std up to ``COMMON_SCALE_MAX_STD`` only where frame opt
+did not pin the submap's common scale for too little parallax.
+
 Cost (6 frames, ~3000 samples per transfer; the transfers of a pair list in one batch, the correction evaluated
 only at the samples and their landing pixels, samples that cannot land left out, every fit's first iteration
 shared): about 0.25 s of one core per accepted submap at 252 px and 0.23 s at 504 px (0.34 / 0.43 s before),
@@ -922,6 +932,11 @@ COMMON_QUAD_MARGIN = 0.10
 """The common tilt is rejected when a common quadratic field lowers the held-out robust cost by more than this
 fraction below it: the common error is of another form (a lens-like radial warp), and a tilt fitted to the
 matches' part of the image would be its projection there, not the frames' error."""
+COMMON_FRAMES_MARGIN = 0.25
+"""A scale-only common correction is rejected when one log-scale per frame, fitted on one fold, lowers the other
+fold's robust cost by more than this fraction below it: the triangulation then disagrees with frame opt's relative
+scales (measured: 44 % under a per-frame depth shift, where C was 1.6 % off at a posterior std of 0.12 %; 10-12 %
+where frame opt left a 0.5-1 % slope across the frames and C was still right)."""
 COMMON_MIN_ENDS = 40
 """Fewer usable match ends than this (per fold: half of it): no common correction."""
 COMMON_HUBER_K = 2.0
@@ -1079,15 +1094,27 @@ def _common_design(ends: SparseEnds, k: int) -> np.ndarray:
     return np.concatenate([np.ones((len(ends), 1)), ends.basis[:, :k]], axis=1)
 
 
-def _fit_common(ends: SparseEnds, k: int) -> CommonFit:
+def _frame_design(ends: SparseEnds, n: int) -> np.ndarray:
+    """One log-scale per frame: the one-hot ``(E, n)`` of the ends' frames."""
+    return (ends.frame[:, None] == np.arange(n)[None, :]).astype(np.float64)
+
+
+def _fit_common(ends: SparseEnds, k: int, X: np.ndarray | None = None) -> CommonFit:
     """IRLS of ``r + theta . (1, B_1..B_k) ~ 0`` over the ends (Huber ``COMMON_HUBER_K`` in units of each end's
     sigma times a robust rescaling of all of them, rejection beyond ``COMMON_REJECT``), priors
-    ``COMMON_PRIOR_SIGMA``."""
-    X = _common_design(ends, k)
-    prior = np.array([COMMON_PRIOR_SIGMA["c"]] + [COMMON_PRIOR_SIGMA["lin"]] * min(k, 2)
-                     + [COMMON_PRIOR_SIGMA["quad"]] * max(k - 2, 0)) ** -2.0
-    theta = np.zeros(k + 1)
-    theta[0] = -float(np.median(ends.r))
+    ``COMMON_PRIOR_SIGMA``; ``X`` ``(E, P)`` another design (each column a log-scale, prior ``c``)."""
+    own = X is not None
+    if X is None:
+        X = _common_design(ends, k)
+        prior = np.array([COMMON_PRIOR_SIGMA["c"]] + [COMMON_PRIOR_SIGMA["lin"]] * min(k, 2)
+                         + [COMMON_PRIOR_SIGMA["quad"]] * max(k - 2, 0)) ** -2.0
+    else:
+        prior = np.full(X.shape[1], COMMON_PRIOR_SIGMA["c"] ** -2.0)
+    theta = np.zeros(X.shape[1])
+    if own:
+        theta[:] = -float(np.median(ends.r))
+    else:
+        theta[0] = -float(np.median(ends.r))
     scale = 1.0
     used = np.ones(len(ends), bool)
     cap = min(1.0, COMMON_EFFECTIVE / max(len(ends), 1))
@@ -1110,25 +1137,47 @@ def _fit_common(ends: SparseEnds, k: int) -> CommonFit:
     return CommonFit(theta, std, scale, used)
 
 
-def _common_cost(ends: SparseEnds, theta: np.ndarray, scale: float) -> float:
+def _jackknife_std(ends: SparseEnds) -> float:
+    """Leave-one-frame-out jackknife standard deviation of the scale-only common log-scale C: what the data say
+    about C's uncertainty where the ends' errors are correlated within a frame (a smooth depth distortion, a
+    misregistered frame), which the posterior std, counting ends as independent, does not see. 0 with < 3 frames."""
+    frames = np.unique(ends.frame)
+    if len(frames) < 3:
+        return 0.0
+    est = np.array([_fit_common(ends.take(ends.frame != f), 0).theta[0] for f in frames])
+    n = len(est)
+    return float(np.sqrt((n - 1) / n * np.sum((est - est.mean()) ** 2)))
+
+
+def _common_cost(ends: SparseEnds, theta: np.ndarray, scale: float, X: np.ndarray | None = None) -> float:
     """Mean Huber cost of the ends at the common field ``theta`` (sigmas rescaled by ``scale``; rejected ends
-    count as the rejection bound)."""
-    k = len(theta) - 1
-    a = np.abs(ends.r + _common_design(ends, k) @ theta) / (ends.sigma * scale)
+    count as the rejection bound); ``X`` another design (as ``_fit_common``)."""
+    X = _common_design(ends, len(theta) - 1) if X is None else X
+    a = np.abs(ends.r + X @ theta) / (ends.sigma * scale)
     a = np.minimum(a, COMMON_REJECT)
     rho = np.where(a <= COMMON_HUBER_K, 0.5 * a * a, COMMON_HUBER_K * (a - 0.5 * COMMON_HUBER_K))
     return float(np.mean(rho))
 
 
-def fit_common_mode(ends: SparseEnds, mode: str = "tilt") -> tuple[np.ndarray | None, dict]:
+def fit_common_mode(ends: SparseEnds, mode: str = "tilt", *, scale_only: bool = False, relaxed: bool = False,
+                    moved: float = 0.0) -> tuple[np.ndarray | None, dict]:
     """The field common to a submap's frames (``exp(C + A x + B y)`` for ``tilt``) from the sparse ends, gated:
     enough ends; cross-validation over two folds of the match pairs (``pair_folds``): the field fitted on one fold
     must lower the other's robust cost by ``COMMON_MIN_GAIN``; each coefficient fixed to ``COMMON_MAX_STD``
     (posterior); none beyond ``MAX_COEFF``; a common quadratic field not better on the held-out folds by
     ``COMMON_QUAD_MARGIN``. -> (theta ``(1 + K,)`` log units to add to every frame's log-scale and coefficients,
-    or None where a gate failed; the record with the reason)."""
-    k = len(basis_names(mode))
-    info: dict = {"ends": len(ends), "pixel_sigma": ends.pixel_sigma}
+    or None where a gate failed; the record with the reason).
+
+    ``scale_only``: the common log-scale C alone (theta ``(1,)``), bounded by ``COMMON_MAX_SCALE``; rejected where a
+    common tilt or quadratic field fitted on one fold explains the other better by ``COMMON_QUAD_MARGIN`` (the
+    common error is not a scale, and C would be its projection onto the matched part of the image). ``relaxed``
+    (with ``scale_only``; where frame opt found the submap's parallax sufficient): a C less certain than
+    ``COMMON_MAX_STD`` is still applied where it is significant (``COMMON_SCALE_MAX_STD``, ``COMMON_SCALE_MIN_Z``).
+    ``moved``: the mean log-scale frame opt already gave the frames (the depth's common scale, before C, is the depth
+    source's times ``exp(moved)``): a scale-only C is applied where ``C + moved``, the baselines' verdict on the
+    source's own scale, is significant."""
+    k = 0 if scale_only else len(basis_names(mode))
+    info: dict = {"ends": len(ends), "pixel_sigma": ends.pixel_sigma, "scale_only": scale_only}
     if len(ends) < COMMON_MIN_ENDS:
         info["reason"] = f"{len(ends)} usable sparse match ends < {COMMON_MIN_ENDS}"
         return None, info
@@ -1149,6 +1198,10 @@ def fit_common_mode(ends: SparseEnds, mode: str = "tilt") -> tuple[np.ndarray | 
         costs["none"] += _common_cost(te, np.zeros(k + 1), full.scale)
         costs["tilt"] += _common_cost(te, ft.theta, full.scale)
         costs["quadratic"] += _common_cost(te, fq.theta, full.scale)
+        if scale_only:
+            costs["plane"] = costs.get("plane", 0.0) + _common_cost(te, _fit_common(tr, 2).theta, full.scale)
+            fr = _fit_common(tr, 0, _frame_design(tr, n))
+            costs["frames"] = costs.get("frames", 0.0) + _common_cost(te, fr.theta, full.scale, _frame_design(te, n))
     info["heldout_cost"] = costs
     if folds_used == 0:
         info["reason"] = "too few match pairs for held-out folds"
@@ -1158,11 +1211,33 @@ def fit_common_mode(ends: SparseEnds, mode: str = "tilt") -> tuple[np.ndarray | 
     if gain < COMMON_MIN_GAIN:
         info["reason"] = f"held-out gain {gain:.3f} < {COMMON_MIN_GAIN}"
         return None, info
-    if np.max(full.std) > COMMON_MAX_STD:
-        info["reason"] = f"posterior std {np.max(full.std):.4f} > {COMMON_MAX_STD}: the baselines say too little"
+    max_std = COMMON_SCALE_MAX_STD if scale_only and relaxed else COMMON_MAX_STD
+    if np.max(full.std) > max_std:
+        info["reason"] = f"posterior std {np.max(full.std):.4f} > {max_std}: the baselines say too little"
         return None, info
-    if np.max(np.abs(full.theta)) > MAX_COEFF:
-        info["reason"] = f"common field {np.round(full.theta, 3).tolist()} beyond {MAX_COEFF}"
+    if scale_only:
+        jack = _jackknife_std(ends)
+        total = float(full.theta[0]) + moved
+        z = abs(total) / float(np.hypot(max(full.std[0], jack), COMMON_SCALE_SYSTEMATIC))
+        info.update(z=z, moved=moved, jackknife_std=jack)
+        if z < COMMON_SCALE_MIN_Z:
+            info["reason"] = (f"the source's scale {total:+.4f} (frame opt {moved:+.4f}, "
+                              f"C {float(full.theta[0]):+.4f}) "
+                              f"within {COMMON_SCALE_MIN_Z} x (std {float(full.std[0]):.4f}, jackknife over frames "
+                              f"{jack:.4f}, with the {COMMON_SCALE_SYSTEMATIC} systematic floor) of 0")
+            return None, info
+    if np.max(np.abs(full.theta)) > (COMMON_MAX_SCALE if scale_only else MAX_COEFF):
+        info["reason"] = f"common field {np.round(full.theta, 3).tolist()} beyond " \
+                         f"{COMMON_MAX_SCALE if scale_only else MAX_COEFF}"
+        return None, info
+    if scale_only and costs["plane"] < (1.0 - COMMON_QUAD_MARGIN) * costs["tilt"]:
+        info["reason"] = (f"a common tilt explains the matches better than a scale (held-out cost "
+                          f"{costs['plane']:.3f} vs {costs['tilt']:.3f}): not a common scale")
+        return None, info
+    if scale_only and costs["frames"] < (1.0 - COMMON_FRAMES_MARGIN) * costs["tilt"]:
+        info["reason"] = (f"one scale per frame explains the matches better than a common one (held-out cost "
+                          f"{costs['frames']:.3f} vs {costs['tilt']:.3f}): the triangulation disagrees with "
+                          "frame opt's relative scales")
         return None, info
     if costs["quadratic"] < (1.0 - COMMON_QUAD_MARGIN) * costs["tilt"]:
         info["reason"] = (f"a common quadratic field explains the matches better (held-out cost "
@@ -1172,6 +1247,24 @@ def fit_common_mode(ends: SparseEnds, mode: str = "tilt") -> tuple[np.ndarray | 
     return full.theta, info
 
 
+COMMON_MAX_SCALE = 0.3
+"""Bound (log units) of a scale-only common correction (``fit_common_mode(scale_only=True)``): a depth source's
+scale may be off by tens of percent for a whole batch (a metric GFM's per-scene bias)."""
+COMMON_SCALE_SYSTEMATIC = 0.005
+"""log-scale: what a scale from the baselines cannot be trusted better than, however many matches agree: a focal
+length error of e scales every triangulated depth by 1 + e, and a calibrated camera's focal length is known to a
+few tenths of a percent. (A SLAM scale error is not counted: a map consistent with the poses is what is asked.)
+Errors correlated within a frame (a smooth depth distortion, misregistered colour and depth) are the jackknife's."""
+COMMON_SCALE_MIN_Z = 3.0
+"""A scale-only common correction is applied only where the source's scale the baselines see is at least this many
+times its uncertainty away from 0: the larger of the posterior std and the leave-one-frame-out jackknife
+(``_jackknife_std``), with ``COMMON_SCALE_SYSTEMATIC`` in quadrature (measured on 7-Scenes, colour registered at
+f ~ 525 by hand: corrections of 2.5-3.3 % at posterior std 0.36 % had jackknife stds of 1.4-2.0 % and were wrong
+by ~2 %; with the posterior std alone they cost 2.4 points at batch 6, 17.5 with a tight submap prior at batch 11)."""
+COMMON_SCALE_MAX_STD = 0.01
+"""A scale-only C may be less certain than ``COMMON_MAX_STD`` (up to this posterior std) where frame opt did not pin
+the submap's common scale for too little parallax (``fit_common_mode(relaxed=True)``; measured: on held-out
+rotations with pinned submaps, corrections of 3-6 % at std 0.8-1 % overshot by 2-3 std, precision 76.2 -> 32.4 %)."""
 COMMON_APPLY_TILT = True
 """Whether the common tilt (A, B) is applied, or only the common log-scale C (the tilt still fitted with it, so that
 matches on one side of a tilted image do not bias C)."""
@@ -1179,12 +1272,17 @@ COMMON_AFTER_RELATIVE_ONLY = True
 """The common field is fitted only where the relative stage accepted a correction of the model's form in the
 submap: where it abstained the error is not a tilt (a warp, a shift, none at all), and a common tilt fitted to
 the matches would be the projection of another error onto the matched part of the image."""
+COMMON_SCALE_WHERE_NO_RELATIVE = True
+"""Where the relative stage accepted nothing, the common log-scale C alone is fitted from the sparse ends (same
+gates, ``scale_only``): frame opt removes the scale differences between a batch's frames but holds their mean at
+the depth source's (mean anchor), so a scale error the frames share stays unless the baselines correct it."""
 
 
 def fit_depth_correction(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
                          mode: str = "tilt", *, pairs: list[tuple[int, int]] | None = None,
                          min_gain: float = DEFAULT_MIN_GAIN,
-                         matches: Sequence[PairMatches] | None = None) -> DepthCorrection:
+                         matches: Sequence[PairMatches] | None = None,
+                         parallax_ok: bool = False, moved: float = 0.0) -> DepthCorrection:
     """Fit and gate the per-frame correction of a submap's depth.
 
     depth ``(N, h, w)`` z-depth in metres (frame scales applied; 0 = invalid), valid ``(N, h, w)`` bool (the
@@ -1202,7 +1300,8 @@ def fit_depth_correction(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_
        Where it fails the record says why (``diagnostics["common"]["reason"]``) and 1. stands alone.
     """
     if mode == GRID_AFTER_TILT:
-        return _tilt_then_grid(depth, valid, K, T_world_cam, pairs=pairs, min_gain=min_gain, matches=matches)
+        return _tilt_then_grid(depth, valid, K, T_world_cam, pairs=pairs, min_gain=min_gain, matches=matches,
+                               parallax_ok=parallax_ok, moved=moved)
     corr = _fit_relative(depth, valid, K, T_world_cam, mode, pairs=pairs, min_gain=min_gain)
     if not mode.endswith(METRIC_SUFFIX):
         return corr
@@ -1211,18 +1310,20 @@ def fit_depth_correction(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_
     valid = np.asarray(valid, bool) & (depth > 0)
     info: dict
     theta = None
-    if COMMON_AFTER_RELATIVE_ONLY and not corr.applied:
+    scale_only = COMMON_AFTER_RELATIVE_ONLY and not corr.applied
+    if scale_only and not COMMON_SCALE_WHERE_NO_RELATIVE:
         info = {"reason": "the relative stage accepted nothing: no common tilt fitted"}
     else:
         ends = sparse_ends(corr.apply(depth), valid, np.asarray(K, np.float64), np.asarray(T_world_cam, np.float64),
                            matches or [])
-        theta, info = fit_common_mode(ends, mode)
+        theta, info = fit_common_mode(ends, mode, scale_only=scale_only, relaxed=scale_only and parallax_ok,
+                                      moved=moved)
     info["relative_accepted"] = corr.accepted.tolist()
     corr.diagnostics["common"] = info
     if theta is not None:
         on = valid.reshape(len(depth), -1).any(axis=1)
         corr.log_scale[on] += theta[0]
-        if COMMON_APPLY_TILT:
+        if COMMON_APPLY_TILT and len(theta) > 1:
             corr.coeffs[on] += theta[1:]
         corr.accepted = corr.accepted | on
         corr.reason = "ok" if corr.reason == "ok" else f"{corr.reason}; the common field alone applied"
@@ -1239,7 +1340,8 @@ GRID_AFTER_TILT = "tilt_metric_grid"
 
 def _tilt_then_grid(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray, *,
                     pairs: list[tuple[int, int]] | None, min_gain: float,
-                    matches: Sequence[PairMatches] | None) -> DepthCorrection:
+                    matches: Sequence[PairMatches] | None, parallax_ok: bool = False, moved: float = 0.0
+                    ) -> DepthCorrection:
     """Mode ``tilt_metric_grid``: the ``tilt_metric`` correction where it applies; in a submap where it corrects no
     frame (its gates found no per-frame tilt: a smooth warp of higher order, an affine shift, or nothing at all),
     the relative per-frame ``grid`` field (``GRID_X`` x ``GRID_Y`` bilinear nodes, prior ``PRIOR_SIGMA["grid"]``
@@ -1247,7 +1349,7 @@ def _tilt_then_grid(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world
     tilt (held-out pairs per frame, plausibility, adequacy on held-out pixels, no common field explaining it as
     well). The record keeps the tilt stage's reason (``diagnostics["tilt"]``)."""
     tilt = fit_depth_correction(depth, valid, K, T_world_cam, "tilt_metric", pairs=pairs, min_gain=min_gain,
-                                matches=matches)
+                                matches=matches, parallax_ok=parallax_ok, moved=moved)
     if tilt.applied:
         tilt.diagnostics["grid"] = {"reason": "the tilt stage corrected the submap: no grid fitted"}
         return tilt

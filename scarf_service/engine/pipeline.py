@@ -277,7 +277,12 @@ def apply_depth_correction(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, 
     accepted log-scale refinement folded in). The fit and what was accepted go to ``diagnostics["depth_correction"]``;
     the field without the scale is what ``stored_prediction`` undoes; ``matches`` the feature matches (``*_metric``
     modes fit the field common to the frames from them)."""
-    corr = fit_depth_correction(depth, valid, K, T_world_cam, config.depth_correction, matches=matches)
+    fo = diagnostics.get("frame_opt") or {}
+    # frame opt solved the submap and its baselines were long enough not to pin its common scale
+    parallax_ok = bool(fo.get("applied") and fo.get("parallax") and not fo.get("common_pinned"))
+    moved = float(np.mean(np.log(scales))) if len(scales) and np.all(scales > 0) else 0.0
+    corr = fit_depth_correction(depth, valid, K, T_world_cam, config.depth_correction, matches=matches,
+                                parallax_ok=parallax_ok, moved=moved)
     diagnostics["depth_correction"] = corr.summary()
     if not corr.applied:
         return depth, scales
@@ -407,8 +412,9 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
                                                        diagnostics, sparse)
                 valid = valid & (depth > 0)
             dc = diagnostics.get("depth_correction") or {}
-            if (config.frame_scale_resolve and dc.get("applied") and not np.any(dc.get("shift") or [0.0])
-                    and not gated):
+            field_applied = bool(np.any(dc.get("coeffs") or [0.0]))  # not only a common scale (nothing to re-solve)
+            if (config.frame_scale_resolve and dc.get("applied") and field_applied
+                    and not np.any(dc.get("shift") or [0.0]) and not gated):
                 with timer.stage("frame_resolve"):
                     dense_pairs = [(p.i, p.j) for p in pair_matches if p.kind == "dense"]
                     depth, scales = resolve_frame_scales(batch, depth, valid_match & (depth > 0), K, sparse,

@@ -272,6 +272,50 @@ def test_exact_depth_is_left_alone_by_the_metric_mode(wide_views: tuple) -> None
     assert info["gain"] < COMMON_MIN_GAIN
 
 
+def test_a_scale_error_shared_by_every_frame_is_corrected_from_the_baselines(wide_views: tuple) -> None:
+    """Every frame's depth 8 % too deep and nothing else (a depth source's per-scene bias): the relative stage has
+    nothing to fit, frame opt's mean anchor would keep the bias, and the common stage, scale only, removes it from
+    the matches triangulated with the poses; the record says it was a scale-only fit."""
+    _, D, K, T = wide_views
+    d = _noisy(D, np.full(D.shape, 1.08), seed=5)
+    c = fit_depth_correction(d, d > 0, K, T, "tilt_metric", matches=_exact_matches(D, K, T))
+    common = c.diagnostics["common"]
+    assert c.applied and common["reason"] == "ok" and common["scale_only"], common
+    assert abs(float(np.mean(c.log_scale)) + np.log(1.08)) < 0.004
+    assert not np.any(c.coeffs)  # a scale, no field
+    ok = (D > 0) & (d > 0)
+    assert float(np.median(np.abs(np.log(c.apply(d)[ok] / D[ok])))) < 0.008
+
+
+def test_a_shared_scale_is_not_corrected_where_the_baselines_are_short(wide_views: tuple) -> None:
+    """The same 8 % bias seen by frames 2 mm apart: the triangulation cannot tell it, nothing is corrected."""
+    _, D, K, T = wide_views
+    T_short = T.copy()
+    T_short[:, :3, 3] = T[0, :3, 3] + 0.002 * (T[:, :3, 3] - T[0, :3, 3]) / max(
+        float(np.linalg.norm(T[-1, :3, 3] - T[0, :3, 3])), 1e-9)
+    d = D * np.float32(1.08)
+    theta, info = fit_common_mode(sparse_ends(d, d > 0, K, T_short, _exact_matches(D, K, T_short)), scale_only=True)
+    assert theta is None, info
+
+
+def test_a_common_scale_is_refused_where_it_is_small_or_not_common(wide_views: tuple) -> None:
+    """Scale-only gates: a shared 1 % bias is within 3 x the 0.5 % systematic floor of a baseline-derived scale
+    (the focal length's calibration), so it is left alone; frames whose own scales disagree (what frame opt's
+    relative scales may leave under another error) give a common C whose leave-one-frame-out spread is large, or are
+    better explained one scale per frame: no common one is applied."""
+    _, D, K, T = wide_views
+    matches = _exact_matches(D, K, T)
+    small = _noisy(D, np.full(D.shape, 1.01), seed=7)
+    theta, info = fit_common_mode(sparse_ends(small, small > 0, K, T, matches), scale_only=True, relaxed=True)
+    assert theta is None and "systematic floor" in info["reason"], info
+    per_frame = np.array([1.10, 1.0, 1.12, 1.02, 1.11, 1.0])[:, None, None]
+    d = _noisy(D, np.broadcast_to(per_frame, D.shape), seed=8)
+    theta, info = fit_common_mode(sparse_ends(d, d > 0, K, T, matches), scale_only=True, relaxed=True)
+    # the leave-one-frame-out spread of C says how little one common scale means here (or, where it does not,
+    # the per-frame model's held-out cost)
+    assert theta is None and ("one scale per frame" in info["reason"] or info["jackknife_std"] > 0.01), info
+
+
 def test_a_common_radial_warp_is_not_taken_for_a_common_tilt(wide_views: tuple) -> None:
     """The same radial warp in every frame (a lens-like bias): the matches see it, and a common quadratic field
     explains them better than a tilt, so the common stage abstains (and so does the relative one)."""
@@ -322,6 +366,31 @@ def test_the_pipeline_records_the_common_field_and_undoes_it(wide_views: tuple) 
     raw = np.stack([resize_depth(x, size) for x in d])
     ok = (pred.depth > 0) & (raw > 0)
     assert np.median(np.abs(np.log(pred.depth[ok] / raw[ok]))) < 2e-3
+
+
+@pytest.mark.slow  # SIFT and two submap builds
+def test_the_pipeline_corrects_a_shared_scale_where_the_baselines_allow(wide_views: tuple) -> None:
+    """Through build_submap with SIFT matches: every frame 7 % too deep. With the orbit's 0.25 m baselines frame
+    opt cannot move the mean off its anchor but the common stage (scale only) does, and the record says so; the
+    same frames with the camera rotating in place (2 mm baselines: frame opt pins the common scale) keep it."""
+    from scarf_service.engine.matching.sift import SiftMatcher
+
+    images, D, _, T = wide_views
+    d = _noisy(D, np.full(D.shape, 1.07), seed=9)
+    cfg = MapConfig(batch_size=6, processing_resolution=196, keyframe_selection="all", depth_source="uploaded",
+                    depth_correction="tilt_metric", denoise=False)
+    frames = [Frame(f"k{i}", 0.5 * i, images[i], K1, T[i], d[i], np.ones_like(d[i])) for i in range(6)]
+    sm = build_submap("s", frames, cfg, UploadedDepth(), SiftMatcher())
+    common = submap_summary(sm)["depth_correction"]["common"]
+    assert common["reason"] == "ok" and common["scale_only"], common
+    assert abs(float(np.mean(np.log(sm.frame_scales))) + np.log(1.07)) < 0.01
+    T_rot = T.copy()
+    T_rot[:, :3, 3] = T[0, :3, 3] + 0.002 * (T[:, :3, 3] - T[0, :3, 3]) / max(
+        float(np.linalg.norm(T[-1, :3, 3] - T[0, :3, 3])), 1e-9)
+    frames = [Frame(f"k{i}", 0.5 * i, images[i], K1, T_rot[i], d[i], np.ones_like(d[i])) for i in range(6)]
+    sm = build_submap("s", frames, cfg, UploadedDepth(), SiftMatcher())
+    assert submap_summary(sm)["depth_correction"]["common"]["reason"] != "ok"
+    assert abs(float(np.mean(np.log(sm.frame_scales)))) < 0.01
 
 
 @pytest.mark.parametrize("offset", [0.3, 0.8])
