@@ -74,7 +74,6 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Literal
 
-import cv2
 import numpy as np
 
 from scarf_service.engine.consistency import MIN_Z, OCCLUSION_LOG, sample_stride
@@ -992,13 +991,18 @@ def _lookup_smooth(depth: np.ndarray, valid: np.ndarray, frame: np.ndarray, uv: 
     return np.where(ok, d, 0.0), ok
 
 
-def _smooth_mask(depth: np.ndarray, valid: np.ndarray, radius: int) -> np.ndarray:
-    """``(N, h, w)`` bool: every pixel of the ``(2 radius + 1)`` square around is valid and within 5 % of the
-    others (min and max filters of the depth, invalid as 0)."""
-    d = np.where(valid, depth, 0.0).astype(np.float32)
-    kernel = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
-    mx = np.stack([cv2.dilate(x, kernel) for x in d])
-    mn = np.stack([cv2.erode(x, kernel) for x in d])
+def _smooth_at(depth: np.ndarray, valid: np.ndarray, frame: np.ndarray, uv: np.ndarray, radius: int) -> np.ndarray:
+    """``(M,)`` bool at pixels ``uv`` ``(M, 2)`` (rounded) of frames ``frame`` ``(M,)`` of depth ``(N, h, w)``: every
+    pixel of the ``(2 radius + 1)`` square around (clipped to the image) is valid and within 5 % of the others.
+    Gathered at the M pixels only (a whole-image min / max filter cost 12 ms per 504 px submap)."""
+    _, h, w = depth.shape
+    d = np.where(valid, depth, 0.0).astype(np.float32).reshape(-1)
+    off = np.arange(-radius, radius + 1)
+    u = np.clip(np.rint(uv[:, 0]).astype(np.int64)[:, None] + off[None, :], 0, w - 1)  # (M, k)
+    v = np.clip(np.rint(uv[:, 1]).astype(np.int64)[:, None] + off[None, :], 0, h - 1)
+    idx = frame.astype(np.int64)[:, None, None] * (h * w) + v[:, :, None] * w + u[:, None, :]  # (M, k, k)
+    win = d[idx].reshape(len(uv), -1)
+    mn, mx = win.min(axis=1), win.max(axis=1)
     return (mn > 0) & (mx <= 1.05 * mn)
 
 
@@ -1060,11 +1064,10 @@ def sparse_ends(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_cam
     di, oki = _lookup_smooth(depth, valid, fi, uvi)
     dj, okj = _lookup_smooth(depth, valid, fj, uvj)
     if COMMON_EDGE_RADIUS > 0:
-        smooth = _smooth_mask(depth, valid, COMMON_EDGE_RADIUS).reshape(-1)
-        oki &= smooth[fi * h * w + np.clip(np.rint(uvi[:, 1]), 0, h - 1).astype(np.int64) * w
-                      + np.clip(np.rint(uvi[:, 0]), 0, w - 1).astype(np.int64)]
-        okj &= smooth[fj * h * w + np.clip(np.rint(uvj[:, 1]), 0, h - 1).astype(np.int64) * w
-                      + np.clip(np.rint(uvj[:, 0]), 0, w - 1).astype(np.int64)]
+        smooth = _smooth_at(depth, valid, np.concatenate([fi, fj]),
+                            np.nan_to_num(np.concatenate([uvi, uvj]), nan=-1.0), COMMON_EDGE_RADIUS)
+        oki &= smooth[:len(fi)]
+        okj &= smooth[len(fi):]
     geo = base_ok & (lam_i > MIN_Z) & (lam_j > MIN_Z) & (sin_t > 1e-6)
     frames = np.concatenate([fi, fj])
     uv = np.concatenate([uvi, uvj])
@@ -1184,6 +1187,19 @@ def fit_common_mode(ends: SparseEnds, mode: str = "tilt", *, scale_only: bool = 
     full = _fit_common(ends, k)
     info.update(theta=full.theta.tolist(), std=full.std.tolist(), scale=full.scale,
                 inliers=int(full.used.sum()), median_sigma=float(np.median(ends.sigma)))
+    max_std = COMMON_SCALE_MAX_STD if scale_only and relaxed else COMMON_MAX_STD
+    total = float(full.theta[0]) + moved
+    if scale_only and (np.max(full.std) > max_std
+                       or abs(total) < COMMON_SCALE_MIN_Z * float(np.hypot(full.std[0], COMMON_SCALE_SYSTEMATIC))):
+        # the cheap gates first (every gate must pass, and the jackknife can only raise the uncertainty): most
+        # submaps' C is small, and the folds and the jackknife cost most of the fit
+        info.update(moved=moved, reason=(
+            f"posterior std {np.max(full.std):.4f} > {max_std}: the baselines say too little"
+            if np.max(full.std) > max_std else
+            f"the source's scale {total:+.4f} (frame opt {moved:+.4f}, C {float(full.theta[0]):+.4f}) within "
+            f"{COMMON_SCALE_MIN_Z} x (std {float(full.std[0]):.4f} with the {COMMON_SCALE_SYSTEMATIC} systematic "
+            "floor) of 0"))
+        return None, info
     n = 1 + max(max(p) for p in ends.pairs)
     _, second = pair_folds(ends.pairs, n)
     fold = np.array([int(p in set(second)) for p in ends.pairs], np.int64)
@@ -1211,13 +1227,11 @@ def fit_common_mode(ends: SparseEnds, mode: str = "tilt", *, scale_only: bool = 
     if gain < COMMON_MIN_GAIN:
         info["reason"] = f"held-out gain {gain:.3f} < {COMMON_MIN_GAIN}"
         return None, info
-    max_std = COMMON_SCALE_MAX_STD if scale_only and relaxed else COMMON_MAX_STD
     if np.max(full.std) > max_std:
         info["reason"] = f"posterior std {np.max(full.std):.4f} > {max_std}: the baselines say too little"
         return None, info
     if scale_only:
         jack = _jackknife_std(ends)
-        total = float(full.theta[0]) + moved
         z = abs(total) / float(np.hypot(max(full.std[0], jack), COMMON_SCALE_SYSTEMATIC))
         info.update(z=z, moved=moved, jackknife_std=jack)
         if z < COMMON_SCALE_MIN_Z:
@@ -1314,7 +1328,7 @@ def fit_depth_correction(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_
     if scale_only and not COMMON_SCALE_WHERE_NO_RELATIVE:
         info = {"reason": "the relative stage accepted nothing: no common tilt fitted"}
     else:
-        ends = sparse_ends(corr.apply(depth), valid, np.asarray(K, np.float64), np.asarray(T_world_cam, np.float64),
+        ends = sparse_ends(corr.apply(depth) if corr.applied else depth, valid, np.asarray(K, np.float64), np.asarray(T_world_cam, np.float64),
                            matches or [])
         theta, info = fit_common_mode(ends, mode, scale_only=scale_only, relaxed=scale_only and parallax_ok,
                                       moved=moved)
