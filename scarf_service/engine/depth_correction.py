@@ -1328,8 +1328,8 @@ def fit_depth_correction(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_
     if scale_only and not COMMON_SCALE_WHERE_NO_RELATIVE:
         info = {"reason": "the relative stage accepted nothing: no common tilt fitted"}
     else:
-        ends = sparse_ends(corr.apply(depth) if corr.applied else depth, valid, np.asarray(K, np.float64), np.asarray(T_world_cam, np.float64),
-                           matches or [])
+        ends = sparse_ends(corr.apply(depth) if corr.applied else depth, valid, np.asarray(K, np.float64),
+                           np.asarray(T_world_cam, np.float64), matches or [])
         theta, info = fit_common_mode(ends, mode, scale_only=scale_only, relaxed=scale_only and parallax_ok,
                                       moved=moved)
     info["relative_accepted"] = corr.accepted.tolist()
