@@ -658,7 +658,9 @@ def slim_diagnostics(diag: dict[str, Any] | None) -> dict[str, Any] | None:
         out["depth_correction"] = {"mode": dc.get("mode"), "applied": dc.get("applied"), "reason": dc.get("reason"),
                                    "accepted": dc.get("accepted"), "log_scale": dc.get("log_scale"),
                                    "common_reason": (dc.get("common") or {}).get("reason"),
-                                   "common_theta": (dc.get("common") or {}).get("theta")}
+                                   "common_theta": (dc.get("common") or {}).get("theta"),
+                                   "common": {k: (dc.get("common") or {}).get(k)
+                                              for k in ("std", "jackknife_std", "z", "moved", "heldout_cost")}}
     return out
 
 
