@@ -53,7 +53,7 @@ at the depth source's (its mean anchor), so a scale error the frames share (a me
 unless the baselines correct it. Gates beyond the ones above: the source's scale as the baselines see it (C plus
 the mean log-scale frame opt gave, ``moved``) must be ``COMMON_SCALE_MIN_Z`` uncertainties off 0, the uncertainty
 being the larger of the posterior std and a leave-one-frame-out jackknife, with the ``COMMON_SCALE_SYSTEMATIC``
-floor in quadrature (focal length, SLAM scale, registration); neither a common tilt nor one scale per frame may
+floor in quadrature (the focal length's calibration); neither a common tilt nor one scale per frame may
 explain held-out match pairs clearly better; a posterior std up to ``COMMON_SCALE_MAX_STD`` only where frame opt
 did not pin the submap's common scale for too little parallax.
 
@@ -1106,18 +1106,16 @@ def _fit_common(ends: SparseEnds, k: int, X: np.ndarray | None = None) -> Common
     """IRLS of ``r + theta . (1, B_1..B_k) ~ 0`` over the ends (Huber ``COMMON_HUBER_K`` in units of each end's
     sigma times a robust rescaling of all of them, rejection beyond ``COMMON_REJECT``), priors
     ``COMMON_PRIOR_SIGMA``; ``X`` ``(E, P)`` another design (each column a log-scale, prior ``c``)."""
-    own = X is not None
+    start = -float(np.median(ends.r))
     if X is None:
         X = _common_design(ends, k)
         prior = np.array([COMMON_PRIOR_SIGMA["c"]] + [COMMON_PRIOR_SIGMA["lin"]] * min(k, 2)
                          + [COMMON_PRIOR_SIGMA["quad"]] * max(k - 2, 0)) ** -2.0
+        theta = np.zeros(k + 1)
+        theta[0] = start
     else:
         prior = np.full(X.shape[1], COMMON_PRIOR_SIGMA["c"] ** -2.0)
-    theta = np.zeros(X.shape[1])
-    if own:
-        theta[:] = -float(np.median(ends.r))
-    else:
-        theta[0] = -float(np.median(ends.r))
+        theta = np.full(X.shape[1], start)
     scale = 1.0
     used = np.ones(len(ends), bool)
     cap = min(1.0, COMMON_EFFECTIVE / max(len(ends), 1))
@@ -1150,6 +1148,26 @@ def _jackknife_std(ends: SparseEnds) -> float:
     est = np.array([_fit_common(ends.take(ends.frame != f), 0).theta[0] for f in frames])
     n = len(est)
     return float(np.sqrt((n - 1) / n * np.sum((est - est.mean()) ** 2)))
+
+
+def _scale_z(full: CommonFit, moved: float, jack: float | None) -> float:
+    """How many uncertainties the source's scale the baselines see (C + ``moved``) is off 0: the larger of C's
+    posterior std and the jackknife ``jack`` (None: not computed), ``COMMON_SCALE_SYSTEMATIC`` in quadrature."""
+    spread = float(full.std[0]) if jack is None else max(float(full.std[0]), jack)
+    return abs(float(full.theta[0]) + moved) / float(np.hypot(spread, COMMON_SCALE_SYSTEMATIC))
+
+
+def _scale_verdict(full: CommonFit, max_std: float, moved: float, jack: float | None) -> str | None:
+    """Why a scale-only common fit ``full`` is refused by its uncertainty gates (posterior std beyond ``max_std``,
+    significance below ``COMMON_SCALE_MIN_Z``: ``_scale_z``), or None where it passes them."""
+    if np.max(full.std) > max_std:
+        return f"posterior std {np.max(full.std):.4f} > {max_std}: the baselines say too little"
+    if _scale_z(full, moved, jack) >= COMMON_SCALE_MIN_Z:
+        return None
+    c = float(full.theta[0])
+    jk = "" if jack is None else f", jackknife over frames {jack:.4f}"
+    return (f"the source's scale {c + moved:+.4f} (frame opt {moved:+.4f}, C {c:+.4f}) within {COMMON_SCALE_MIN_Z} x "
+            f"(std {float(full.std[0]):.4f}{jk}, with the {COMMON_SCALE_SYSTEMATIC} systematic floor) of 0")
 
 
 def _common_cost(ends: SparseEnds, theta: np.ndarray, scale: float, X: np.ndarray | None = None) -> float:
@@ -1188,22 +1206,17 @@ def fit_common_mode(ends: SparseEnds, mode: str = "tilt", *, scale_only: bool = 
     info.update(theta=full.theta.tolist(), std=full.std.tolist(), scale=full.scale,
                 inliers=int(full.used.sum()), median_sigma=float(np.median(ends.sigma)))
     max_std = COMMON_SCALE_MAX_STD if scale_only and relaxed else COMMON_MAX_STD
-    total = float(full.theta[0]) + moved
-    if scale_only and (np.max(full.std) > max_std
-                       or abs(total) < COMMON_SCALE_MIN_Z * float(np.hypot(full.std[0], COMMON_SCALE_SYSTEMATIC))):
-        # the cheap gates first (every gate must pass, and the jackknife can only raise the uncertainty): most
-        # submaps' C is small, and the folds and the jackknife cost most of the fit
-        info.update(moved=moved, reason=(
-            f"posterior std {np.max(full.std):.4f} > {max_std}: the baselines say too little"
-            if np.max(full.std) > max_std else
-            f"the source's scale {total:+.4f} (frame opt {moved:+.4f}, C {float(full.theta[0]):+.4f}) within "
-            f"{COMMON_SCALE_MIN_Z} x (std {float(full.std[0]):.4f} with the {COMMON_SCALE_SYSTEMATIC} systematic "
-            "floor) of 0"))
+    # scale only, the cheap gates first (every gate must pass, and the jackknife can only raise the uncertainty):
+    # most submaps' C is small, and the folds and the jackknife cost most of the fit
+    if scale_only and (why := _scale_verdict(full, max_std, moved, None)):
+        info.update(moved=moved, reason=why)
         return None, info
     n = 1 + max(max(p) for p in ends.pairs)
     _, second = pair_folds(ends.pairs, n)
     fold = np.array([int(p in set(second)) for p in ends.pairs], np.int64)
     costs = {"none": 0.0, "tilt": 0.0, "quadratic": 0.0}
+    if scale_only:
+        costs.update(plane=0.0, frames=0.0)
     folds_used = 0
     for f in (0, 1):
         tr, te = ends.take(fold[ends.pair] != f), ends.take(fold[ends.pair] == f)
@@ -1215,9 +1228,9 @@ def fit_common_mode(ends: SparseEnds, mode: str = "tilt", *, scale_only: bool = 
         costs["tilt"] += _common_cost(te, ft.theta, full.scale)
         costs["quadratic"] += _common_cost(te, fq.theta, full.scale)
         if scale_only:
-            costs["plane"] = costs.get("plane", 0.0) + _common_cost(te, _fit_common(tr, 2).theta, full.scale)
+            costs["plane"] += _common_cost(te, _fit_common(tr, 2).theta, full.scale)
             fr = _fit_common(tr, 0, _frame_design(tr, n))
-            costs["frames"] = costs.get("frames", 0.0) + _common_cost(te, fr.theta, full.scale, _frame_design(te, n))
+            costs["frames"] += _common_cost(te, fr.theta, full.scale, _frame_design(te, n))
     info["heldout_cost"] = costs
     if folds_used == 0:
         info["reason"] = "too few match pairs for held-out folds"
@@ -1232,13 +1245,9 @@ def fit_common_mode(ends: SparseEnds, mode: str = "tilt", *, scale_only: bool = 
         return None, info
     if scale_only:
         jack = _jackknife_std(ends)
-        z = abs(total) / float(np.hypot(max(full.std[0], jack), COMMON_SCALE_SYSTEMATIC))
-        info.update(z=z, moved=moved, jackknife_std=jack)
-        if z < COMMON_SCALE_MIN_Z:
-            info["reason"] = (f"the source's scale {total:+.4f} (frame opt {moved:+.4f}, "
-                              f"C {float(full.theta[0]):+.4f}) "
-                              f"within {COMMON_SCALE_MIN_Z} x (std {float(full.std[0]):.4f}, jackknife over frames "
-                              f"{jack:.4f}, with the {COMMON_SCALE_SYSTEMATIC} systematic floor) of 0")
+        info.update(z=_scale_z(full, moved, jack), moved=moved, jackknife_std=jack)
+        if why := _scale_verdict(full, max_std, moved, jack):
+            info["reason"] = why
             return None, info
     if np.max(np.abs(full.theta)) > (COMMON_MAX_SCALE if scale_only else MAX_COEFF):
         info["reason"] = f"common field {np.round(full.theta, 3).tolist()} beyond " \
