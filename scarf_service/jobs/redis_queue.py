@@ -12,6 +12,11 @@ module keeps a little bookkeeping of its own in Redis (keys under ``{namespace}:
     seq:{…}, order:{…}    per-map sequence numbers of map jobs; the start/end log of applied map jobs
     stats, waits          fleet-wide job counters and recent enqueue->start waits (metrics, benchmark)
 
+A worker whose connection to Redis drops gives back, when it reconnects, the messages that Redis counts as
+delivered to it but that it does not hold (``_ReclaimingBroker``): the reply of a fetch that a server shut down
+before sending, the delayed messages Dramatiq forgets on a connection error. The worker heartbeats on, so Dramatiq
+would never redeliver them, and their jobs stay outstanding, so reconciliation would not enqueue them again.
+
 Map-level jobs are not Dramatiq messages themselves: they are pushed to their map's lane, and a
 ``drain`` message for that map makes one worker run the lane's jobs one after another, removing each
 only after it finished, so map jobs of one map never overlap and apply in order; a crashed drainer's
@@ -29,13 +34,14 @@ import socket
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 import dramatiq
 import redis
+from dramatiq.broker import Consumer, MessageProxy
 from dramatiq.brokers.redis import MAINTENANCE_SCALE, RedisBroker
-from dramatiq.errors import BrokerConnectionError
+from dramatiq.errors import BrokerConnectionError, ConnectionClosed
 from dramatiq.middleware import CurrentMessage, Retries, ShutdownNotifications, TimeLimit, TimeLimitExceeded
 
 from scarf_service.config import Settings
@@ -95,7 +101,7 @@ class RedisQueue(JobQueue):
         self.backoff_s = backoff_s
         self.client = redis.Redis.from_url(url, socket_connect_timeout=2, socket_timeout=30,
                                            health_check_interval=10)
-        self.broker = RedisBroker(
+        self.broker = _ReclaimingBroker(
             client=self.client, namespace=f"{namespace}:q",
             heartbeat_timeout=int(self.visibility_timeout_s * 1000),
             maintenance_chance=MAINTENANCE_SCALE,  # every fetch looks for dead workers: redelivery is prompt
@@ -396,8 +402,8 @@ class RedisQueue(JobQueue):
         worker.queue_prefetch = 1
         worker.start()
         self._worker = worker
-        log.info("worker consuming %s (pid %d, visibility timeout %.0fs)", ",".join(sorted(kinds)), os.getpid(),
-                 self.visibility_timeout_s)
+        log.info("worker consuming %s (pid %d, broker %s, visibility timeout %.0fs)", ",".join(sorted(kinds)),
+                 os.getpid(), self.broker.broker_id, self.visibility_timeout_s)
 
     def stop(self, timeout: float = 10.0) -> None:
         if self._worker is not None:
@@ -520,6 +526,90 @@ class RedisQueue(JobQueue):
         self._retrying(lambda: log_event("start"))
         self._executor.run_in_place(job)
         self._retrying(lambda: log_event("end"))
+
+
+class _ReclaimingBroker(RedisBroker):
+    """Dramatiq's Redis broker whose consumers, when a queue's consumer starts again (Dramatiq replaces one whose
+    connection dropped), give back to the queue the messages that Redis counts as delivered to this process (its
+    acknowledgement set of the queue) but that the process does not hold, so that they are not lost while it lives.
+
+    Held are the messages a consumer handed out and nobody acknowledged, rejected or requeued since (being run or
+    waiting in the worker's work queue); of a delay queue none (Dramatiq's consumer thread drops its in-memory delayed
+    messages on a connection error, and requeues them on any other restart). Not held, and given back, are the
+    messages of a fetch whose reply was lost (Redis shut down after running it) and those delayed messages.
+    The acknowledgement set is read before the held ones: a message acknowledged in between is not in it any more,
+    and Dramatiq's requeue leaves it alone."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(**kwargs)  # type: ignore[no-untyped-call]  # (untyped_calls_exclude misses super())
+        self._held: dict[str, set[str]] = {}  # queue -> Redis ids of the messages handed out and held
+        self._held_guard = threading.Lock()
+
+    def consume(self, queue_name: str, prefetch: int = 1, timeout: int = 5000) -> Consumer:
+        with self._held_guard:
+            again = queue_name in self._held
+            self._held.setdefault(queue_name, set())
+        if again:
+            self._reclaim(queue_name)
+        return _TrackingConsumer(super().consume(queue_name, prefetch, timeout), self, queue_name)
+
+    def _reclaim(self, queue_name: str) -> None:
+        """Requeue the messages of ``queue_name`` delivered to this process that it does not hold. A connection
+        error raises ``ConnectionClosed``: the consumer thread starts again, and this runs again."""
+        acks = f"{self.namespace}:__acks__.{self.broker_id}.{queue_name}"
+        try:
+            delivered: Any = self.client.smembers(acks)
+            with self._held_guard:
+                if queue_name.endswith(".DQ"):
+                    self._held[queue_name].clear()
+                lost = sorted(m.decode() for m in delivered if m.decode() not in self._held[queue_name])
+            if lost:
+                self.do_requeue(queue_name, *lost)
+        except redis.ConnectionError as e:
+            raise ConnectionClosed(e) from None  # type: ignore[no-untyped-call]
+        if lost:
+            log.warning("requeued %d message(s) of queue %s delivered to this worker but not held by it (lost "
+                        "with the connection to Redis)", len(lost), queue_name)
+
+    def hold(self, queue_name: str, message: MessageProxy) -> None:
+        with self._held_guard:
+            self._held.setdefault(queue_name, set()).add(message.options["redis_message_id"])
+
+    def release(self, queue_name: str, messages: list[MessageProxy]) -> None:
+        with self._held_guard:
+            self._held.get(queue_name, set()).difference_update(m.options["redis_message_id"] for m in messages)
+
+
+class _TrackingConsumer(Consumer):
+    """A consumer of ``_ReclaimingBroker``: Dramatiq's, telling the broker which messages it handed out, until they
+    are acknowledged, rejected or requeued in Redis (one that fails there stays held, and Dramatiq tries again)."""
+
+    def __init__(self, consumer: Consumer, broker: _ReclaimingBroker, queue_name: str) -> None:
+        self._consumer = consumer
+        self._broker = broker
+        self._queue_name = queue_name
+
+    def __next__(self) -> MessageProxy | None:
+        message = next(self._consumer)
+        if message is not None:
+            self._broker.hold(self._queue_name, message)
+        return message
+
+    def ack(self, message: MessageProxy) -> None:
+        self._consumer.ack(message)
+        self._broker.release(self._queue_name, [message])
+
+    def nack(self, message: MessageProxy) -> None:
+        self._consumer.nack(message)
+        self._broker.release(self._queue_name, [message])
+
+    def requeue(self, messages: Iterable[MessageProxy]) -> None:
+        held = list(messages)
+        self._consumer.requeue(held)
+        self._broker.release(self._queue_name, held)
+
+    def close(self) -> None:
+        self._consumer.close()
 
 
 class QueueUnavailableError(BackendUnavailableError, redis.ConnectionError):

@@ -4,6 +4,7 @@ persistence, real `scarf serve` and `scarf worker` processes on loopback, a shar
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -69,6 +70,7 @@ class Cluster:
     visibility_timeout_s: float = 4.0
     retries: int = 2
     redis_port: int = 0
+    extra_env: dict[str, str] = field(default_factory=dict)  # more settings of every process it starts
     procs: list[Proc] = field(default_factory=list)
     _redis_pid: int | None = None
 
@@ -128,6 +130,7 @@ class Cluster:
                     "SCARF_VISIBILITY_TIMEOUT_S": str(self.visibility_timeout_s),
                     "SCARF_JOB_RETRIES": str(self.retries), "SCARF_LOG_LEVEL": "INFO",
                     "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"})
+        env.update(self.extra_env)
         env.update(extra)
         return env
 
@@ -164,6 +167,12 @@ class Cluster:
             if not proc.alive() or time.monotonic() > t_end:
                 raise RuntimeError(f"{proc.name} did not log {text!r}:\n{proc.text()[-3000:]}")
             time.sleep(0.1)
+
+    def broker_id(self, worker: Proc) -> str:
+        """The Dramatiq broker id of a started worker (its heartbeat and acknowledgement sets are keyed by it)."""
+        m = re.search(r"worker consuming \S+ \(pid \d+, broker ([0-9a-f-]+)", worker.text())
+        assert m, f"no broker id in the worker's log:\n{worker.text()[-3000:]}"
+        return m.group(1)
 
     def kill(self, proc: Proc) -> None:
         """SIGKILL, then reap."""

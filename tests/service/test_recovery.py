@@ -4,6 +4,8 @@ Every time the map still completes and no accepted keyframe is lost."""
 
 from __future__ import annotations
 
+import os
+import signal
 import threading
 import time
 
@@ -11,10 +13,13 @@ import httpx
 import numpy as np
 import open3d as o3d
 import pytest
+from dramatiq.brokers.redis import RedisBroker
 
 from scarf_service.client import ApiError, ScarfClient
 from scarf_service.datasets.loader import load_dataset
-from scarf_service.jobs.kinds import JOB_KINDS
+from scarf_service.jobs.kinds import ASSEMBLE, DEPTH, JOB_KINDS
+from scarf_service.jobs.payloads import AssemblePayload, new_job
+from scarf_service.jobs.redis_queue import RedisQueue
 from tests.conftest import free_port
 from tests.service.test_distributed_support import SMALL, SOURCE, Cluster, assert_lane_order
 
@@ -33,8 +38,9 @@ def _upload_retrying(client: ScarfClient, map_id: str, frame: object, timeout: f
             time.sleep(0.2)
 
 
-def _assert_complete(client: ScarfClient, map_id: str, n_frames: int, tmp_path, source: str = SOURCE) -> dict:  # type: ignore[no-untyped-def]
-    st = client.wait_idle(map_id, timeout=240)
+def _assert_complete(client: ScarfClient, map_id: str, n_frames: int, tmp_path, source: str = SOURCE,  # type: ignore[no-untyped-def]
+                     timeout: float = 240) -> dict:
+    st = client.wait_idle(map_id, timeout=timeout)
     assert st["keyframes"] == {"received": n_frames, "selected": n_frames}
     assert st["submaps"]["done"] == st["submaps"]["total"] >= 3
     assert st["submaps"]["failed"] == 0 and st["last_error"] is None
@@ -179,6 +185,84 @@ def test_redis_restarted_mid_run(tmp_path) -> None:  # type: ignore[no-untyped-d
         _assert_complete(client, map_id, n, tmp_path)
         assert all(w.alive() for w in workers)
         assert_lane_order(c.order_log("default", map_id))
+        client.close()
+    finally:
+        c.close()
+
+
+def _fetch_as(c: Cluster, broker_id: str, queue_name: str) -> list[bytes]:
+    """Dramatiq's own fetch of one message of ``queue_name`` for the worker ``broker_id``, its reply thrown away:
+    what a fetch that Redis executed, persisted and never answered (it was shut down first) leaves behind."""
+    broker = RedisBroker(client=c.redis(), namespace="scarf:q")
+    broker.broker_id = broker_id
+    return list(broker.do_fetch(queue_name, 1))
+
+
+def test_redis_restart_loses_no_message_of_an_unanswered_fetch(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Redis shut down (SIGTERM) after running a worker's fetch but before sending its reply: the message is in
+    the worker's acknowledgement set, not in the worker. The worker heartbeats on, so Dramatiq never gives it back,
+    and the job stays outstanding, so reconciliation does not enqueue it again: the worker reclaims it when it
+    reconnects. (The long visibility timeout keeps Dramatiq's dead-worker recovery out of it.)"""
+    c = Cluster(tmp_path, visibility_timeout_s=60.0, extra_env={"SCARF_RECONCILE_INTERVAL_S": "2"})
+    try:
+        _, url = c.start_api()
+        worker = c.start_worker()
+        broker_id = c.broker_id(worker)
+        client = ScarfClient(url, timeout=90)
+        map_id = client.create_map("unanswered-fetch", SMALL)["map_id"]
+        ds = load_dataset(SOURCE)
+        n, n_sent = 12, 0
+        os.kill(worker.pid, signal.SIGSTOP)  # the worker fetches nothing meanwhile
+        try:
+            while not c.redis().llen(f"scarf:q:{DEPTH}"):  # uploads until a depth job is queued
+                assert n_sent < n, "no depth job queued"
+                client.upload(map_id, ds.frame(n_sent))
+                n_sent += 1
+            assert _fetch_as(c, broker_id, DEPTH)
+            c.stop_redis()
+        finally:
+            os.kill(worker.pid, signal.SIGCONT)
+        c.start_redis()
+        for i in range(n_sent, n):
+            _upload_retrying(client, map_id, ds.frame(i))
+        client.flush(map_id)
+        _assert_complete(client, map_id, n, tmp_path, timeout=90)
+        assert not c.redis().keys("scarf:q:__acks__.*")  # nothing left delivered but unacknowledged
+        client.close()
+    finally:
+        c.close()
+
+
+def test_redis_restart_loses_no_delayed_message(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """A worker holds a delayed message (a retry's back-off, a delayed job) in memory until it is due, and Dramatiq
+    forgets it when the consumer's connection drops: the worker gives it back to the queue when it reconnects."""
+    c = Cluster(tmp_path, visibility_timeout_s=60.0, extra_env={"SCARF_RECONCILE_INTERVAL_S": "2"})
+    try:
+        _, url = c.start_api()
+        worker = c.start_worker()
+        broker_id = c.broker_id(worker)
+        client = ScarfClient(url, timeout=90)
+        map_id = client.create_map("delayed-message", SMALL)["map_id"]
+        ds = load_dataset(SOURCE)
+        n = 6
+        for i in range(n):
+            client.upload(map_id, ds.frame(i))
+        client.flush(map_id)
+        client.wait_idle(map_id, timeout=90)
+        queue = RedisQueue(c.redis_url, visibility_timeout_s=60.0)
+        queue.enqueue(new_job(ASSEMBLE, "default", map_id, AssemblePayload()), delay=5.0)
+        held = f"scarf:q:__acks__.{broker_id}.{ASSEMBLE}.DQ"
+        t_end = time.monotonic() + 10
+        while not c.redis().scard(held):  # fetched: the worker holds it until it is due
+            assert time.monotonic() < t_end, "the worker did not fetch the delayed message"
+            time.sleep(0.01)
+        c.stop_redis()
+        time.sleep(0.5)
+        c.start_redis()
+        st = client.wait_idle(map_id, timeout=60)  # the job ran: the map is idle again
+        assert st["submaps"]["done"] == st["submaps"]["total"]
+        assert queue.join(timeout=1)
+        assert not c.redis().keys("scarf:q:__acks__.*")
         client.close()
     finally:
         c.close()
