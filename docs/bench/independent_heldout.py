@@ -660,7 +660,10 @@ def slim_diagnostics(diag: dict[str, Any] | None) -> dict[str, Any] | None:
                                    "common_reason": (dc.get("common") or {}).get("reason"),
                                    "common_theta": (dc.get("common") or {}).get("theta"),
                                    "common": {k: (dc.get("common") or {}).get(k)
-                                              for k in ("std", "jackknife_std", "z", "moved", "heldout_cost")}}
+                                              for k in ("std", "jackknife_std", "z", "moved", "heldout_cost",
+                                                        "model", "shift_reason", "shift_theta", "shift_std",
+                                                        "d_ref")},
+                                   "inv_shift": (dc.get("inv_shift") or [None])[0]}
     return out
 
 

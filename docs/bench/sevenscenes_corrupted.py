@@ -26,6 +26,15 @@ from scarf_service.bench.quality import (
 )
 
 
+def _common_record(s: dict) -> dict:
+    """The common stage's decision in one submap's record: model, reason, C (and the shift), applied shift."""
+    dc = (s.get("diagnostics") or {}).get("depth_correction") or {}
+    c = dc.get("common") or {}
+    return {"reason": c.get("reason"), "model": c.get("model"), "theta": c.get("theta"),
+            "shift_theta": c.get("shift_theta"), "shift_std": c.get("shift_std"), "shift_reason": c.get("shift_reason"),
+            "heldout_cost": c.get("heldout_cost"), "inv_shift": (dc.get("inv_shift") or [None])[0]}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("out", type=Path)
@@ -53,6 +62,7 @@ def main() -> None:
                                      name=f"7scenes B{B} {row}")
                     m = evaluate_run(run, scene, chunks=(row == "full" and B == 6))
                     m["common_held"] = [(s.get("diagnostics") or {}).get("common_pinned") for s in run.submaps]
+                    m["common"] = [_common_record(s) for s in run.submaps]
                     m["frame_resolve"] = [((s.get("diagnostics") or {}).get("frame_resolve") or {}).get("applied")
                                           for s in run.submaps]
                     res["rows"][f"B{B} {row}" + (f" #{rep}" if rep else "")] = m

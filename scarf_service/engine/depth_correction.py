@@ -55,7 +55,11 @@ the mean log-scale frame opt gave, ``moved``) must be ``COMMON_SCALE_MIN_Z`` unc
 being the larger of the posterior std and a leave-one-frame-out jackknife, with the ``COMMON_SCALE_SYSTEMATIC``
 floor in quadrature (the focal length's calibration); neither a common tilt nor one scale per frame may
 explain held-out match pairs clearly better; a posterior std up to ``COMMON_SCALE_MAX_STD`` only where frame opt
-did not pin the submap's common scale for too little parallax.
+did not pin the submap's common scale for too little parallax. With C, a common inverse-depth shift b is fitted
+(``1 / d' = e^-C (1 / d + b)``, ``DepthCorrection.inv_shift``: a source's affine error in disparity, a bias growing
+with range that one scale leaves at every depth but one) and kept where it lowers the held-out pairs' cost by
+``COMMON_SHIFT_MARGIN`` against C alone, is ``COMMON_SHIFT_MIN_Z`` uncertainties (posterior std, jackknife) off 0
+and stretches no matched depth by more than ``1 / COMMON_SHIFT_MIN_DENOM``; the other gates then judge (C, b).
 
 Cost (6 frames, ~3000 samples per transfer; the transfers of a pair list in one batch, the correction evaluated
 only at the samples and their landing pixels, samples that cannot land left out, every fit's first iteration
@@ -214,7 +218,9 @@ class DepthCorrection:
     median_depth ``(N,)`` metres; accepted ``(N,)`` bool (a rejected frame has all of its parameters 0).
     residual_before / residual_after: held-out median |r| of all pairs without / with the correction;
     per_frame_gain ``(N,)``: relative rise of the held-out median |r| of a frame's pairs when its correction is
-    removed; reason: "ok", or why nothing was corrected; seconds: wall time of the stage.
+    removed; reason: "ok", or why nothing was corrected; seconds: wall time of the stage; inv_shift ``(N,)`` b_i, a
+    shift of the inverse depth (1/m) applied last, to the scaled depth: ``1 / d' = 1 / d + b_i`` (the common stage's
+    range term).
     """
 
     mode: str
@@ -229,6 +235,11 @@ class DepthCorrection:
     per_frame_gain: np.ndarray | None = None
     seconds: float = 0.0
     diagnostics: dict = field(default_factory=dict)
+    inv_shift: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    def __post_init__(self) -> None:
+        if len(self.inv_shift) != len(self.log_scale):  # none given: no shift
+            self.inv_shift = np.zeros(len(self.log_scale))
 
     @property
     def applied(self) -> bool:
@@ -252,21 +263,30 @@ class DepthCorrection:
         if with_scale:
             mult = mult * np.exp(self.log_scale)[:, None, None]
         out = depth * mult + (self.shift * self.median_depth)[:, None, None]
+        b = self.inv_shift
+        if np.any(b != 0):  # 1 / d' = 1 / d + b: where 1 + b d falls to INV_SHIFT_MIN_DENOM the depth is dropped
+            den = 1.0 + b[:, None, None] * out
+            out = np.where(den > INV_SHIFT_MIN_DENOM, out / np.maximum(den, INV_SHIFT_MIN_DENOM), 0.0)
         return np.where((depth > 0) & (out > 0), out, 0.0).astype(np.float32)
 
     def undo(self, depth: np.ndarray) -> np.ndarray:
         """The inverse of ``apply(..., with_scale=False)``: depth ``(N, h, w)`` metres as it was before the field
         (the caller divides by the frame scales after)."""
         _, h, w = depth.shape
-        out = (depth - (self.shift * self.median_depth)[:, None, None]) / self.field(h, w)
+        d = np.asarray(depth, np.float64)
+        b = self.inv_shift
+        if np.any(b != 0):
+            den = 1.0 - b[:, None, None] * d
+            d = np.where(den > 0, d / np.maximum(den, 1e-12), 0.0)
+        out = (d - (self.shift * self.median_depth)[:, None, None]) / self.field(h, w)
         return np.where((depth > 0) & (out > 0), out, 0.0).astype(np.float32)
 
     def summary(self) -> dict:
         """JSON-able record: mode, per frame the coefficients, shift, log-scale refinement, accepted, gain."""
         return {"mode": self.mode, "reason": self.reason, "applied": self.applied,
                 "basis": basis_names(self.mode), "coeffs": self.coeffs.tolist(), "log_scale": self.log_scale.tolist(),
-                "shift": self.shift.tolist(), "median_depth": self.median_depth.tolist(),
-                "accepted": self.accepted.tolist(),
+                "shift": self.shift.tolist(), "inv_shift": self.inv_shift.tolist(),
+                "median_depth": self.median_depth.tolist(), "accepted": self.accepted.tolist(),
                 "per_frame_gain": None if self.per_frame_gain is None else self.per_frame_gain.tolist(),
                 "residual_before": self.residual_before, "residual_after": self.residual_after,
                 "seconds": self.seconds, **self.diagnostics}
@@ -278,7 +298,9 @@ class DepthCorrection:
                                coeffs=np.asarray(d["coeffs"], np.float64).reshape(len(d["log_scale"]), -1),
                                shift=np.asarray(d["shift"], np.float64),
                                median_depth=np.asarray(d["median_depth"], np.float64),
-                               accepted=np.asarray(d["accepted"], bool), reason=d.get("reason", "ok"))
+                               accepted=np.asarray(d["accepted"], bool), reason=d.get("reason", "ok"),
+                               inv_shift=np.asarray(d.get("inv_shift") or np.zeros(len(d["log_scale"])),
+                                                    np.float64))
 
 
 def none_correction(n: int, mode: str, median_depth: np.ndarray | None = None, reason: str = "off") -> DepthCorrection:
@@ -919,7 +941,7 @@ and its triangulation is biased."""
 COMMON_EFFECTIVE = 300.0
 """The match ends of a submap count as at most this many independent samples (their depth errors are spatially
 correlated), for the posterior uncertainty of the common field."""
-COMMON_PRIOR_SIGMA = {"c": 0.05, "lin": 0.03, "quad": 0.02}
+COMMON_PRIOR_SIGMA = {"c": 0.05, "lin": 0.03, "quad": 0.02, "shift": 0.1}
 """Priors of the common field toward no correction (log units at the image border)."""
 COMMON_MAX_STD = 0.004
 """The common field is corrected only where the matches fix each of its coefficients to within this posterior
@@ -952,7 +974,8 @@ class SparseEnds:
     depth of the point triangulated from (u_i, u_j) with the poses): frame ``(E,)``, basis ``(E, 5)`` (quadratic
     basis at the pixel, ``basis``), r ``(E,)`` log(d(u) / z_triangulated) at the current depth, sigma ``(E,)`` its
     uncertainty (triangulation geometry and ``COMMON_DEPTH_SIGMA``, log units), pair ``(E,)`` index into
-    ``pairs``, the unordered frame pairs (for the folds); pixel_sigma: the matches' localization noise (px)."""
+    ``pairs``, the unordered frame pairs (for the folds); pixel_sigma: the matches' localization noise (px); depth
+    ``(E,)`` the frame's depth d(u) at the end, metres (the inverse-depth shift's Jacobian)."""
 
     frame: np.ndarray
     basis: np.ndarray
@@ -961,11 +984,12 @@ class SparseEnds:
     pair: np.ndarray
     pairs: list[tuple[int, int]]
     pixel_sigma: float
+    depth: np.ndarray
 
     def take(self, m: np.ndarray) -> SparseEnds:
         """The ends selected by ``m`` (bool or index array)."""
         return SparseEnds(self.frame[m], self.basis[m], self.r[m], self.sigma[m], self.pair[m], self.pairs,
-                          self.pixel_sigma)
+                          self.pixel_sigma, self.depth[m])
 
     def __len__(self) -> int:
         return len(self.r)
@@ -1019,7 +1043,7 @@ def sparse_ends(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_cam
     sp = [p for p in matches if p.kind == "sparse" and len(p.uv_i)]
     _, h, w = depth.shape
     empty = SparseEnds(np.zeros(0, np.int64), np.zeros((0, 5)), np.zeros(0), np.zeros(0), np.zeros(0, np.int64),
-                       [], COMMON_PIXEL_SIGMA_MIN)
+                       [], COMMON_PIXEL_SIGMA_MIN, np.zeros(0))
     if not sp:
         return empty
     und = sorted({(min(p.i, p.j), max(p.i, p.j)) for p in sp})
@@ -1078,19 +1102,21 @@ def sparse_ends(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_world_cam
     if not ok.any():
         return empty
     return SparseEnds(frames[ok], basis(uv[ok], h, w, "quadratic"), r[ok], sig[ok],
-                      np.concatenate([pair, pair])[ok], und, sig_px)
+                      np.concatenate([pair, pair])[ok], und, sig_px, np.concatenate([di, dj])[ok])
 
 
 @dataclass
 class CommonFit:
     """A field common to all frames fitted to sparse ends: theta ``(1 + K,)`` (log-scale, then the basis
     coefficients), std ``(1 + K,)`` posterior standard deviations (the effective count capped), scale the robust
-    rescaling of the ends' sigmas, used ``(E,)`` bool the inliers."""
+    rescaling of the ends' sigmas, used ``(E,)`` bool the inliers; d_ref (metres) where the last parameter is an
+    inverse-depth shift in units of 1 / d_ref (``_common_model``), else None."""
 
     theta: np.ndarray
     std: np.ndarray
     scale: float
     used: np.ndarray
+    d_ref: float | None = None
 
 
 def _common_design(ends: SparseEnds, k: int) -> np.ndarray:
@@ -1102,10 +1128,24 @@ def _frame_design(ends: SparseEnds, n: int) -> np.ndarray:
     return (ends.frame[:, None] == np.arange(n)[None, :]).astype(np.float64)
 
 
-def _fit_common(ends: SparseEnds, k: int, X: np.ndarray | None = None) -> CommonFit:
-    """IRLS of ``r + theta . (1, B_1..B_k) ~ 0`` over the ends (Huber ``COMMON_HUBER_K`` in units of each end's
-    sigma times a robust rescaling of all of them, rejection beyond ``COMMON_REJECT``), priors
-    ``COMMON_PRIOR_SIGMA``; ``X`` ``(E, P)`` another design (each column a log-scale, prior ``c``)."""
+def _common_model(ends: SparseEnds, theta: np.ndarray, X: np.ndarray, d_ref: float | None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Residual ``(E,)`` log(d'(u) / z) of the ends under the common correction ``theta`` and its Jacobian ``(E, P)``:
+    linear in the columns of ``X``; with ``d_ref`` (metres) the last parameter is an inverse-depth shift in units of
+    1 / d_ref, ``d' = d exp(X theta) / (1 + theta[-1] d / d_ref)`` (``DepthCorrection.inv_shift``)."""
+    if d_ref is None:
+        return ends.r + X @ theta, X
+    q = ends.depth / d_ref
+    den = np.maximum(1.0 + theta[-1] * q, INV_SHIFT_MIN_DENOM)
+    return ends.r + X @ theta[:-1] - np.log(den), np.concatenate([X, (-q / den)[:, None]], axis=1)
+
+
+def _fit_common(ends: SparseEnds, k: int, X: np.ndarray | None = None, *, shift: bool = False) -> CommonFit:
+    """Robust Gauss-Newton of ``r + theta . (1, B_1..B_k) ~ 0`` over the ends (Huber ``COMMON_HUBER_K`` in units of
+    each end's sigma times a robust rescaling of all of them, rejection beyond ``COMMON_REJECT``), priors
+    ``COMMON_PRIOR_SIGMA``; ``X`` ``(E, P)`` another design (each column a log-scale, prior ``c``); ``shift``: one more
+    parameter, last, an inverse-depth shift in units of 1 / ``d_ref`` (the ends' median depth, ``CommonFit.d_ref``;
+    ``_common_model``), prior ``shift``."""
     start = -float(np.median(ends.r))
     if X is None:
         X = _common_design(ends, k)
@@ -1116,38 +1156,56 @@ def _fit_common(ends: SparseEnds, k: int, X: np.ndarray | None = None) -> Common
     else:
         prior = np.full(X.shape[1], COMMON_PRIOR_SIGMA["c"] ** -2.0)
         theta = np.full(X.shape[1], start)
+    d_ref = float(np.median(ends.depth)) if shift and len(ends) else None
+    if d_ref is not None:
+        prior = np.append(prior, COMMON_PRIOR_SIGMA["shift"] ** -2.0)
+        theta = np.append(theta, 0.0)
+    P = np.diag(prior)
     scale = 1.0
     used = np.ones(len(ends), bool)
     cap = min(1.0, COMMON_EFFECTIVE / max(len(ends), 1))
-    H = np.diag(prior)
-    for _ in range(COMMON_ITERATIONS):
-        z = (ends.r + X @ theta) / ends.sigma
+    J = X
+    for _ in range(COMMON_ITERATIONS + (COMMON_SHIFT_EXTRA_ITERATIONS if d_ref is not None else 0)):
+        f, J = _common_model(ends, theta, X, d_ref)
+        z = f / ends.sigma
         scale = max(1.0, 1.4826 * float(np.median(np.abs(z))))
         a = np.abs(z) / scale
         used = a < COMMON_REJECT
         wgt = np.where(a <= COMMON_HUBER_K, 1.0, COMMON_HUBER_K / np.maximum(a, 1e-12))
         wgt = np.where(used, wgt, 0.0) / (ends.sigma * scale) ** 2
-        H = (X * wgt[:, None]).T @ X + np.diag(prior)
-        new = np.linalg.solve(H, -(X * wgt[:, None]).T @ ends.r)
-        done_ = np.max(np.abs(new - theta)) < 1e-5
-        theta = new
-        if done_:
+        step = np.linalg.solve((J * wgt[:, None]).T @ J + P, -((J * wgt[:, None]).T @ f + P @ theta))
+        theta = theta + step
+        if np.max(np.abs(step)) < 1e-5:
             break
-    Hc = (X * (np.where(used, 1.0, 0.0) / (ends.sigma * scale) ** 2 * cap)[:, None]).T @ X + np.diag(prior)
+    if d_ref is not None:
+        J = _common_model(ends, theta, X, d_ref)[1]
+    Hc = (J * (np.where(used, 1.0, 0.0) / (ends.sigma * scale) ** 2 * cap)[:, None]).T @ J + P
     std = np.sqrt(np.diag(np.linalg.inv(Hc)))
-    return CommonFit(theta, std, scale, used)
+    return CommonFit(theta, std, scale, used, d_ref)
 
 
-def _jackknife_std(ends: SparseEnds) -> float:
-    """Leave-one-frame-out jackknife standard deviation of the scale-only common log-scale C: what the data say
-    about C's uncertainty where the ends' errors are correlated within a frame (a smooth depth distortion, a
+def _jackknife_std(ends: SparseEnds, *, shift: bool = False) -> np.ndarray:
+    """Leave-one-frame-out jackknife standard deviations of the scale-only common fit's parameters ``(1,)`` (C), or
+    with ``shift`` ``(2,)`` (C, the inverse-depth shift in units of the full fit's 1 / d_ref): what the data say about
+    their uncertainty where the ends' errors are correlated within a frame (a smooth depth distortion, a
     misregistered frame), which the posterior std, counting ends as independent, does not see. 0 with < 3 frames."""
     frames = np.unique(ends.frame)
     if len(frames) < 3:
-        return 0.0
-    est = np.array([_fit_common(ends.take(ends.frame != f), 0).theta[0] for f in frames])
+        return np.zeros(1 + int(shift))
+    if shift:
+        d_ref = float(np.median(ends.depth))
+        est = np.array([_fit_shift_at(ends.take(ends.frame != f), d_ref) for f in frames])
+    else:
+        est = np.array([_fit_common(ends.take(ends.frame != f), 0).theta for f in frames])
     n = len(est)
-    return float(np.sqrt((n - 1) / n * np.sum((est - est.mean()) ** 2)))
+    return np.sqrt((n - 1) / n * np.sum((est - est.mean(axis=0)) ** 2, axis=0))
+
+
+def _fit_shift_at(ends: SparseEnds, d_ref: float) -> np.ndarray:
+    """(C, shift) of ``_fit_common(ends, 0, shift=True)`` with the shift expressed in units of 1 / ``d_ref``."""
+    fit = _fit_common(ends, 0, shift=True)
+    assert fit.d_ref is not None
+    return np.array([fit.theta[0], fit.theta[1] * d_ref / fit.d_ref])
 
 
 def _scale_z(full: CommonFit, moved: float, jack: float | None) -> float:
@@ -1170,11 +1228,33 @@ def _scale_verdict(full: CommonFit, max_std: float, moved: float, jack: float | 
             f"(std {float(full.std[0]):.4f}{jk}, with the {COMMON_SCALE_SYSTEMATIC} systematic floor) of 0")
 
 
-def _common_cost(ends: SparseEnds, theta: np.ndarray, scale: float, X: np.ndarray | None = None) -> float:
+def _shift_verdict(fit: CommonFit, jack: np.ndarray | None, depth_max: float) -> str | None:
+    """Why the inverse-depth shift of a scale-and-shift common fit is refused by its uncertainty and range gates
+    (posterior std beyond ``COMMON_SHIFT_MAX_STD``; below ``COMMON_SHIFT_MIN_Z`` uncertainties off 0, the larger of
+    the posterior std and the jackknife ``jack`` (None: not computed) with ``COMMON_SHIFT_SYSTEMATIC`` in
+    quadrature; a correction at the deepest end, ``depth_max`` metres, beyond ``1 / COMMON_SHIFT_MIN_DENOM``), or None
+    where it passes."""
+    assert fit.d_ref is not None
+    beta, std = float(fit.theta[-1]), float(fit.std[-1])
+    if 1.0 + beta * depth_max / fit.d_ref < COMMON_SHIFT_MIN_DENOM:
+        return f"shift {beta:+.4f} (at {fit.d_ref:.2f} m) would more than stretch the depth at {depth_max:.2f} m by " \
+               f"1 / {COMMON_SHIFT_MIN_DENOM}"
+    if std > COMMON_SHIFT_MAX_STD:
+        return f"shift std {std:.4f} > {COMMON_SHIFT_MAX_STD}: the depths seen say too little"
+    spread = std if jack is None else max(std, float(jack[-1]))
+    z = abs(beta) / float(np.hypot(spread, COMMON_SHIFT_SYSTEMATIC))
+    if z < COMMON_SHIFT_MIN_Z:
+        jk = "" if jack is None else f", jackknife {float(jack[-1]):.4f}"
+        return f"shift {beta:+.4f} (at {fit.d_ref:.2f} m) within {COMMON_SHIFT_MIN_Z} x (std {std:.4f}{jk}) of 0"
+    return None
+
+
+def _common_cost(ends: SparseEnds, theta: np.ndarray, scale: float, X: np.ndarray | None = None,
+                 d_ref: float | None = None) -> float:
     """Mean Huber cost of the ends at the common field ``theta`` (sigmas rescaled by ``scale``; rejected ends
-    count as the rejection bound); ``X`` another design (as ``_fit_common``)."""
-    X = _common_design(ends, len(theta) - 1) if X is None else X
-    a = np.abs(ends.r + X @ theta) / (ends.sigma * scale)
+    count as the rejection bound); ``X`` another design, ``d_ref`` an inverse-depth shift last (as ``_fit_common``)."""
+    X = _common_design(ends, len(theta) - 1 - int(d_ref is not None)) if X is None else X
+    a = np.abs(_common_model(ends, theta, X, d_ref)[0]) / (ends.sigma * scale)
     a = np.minimum(a, COMMON_REJECT)
     rho = np.where(a <= COMMON_HUBER_K, 0.5 * a * a, COMMON_HUBER_K * (a - 0.5 * COMMON_HUBER_K))
     return float(np.mean(rho))
@@ -1196,7 +1276,9 @@ def fit_common_mode(ends: SparseEnds, mode: str = "tilt", *, scale_only: bool = 
     ``COMMON_MAX_STD`` is still applied where it is significant (``COMMON_SCALE_MAX_STD``, ``COMMON_SCALE_MIN_Z``).
     ``moved``: the mean log-scale frame opt already gave the frames (the depth's common scale, before C, is the depth
     source's times ``exp(moved)``): a scale-only C is applied where ``C + moved``, the baselines' verdict on the
-    source's own scale, is significant."""
+    source's own scale, is significant. With ``COMMON_SHIFT``, a scale-only fit may come back as (C, beta), an
+    inverse-depth shift ``b = beta / d_ref`` with it (``info["model"] == "scale_shift"``, ``info["d_ref"]`` metres;
+    ``_common_model``), where the shift passes its gates (``_shift_verdict``, ``COMMON_SHIFT_MARGIN``)."""
     k = 0 if scale_only else len(basis_names(mode))
     info: dict = {"ends": len(ends), "pixel_sigma": ends.pixel_sigma, "scale_only": scale_only}
     if len(ends) < COMMON_MIN_ENDS:
@@ -1206,9 +1288,18 @@ def fit_common_mode(ends: SparseEnds, mode: str = "tilt", *, scale_only: bool = 
     info.update(theta=full.theta.tolist(), std=full.std.tolist(), scale=full.scale,
                 inliers=int(full.used.sum()), median_sigma=float(np.median(ends.sigma)))
     max_std = COMMON_SCALE_MAX_STD if scale_only and relaxed else COMMON_MAX_STD
+    # a scale-only C less certain than max_std is applied shrunk by its uncertainty (``COMMON_SCALE_SHRINK``)
+    std_cap = max(max_std, COMMON_SCALE_SHRINK_MAX_STD) if scale_only and COMMON_SCALE_SHRINK else max_std
     # scale only, the cheap gates first (every gate must pass, and the jackknife can only raise the uncertainty):
     # most submaps' C is small, and the folds and the jackknife cost most of the fit
-    if scale_only and (why := _scale_verdict(full, max_std, moved, None)):
+    shifted = _fit_common(ends, 0, shift=True) if scale_only and COMMON_SHIFT else None
+    if shifted is not None:
+        info.update(shift_theta=shifted.theta.tolist(), shift_std=shifted.std.tolist(), d_ref=shifted.d_ref)
+        shift_why = _shift_verdict(shifted, None, float(np.max(ends.depth)))
+        if shift_why:
+            shifted = None
+            info["shift_reason"] = shift_why
+    if scale_only and shifted is None and (why := _scale_verdict(full, std_cap, moved, None)):
         info.update(moved=moved, reason=why)
         return None, info
     n = 1 + max(max(p) for p in ends.pairs)
@@ -1216,7 +1307,7 @@ def fit_common_mode(ends: SparseEnds, mode: str = "tilt", *, scale_only: bool = 
     fold = np.array([int(p in set(second)) for p in ends.pairs], np.int64)
     costs = {"none": 0.0, "tilt": 0.0, "quadratic": 0.0}
     if scale_only:
-        costs.update(plane=0.0, frames=0.0)
+        costs.update(plane=0.0, frames=0.0, shift=0.0)
     folds_used = 0
     for f in (0, 1):
         tr, te = ends.take(fold[ends.pair] != f), ends.take(fold[ends.pair] == f)
@@ -1231,24 +1322,49 @@ def fit_common_mode(ends: SparseEnds, mode: str = "tilt", *, scale_only: bool = 
             costs["plane"] += _common_cost(te, _fit_common(tr, 2).theta, full.scale)
             fr = _fit_common(tr, 0, _frame_design(tr, n))
             costs["frames"] += _common_cost(te, fr.theta, full.scale, _frame_design(te, n))
+            if shifted is not None:
+                fs = _fit_common(tr, 0, shift=True)
+                costs["shift"] += _common_cost(te, fs.theta, full.scale, d_ref=fs.d_ref)
     info["heldout_cost"] = costs
     if folds_used == 0:
         info["reason"] = "too few match pairs for held-out folds"
         return None, info
+    if shifted is not None:  # the range term must predict held-out pairs clearly better than a scale alone
+        if costs["shift"] >= (1.0 - COMMON_SHIFT_MARGIN) * costs["tilt"]:
+            info["shift_reason"] = (f"held-out cost with the shift {costs['shift']:.3f} not below "
+                                    f"{1.0 - COMMON_SHIFT_MARGIN} x the scale's {costs['tilt']:.3f}")
+            shifted = None
+        elif why := _shift_verdict(shifted, _jackknife_std(ends, shift=True), float(np.max(ends.depth))):
+            info["shift_reason"] = why
+            shifted = None
+        else:  # from here on the gates judge the scale-and-shift model
+            costs["scale"] = costs["tilt"]
+            full, costs["tilt"] = shifted, costs["shift"]
+            info.update(model="scale_shift", shift_reason="ok")
     gain = 1.0 - costs["tilt"] / costs["none"] if costs["none"] > 0 else 0.0
     info["gain"] = gain
     if gain < COMMON_MIN_GAIN:
         info["reason"] = f"held-out gain {gain:.3f} < {COMMON_MIN_GAIN}"
         return None, info
-    if np.max(full.std) > max_std:
-        info["reason"] = f"posterior std {np.max(full.std):.4f} > {max_std}: the baselines say too little"
+    if shifted is None and np.max(full.std) > std_cap:
+        info["reason"] = f"posterior std {np.max(full.std):.4f} > {std_cap}: the baselines say too little"
         return None, info
-    if scale_only:
-        jack = _jackknife_std(ends)
+    theta = full.theta.copy()
+    if scale_only and shifted is None:
+        jack = float(_jackknife_std(ends)[0])
         info.update(z=_scale_z(full, moved, jack), moved=moved, jackknife_std=jack)
-        if why := _scale_verdict(full, max_std, moved, jack):
+        if why := _scale_verdict(full, std_cap, moved, jack):
             info["reason"] = why
             return None, info
+        if float(full.std[0]) > max_std:  # less certain than trusted: C shrunk toward 0 by its uncertainty
+            spread = float(np.hypot(max(float(full.std[0]), jack), COMMON_SCALE_SYSTEMATIC))
+            c = float(full.theta[0])
+            theta[0] = np.sign(c) * max(0.0, abs(c) - COMMON_SCALE_MIN_Z * spread)
+            info["shrunk_from"] = c
+            if theta[0] == 0.0:
+                info["reason"] = (f"C {c:+.4f} at posterior std {float(full.std[0]):.4f} > {max_std}: within "
+                                  f"{COMMON_SCALE_MIN_Z} x {spread:.4f} of 0 once shrunk")
+                return None, info
     if np.max(np.abs(full.theta)) > (COMMON_MAX_SCALE if scale_only else MAX_COEFF):
         info["reason"] = f"common field {np.round(full.theta, 3).tolist()} beyond " \
                          f"{COMMON_MAX_SCALE if scale_only else MAX_COEFF}"
@@ -1267,9 +1383,29 @@ def fit_common_mode(ends: SparseEnds, mode: str = "tilt", *, scale_only: bool = 
                           f"{costs['quadratic']:.3f} vs {costs['tilt']:.3f}): not a common tilt")
         return None, info
     info["reason"] = "ok"
-    return full.theta, info
+    return theta, info
 
 
+COMMON_SHIFT = True
+"""Where a scale-only common correction is fitted, a common inverse-depth shift is fitted with it (``1 / d' = e^-C
+(1 / d + b)``: the affine error of a depth source in disparity, a depth-dependent bias the frames share) and kept
+where its held-out pairs, its significance and its range say so (``COMMON_SHIFT_*``); else the scale alone."""
+COMMON_SHIFT_MARGIN = 0.25
+"""The scale-and-shift model must lower the held-out folds' robust cost by this share against the scale alone."""
+COMMON_SHIFT_MIN_Z = 3.0
+"""... and its shift (in units of 1 / the ends' median depth: the correction's change from there to twice as deep) be
+at least this many uncertainties off 0 (the larger of posterior std and leave-one-frame-out jackknife)."""
+COMMON_SHIFT_SYSTEMATIC = 0.005
+"""Floor of that uncertainty (unitless, in quadrature), as ``COMMON_SCALE_SYSTEMATIC``."""
+COMMON_SHIFT_MAX_STD = 0.02
+"""A shift whose posterior std is beyond this (the ends span too narrow a range of depths) is not fitted."""
+COMMON_SHIFT_MIN_DENOM = 0.7
+"""At the deepest end ``1 + b d`` must stay above this (the correction there below 1 / 0.7)."""
+COMMON_SHIFT_EXTRA_ITERATIONS = 4
+"""Gauss-Newton iterations of a scale-and-shift fit beyond ``COMMON_ITERATIONS`` (the shift is not linear)."""
+INV_SHIFT_MIN_DENOM = 0.5
+"""``DepthCorrection.apply``: a pixel where ``1 + b d`` is not above this is dropped (an extrapolation of the fit
+far beyond the depths it saw)."""
 COMMON_MAX_SCALE = 0.3
 """Bound (log units) of a scale-only common correction (``fit_common_mode(scale_only=True)``): a depth source's
 scale may be off by tens of percent for a whole batch (a metric GFM's per-scene bias)."""
@@ -1284,6 +1420,14 @@ times its uncertainty away from 0: the larger of the posterior std and the leave
 (``_jackknife_std``), with ``COMMON_SCALE_SYSTEMATIC`` in quadrature (measured on 7-Scenes, colour registered at
 f ~ 525 by hand: corrections of 2.5-3.3 % at posterior std 0.36 % had jackknife stds of 1.4-2.0 % and were wrong
 by ~2 %; with the posterior std alone they cost 2.4 points at batch 6, 17.5 with a tight submap prior at batch 11)."""
+COMMON_SCALE_SHRINK = True
+"""A scale-only C whose posterior std is beyond the trusted bound (``COMMON_MAX_STD``, or ``COMMON_SCALE_MAX_STD``
+where relaxed) but at most ``COMMON_SCALE_SHRINK_MAX_STD``, and significant as every C must be, is applied shrunk
+toward 0 by ``COMMON_SCALE_MIN_Z`` uncertainties (the larger of posterior std and jackknife, with the floor): where
+the estimate is within that many uncertainties of the truth the shrunk correction never overshoots, so it can only
+lower the error, while a large shared error (tens of percent, seen with few-cm baselines) is mostly removed."""
+COMMON_SCALE_SHRINK_MAX_STD = 0.03
+"""Posterior std (log units) beyond which a scale-only C is not applied at all, shrunk or not."""
 COMMON_SCALE_MAX_STD = 0.01
 """A scale-only C may be less certain than ``COMMON_MAX_STD`` (up to this posterior std) where frame opt did not pin
 the submap's common scale for too little parallax (``fit_common_mode(relaxed=True)``; measured: on held-out
@@ -1345,6 +1489,10 @@ def fit_depth_correction(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_
     corr.diagnostics["common"] = info
     if theta is not None:
         on = valid.reshape(len(depth), -1).any(axis=1)
+        if info.get("model") == "scale_shift":  # (C, the inverse-depth shift in units of 1 / d_ref)
+            # fitted as d exp(C) / (1 + b d); applied after the scale: d1 / (1 + b exp(-C) d1) with d1 = d exp(C)
+            corr.inv_shift[on] += float(theta[-1]) / float(info["d_ref"]) * np.exp(-float(theta[0]))
+            theta = theta[:-1]
         corr.log_scale[on] += theta[0]
         if COMMON_APPLY_TILT and len(theta) > 1:
             corr.coeffs[on] += theta[1:]

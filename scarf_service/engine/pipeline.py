@@ -254,8 +254,8 @@ def _correction_summary(dc: dict | None) -> dict | None:
     """Per frame the fitted correction and whether it was accepted (``engine.depth_correction``), for the record."""
     if not dc:
         return None
-    keys = ("mode", "reason", "applied", "basis", "coeffs", "log_scale", "shift", "median_depth", "accepted",
-            "per_frame_gain", "residual_before", "residual_after", "seconds", "common")
+    keys = ("mode", "reason", "applied", "basis", "coeffs", "log_scale", "shift", "inv_shift", "median_depth",
+            "accepted", "per_frame_gain", "residual_before", "residual_after", "seconds", "common")
     return {k: dc.get(k) for k in keys}
 
 
@@ -414,7 +414,8 @@ def build_submap(submap_id: str, frames: Sequence[Frame], config: MapConfig, dep
             dc = diagnostics.get("depth_correction") or {}
             field_applied = bool(np.any(dc.get("coeffs") or [0.0]))  # not only a common scale (nothing to re-solve)
             if (config.frame_scale_resolve and dc.get("applied") and field_applied
-                    and not np.any(dc.get("shift") or [0.0]) and not gated):
+                    and not np.any(dc.get("shift") or [0.0]) and not np.any(dc.get("inv_shift") or [0.0])
+                    and not gated):
                 with timer.stage("frame_resolve"):
                     dense_pairs = [(p.i, p.j) for p in pair_matches if p.kind == "dense"]
                     depth, scales = resolve_frame_scales(batch, depth, valid_match & (depth > 0), K, sparse,

@@ -152,6 +152,20 @@ def test_apply_and_undo_are_inverse(views: tuple) -> None:
     np.testing.assert_allclose(c.undo(d.astype(np.float64)), np.where(D > 0, D, 0), rtol=1e-5, atol=1e-5)
     again = DepthCorrection.from_summary(c.summary())
     np.testing.assert_allclose(again.apply(D), c.apply(D))
+    # with an inverse-depth shift (the common stage's range term), applied last
+    c.inv_shift = np.full(6, -0.03)
+    d = c.apply(D, with_scale=False)
+    ok = D > 0
+    base = _no_shift(c).apply(D, with_scale=False)
+    np.testing.assert_allclose(1.0 / d[ok], 1.0 / base[ok] - 0.03, rtol=1e-5)
+    np.testing.assert_allclose(c.undo(d.astype(np.float64)), np.where(ok, D, 0), rtol=1e-5, atol=1e-5)
+    again = DepthCorrection.from_summary(c.summary())
+    np.testing.assert_allclose(again.apply(D), c.apply(D))
+
+
+def _no_shift(c: DepthCorrection) -> DepthCorrection:
+    return DepthCorrection(mode=c.mode, log_scale=c.log_scale, coeffs=c.coeffs, shift=c.shift,
+                           median_depth=c.median_depth, accepted=c.accepted, reason=c.reason)
 
 
 def test_the_pipeline_records_applies_and_undoes_it(views: tuple) -> None:
@@ -282,9 +296,32 @@ def test_a_scale_error_shared_by_every_frame_is_corrected_from_the_baselines(wid
     common = c.diagnostics["common"]
     assert c.applied and common["reason"] == "ok" and common["scale_only"], common
     assert abs(float(np.mean(c.log_scale)) + np.log(1.08)) < 0.004
-    assert not np.any(c.coeffs)  # a scale, no field
+    assert not np.any(c.coeffs) and not np.any(c.inv_shift)  # a scale, no field, no range term
     ok = (D > 0) & (d > 0)
     assert float(np.median(np.abs(np.log(c.apply(d)[ok] / D[ok])))) < 0.008
+
+
+def test_a_depth_dependent_bias_shared_by_every_frame_is_corrected_from_the_baselines(
+        wide_views: tuple, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every frame's depth off by an affine error of the inverse depth, 1 / d = 1 / (1.03 D) - 0.025 / m (3 % at
+    zero range, growing with it: a depth source's disparity offset; 8-12 % at this room's 2-3.5 m): one common scale
+    leaves a range-dependent error, the common stage's inverse-depth shift removes it, and the record says which
+    model was kept. The same error is worse corrected by the scale alone."""
+    _, D, K, T = wide_views
+    with np.errstate(divide="ignore"):
+        biased = np.where(D > 0, 1.0 / (1.0 / (1.03 * D) - 0.025), 0.0)
+    d = _noisy(biased, np.ones(D.shape), seed=11)
+    matches = _exact_matches(D, K, T)
+    c = fit_depth_correction(d, d > 0, K, T, "tilt_metric", matches=matches)
+    common = c.diagnostics["common"]
+    assert c.applied and common["reason"] == "ok" and common.get("model") == "scale_shift", common
+    ok = (D > 0) & (c.apply(d) > 0)
+    err = np.abs(np.log(c.apply(d)[ok] / D[ok]))
+    assert float(np.median(err)) < 0.006 and float(np.percentile(err, 95)) < 0.02
+    monkeypatch.setattr(dc, "COMMON_SHIFT", False)
+    s = fit_depth_correction(d, d > 0, K, T, "tilt_metric", matches=matches)
+    ok_s = (D > 0) & (s.apply(d) > 0)
+    assert float(np.median(np.abs(np.log(s.apply(d)[ok_s] / D[ok_s])))) > 2 * float(np.median(err))
 
 
 def test_a_shared_scale_is_not_corrected_where_the_baselines_are_short(wide_views: tuple) -> None:
@@ -296,6 +333,28 @@ def test_a_shared_scale_is_not_corrected_where_the_baselines_are_short(wide_view
     d = D * np.float32(1.08)
     theta, info = fit_common_mode(sparse_ends(d, d > 0, K, T_short, _exact_matches(D, K, T_short)), scale_only=True)
     assert theta is None, info
+
+
+def test_an_uncertain_shared_scale_is_applied_shrunk_by_its_uncertainty(
+        wide_views: tuple, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A 15 % shared bias seen over 0.3 m of baselines with 1 px match noise: C is significant but less certain than
+    trusted (posterior std above ``COMMON_MAX_STD``, the estimate itself two of its stds too large here). It is applied
+    shrunk toward 0 by 3 uncertainties: the same sign, smaller, and nearer the truth than no correction; without the
+    shrinkage such a C is refused."""
+    _, D, K, T = wide_views
+    T_short = T.copy()
+    T_short[:, :3, 3] = T[0, :3, 3] + 0.3 * (T[:, :3, 3] - T[0, :3, 3]) / max(
+        float(np.linalg.norm(T[-1, :3, 3] - T[0, :3, 3])), 1e-9)
+    d = _noisy(D, np.full(D.shape, 1.15), seed=5)
+    ends = sparse_ends(d, d > 0, K, T_short, _exact_matches(D, K, T_short, px=1.0))
+    theta, info = fit_common_mode(ends, scale_only=True)
+    assert theta is not None and info["std"][0] > dc.COMMON_MAX_STD, info
+    truth = -np.log(1.15)
+    assert info["shrunk_from"] < theta[0] < 0.0
+    assert abs(theta[0] - truth) < 0.5 * abs(truth)  # most of the bias removed, none overshot
+    monkeypatch.setattr(dc, "COMMON_SCALE_SHRINK", False)
+    theta, info = fit_common_mode(ends, scale_only=True)
+    assert theta is None and "posterior std" in info["reason"], info
 
 
 def test_a_common_scale_is_refused_where_it_is_small_or_not_common(wide_views: tuple) -> None:
@@ -505,6 +564,20 @@ def test_grid_apply_undo_and_summary_round_trip(views: tuple) -> None:
     np.testing.assert_allclose(c.undo(d.astype(np.float64)), np.where(D > 0, D, 0), rtol=1e-5, atol=1e-5)
     again = DepthCorrection.from_summary(c.summary())
     np.testing.assert_allclose(again.apply(D), c.apply(D))
+    # with an inverse-depth shift (the common stage's range term), applied last
+    c.inv_shift = np.full(6, -0.03)
+    d = c.apply(D, with_scale=False)
+    ok = D > 0
+    base = _no_shift(c).apply(D, with_scale=False)
+    np.testing.assert_allclose(1.0 / d[ok], 1.0 / base[ok] - 0.03, rtol=1e-5)
+    np.testing.assert_allclose(c.undo(d.astype(np.float64)), np.where(ok, D, 0), rtol=1e-5, atol=1e-5)
+    again = DepthCorrection.from_summary(c.summary())
+    np.testing.assert_allclose(again.apply(D), c.apply(D))
+
+
+def _no_shift(c: DepthCorrection) -> DepthCorrection:
+    return DepthCorrection(mode=c.mode, log_scale=c.log_scale, coeffs=c.coeffs, shift=c.shift,
+                           median_depth=c.median_depth, accepted=c.accepted, reason=c.reason)
     # the hats interpolate the nodes: at a corner pixel the field is the corner node's
     assert abs(np.log(c.field(H, W)[0, 0, 0]) - c.coeffs[0, 0]) < 1e-12
 
