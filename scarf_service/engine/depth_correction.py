@@ -60,6 +60,9 @@ did not pin the submap's common scale for too little parallax. With C, a common 
 with range that one scale leaves at every depth but one) and kept where it lowers the held-out pairs' cost by
 ``COMMON_SHIFT_MARGIN`` against C alone, is ``COMMON_SHIFT_MIN_Z`` uncertainties (posterior std, jackknife) off 0
 and stretches no matched depth by more than ``1 / COMMON_SHIFT_MIN_DENOM``; the other gates then judge (C, b).
+A significant C less certain than trusted is applied shrunk by its uncertainty (``COMMON_SCALE_SHRINK``); C undoing
+a common move of frame opt's counts as significant at a higher bar (``COMMON_SCALE_OWN_Z``); and where the relative
+part accepted tilts but the common tilt is refused, the scale alone is fitted (``COMMON_SCALE_WHERE_TILT_REFUSED``).
 
 Cost (6 frames, ~3000 samples per transfer; the transfers of a pair list in one batch, the correction evaluated
 only at the samples and their landing pixels, samples that cannot land left out, every fit's first iteration
@@ -1209,10 +1212,14 @@ def _fit_shift_at(ends: SparseEnds, d_ref: float) -> np.ndarray:
 
 
 def _scale_z(full: CommonFit, moved: float, jack: float | None) -> float:
-    """How many uncertainties the source's scale the baselines see (C + ``moved``) is off 0: the larger of C's
-    posterior std and the jackknife ``jack`` (None: not computed), ``COMMON_SCALE_SYSTEMATIC`` in quadrature."""
+    """How many uncertainties the source's scale the baselines see (C + ``moved``), or C itself where it is larger
+    (frame opt moved the frames' common scale the wrong way), is off 0: the larger of C's posterior std and the
+    jackknife ``jack`` (None: not computed), ``COMMON_SCALE_SYSTEMATIC`` in quadrature."""
     spread = float(full.std[0]) if jack is None else max(float(full.std[0]), jack)
-    return abs(float(full.theta[0]) + moved) / float(np.hypot(spread, COMMON_SCALE_SYSTEMATIC))
+    c = float(full.theta[0])
+    # C's own significance, held to a higher bar: the source's own scale, C + moved, already says "not significant"
+    own = abs(c) * COMMON_SCALE_MIN_Z / COMMON_SCALE_OWN_MIN_Z if COMMON_SCALE_OWN_Z else 0.0
+    return max(abs(c + moved), own) / float(np.hypot(spread, COMMON_SCALE_SYSTEMATIC))
 
 
 def _scale_verdict(full: CommonFit, max_std: float, moved: float, jack: float | None) -> str | None:
@@ -1439,6 +1446,18 @@ COMMON_AFTER_RELATIVE_ONLY = True
 """The common field is fitted only where the relative stage accepted a correction of the model's form in the
 submap: where it abstained the error is not a tilt (a warp, a shift, none at all), and a common tilt fitted to
 the matches would be the projection of another error onto the matched part of the image."""
+COMMON_SCALE_OWN_Z = True
+"""The significance of a scale-only C is the larger of the source's scale's (C + what frame opt moved) and C's own
+held to ``COMMON_SCALE_OWN_MIN_Z``: where frame opt moved the frames' common scale away from what the baselines say,
+C undoing it is significant even when the source's own scale was right."""
+COMMON_SCALE_OWN_MIN_Z = 6.0
+"""Uncertainties C itself must be off 0 where the source's scale C + moved is not significant (measured: at 3, a
+held-out flat scene took C = +2 % at z 3.6 against a true -0.8 %; a 6.3 % correction undoing frame opt's +5.2 % was
+at z 10)."""
+COMMON_SCALE_WHERE_TILT_REFUSED = True
+"""Where the relative stage accepted per-frame tilts but the common tilt (C, A, B) is refused by its gates, the
+common log-scale C alone (and its shift) is fitted as where nothing relative was accepted (``scale_only``, the same
+gates, shrinkage included); the record keeps the tilt's verdict (``diagnostics["common"]["tilt"]``)."""
 COMMON_SCALE_WHERE_NO_RELATIVE = True
 """Where the relative stage accepted nothing, the common log-scale C alone is fitted from the sparse ends (same
 gates, ``scale_only``): frame opt removes the scale differences between a batch's frames but holds their mean at
@@ -1485,6 +1504,10 @@ def fit_depth_correction(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T_
                            np.asarray(T_world_cam, np.float64), matches or [])
         theta, info = fit_common_mode(ends, mode, scale_only=scale_only, relaxed=scale_only and parallax_ok,
                                       moved=moved)
+        if theta is None and not scale_only and COMMON_SCALE_WHERE_TILT_REFUSED and len(ends) >= COMMON_MIN_ENDS:
+            # the common tilt is not fixed by the matches: its scale alone may be (same gates as scale_only)
+            theta, scale_info = fit_common_mode(ends, mode, scale_only=True, relaxed=parallax_ok, moved=moved)
+            info = {**scale_info, "tilt": {k: info.get(k) for k in ("reason", "theta", "std")}}
     info["relative_accepted"] = corr.accepted.tolist()
     corr.diagnostics["common"] = info
     if theta is not None:

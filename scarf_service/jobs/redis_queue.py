@@ -65,6 +65,7 @@ WAITS_MAX = 10_000  # enqueue->start samples kept
 #: Longest sleep (ms) of an idle consumer between polls of its queue: the Redis broker polls rather than blocks,
 #: so this bounds the enqueue->start latency of an idle worker (and costs a few Redis calls per second per queue).
 POLL_MS = 100
+RECLAIM_SWEEP_S = 5.0  # a worker's consumers look for delivered messages they never held this often (two strikes)
 UNSENT_GRACE_S = 1.0  # an out-entry not marked sent after this long is lost (a crash between two writes)
 #: A drain message runs a map's whole lane, one map job after another: its Dramatiq time limit is this many
 #: job time limits (the jobs themselves are not interrupted; a crashed drainer is found by its heartbeat).
@@ -543,6 +544,7 @@ class _ReclaimingBroker(RedisBroker):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)  # type: ignore[no-untyped-call]  # (untyped_calls_exclude misses super())
         self._held: dict[str, set[str]] = {}  # queue -> Redis ids of the messages handed out and held
+        self._unheld: dict[str, set[str]] = {}  # queue -> ids delivered but not held at the last sweep
         self._held_guard = threading.Lock()
 
     def consume(self, queue_name: str, prefetch: int = 1, timeout: int = 5000) -> Consumer:
@@ -571,6 +573,28 @@ class _ReclaimingBroker(RedisBroker):
             log.warning("requeued %d message(s) of queue %s delivered to this worker but not held by it (lost "
                         "with the connection to Redis)", len(lost), queue_name)
 
+    def sweep(self, queue_name: str) -> None:
+        """Requeue the messages of ``queue_name`` that Redis counts as delivered to this process and that it did
+        not hold at this sweep nor at the one before (``RECLAIM_SWEEP_S`` apart; a fetch's message is held as soon
+        as the consumer hands it out): what a fetch whose reply was lost leaves where the connection came back
+        without an error (the client's health check reconnects an idle connection silently, so the consumer is not
+        restarted and ``consume`` does not reclaim). Redis errors are left to the consumer's own calls."""
+        acks = f"{self.namespace}:__acks__.{self.broker_id}.{queue_name}"
+        try:
+            members: Any = self.client.smembers(acks)
+            delivered = {m.decode() for m in members}
+            with self._held_guard:
+                unheld = delivered - self._held.setdefault(queue_name, set())
+                lost = sorted(unheld & self._unheld.get(queue_name, set()))
+                self._unheld[queue_name] = unheld - set(lost)
+            if lost:
+                self.do_requeue(queue_name, *lost)
+        except redis.RedisError:
+            return
+        if lost:
+            log.warning("requeued %d message(s) of queue %s delivered to this worker but never held by it (a fetch "
+                        "whose reply was lost)", len(lost), queue_name)
+
     def hold(self, queue_name: str, message: MessageProxy) -> None:
         with self._held_guard:
             self._held.setdefault(queue_name, set()).add(message.options["redis_message_id"])
@@ -588,11 +612,15 @@ class _TrackingConsumer(Consumer):
         self._consumer = consumer
         self._broker = broker
         self._queue_name = queue_name
+        self._next_sweep = time.monotonic() + RECLAIM_SWEEP_S
 
     def __next__(self) -> MessageProxy | None:
         message = next(self._consumer)
         if message is not None:
             self._broker.hold(self._queue_name, message)
+        if time.monotonic() >= self._next_sweep:  # in the consumer's thread, between its fetches
+            self._next_sweep = time.monotonic() + RECLAIM_SWEEP_S
+            self._broker.sweep(self._queue_name)
         return message
 
     def ack(self, message: MessageProxy) -> None:

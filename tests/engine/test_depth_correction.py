@@ -357,6 +357,37 @@ def test_an_uncertain_shared_scale_is_applied_shrunk_by_its_uncertainty(
     assert theta is None and "posterior std" in info["reason"], info
 
 
+def test_a_common_scale_undoing_frame_opts_move_is_applied(wide_views: tuple, monkeypatch: pytest.MonkeyPatch
+                                                          ) -> None:
+    """Frame opt moved the frames' common scale by +5 % and the depth is now 6 % too deep: the source's own scale
+    (C + moved, about -1 %) is within its uncertainty of 0, but C itself (-6 %) is many times its own: it is applied
+    (``COMMON_SCALE_OWN_Z``, at the higher bar ``COMMON_SCALE_OWN_MIN_Z``); without that test it is refused."""
+    _, D, K, T = wide_views
+    d = _noisy(D, np.full(D.shape, 1.06), seed=5)
+    ends = sparse_ends(d, d > 0, K, T, _exact_matches(D, K, T))
+    theta, info = fit_common_mode(ends, scale_only=True, moved=0.05)
+    assert theta is not None and abs(theta[0] + np.log(1.06)) < 0.005, info
+    monkeypatch.setattr(dc, "COMMON_SCALE_OWN_Z", False)
+    theta, info = fit_common_mode(ends, scale_only=True, moved=0.05)
+    assert theta is None and "the source's scale" in info["reason"], info
+
+
+def test_a_shared_scale_is_corrected_where_the_common_tilt_is_refused(wide_views: tuple) -> None:
+    """Per-frame tilts (the relative stage corrects them) and a 12 % shared scale, seen over 0.5 m of baselines with
+    1 px match noise: the common tilt is too uncertain to apply, and the common scale alone is fitted instead
+    (``COMMON_SCALE_WHERE_TILT_REFUSED``); the record keeps the tilt's verdict."""
+    _, D, K, T = wide_views
+    T_short = T.copy()
+    T_short[:, :3, 3] = T[0, :3, 3] + 0.5 * (T[:, :3, 3] - T[0, :3, 3]) / max(
+        float(np.linalg.norm(T[-1, :3, 3] - T[0, :3, 3])), 1e-9)
+    d = _noisy(D, _tilted(D, TILT) * 1.12, seed=6)
+    c = fit_depth_correction(d, d > 0, K, T_short, "tilt_metric", matches=_exact_matches(D, K, T_short, px=1.0))
+    common = c.diagnostics["common"]
+    assert c.applied and common["reason"] == "ok" and common["scale_only"], common
+    assert "posterior std" in common["tilt"]["reason"], common["tilt"]
+    assert abs(float(np.mean(c.log_scale)) + np.log(1.12)) < 0.03  # most of the 11.3 % (log) removed
+
+
 def test_a_common_scale_is_refused_where_it_is_small_or_not_common(wide_views: tuple) -> None:
     """Scale-only gates: a shared 1 % bias is within 3 x the 0.5 % systematic floor of a baseline-derived scale
     (the focal length's calibration), so it is left alone; frames whose own scales disagree (what frame opt's

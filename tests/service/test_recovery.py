@@ -198,11 +198,14 @@ def _fetch_as(c: Cluster, broker_id: str, queue_name: str) -> list[bytes]:
     return list(broker.do_fetch(queue_name, 1))
 
 
-def test_redis_restart_loses_no_message_of_an_unanswered_fetch(tmp_path) -> None:  # type: ignore[no-untyped-def]
+@pytest.mark.parametrize("restart", [True, False], ids=["redis-restarted", "connection-kept"])
+def test_redis_restart_loses_no_message_of_an_unanswered_fetch(tmp_path, restart: bool) -> None:  # type: ignore[no-untyped-def]
     """Redis shut down (SIGTERM) after running a worker's fetch but before sending its reply: the message is in
     the worker's acknowledgement set, not in the worker. The worker heartbeats on, so Dramatiq never gives it back,
     and the job stays outstanding, so reconciliation does not enqueue it again: the worker reclaims it when it
-    reconnects. (The long visibility timeout keeps Dramatiq's dead-worker recovery out of it.)"""
+    reconnects. (The long visibility timeout keeps Dramatiq's dead-worker recovery out of it.) ``connection-kept``:
+    the same lost reply with no connection error for the worker to see (as where its client's health check
+    reconnects an idle connection silently): its consumers' periodic sweep gives the message back."""
     c = Cluster(tmp_path, visibility_timeout_s=60.0, extra_env={"SCARF_RECONCILE_INTERVAL_S": "2"})
     try:
         _, url = c.start_api()
@@ -219,10 +222,12 @@ def test_redis_restart_loses_no_message_of_an_unanswered_fetch(tmp_path) -> None
                 client.upload(map_id, ds.frame(n_sent))
                 n_sent += 1
             assert _fetch_as(c, broker_id, DEPTH)
-            c.stop_redis()
+            if restart:
+                c.stop_redis()
         finally:
             os.kill(worker.pid, signal.SIGCONT)
-        c.start_redis()
+        if restart:
+            c.start_redis()
         for i in range(n_sent, n):
             _upload_retrying(client, map_id, ds.frame(i))
         client.flush(map_id)
