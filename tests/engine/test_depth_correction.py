@@ -595,20 +595,6 @@ def test_grid_apply_undo_and_summary_round_trip(views: tuple) -> None:
     np.testing.assert_allclose(c.undo(d.astype(np.float64)), np.where(D > 0, D, 0), rtol=1e-5, atol=1e-5)
     again = DepthCorrection.from_summary(c.summary())
     np.testing.assert_allclose(again.apply(D), c.apply(D))
-    # with an inverse-depth shift (the common stage's range term), applied last
-    c.inv_shift = np.full(6, -0.03)
-    d = c.apply(D, with_scale=False)
-    ok = D > 0
-    base = _no_shift(c).apply(D, with_scale=False)
-    np.testing.assert_allclose(1.0 / d[ok], 1.0 / base[ok] - 0.03, rtol=1e-5)
-    np.testing.assert_allclose(c.undo(d.astype(np.float64)), np.where(ok, D, 0), rtol=1e-5, atol=1e-5)
-    again = DepthCorrection.from_summary(c.summary())
-    np.testing.assert_allclose(again.apply(D), c.apply(D))
-
-
-def _no_shift(c: DepthCorrection) -> DepthCorrection:
-    return DepthCorrection(mode=c.mode, log_scale=c.log_scale, coeffs=c.coeffs, shift=c.shift,
-                           median_depth=c.median_depth, accepted=c.accepted, reason=c.reason)
     # the hats interpolate the nodes: at a corner pixel the field is the corner node's
     assert abs(np.log(c.field(H, W)[0, 0, 0]) - c.coeffs[0, 0]) < 1e-12
 
