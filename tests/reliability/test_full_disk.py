@@ -99,6 +99,8 @@ def test_full_disk_507_nothing_half_stored_then_processing_recovers(tmpfs: Path,
         assert refused == 2, "the disk never filled up"
         fill(tmpfs, "filler-2", 0)  # to the last byte, while the queued submap jobs run and fail
         time.sleep(6)
+        # what the failing jobs freed meanwhile (their temp files) is filled again: readiness is judged on a full disk
+        fill(tmpfs, "filler-2", 0)
         assert client.http.get("/readyz").status_code == 503
         st = client.map_status(map_id)
         assert st["keyframes"]["received"] == len(acked)
