@@ -69,11 +69,24 @@ def assert_problem(r: httpx.Response, status: int, *needles: str) -> dict:
     return body
 
 
+class Probe(list[float]):
+    """The latencies (s) of a ``healthz_probe``, with the ``time.monotonic()`` at which each answer came."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.done_at: list[float] = []
+
+    def answered_within(self, t0: float, t1: float) -> int:
+        """How many probes were answered between ``t0`` and ``t1`` (monotonic s): a server whose event loop is
+        blocked for that span answers at most the one in flight."""
+        return sum(t0 <= t <= t1 for t in self.done_at)
+
+
 @contextmanager
-def healthz_probe(url: str, period_s: float = 0.02) -> Iterator[list[float]]:
+def healthz_probe(url: str, period_s: float = 0.02) -> Iterator[Probe]:
     """GET /healthz every ``period_s`` from a thread while the block runs; yields the list its latencies (s) go to
-    (each answer must be 200), filled until the block ends."""
-    latencies: list[float] = []
+    (each answer must be 200; ``Probe``), filled until the block ends."""
+    latencies = Probe()
     stop = threading.Event()
 
     def probe() -> None:
@@ -81,7 +94,8 @@ def healthz_probe(url: str, period_s: float = 0.02) -> Iterator[list[float]]:
             while not stop.is_set():
                 t0 = time.monotonic()
                 assert p.get("/healthz").status_code == 200
-                latencies.append(time.monotonic() - t0)
+                latencies.done_at.append(time.monotonic())
+                latencies.append(latencies.done_at[-1] - t0)
                 time.sleep(period_s)
 
     th = threading.Thread(target=probe)

@@ -110,7 +110,9 @@ def test_metrics_are_served_without_redis(live_server_factory) -> None:  # type:
         time.sleep(0.1)
     assert r.status_code == 200, r.text[:300]
     assert "scarf_submaps{" in r.text  # the rest of the metrics, from storage
-    assert max(latencies) < 0.5 * took, (max(latencies), took)
+    # the event loop answered other requests meanwhile (blocked, it answers at most the one in flight; a max
+    # latency against the call's duration flaked under CI load: one 0.73 s stall in a 1.45 s call)
+    assert latencies.answered_within(t0, t0 + took) >= 5, (sorted(latencies)[-3:], took)
 
 
 def test_a_correction_refused_for_a_full_disk_stores_nothing(live_server_factory, tmpfs) -> None:  # type: ignore[no-untyped-def]

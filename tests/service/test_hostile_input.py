@@ -142,7 +142,7 @@ def test_a_big_json_trajectory_does_not_stall_the_server(live_server) -> None:  
         r = c.put(f"/v1/maps/{m}/trajectory", content=body, headers={"content-type": "application/json"})
         took = time.monotonic() - t0
     assert_problem(r, 422, "kf-nope")
-    assert max(latencies) < 0.5 * took, (max(latencies), took)
+    assert latencies.answered_within(t0, t0 + took) >= 5, (sorted(latencies)[-3:], took)  # the loop answered
 
 
 def test_an_8_bit_depth_png_is_refused(live_server) -> None:  # type: ignore[no-untyped-def]
