@@ -8,6 +8,7 @@ import os
 import signal
 import threading
 import time
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -21,7 +22,7 @@ from scarf_service.jobs.kinds import ASSEMBLE, DEPTH, JOB_KINDS
 from scarf_service.jobs.payloads import AssemblePayload, new_job
 from scarf_service.jobs.redis_queue import RedisQueue
 from tests.conftest import free_port
-from tests.service.test_distributed_support import SMALL, SOURCE, Cluster, assert_lane_order
+from tests.service.test_distributed_support import SMALL, SOURCE, Cluster, Proc, assert_lane_order
 
 pytestmark = [pytest.mark.redis, pytest.mark.slow]
 
@@ -198,6 +199,21 @@ def _fetch_as(c: Cluster, broker_id: str, queue_name: str) -> list[bytes]:
     return list(broker.do_fetch(queue_name, 1))
 
 
+def _one_worker_cluster(tmp_path: Path) -> Cluster:
+    """A cluster whose worker Dramatiq never declares dead during a test (60 s visibility timeout), with
+    reconciliation every 2 s: only the worker's own reclaim can give its lost messages back."""
+    return Cluster(tmp_path, visibility_timeout_s=60.0, extra_env={"SCARF_RECONCILE_INTERVAL_S": "2"})
+
+
+def _one_worker_map(c: Cluster, name: str) -> tuple[Proc, str, ScarfClient, str]:
+    """Start the API and one worker of ``c``, create map ``name``: (worker, its broker id, client, map id)."""
+    _, url = c.start_api()
+    worker = c.start_worker()
+    broker_id = c.broker_id(worker)
+    client = ScarfClient(url, timeout=90)
+    return worker, broker_id, client, client.create_map(name, SMALL)["map_id"]
+
+
 @pytest.mark.parametrize("restart", [True, False], ids=["redis-restarted", "connection-kept"])
 def test_redis_restart_loses_no_message_of_an_unanswered_fetch(tmp_path, restart: bool) -> None:  # type: ignore[no-untyped-def]
     """Redis shut down (SIGTERM) after running a worker's fetch but before sending its reply: the message is in
@@ -206,13 +222,9 @@ def test_redis_restart_loses_no_message_of_an_unanswered_fetch(tmp_path, restart
     reconnects. (The long visibility timeout keeps Dramatiq's dead-worker recovery out of it.) ``connection-kept``:
     the same lost reply with no connection error for the worker to see (as where its client's health check
     reconnects an idle connection silently): its consumers' periodic sweep gives the message back."""
-    c = Cluster(tmp_path, visibility_timeout_s=60.0, extra_env={"SCARF_RECONCILE_INTERVAL_S": "2"})
+    c = _one_worker_cluster(tmp_path)
     try:
-        _, url = c.start_api()
-        worker = c.start_worker()
-        broker_id = c.broker_id(worker)
-        client = ScarfClient(url, timeout=90)
-        map_id = client.create_map("unanswered-fetch", SMALL)["map_id"]
+        worker, broker_id, client, map_id = _one_worker_map(c, "unanswered-fetch")
         ds = load_dataset(SOURCE)
         n, n_sent = 12, 0
         os.kill(worker.pid, signal.SIGSTOP)  # the worker fetches nothing meanwhile
@@ -241,13 +253,9 @@ def test_redis_restart_loses_no_message_of_an_unanswered_fetch(tmp_path, restart
 def test_redis_restart_loses_no_delayed_message(tmp_path) -> None:  # type: ignore[no-untyped-def]
     """A worker holds a delayed message (a retry's back-off, a delayed job) in memory until it is due, and Dramatiq
     forgets it when the consumer's connection drops: the worker gives it back to the queue when it reconnects."""
-    c = Cluster(tmp_path, visibility_timeout_s=60.0, extra_env={"SCARF_RECONCILE_INTERVAL_S": "2"})
+    c = _one_worker_cluster(tmp_path)
     try:
-        _, url = c.start_api()
-        worker = c.start_worker()
-        broker_id = c.broker_id(worker)
-        client = ScarfClient(url, timeout=90)
-        map_id = client.create_map("delayed-message", SMALL)["map_id"]
+        _, broker_id, client, map_id = _one_worker_map(c, "delayed-message")
         ds = load_dataset(SOURCE)
         n = 6
         for i in range(n):
